@@ -1,0 +1,3 @@
+from emplan_mav.cli import main
+
+raise SystemExit(main())

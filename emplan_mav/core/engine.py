@@ -1,0 +1,771 @@
+"""The mission engine: the pure core the daemon drives.
+
+``MissionEngine`` owns the mission's progress (stages), the energy estimator, the battery
+estimator, the active plan and the guidance state. The shell feeds it decoded telemetry
+records and the vehicle time ``t_s``; it answers with decisions (guidance commands, QoS,
+planning problems) and events (frozen dataclasses). It never touches sockets, files or
+clocks. Planning is split so the shell can solve in a worker thread:
+
+    if engine.planning_due(t_s):
+        problem = engine.make_problem(t_s)        # loop thread, cheap
+        plan = engine.solve(problem)              # worker thread, pure
+        events = engine.apply_plan(t_s, plan)     # loop thread (None: late/failed solve)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams, BatteryState
+from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.energy.estimator import EnergyEstimator, EstimatorParams
+from emplan_mav.core.guidance.frames import LocalFrame
+from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
+from emplan_mav.core.guidance.paths import Circle, Ellipse, Line, Tee
+from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
+from emplan_mav.core.mission.model import (
+    BatterySpec,
+    EndKind,
+    Mission,
+    PathKind,
+    PathSpec,
+    PlannerMode,
+    StageSpec,
+    TunableSpec,
+)
+from emplan_mav.core.planner.mpc import plan
+from emplan_mav.core.planner.problem import (
+    Plan,
+    PlanMode,
+    PlanningProblem,
+    PlanStatus,
+    QosVariables,
+    TeeVariables,
+    z_for_confidence,
+)
+from emplan_mav.core.records import (
+    AirDataRecord,
+    AttitudeRecord,
+    BatteryRecord,
+    NavRecord,
+    WindRecord,
+)
+
+# ----------------------------------------------------------------------------------------
+# events
+# ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class MissionStarted:
+    t_s: float
+    mission: str
+
+
+@dataclass(frozen=True, slots=True)
+class StageChanged:
+    t_s: float
+    previous: str
+    current: str
+
+
+@dataclass(frozen=True, slots=True)
+class MissionComplete:
+    t_s: float
+    mission: str
+
+
+@dataclass(frozen=True, slots=True)
+class PlanInfeasible:
+    t_s: float
+    shortfall_j: float
+
+
+@dataclass(frozen=True, slots=True)
+class PlanFallback:
+    """A late or failed solve: the previous plan was shifted (or the minimum plan used)."""
+
+    t_s: float
+    consecutive_failures: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class MissionSwapped:
+    t_s: float
+    previous: str
+    current: str
+
+
+Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
+         | MissionSwapped)
+
+
+# ----------------------------------------------------------------------------------------
+# decisions
+# ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class GuidanceCommand:
+    """What the autopilot should fly now (``t_s`` is the vehicle time it refers to)."""
+
+    t_s: float
+    roll_rad: float
+    course_rad: float
+    altitude_m: float  # above the mission origin (relative altitude, as GUIDED uses)
+    airspeed_mps: float
+    stage: str
+    status: str  # guidance status (ok, saturated, wind_too_strong, ...)
+    crosstrack_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class GuidedPoint:
+    """Where the autopilot's own fallback should loiter (DO_REPOSITION)."""
+
+    lat_deg: float
+    lon_deg: float
+    altitude_m: float  # relative to the mission origin
+    radius_m: float
+    clockwise: bool
+
+
+@dataclass(frozen=True, slots=True)
+class EngineStatus:
+    t_s: float
+    mission: str
+    active: bool
+    complete: bool
+    stage: str
+    stage_index: int
+    usable_energy_j: float
+    usable_std_j: float
+    predicted_to_end_j: float
+    margin_j: float
+    flight_power_w: float
+    period_s: float
+    plan_status: str
+    qos: dict[str, float]
+    tee: dict[str, float]
+
+
+@dataclass(slots=True)
+class _Nav:
+    t_s: float
+    pos_ne_m: np.ndarray
+    vel_ne_mps: np.ndarray
+    alt_rel_m: float
+
+
+#: climbs cost m·g·Δh / η ahead of time (descents are not credited: conservative)
+CLIMB_EFFICIENCY = 0.45
+#: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
+MAX_PLAN_FAILURES = 3
+#: horizon cap (steps) so one solve stays within the companion board's budget
+MAX_STEPS = 480
+#: a line's REACH end also counts as reached when passed within this cross-track distance
+LINE_PASS_WIDTH_M = 100.0
+#: relative change of the flown pattern's period that rebuilds the Fourier model
+PERIOD_CHANGE = 0.03
+
+
+def estimator_params(mission: Mission) -> EstimatorParams:
+    """The estimator's settings from the mission's ``energy_model`` section."""
+    em = mission.energy_model
+    q0: tuple[float, ...] | None = None
+    if em.initial_bias_w is not None:
+        n_h = em.fourier_order
+        missing = n_h - len(em.initial_harmonics_w)
+        harmonics = list(em.initial_harmonics_w) + [(0.0, 0.0)] * missing
+        q = [em.initial_bias_w]
+        for a, b in harmonics:
+            q.extend((a, b))
+        base = EstimatorParams(order=em.fourier_order)
+        n_state = len(base.initial_covariance())
+        q0 = tuple(q + [0.0] * (n_state - len(q)))
+    return EstimatorParams(
+        order=em.fourier_order,
+        q0=q0,
+        bias_psd_w2ps=em.bias_walk_w_per_sqrt_s ** 2,
+        harmonic_psd_w2ps=em.harmonic_walk_w_per_sqrt_s ** 2,
+        measurement_var_w2=em.measurement_std_w ** 2,
+        gate_chi2=em.gate_sigma ** 2,
+        learn_window_s=em.learn_window_s,
+    )
+
+
+def battery_params(spec: BatterySpec) -> BatteryParams:
+    """The battery estimator's settings from the mission's ``battery`` section."""
+    c = spec.circuit
+    if c is None:
+        return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
+                             cutoff_v=spec.cutoff_v)
+    r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
+    if c.ocv_soc:
+        return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
+                             cutoff_v=spec.cutoff_v, r_internal_ohm=r, ocv_soc=c.ocv_soc,
+                             ocv_v_per_cell=c.ocv_cell_v)
+    return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
+                         cutoff_v=spec.cutoff_v, r_internal_ohm=r)
+
+
+def build_tee(path: PathSpec) -> Tee:
+    """The guidance TEE for a mission path (nominal geometry; tunables are inputs)."""
+    direction: Literal["cw", "ccw"] = "cw" if path.direction == "cw" else "ccw"
+    if path.kind is PathKind.ELLIPSE:
+        return Ellipse(path.centre.north_m, path.centre.east_m, path.a_m, path.b_m,
+                       math.radians(path.rotation_deg), direction)
+    if path.kind is PathKind.CIRCLE:
+        return Circle(path.centre.north_m, path.centre.east_m, path.radius_m, direction)
+    return Line(path.centre.north_m, path.centre.east_m, math.radians(path.rotation_deg),
+                path.length_m)
+
+
+class MissionEngine:
+    """Pure mission state machine; see the module docstring for the calling pattern."""
+
+    def __init__(self, mission: Mission) -> None:
+        self._set_mission(mission)
+        self.estimator = EnergyEstimator(estimator_params(mission))
+        self.battery = BatteryEstimator(battery_params(mission.battery))
+        self._battery_state: BatteryState | None = None
+        self.active = False
+        self.complete = False
+        self.stage_index = 0
+        self.stage_start_t_s = 0.0
+        self._nav: _Nav | None = None
+        self._pitch_rad = 0.0
+        self._yaw_rad: float | None = None
+        self._airspeed_mps: float | None = None
+        self._wind_ne_mps = np.zeros(2)
+        self._last_t_s = 0.0
+        self._plan: Plan | None = None
+        self._plan_t0_s = 0.0
+        self._plan_step_s = mission.planner.horizon_step_s
+        self._plan_failures = 0
+        self._problem_t_s = 0.0
+        self._next_plan_t_s = -math.inf
+        self._pending: Mission | None = None
+        self._pending_now = False
+        self._guidance_t_s: float | None = None
+        self._laps_done = 0.0
+
+    # -- mission and its derived pieces ---------------------------------------------------
+    def _set_mission(self, mission: Mission) -> None:
+        self.mission = mission
+        self.frame = LocalFrame(mission.origin.lat_deg, mission.origin.lon_deg,
+                                mission.origin.alt_amsl_m)
+        self.tees: dict[str, Tee] = {name: build_tee(p) for name, p in mission.paths.items()}
+        self.table: ComputePowerTable = power_table(mission)
+        self.qos_names: tuple[str, ...] = mission.payload.qos_names()
+        self._qos: dict[str, float] = {
+            f"{n.name}.{q.name}": q.default for n in mission.payload.nodes for q in n.qos}
+        # current (slewed) and target values of every tunable, by dotted name
+        self._tee_now: dict[str, float] = {}
+        for p in mission.paths.values():
+            for t in p.tunables:
+                self._tee_now[f"{p.name}.{t.name}"] = t.nominal
+        self._tee_target = dict(self._tee_now)
+        self._z_alpha = z_for_confidence(mission.planner.confidence)
+
+    @property
+    def stage(self) -> StageSpec:
+        return self.mission.stages[min(self.stage_index, len(self.mission.stages) - 1)]
+
+    def _path(self) -> PathSpec:
+        return self.mission.paths[self.stage.path]
+
+    def _tee_params(self, path: PathSpec) -> np.ndarray:
+        tee = self.tees[path.name]
+        return np.array([self._tee_now.get(f"{path.name}.{n}", float(v))
+                         for n, v in zip(tee.param_names, tee.nominal_params(), strict=True)],
+                        dtype=np.float64)
+
+    def _altitude_m(self, path: PathSpec) -> float:
+        return self._tee_now.get(f"{path.name}.altitude_m", path.altitude_m)
+
+    def compute_power_w(self) -> float:
+        """g(QoS) of the QoS in use now, from the mission's table."""
+        return self.table.power_w(qos_vector(self.mission, self._qos))
+
+    # -- telemetry in -------------------------------------------------------------------
+    def on_battery(self, rec: BatteryRecord) -> list[Event]:
+        self._tick(rec.t_s)
+        self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
+        self._battery_state = self.battery.update(rec)
+        return []
+
+    def on_nav(self, rec: NavRecord) -> list[Event]:
+        self._tick(rec.t_s)
+        ned = self.frame.to_ned(rec.lat_deg, rec.lon_deg, rec.alt_amsl_m)
+        self._nav = _Nav(rec.t_s, np.array([ned[0], ned[1]]),
+                         np.array([rec.vn_mps, rec.ve_mps]), rec.relative_alt_m)
+        return self._advance_stage(rec.t_s)
+
+    def on_attitude(self, rec: AttitudeRecord) -> None:
+        self._tick(rec.t_s)
+        self._pitch_rad = rec.pitch_rad
+        self._yaw_rad = rec.yaw_rad
+
+    def on_air(self, rec: AirDataRecord) -> None:
+        self._tick(rec.t_s)
+        if math.isfinite(rec.airspeed_mps) and rec.airspeed_mps > 0:
+            self._airspeed_mps = rec.airspeed_mps
+
+    def on_wind(self, rec: WindRecord) -> None:
+        self._tick(rec.t_s)
+        self._wind_ne_mps = np.array([rec.wind_n_mps, rec.wind_e_mps])
+        self._update_period(rec.t_s)
+
+    def _tick(self, t_s: float) -> None:
+        self._last_t_s = max(self._last_t_s, t_s)
+
+    # -- mission control ------------------------------------------------------------------
+    def activate(self, t_s: float) -> list[Event]:
+        """Start (or resume) flying the mission; stage time counts from the first start."""
+        if self.active or self.complete:
+            return []
+        self.active = True
+        self.stage_start_t_s = t_s
+        self._next_plan_t_s = t_s
+        self._update_period(t_s)
+        return [MissionStarted(t_s, self.mission.name)]
+
+    def request_swap(self, mission: Mission, *, now: bool = False) -> None:
+        """Swap in ``mission`` at the next stage boundary (or at once with ``now``)."""
+        self._pending = mission
+        self._pending_now = now
+
+    def _swap(self, t_s: float) -> list[Event]:
+        assert self._pending is not None
+        previous = self.mission.name
+        self._set_mission(self._pending)
+        self._pending = None
+        self.estimator.params = dataclasses.replace(
+            self.estimator.params, measurement_var_w2=estimator_params(
+                self.mission).measurement_var_w2)
+        self.battery = BatteryEstimator(battery_params(self.mission.battery))
+        self._battery_state = None
+        self.stage_index = 0
+        self.stage_start_t_s = t_s
+        self.complete = False
+        self._plan = None
+        self._next_plan_t_s = t_s
+        self._update_period(t_s)
+        return [MissionSwapped(t_s, previous, self.mission.name)]
+
+    def _advance_stage(self, t_s: float) -> list[Event]:
+        events: list[Event] = []
+        if self._pending is not None and (self._pending_now or not self.active or self.complete):
+            events += self._swap(t_s)
+        if not self.active or self.complete:
+            return events
+        if self._stage_done(t_s):
+            previous = self.stage.name
+            if self._pending is not None:
+                events += self._swap(t_s)
+                return events
+            self.stage_index += 1
+            self.stage_start_t_s = t_s
+            if self.stage_index >= len(self.mission.stages):
+                self.complete = True
+                self.stage_index = len(self.mission.stages) - 1
+                events.append(MissionComplete(t_s, self.mission.name))
+            else:
+                events.append(StageChanged(t_s, previous, self.stage.name))
+                self._next_plan_t_s = t_s  # re-plan at once for the new stage
+                self._update_period(t_s)
+        return events
+
+    def _stage_done(self, t_s: float) -> bool:
+        end = self.stage.end
+        elapsed = t_s - self.stage_start_t_s
+        if end.kind is EndKind.DURATION:
+            return elapsed >= end.duration_s
+        if end.kind is EndKind.LAPS:
+            return elapsed >= end.laps * self.estimator.params.period_s
+        if self._nav is None or end.point is None:
+            return False
+        dn = float(self._nav.pos_ne_m[0]) - end.point.north_m
+        de = float(self._nav.pos_ne_m[1]) - end.point.east_m
+        if math.hypot(dn, de) <= end.radius_m:
+            return True
+        path = self._path()
+        if path.kind is PathKind.LINE:
+            # passed the point along the line (a wide miss still ends the transit)
+            c = math.radians(path.rotation_deg)
+            along = dn * math.cos(c) + de * math.sin(c)
+            across = -dn * math.sin(c) + de * math.cos(c)
+            return along >= 0.0 and abs(across) <= LINE_PASS_WIDTH_M
+        return False
+
+    def _airspeed(self) -> float:
+        return self.mission.vehicle.airspeed_mps
+
+    def _update_period(self, t_s: float) -> None:
+        """Period of the flown pattern: one lap at cruise airspeed in the current wind."""
+        path = self._path()
+        if path.kind is PathKind.LINE:
+            return  # a transit has no period: keep the last one
+        tee = self.tees[path.name]
+        try:
+            period = tee.lap_period_s(self._tee_params(path), self._airspeed(), self._wind_ne_mps)
+        except ValueError:
+            return
+        if not math.isfinite(period) or period <= 0:
+            return
+        now = self.estimator.params.period_s
+        if abs(period - now) > PERIOD_CHANGE * now:
+            self.estimator.set_period(max(t_s, self._last_t_s), period)
+
+    # -- planning ---------------------------------------------------------------------------
+    def planning_due(self, t_s: float) -> bool:
+        return self.active and not self.complete and t_s >= self._next_plan_t_s
+
+    def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
+        """(stage, remaining duration) for the current and every later stage."""
+        out: list[tuple[StageSpec, float]] = []
+        v_ground = self._airspeed()
+        pos = (0.0, 0.0) if self._nav is None else (float(self._nav.pos_ne_m[0]),
+                                                      float(self._nav.pos_ne_m[1]))
+        for i in range(self.stage_index, len(self.mission.stages)):
+            st = self.mission.stages[i]
+            path = self.mission.paths[st.path]
+            if st.end.kind is EndKind.DURATION:
+                dur = st.end.duration_s
+            elif st.end.kind is EndKind.LAPS:
+                tee = self.tees[path.name]
+                try:
+                    lap = tee.lap_period_s(self._tee_params(path), self._airspeed(),
+                                           self._wind_ne_mps)
+                except ValueError:
+                    lap = tee.length_m(self._tee_params(path)) / v_ground
+                dur = st.end.laps * lap
+            else:
+                assert st.end.point is not None
+                start = pos if i == self.stage_index else (
+                    (path.centre.north_m, path.centre.east_m) if path.kind is PathKind.LINE
+                    else pos)
+                dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
+                                          st.end.point.east_m - start[1])
+                          - st.end.radius_m) / max(v_ground - float(np.hypot(
+                              *self._wind_ne_mps)), 0.3 * v_ground)
+            if i == self.stage_index and st.end.kind is not EndKind.REACH:
+                dur -= t_s - self.stage_start_t_s
+            out.append((st, max(dur, 0.0)))
+            if st.end.point is not None:
+                pos = (st.end.point.north_m, st.end.point.east_m)
+        return out
+
+    def make_problem(self, t_s: float) -> PlanningProblem:
+        m = self.mission
+        step = m.planner.horizon_step_s
+        stages = self._remaining_stage_times_s(t_s)
+        total = sum(d for _, d in stages)
+        if m.objective.mode is PlannerMode.MAX_ENDURANCE:
+            # horizon: as long as the usable energy could last at the lowest power
+            est = self.estimator.estimate(t_s)
+            usable = self._usable_j() - m.battery.reserve_j
+            total = max(total, usable / max(est.flight_power_w, 1.0))
+        n = int(min(MAX_STEPS, max(1, math.ceil(max(total, step) / step - 1e-9))))
+        step_s = np.full(n, step)
+        if total > step and n < MAX_STEPS:
+            step_s[-1] = max(total - step * (n - 1), 1.0)
+        # which stage each step belongs to (by its mid-point)
+        mids = np.cumsum(step_s) - 0.5 * step_s
+        ends = np.cumsum([d for _, d in stages])
+        stage_of = [stages[min(int(np.searchsorted(ends, x)), len(stages) - 1)][0] for x in mids]
+
+        # QoS variables
+        q_specs = m.payload.qos_specs()
+        nq = len(q_specs)
+        q_lo = np.empty((n, nq))
+        q_hi = np.empty((n, nq))
+        for k, st in enumerate(stage_of):
+            for j, name in enumerate(self.qos_names):
+                b = m.bound(st, name)
+                q_lo[k, j], q_hi[k, j] = b.min, b.max
+        qos = QosVariables(
+            names=self.qos_names,
+            node_names=tuple(n_.name for n_ in m.payload.nodes for _ in n_.qos),
+            lower=q_lo, upper=q_hi,
+            weights=np.array([m.objective.weights.get(name, 1.0) for name in self.qos_names]),
+            integer=tuple(q.integer for q in q_specs),
+            level_step=np.array([q.step if q.step is not None else 1.0 for q in q_specs]),
+        )
+        # TEE variables: the tunables of every path still to be flown
+        tee_names: list[str] = []
+        tee_specs: list[TunableSpec] = []
+        for st, _ in stages:
+            for t in m.paths[st.path].tunables:
+                name = f"{st.path}.{t.name}"
+                if name not in tee_names:
+                    tee_names.append(name)
+                    tee_specs.append(t)
+        nt = len(tee_names)
+        t_lo = np.empty((n, nt))
+        t_hi = np.empty((n, nt))
+        crosses = np.zeros(nt, dtype=bool)
+        for k, st in enumerate(stage_of):
+            for j, (name, t) in enumerate(zip(tee_names, tee_specs, strict=True)):
+                if name.partition(".")[0] == st.path:
+                    b = m.bound(st, name)
+                    t_lo[k, j], t_hi[k, j] = b.min, b.max
+                else:  # not flown in this step: pinned at nominal, no energy effect
+                    t_lo[k, j] = t_hi[k, j] = t.nominal
+                    crosses[j] = True
+        max_change = np.array([t.max_rate_per_s * step for t in tee_specs])
+        max_change[crosses] = np.inf  # guidance slews across the stage change anyway
+        tee = TeeVariables(
+            names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
+            weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
+            sensitivity_w_per_unit=np.array([
+                0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
+            nominal=np.array([t.nominal for t in tee_specs]),
+        )
+        # flight energy: the estimator's prediction (at the tunables' nominal values, the
+        # planner adds the sensitivities), plus the known cost of commanded climbs
+        est = self.estimator.estimate(t_s)
+        energy, cum_std = est.predict_steps(step, n)
+        energy = energy * (step_s / step)
+        energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
+        energy = energy + self._climb_energy_j(stage_of)
+        battery_std = 0.0 if self._battery_state is None else self._battery_state.usable_std_j
+        self._problem_t_s = t_s
+        return PlanningProblem(
+            step_s=step_s, qos=qos, tee=tee,
+            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
+            usable_energy_j=self._usable_j(), reserve_j=m.battery.reserve_j,
+            z_alpha=self._z_alpha, power_tables=(self.table,),
+            mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
+            battery_std_j=battery_std,
+            qos_now=np.array([self._qos[nm] for nm in self.qos_names]),
+            tee_now=np.array([self._tee_now[nm] for nm in tee_names]) if nt else None,
+            previous_plan=self._plan_if_compatible(nq, nt),
+            time_limit_s=m.planner.time_limit_s,
+        )
+
+    def _plan_if_compatible(self, nq: int, nt: int) -> Plan | None:
+        p = self._plan
+        if p is None or p.qos.shape[1] != nq or p.tee.shape[1] != nt:
+            return None
+        return p
+
+    def _nominal_shift_j(self, names: list[str], specs: list[TunableSpec], step_s: np.ndarray,
+                         stage_of: list[StageSpec]) -> np.ndarray:
+        """The estimator learnt the power at the *current* tunable values; refer it to nominal.
+
+        The planner adds ``sensitivity·(x − nominal)``; the measured level already contains
+        ``sensitivity·(x_now − nominal)`` for the path flown now, so subtract it there.
+        """
+        out = np.zeros(step_s.size)
+        flown = self.stage.path
+        for name, t in zip(names, specs, strict=True):
+            if t.energy_w_per_unit is None or name.partition(".")[0] != flown:
+                continue
+            shift_w = t.energy_w_per_unit * (self._tee_now[name] - t.nominal)
+            for k, st in enumerate(stage_of):
+                if st.path == flown:
+                    out[k] -= shift_w * step_s[k]
+        return out
+
+    def _climb_energy_j(self, stage_of: list[StageSpec]) -> np.ndarray:
+        """m·g·Δh/η charged to the first step of every stage that climbs (known ahead)."""
+        out = np.zeros(len(stage_of))
+        mass = self.mission.vehicle.mass_kg
+        if mass is None:
+            return out
+        alt = self._nav.alt_rel_m if self._nav is not None else self._altitude_m(self._path())
+        previous: StageSpec | None = None
+        for k, st in enumerate(stage_of):
+            if previous is None or st is not previous:
+                target = self._altitude_m(self.mission.paths[st.path])
+                if target > alt:
+                    out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
+                alt = target
+            previous = st
+        return out
+
+    def _usable_j(self) -> float:
+        if self._battery_state is None:
+            return self.mission.battery.capacity_j
+        return self._battery_state.usable_energy_j
+
+    def solve(self, problem: PlanningProblem) -> Plan:
+        """Pure; safe to run in a worker thread (one solve at a time per engine)."""
+        return plan(problem)
+
+    def apply_plan(self, t_s: float, plan_: Plan | None) -> list[Event]:
+        """Adopt ``plan_``; ``None`` means the solve was late or failed."""
+        events: list[Event] = []
+        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        if plan_ is None:
+            self._plan_failures += 1
+            if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
+                reason = "late or failed solve: previous plan shifted"
+            else:
+                self._plan = None
+                reason = "repeated planner failure: minimum-energy QoS"
+                for name in self.qos_names:
+                    self._qos[name] = self.mission.bound(self.stage, name).min
+            events.append(PlanFallback(t_s, self._plan_failures, reason))
+            return events
+        self._plan_failures = 0
+        self._plan = plan_
+        self._plan_t0_s = self._problem_t_s
+        self._plan_tee_names = self._current_tee_names()
+        if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
+            events.append(PlanInfeasible(t_s, plan_.shortfall_j))
+        elif plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
+            events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
+        self._follow_plan(t_s)
+        return events
+
+    def _current_tee_names(self) -> tuple[str, ...]:
+        names: list[str] = []
+        for st in self.mission.stages[self.stage_index:]:
+            for t in self.mission.paths[st.path].tunables:
+                name = f"{st.path}.{t.name}"
+                if name not in names:
+                    names.append(name)
+        return tuple(names)
+
+    def _follow_plan(self, t_s: float) -> None:
+        """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
+        p = self._plan
+        if p is None:
+            return
+        k = int(min(max((t_s - self._plan_t0_s) // self._plan_step_s, 0), p.n_steps - 1))
+        for j, name in enumerate(self.qos_names):
+            b = self.mission.bound(self.stage, name)
+            self._qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
+        for j, name in enumerate(self._plan_tee_names):
+            if j < p.tee.shape[1]:
+                self._tee_target[name] = float(p.tee[k, j])
+
+    # -- decisions out ----------------------------------------------------------------------
+    def guidance(self, t_s: float) -> GuidanceCommand | None:
+        if self._nav is None or not self.active:
+            return None
+        self._follow_plan(t_s)
+        path = self._path()
+        # slew the tunables of the flown path towards the plan's targets
+        last = t_s if self._guidance_t_s is None else self._guidance_t_s
+        for t in path.tunables:
+            name = f"{path.name}.{t.name}"
+            self._tee_now[name] = float(slew_params(
+                t_s, last, np.array([self._tee_now[name]]),
+                np.array([self._tee_target[name]]), t.max_rate_per_s)[0])
+        self._guidance_t_s = t_s
+        tee = self.tees[path.name]
+        params = self._tee_params(path)
+        v = self.mission.vehicle
+        sp = guidance_step(t_s, self._nav.pos_ne_m, self._nav.vel_ne_mps, self._pitch_rad, tee,
+                           params, GuidanceGains(v.guidance.k_e, v.guidance.k_d),
+                           self._airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
+                           yaw_rad=self._yaw_rad,
+                           wind_ne_mps=self._wind_ne_mps if np.any(self._wind_ne_mps) else None)
+        self._update_period(t_s)
+        return GuidanceCommand(
+            t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,
+            altitude_m=self._altitude_m(path), airspeed_mps=v.airspeed_mps,
+            stage=self.stage.name, status=sp.status.value,
+            crosstrack_m=float(tee.distance_m(self._nav.pos_ne_m, params)))
+
+    def guided_point(self) -> GuidedPoint:
+        """The centre of the active ellipse/circle, or the end of a line, as a loiter point."""
+        path = self._path()
+        if path.kind is PathKind.LINE:
+            if self.stage.end.point is not None:
+                n, e = self.stage.end.point.north_m, self.stage.end.point.east_m
+            else:
+                c = math.radians(path.rotation_deg)
+                n = path.centre.north_m + path.length_m * math.cos(c)
+                e = path.centre.east_m + path.length_m * math.sin(c)
+            radius = 60.0
+        else:
+            n, e = path.centre.north_m, path.centre.east_m
+            params = self._tee_params(path)
+            radius = float(np.min(params)) if params.size else 60.0
+        alt = self._altitude_m(path)
+        lat, lon, _ = self.frame.to_geodetic(np.array([n, e, -alt]))
+        return GuidedPoint(lat, lon, alt, radius, path.direction == "cw")
+
+    def qos_now(self) -> dict[str, float]:
+        """The QoS each node should run now, by dotted name (``node.qos``)."""
+        return dict(self._qos)
+
+    def status(self, t_s: float) -> EngineStatus:
+        est = self.estimator.estimate(max(t_s, self._last_t_s))
+        p = self._plan
+        remaining = sum(d for _, d in self._remaining_stage_times_s(t_s)) if self.active else 0.0
+        flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
+        predicted = flight_j + self.compute_power_w() * remaining
+        usable = self._usable_j()
+        std = 0.0 if self._battery_state is None else self._battery_state.usable_std_j
+        return EngineStatus(
+            t_s=t_s, mission=self.mission.name, active=self.active, complete=self.complete,
+            stage=self.stage.name, stage_index=self.stage_index,
+            usable_energy_j=usable, usable_std_j=std, predicted_to_end_j=predicted,
+            margin_j=usable - self.mission.battery.reserve_j - predicted,
+            flight_power_w=est.flight_power_w, period_s=est.period_s,
+            plan_status="none" if p is None else p.status.value,
+            qos=dict(self._qos), tee=dict(self._tee_now))
+
+    # -- checkpoint -------------------------------------------------------------------------
+    def checkpoint(self) -> dict[str, Any]:
+        """JSON-serialisable state (estimator, stage, plan, QoS and tunables)."""
+        p = self._plan
+        return {
+            "mission": self.mission.name,
+            "estimator": self.estimator.to_checkpoint(),
+            "active": self.active, "complete": self.complete,
+            "stage_index": self.stage_index, "stage_start_t_s": self.stage_start_t_s,
+            "qos": dict(self._qos), "tee_now": dict(self._tee_now),
+            "tee_target": dict(self._tee_target),
+            "plan": None if p is None else {
+                "t0_s": self._plan_t0_s, "qos": p.qos.tolist(), "tee": p.tee.tolist(),
+                "tee_names": list(self._plan_tee_names), "status": p.status.value,
+                "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
+                "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
+                "objective": p.objective},
+        }
+
+    def restore(self, data: dict[str, Any]) -> None:
+        """Resume from :meth:`checkpoint` output (raises ``ValueError`` if it does not fit)."""
+        if data.get("mission") != self.mission.name:
+            raise ValueError(f"checkpoint is for mission {data.get('mission')!r}, "
+                             f"not {self.mission.name!r}")
+        est = EnergyEstimator.from_checkpoint(self.estimator.params, data["estimator"])
+        stage_index = int(data["stage_index"])
+        if not 0 <= stage_index < len(self.mission.stages):
+            raise ValueError("checkpoint stage index out of range")
+        qos = {k: float(v) for k, v in data["qos"].items()}
+        if set(qos) != set(self._qos):
+            raise ValueError("checkpoint QoS names do not match the mission")
+        self.estimator = est
+        self.active = bool(data["active"])
+        self.complete = bool(data["complete"])
+        self.stage_index = stage_index
+        self.stage_start_t_s = float(data["stage_start_t_s"])
+        self._qos = qos
+        for src, dst in (("tee_now", self._tee_now), ("tee_target", self._tee_target)):
+            for k, v in data[src].items():
+                if k in dst:
+                    dst[k] = float(v)
+        p = data.get("plan")
+        if p is not None:
+            self._plan = Plan(
+                status=PlanStatus(p["status"]), qos=np.array(p["qos"], dtype=float),
+                tee=np.array(p["tee"], dtype=float).reshape(len(p["qos"]), -1),
+                energy_j=np.array(p["energy_j"], dtype=float),
+                cumulative_j=np.array(p["cumulative_j"], dtype=float),
+                margin_j=float(p["margin_j"]), shortfall_j=float(p["shortfall_j"]),
+                objective=float(p["objective"]), solve_time_s=0.0, message="restored")
+            self._plan_t0_s = float(p["t0_s"])
+            self._plan_tee_names = tuple(p["tee_names"])
+        self._next_plan_t_s = -math.inf

@@ -1,0 +1,131 @@
+"""Figures derived from a mission without flying it: power at QoS corners, stage times.
+
+These are first estimates for ``emplan-mav check`` and for the planner's initial horizon;
+in flight the estimator replaces the flight-power guess.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.mission.model import EndKind, Mission, PathKind, PathSpec, StageSpec
+
+G_MPS2 = 9.80665
+#: rough whole-aircraft figures for a first flight-power guess when the mission has no
+#: initial bias: lift-to-drag ratio and electrical-to-propulsive efficiency of a small
+#: electric fixed-wing in cruise.
+GUESS_LIFT_TO_DRAG = 10.0
+GUESS_EFFICIENCY = 0.45
+
+
+def power_table(mission: Mission) -> ComputePowerTable:
+    """The mission's compute-power table as a :class:`ComputePowerTable`."""
+    spec = mission.payload.power_table
+    return ComputePowerTable(
+        axis_names=spec.parameters,
+        axes=tuple(np.asarray(a, dtype=float) for a in spec.axes),
+        values_w=spec.values_array(),
+    )
+
+
+def qos_vector(mission: Mission, values: dict[str, float]) -> np.ndarray:
+    """QoS values by dotted name → the table's axis order."""
+    return np.array([values[p] for p in mission.payload.power_table.parameters], dtype=float)
+
+
+def qos_corner(mission: Mission, stage: StageSpec | None, which: str) -> dict[str, float]:
+    """Every QoS at its minimum (``which="min"``) or maximum in ``stage`` (None: global)."""
+    out: dict[str, float] = {}
+    for node in mission.payload.nodes:
+        for q in node.qos:
+            name = f"{node.name}.{q.name}"
+            if stage is not None:
+                b = mission.bound(stage, name)
+                out[name] = b.min if which == "min" else b.max
+            else:
+                out[name] = q.min if which == "min" else q.max
+    return out
+
+
+def flight_power_guess_w(mission: Mission) -> tuple[float, str]:
+    """A first flight-power figure and where it came from."""
+    em = mission.energy_model
+    if em.initial_bias_w is not None:
+        return em.initial_bias_w, "energy_model.initial.bias_w"
+    if mission.vehicle.mass_kg is not None:
+        p = (mission.vehicle.mass_kg * G_MPS2 * mission.vehicle.airspeed_mps
+             / (GUESS_LIFT_TO_DRAG * GUESS_EFFICIENCY))
+        return p, (f"m·g·V/(L/D·η) with L/D={GUESS_LIFT_TO_DRAG:g}, "
+                   f"η={GUESS_EFFICIENCY:g} (energy_model learns in flight)")
+    return math.nan, "unknown (no initial bias and no vehicle mass)"
+
+
+def path_length_m(path: PathSpec) -> float:
+    """Nominal path length: perimeter of an ellipse (Ramanujan II) or circle, line length."""
+    if path.kind is PathKind.CIRCLE:
+        return 2.0 * math.pi * path.radius_m
+    if path.kind is PathKind.LINE:
+        return path.length_m
+    a, b = path.a_m, path.b_m
+    h = ((a - b) / (a + b)) ** 2
+    return math.pi * (a + b) * (1.0 + 3.0 * h / (10.0 + math.sqrt(4.0 - 3.0 * h)))
+
+
+def stage_duration_guess_s(mission: Mission, stage: StageSpec, start_ne_m: tuple[float, float]
+                           ) -> float:
+    """Duration of ``stage`` at cruise airspeed in still air, from ``start_ne_m``."""
+    path = mission.paths[stage.path]
+    v = mission.vehicle.airspeed_mps
+    end = stage.end
+    if end.kind is EndKind.DURATION:
+        return end.duration_s
+    if end.kind is EndKind.LAPS:
+        return end.laps * path_length_m(path) / v
+    assert end.point is not None
+    if path.kind is PathKind.LINE:
+        start_ne_m = (path.centre.north_m, path.centre.east_m)
+    return max(0.0, math.hypot(end.point.north_m - start_ne_m[0],
+                               end.point.east_m - start_ne_m[1]) - end.radius_m) / v
+
+
+@dataclass(frozen=True, slots=True)
+class MissionSummary:
+    flight_power_w: float
+    flight_power_source: str
+    compute_power_min_w: float
+    compute_power_max_w: float
+    usable_energy_wh: float
+    endurance_min_qos_s: float
+    endurance_max_qos_s: float
+    planned_duration_s: float
+    stage_durations_s: tuple[float, ...]
+
+
+def summarize(mission: Mission) -> MissionSummary:
+    table = power_table(mission)
+    p_min = table.power_w(qos_vector(mission, qos_corner(mission, None, "min")))
+    p_max = table.power_w(qos_vector(mission, qos_corner(mission, None, "max")))
+    flight, source = flight_power_guess_w(mission)
+    usable_wh = mission.battery.capacity_wh - mission.battery.reserve_wh
+    durations = []
+    pos = (0.0, 0.0)
+    for st in mission.stages:
+        durations.append(stage_duration_guess_s(mission, st, pos))
+        if st.end.point is not None:
+            pos = (st.end.point.north_m, st.end.point.east_m)
+        else:
+            c = mission.paths[st.path].centre
+            pos = (c.north_m, c.east_m)
+    return MissionSummary(
+        flight_power_w=flight, flight_power_source=source,
+        compute_power_min_w=p_min, compute_power_max_w=p_max,
+        usable_energy_wh=usable_wh,
+        endurance_min_qos_s=usable_wh * 3600.0 / (flight + p_min),
+        endurance_max_qos_s=usable_wh * 3600.0 / (flight + p_max),
+        planned_duration_s=float(sum(durations)),
+        stage_durations_s=tuple(durations),
+    )

@@ -1,0 +1,79 @@
+"""``emplan-mav check MISSION...``: validate missions and print a short summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict
+from typing import Any
+
+from emplan_mav.core.mission import Mission, MissionError
+from emplan_mav.core.mission.derived import summarize
+from emplan_mav.shell.missionfile import load_mission
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("missions", nargs="+", metavar="MISSION", help="mission YAML files")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _describe(mission: Mission) -> dict[str, Any]:
+    s = summarize(mission)
+    stages = []
+    for st, dur in zip(mission.stages, s.stage_durations_s, strict=True):
+        bounds = {}
+        names = list(mission.payload.qos_names()) + [
+            f"{st.path}.{t.name}" for t in mission.paths[st.path].tunables]
+        for name in names:
+            b = mission.bound(st, name)
+            bounds[name] = [b.min, b.max]
+        stages.append({"name": st.name, "path": st.path,
+                       "path_type": mission.paths[st.path].kind.value,
+                       "end": st.end.kind.value, "duration_guess_s": dur, "bounds": bounds})
+    return {"name": mission.name, "source": mission.source, "mode": mission.objective.mode.value,
+            "stages": stages, "summary": asdict(s)}
+
+
+def _fmt_min(seconds: float) -> str:
+    return "unknown" if not math.isfinite(seconds) else f"{seconds / 60.0:.1f} min"
+
+
+def run(args: argparse.Namespace) -> int:
+    results: list[dict[str, Any]] = []
+    errors: list[str] = []
+    for path in args.missions:
+        try:
+            mission = load_mission(path)
+        except MissionError as exc:
+            errors.append(str(exc))
+            results.append({"source": path, "valid": False, "error": str(exc)})
+            continue
+        d = _describe(mission)
+        d["valid"] = True
+        results.append(d)
+    if args.json:
+        sys.stdout.write(json.dumps({"valid": not errors, "missions": results}) + "\n")
+    else:
+        for d in results:
+            if not d["valid"]:
+                continue
+            s = d["summary"]
+            out = [f"{d['source']}: {d['name']} — valid ({d['mode']})"]
+            for st in d["stages"]:
+                b = ", ".join(f"{k} [{v[0]:g}, {v[1]:g}]" for k, v in st["bounds"].items())
+                out.append(f"  stage {st['name']}: {st['path_type']} '{st['path']}', "
+                           f"ends by {st['end']} (~{_fmt_min(st['duration_guess_s'])}); {b}")
+            out.append(f"  compute power: {s['compute_power_min_w']:.2f} W at minimum QoS, "
+                       f"{s['compute_power_max_w']:.2f} W at maximum QoS")
+            out.append(f"  flight power guess: {s['flight_power_w']:.1f} W "
+                       f"({s['flight_power_source']})")
+            out.append(f"  usable energy {s['usable_energy_wh']:.1f} Wh above the reserve: "
+                       f"endurance ~{_fmt_min(s['endurance_min_qos_s'])} at minimum QoS, "
+                       f"~{_fmt_min(s['endurance_max_qos_s'])} at maximum QoS; "
+                       f"mission needs ~{_fmt_min(s['planned_duration_s'])}")
+            sys.stdout.write("\n".join(out) + "\n")
+    for e in errors:
+        sys.stderr.write(f"error: {e}\n")
+    return 2 if errors else 0

@@ -1,0 +1,3 @@
+# expect-message: expected a mission mapping
+- just  #<-- ERROR
+- a list

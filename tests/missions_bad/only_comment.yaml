@@ -1,0 +1,1 @@
+# a mission file with nothing in it
