@@ -41,12 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(_module=module_name)
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name is None or not module_name.startswith(exc.name):
-                raise
-            p.set_defaults(_missing=str(exc))
-            continue
-        module.configure(p)
+            module.configure(p)
+        except Exception as exc:  # one broken subcommand must not take the others down
+            p.set_defaults(_missing=f"{type(exc).__name__}: {exc}")
     return parser
 
 

@@ -1,0 +1,271 @@
+"""Inner and outer loops of the simulated autopilot (pure Python, no I/O, explicit time).
+
+Inner loop (:func:`inner_step`, 50 Hz): roll hold (PI + rate damping on the virtual aileron),
+pitch hold (PI + rate damping on the virtual elevator) and a TECS-like total-energy loop
+(Lambregts): the throttle closes the total specific energy rate ``γ + V̇/g`` and the pitch the
+energy distribution ``γ − V̇/g``; bank limit, pitch limits and stall protection (the minimum
+airspeed rises with ``sqrt(load factor)`` and below it the pitch loop gives up height for speed).
+
+Outer loop (:class:`Navigator`): the ArduPlane-like modes the daemon depends on: LOITER / RTL /
+AUTO / CIRCLE circle a point with a circular guiding vector field; GUIDED loiters at the guided
+point unless an external roll (SET_ATTITUDE_TARGET) is fresher than ``guided_timeout_s``, which
+is how ArduPlane's ``guided_state.last_forced_rpy_ms`` behaves.  Sign conventions: positive
+elevator is trailing edge down (nose down), positive aileron rolls right.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import IntEnum
+
+G_MPS2 = 9.80665
+
+
+class PlaneMode(IntEnum):
+    """ArduPlane ``custom_mode`` numbers (the subset the bridge flies)."""
+
+    MANUAL = 0
+    CIRCLE = 1
+    FBWA = 5
+    AUTO = 10
+    RTL = 11
+    LOITER = 12
+    GUIDED = 15
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotParams:
+    roll_kp: float = 0.9
+    roll_ki: float = 0.15
+    roll_kd_s: float = 0.12
+    pitch_kp: float = 1.2
+    pitch_ki: float = 0.8
+    pitch_kd_s: float = 0.10
+    elevator_limit_rad: float = 0.40
+    aileron_limit_rad: float = 0.40
+    bank_limit_rad: float = math.radians(45.0)
+    pitch_max_rad: float = math.radians(20.0)
+    pitch_min_rad: float = math.radians(-20.0)
+    throttle_trim: float = 0.45
+    throttle_kp: float = 1.5
+    throttle_ki: float = 0.4
+    tecs_pitch_kp: float = 1.0
+    tecs_pitch_ki: float = 0.3
+    height_gain_per_s: float = 0.25
+    speed_gain_per_s: float = 0.3
+    climb_max_mps: float = 3.0
+    sink_max_mps: float = 3.0
+    airspeed_cruise_mps: float = 16.0
+    airspeed_min_mps: float = 12.0
+    airspeed_max_mps: float = 25.0
+    stall_airspeed_mps: float = 10.0
+    speed_filter_tc_s: float = 0.5
+    course_gain_per_s: float = 0.35
+    loiter_radius_m: float = 60.0
+    loiter_field_length_m: float = 25.0
+    guided_timeout_s: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    roll_rad: float
+    pitch_rad: float
+    p_radps: float
+    q_radps: float
+    airspeed_mps: float
+    alt_m: float
+    climb_mps: float
+
+
+@dataclass(frozen=True, slots=True)
+class InnerTarget:
+    roll_rad: float
+    alt_m: float
+    airspeed_mps: float
+    pitch_rad: float | None = None
+    throttle: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class InnerState:
+    roll_i: float = 0.0
+    pitch_i: float = 0.0
+    throttle_i: float = 0.0
+    tecs_pitch_i: float = 0.0
+    airspeed_filt_mps: float = 0.0
+    accel_filt_mps2: float = 0.0
+    initialised: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Controls:
+    elevator_rad: float
+    aileron_rad: float
+    throttle: float
+    pitch_target_rad: float
+    roll_target_rad: float
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def inner_step(dt_s: float, x: InnerState, meas: Measurement, target: InnerTarget,
+               params: AutopilotParams) -> tuple[InnerState, Controls]:
+    """One inner-loop step; returns the new state and the control surface/throttle demands."""
+    p = params
+    v = max(meas.airspeed_mps, 1.0)
+    if not x.initialised:
+        x = replace(x, airspeed_filt_mps=v, initialised=True,
+                    throttle_i=0.0, tecs_pitch_i=meas.pitch_rad)
+    # airspeed rate, first-order filtered derivative
+    a = dt_s / (p.speed_filter_tc_s + dt_s)
+    v_f = x.airspeed_filt_mps + a * (v - x.airspeed_filt_mps)
+    accel = x.accel_filt_mps2 + a * ((v_f - x.airspeed_filt_mps) / dt_s - x.accel_filt_mps2)
+
+    # --- roll ---
+    roll_t = _clip(target.roll_rad, -p.bank_limit_rad, p.bank_limit_rad)
+    # stall protection: the minimum airspeed grows with sqrt(load factor) in a turn
+    n_load = 1.0 / max(math.cos(roll_t), 0.3)
+    v_min = max(p.airspeed_min_mps, p.stall_airspeed_mps * 1.25 * math.sqrt(n_load))
+    v_dem = _clip(target.airspeed_mps, v_min, p.airspeed_max_mps)
+    e_roll = roll_t - meas.roll_rad
+    roll_i = _clip(x.roll_i + p.roll_ki * e_roll * dt_s, -0.1, 0.1)
+    aileron = _clip(p.roll_kp * e_roll + roll_i - p.roll_kd_s * meas.p_radps,
+                    -p.aileron_limit_rad, p.aileron_limit_rad)
+
+    # --- TECS-like energy split ---
+    climb_dem = _clip(p.height_gain_per_s * (target.alt_m - meas.alt_m),
+                      -p.sink_max_mps, p.climb_max_mps)
+    accel_dem = _clip(p.speed_gain_per_s * (v_dem - v_f), -2.0, 2.0)
+    gamma_dem, gamma = climb_dem / v, meas.climb_mps / v
+    e_total = (gamma_dem + accel_dem / G_MPS2) - (gamma + accel / G_MPS2)
+    e_bal = (gamma_dem - accel_dem / G_MPS2) - (gamma - accel / G_MPS2)
+    if v_f < v_min:  # stall protection: speed first, height second
+        e_bal = -(accel_dem / G_MPS2 - accel / G_MPS2) - 0.5 * (v_min - v_f) / v
+    thr_i = _clip(x.throttle_i + p.throttle_ki * e_total * dt_s, -0.4, 0.5)
+    # induced drag rises with n^2 in a turn: feed it forward
+    thr_ff = p.throttle_trim * (1.0 + 0.35 * (n_load * n_load - 1.0))
+    throttle = _clip(thr_ff + p.throttle_kp * e_total + thr_i, 0.0, 1.0)
+    if target.throttle is not None:
+        throttle = _clip(target.throttle, 0.0, 1.0)
+    if throttle in (0.0, 1.0):  # anti-windup
+        thr_i = x.throttle_i
+    tp_i = _clip(x.tecs_pitch_i + p.tecs_pitch_ki * e_bal * dt_s,
+                 p.pitch_min_rad, p.pitch_max_rad)
+    pitch_t = _clip(tp_i + p.tecs_pitch_kp * e_bal, p.pitch_min_rad, p.pitch_max_rad)
+    if target.pitch_rad is not None:
+        pitch_t = _clip(target.pitch_rad, p.pitch_min_rad, p.pitch_max_rad)
+
+    # --- pitch ---  (nose-up error needs negative elevator)
+    e_pitch = pitch_t - meas.pitch_rad
+    pitch_i = _clip(x.pitch_i + p.pitch_ki * e_pitch * dt_s, -0.2, 0.2)
+    # coordinated-turn pitch rate feed-forward: q = g/V tan(phi) sin(phi)
+    q_turn = G_MPS2 / v * math.tan(meas.roll_rad) * math.sin(meas.roll_rad)
+    elevator = _clip(-(p.pitch_kp * e_pitch + pitch_i) + p.pitch_kd_s * (meas.q_radps - q_turn),
+                     -p.elevator_limit_rad, p.elevator_limit_rad)
+    x_new = InnerState(roll_i=roll_i, pitch_i=pitch_i, throttle_i=thr_i, tecs_pitch_i=tp_i,
+                       airspeed_filt_mps=v_f, accel_filt_mps2=accel, initialised=True)
+    return x_new, Controls(elevator, aileron, throttle, pitch_t, roll_t)
+
+
+# --------------------------------------------------------------------------------- outer loop
+@dataclass(frozen=True, slots=True)
+class NavInput:
+    """Navigation measurement: local NED position (m) and ground velocity."""
+
+    north_m: float
+    east_m: float
+    alt_m: float
+    vn_mps: float
+    ve_mps: float
+
+
+def loiter_roll(nav: NavInput, centre_ne_m: tuple[float, float], radius_m: float,
+                clockwise: bool, params: AutopilotParams) -> float:
+    """Roll demand that converges to a circle (a circular guiding vector field).
+
+    The desired course is ``cos(w)·λτ − sin(w)·n̂`` with ``w = atan(e/L)``, ``e`` the signed
+    distance outside the circle, ``n̂`` the outward normal and ``τ`` the clockwise tangent; the
+    roll is ``atan((V k_χ Δχ + λ V²/R cos w) / g)`` (course error plus centripetal feed-forward).
+    """
+    rn, re = nav.north_m - centre_ne_m[0], nav.east_m - centre_ne_m[1]
+    d = math.hypot(rn, re)
+    if d < 1e-3:
+        rn, re, d = 1.0, 0.0, 1.0
+    nn, ne = rn / d, re / d
+    lam = 1.0 if clockwise else -1.0
+    tn, te = -ne * lam, nn * lam
+    w = math.atan((d - radius_m) / params.loiter_field_length_m)
+    dn, de = math.cos(w) * tn - math.sin(w) * nn, math.cos(w) * te - math.sin(w) * ne
+    vg = max(math.hypot(nav.vn_mps, nav.ve_mps), 3.0)
+    chi = math.atan2(nav.ve_mps, nav.vn_mps)
+    err = wrap_pi(math.atan2(de, dn) - chi)
+    lat_acc = vg * params.course_gain_per_s * err * 3.0 + lam * vg * vg / radius_m * math.cos(w)
+    return _clip(math.atan(lat_acc / G_MPS2), -params.bank_limit_rad, params.bank_limit_rad)
+
+
+@dataclass(frozen=True, slots=True)
+class NavState:
+    mode: PlaneMode
+    home_ne_m: tuple[float, float]
+    home_alt_m: float
+    guided_ne_m: tuple[float, float]
+    guided_alt_m: float
+    loiter_radius_m: float
+    loiter_clockwise: bool = True
+    airspeed_target_mps: float = 16.0
+    forced_roll_rad: float = 0.0
+    forced_roll_t_s: float = -1e9
+    forced_pitch_rad: float = 0.0
+    forced_pitch_t_s: float = -1e9
+    forced_throttle: float = 0.0
+    forced_throttle_t_s: float = -1e9
+    heading_target_rad: float | None = None
+
+
+def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) -> InnerTarget:
+    """Inner-loop targets for the current mode (no state change: all state is in ``x``)."""
+    tmo = params.guided_timeout_s
+    if x.mode == PlaneMode.GUIDED:
+        pitch = x.forced_pitch_rad if t_s - x.forced_pitch_t_s < tmo else None
+        thr = x.forced_throttle if t_s - x.forced_throttle_t_s < tmo else None
+        if t_s - x.forced_roll_t_s < tmo:
+            roll = x.forced_roll_rad
+        elif x.heading_target_rad is not None:
+            chi = math.atan2(nav.ve_mps, nav.vn_mps)
+            vg = max(math.hypot(nav.vn_mps, nav.ve_mps), 3.0)
+            acc = vg * params.course_gain_per_s * wrap_pi(x.heading_target_rad - chi) * 3.0
+            roll = _clip(math.atan(acc / G_MPS2), -params.bank_limit_rad, params.bank_limit_rad)
+        else:
+            roll = loiter_roll(nav, x.guided_ne_m, x.loiter_radius_m, x.loiter_clockwise,
+                               params)
+        return InnerTarget(roll, x.guided_alt_m, x.airspeed_target_mps, pitch, thr)
+    if x.mode in (PlaneMode.MANUAL, PlaneMode.FBWA):
+        return InnerTarget(0.0, x.guided_alt_m, x.airspeed_target_mps)
+    if x.mode == PlaneMode.CIRCLE:
+        # ArduPlane CIRCLE: a gentle constant-bank circle
+        return InnerTarget(math.radians(15.0), x.guided_alt_m, x.airspeed_target_mps)
+    if x.mode == PlaneMode.LOITER:
+        roll = loiter_roll(nav, x.guided_ne_m, x.loiter_radius_m, x.loiter_clockwise, params)
+        return InnerTarget(roll, x.guided_alt_m, x.airspeed_target_mps)
+    # RTL and AUTO (no mission items are supported): loiter at home
+    roll = loiter_roll(nav, x.home_ne_m, x.loiter_radius_m, True, params)
+    return InnerTarget(roll, x.home_alt_m, x.airspeed_target_mps)
+
+
+def enter_mode(x: NavState, mode: PlaneMode, nav: NavInput) -> NavState:
+    """Mode entry as ArduPlane: GUIDED/LOITER/CIRCLE/FBWA start at the current location."""
+    if mode == x.mode:
+        return x
+    if mode in (PlaneMode.GUIDED, PlaneMode.LOITER, PlaneMode.CIRCLE, PlaneMode.FBWA,
+                PlaneMode.MANUAL):
+        return replace(x, mode=mode, guided_ne_m=(nav.north_m, nav.east_m),
+                       guided_alt_m=nav.alt_m, forced_roll_t_s=-1e9, forced_pitch_t_s=-1e9,
+                       forced_throttle_t_s=-1e9, heading_target_rad=None)
+    return replace(x, mode=mode, heading_target_rad=None)

@@ -1,0 +1,353 @@
+"""The lockstep loop: JSBSim at 200 Hz, the inner loop at 50 Hz, MAVLink at stream rates.
+
+Everything runs on the simulated clock: ``time_boot_ms`` and SYSTEM_TIME follow ``t_s``; a
+run with the same scenario (seed) and the same inbound messages at the same ticks produces
+the same telemetry bytes.  :meth:`Bridge.run` paces the loop against the wall clock
+(``speedup`` 1 = real time, 0 = as fast as possible).
+
+Electrical power of the propulsion is computed from the shaft with the three-constant motor
+model of the engine file (``I = τ/K_t + I0``, ``V = ω/K_v + I·R``, ``P = V·I / η_esc``);
+JSBSim's own ``current-amperes`` uses a different torque constant, so it is not used.  The
+motor sees ``throttle · V_batt`` (the throttle is scaled by the battery's terminal voltage).
+
+Fault injection (packet loss, delay, duplication, corruption, link cuts, battery-sensor
+dropout or stuck values, reboot) plugs in at :meth:`Bridge._sensor_battery` and the
+transport; not implemented yet.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from emplan_sim import autopilot as ap
+from emplan_sim import battery as bat
+from emplan_sim.fdm import AIRCRAFT_ROOT, EARTH_RADIUS_M, FdmState, InitialCondition, JsbsimFdm
+from emplan_sim.mavlink_endpoint import Telemetry, Transport, VehicleEndpoint
+from emplan_sim.payload import PayloadComputer, PowerTable, QosParam, linear_power
+from emplan_sim.scenario import Scenario
+from emplan_sim.wind import GustField
+
+log = logging.getLogger(__name__)
+
+FDM_RATE_HZ = 200
+TICK_S = 0.02
+SUBSTEPS = round(TICK_S * FDM_RATE_HZ)
+
+
+@dataclass(frozen=True, slots=True)
+class MotorConstants:
+    kv_rpm_per_v: float
+    resistance_ohm: float
+    no_load_current_a: float
+    max_volts_v: float
+
+
+def motor_constants(model: str = "emx8", root_dir: Path = AIRCRAFT_ROOT) -> MotorConstants:
+    """Read Kv, R and I0 from the aircraft's engine file (one source for JSBSim and us)."""
+    engine_dir = root_dir / "aircraft" / model / "engine"
+    aircraft = ET.parse(root_dir / "aircraft" / model / f"{model}.xml").getroot()
+    eng = aircraft.find("propulsion/engine")
+    if eng is None:
+        raise ValueError(f"{model}: no engine")
+    el = ET.parse(engine_dir / f"{eng.get('file')}.xml").getroot()
+
+    def num(tag: str) -> float:
+        t = el.findtext(tag)
+        if t is None:
+            raise ValueError(f"engine file lacks <{tag}>")
+        return float(t)
+    return MotorConstants(num("velocityconstant"), num("coilresistance"),
+                          num("noloadcurrent"), num("maxvolts"))
+
+
+def motor_power_w(rpm: float, torque_nm: float, m: MotorConstants, esc_eff: float) -> float:
+    """Battery-side electrical power of the propulsion (three-constant motor + ESC)."""
+    if rpm <= 1.0 and torque_nm <= 1e-6:
+        return 0.0
+    kt = 60.0 / (2.0 * math.pi * m.kv_rpm_per_v)  # N·m/A (= V·s/rad)
+    i = torque_nm / kt + m.no_load_current_a
+    v = rpm * 2.0 * math.pi / 60.0 * kt + i * m.resistance_ohm
+    return v * i / esc_eff
+
+
+def default_power_table(sc: Scenario) -> PowerTable:
+    return linear_power(sc.payload.idle_power_w,
+                        tuple(q.power_w_per_unit for q in sc.payload.qos))
+
+
+class Bridge:
+    """The simulated vehicle: aircraft, autopilot, battery, wind, payload and MAVLink."""
+
+    def __init__(self, scenario: Scenario, transport: Transport | None = None, *,
+                 power_table: PowerTable | None = None,
+                 qos_params: tuple[QosParam, ...] | None = None,
+                 tap: Callable[[bytes], None] | None = None,
+                 model: str = "emx8") -> None:
+        self.scenario = sc = scenario
+        v = sc.vehicle
+        self.params = ap.AutopilotParams(
+            airspeed_cruise_mps=v.airspeed_cruise_mps, airspeed_min_mps=v.airspeed_min_mps,
+            airspeed_max_mps=v.airspeed_max_mps, bank_limit_rad=math.radians(v.bank_limit_deg),
+            loiter_radius_m=v.loiter_radius_m)
+        self.motor = motor_constants(model)
+        self.fdm = JsbsimFdm(model, dt_s=1.0 / FDM_RATE_HZ, seed=sc.seed)
+        st = sc.start
+        self.fdm.initialise(InitialCondition(
+            st.lat_deg, st.lon_deg, st.ground_amsl_m + st.alt_agl_m, st.ground_amsl_m,
+            st.airspeed_mps, math.radians(st.heading_deg), 0.048))
+        self.gusts = GustField(sc.wind, sc.seed)
+        self.fdm.set_turbulence(sc.wind.turbulence, sc.wind.turbulence_windspeed_20ft_mps,
+                                sc.wind.turbulence_severity)
+        self._set_wind(0.0)  # after run_ic(), which zeroes the wind
+        self.battery = bat.initial_state(sc.battery, sc.battery_soc0)
+        if qos_params is None:
+            qos_params = tuple(QosParam(q.name, q.default, q.minimum, q.maximum,
+                                        sc.payload.component_id) for q in sc.payload.qos)
+        self.payload = PayloadComputer(
+            qos_params,
+            power_table if power_table is not None else default_power_table(sc),
+            noise_std_w=sc.payload.power_noise_std_w, noise_tc_s=sc.payload.power_noise_tc_s,
+            seed=sc.seed)
+        self._rng = np.random.default_rng([int(sc.seed), 0x53454E53])
+        self.state: FdmState = self.fdm.state()
+        self.inner = ap.InnerState()
+        nav = self._nav_input()
+        self.nav = ap.NavState(mode=ap.PlaneMode.LOITER, home_ne_m=(0.0, 0.0),
+                               home_alt_m=nav.alt_m, guided_ne_m=(nav.north_m, nav.east_m),
+                               guided_alt_m=nav.alt_m, loiter_radius_m=v.loiter_radius_m,
+                               airspeed_target_mps=v.airspeed_cruise_mps)
+        self.nav = replace(self.nav, mode=sc.mode)
+        self.controls = ap.Controls(0.0, 0.0, self.params.throttle_trim, 0.0, 0.0)
+        self.t_s = 0.0
+        self.tick_count = 0
+        self.motor_power_w = 0.0
+        self.payload_power_w = 0.0
+        self.total_power_w = 0.0
+        # what the battery monitor reports (integrated from its own noisy readings)
+        self.sensed_voltage_v = self.battery.voltage_v
+        self.sensed_current_a = 0.0
+        self.sensed_mah = 0.0
+        self.sensed_wh = 0.0
+        self.failsafe = False
+        self._low_since_s: float | None = None
+        self.endpoint = VehicleEndpoint(transport, self, self.payload,
+                                        payload_component_id=sc.payload.component_id, tap=tap)
+
+    # ---------------------------------------------------------------- Vehicle protocol
+    @property
+    def custom_mode(self) -> int:
+        return int(self.nav.mode)
+
+    @property
+    def home_alt_amsl_m(self) -> float:
+        return float(self.scenario.start.ground_amsl_m)
+
+    def set_mode(self, custom_mode: int) -> bool:
+        try:
+            mode = ap.PlaneMode(custom_mode)
+        except ValueError:
+            return False
+        self.nav = ap.enter_mode(self.nav, mode, self._nav_input())
+        if mode == ap.PlaneMode.GUIDED:
+            self.nav = replace(self.nav, loiter_radius_m=self.scenario.vehicle.loiter_radius_m)
+        log.info("mode", extra={"mode": mode.name, "t_s": self.t_s})
+        return True
+
+    def force_attitude(self, roll_rad: float | None, pitch_rad: float | None,
+                       throttle: float | None) -> None:
+        n = self.nav
+        if roll_rad is not None:
+            n = replace(n, forced_roll_rad=roll_rad, forced_roll_t_s=self.t_s)
+        if pitch_rad is not None:
+            n = replace(n, forced_pitch_rad=pitch_rad, forced_pitch_t_s=self.t_s)
+        if throttle is not None:
+            n = replace(n, forced_throttle=throttle, forced_throttle_t_s=self.t_s)
+        self.nav = n
+
+    def reposition(self, lat_deg: float, lon_deg: float, alt_amsl_m: float | None,
+                   radius_m: float | None, ccw: bool) -> None:
+        st = self.scenario.start
+        north = math.radians(lat_deg - st.lat_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_deg - st.lon_deg) * EARTH_RADIUS_M * math.cos(
+            math.radians(st.lat_deg))
+        alt = self.nav.guided_alt_m if alt_amsl_m is None else alt_amsl_m - st.ground_amsl_m
+        self.nav = replace(self.nav, guided_ne_m=(north, east), guided_alt_m=alt,
+                           loiter_radius_m=radius_m or self.nav.loiter_radius_m,
+                           loiter_clockwise=not ccw, heading_target_rad=None)
+
+    def change_airspeed(self, airspeed_mps: float) -> bool:
+        p = self.params
+        if not p.airspeed_min_mps <= airspeed_mps <= p.airspeed_max_mps:
+            return False
+        self.nav = replace(self.nav, airspeed_target_mps=airspeed_mps)
+        return True
+
+    def change_altitude(self, alt_amsl_m: float) -> None:
+        self.nav = replace(self.nav, guided_alt_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
+
+    def change_heading(self, heading_rad: float | None) -> None:
+        self.nav = replace(self.nav, heading_target_rad=heading_rad)
+
+    def nav_target_source(self) -> str:
+        """Where the roll demand comes from now: ``forced``, ``heading`` or ``loiter``."""
+        n = self.nav
+        if n.mode == ap.PlaneMode.GUIDED:
+            if self.t_s - n.forced_roll_t_s < self.params.guided_timeout_s:
+                return "forced"
+            if n.heading_target_rad is not None:
+                return "heading"
+        if n.mode in (ap.PlaneMode.MANUAL, ap.PlaneMode.FBWA, ap.PlaneMode.CIRCLE):
+            return "level" if n.mode != ap.PlaneMode.CIRCLE else "circle"
+        return "loiter"
+
+    # ---------------------------------------------------------------- the loop
+    def _set_wind(self, t_s: float) -> None:
+        self.fdm.set_wind_ned(*self.gusts.wind_ned(t_s))
+
+    def _nav_input(self) -> ap.NavInput:
+        s = self.state
+        return ap.NavInput(s.north_m, s.east_m, s.alt_agl_m, s.vn_mps, s.ve_mps)
+
+    def _sensor_battery(self) -> None:
+        """Battery monitor readings (noise now; the place for dropout/stuck faults later)."""
+        sn = self.scenario.sensors
+        v, i = self.battery.voltage_v, self.battery.current_a
+        if sn.battery_voltage_noise_v > 0:
+            v += sn.battery_voltage_noise_v * float(self._rng.standard_normal())
+        if sn.battery_current_noise_a > 0:
+            i += sn.battery_current_noise_a * float(self._rng.standard_normal())
+        self.sensed_voltage_v, self.sensed_current_a = v, i
+        self.sensed_mah += i * TICK_S / 3.6
+        self.sensed_wh += v * i * TICK_S / 3600.0
+
+    def telemetry(self) -> Telemetry:
+        s = self.state
+        sc = self.scenario
+        wn, we, wd = s.wind_n_mps, s.wind_e_mps, s.wind_d_mps
+        cap_mah = sc.battery.capacity_ah * 1000.0
+        t_ms = round(self.t_s * 1000.0)
+        return Telemetry(
+            time_boot_ms=t_ms,
+            time_unix_usec=round(sc.start_unix_s * 1e6) + t_ms * 1000,
+            lat_deg=s.lat_deg, lon_deg=s.lon_deg, alt_amsl_m=s.alt_amsl_m,
+            relative_alt_m=s.alt_agl_m, north_m=s.north_m, east_m=s.east_m, down_m=s.down_m,
+            vn_mps=s.vn_mps, ve_mps=s.ve_mps, vd_mps=s.vd_mps, roll_rad=s.roll_rad,
+            pitch_rad=s.pitch_rad, yaw_rad=s.yaw_rad, p_radps=s.p_radps, q_radps=s.q_radps,
+            r_radps=s.r_radps, airspeed_mps=s.airspeed_mps,
+            throttle_frac=self.controls.throttle,
+            wind_from_rad=math.atan2(-we, -wn), wind_speed_mps=math.hypot(wn, we),
+            wind_down_mps=wd, battery_voltage_v=self.sensed_voltage_v,
+            battery_current_a=self.sensed_current_a, consumed_mah=self.sensed_mah,
+            consumed_wh=self.sensed_wh,
+            remaining_pct=max(0.0, 100.0 * (1.0 - self.sensed_mah / cap_mah)),
+            custom_mode=int(self.nav.mode))
+
+    def step(self) -> None:
+        """One 20 ms tick: link in, navigation, inner loop, FDM, battery, link out."""
+        self.endpoint.tick(self.telemetry())
+        s = self.state
+        target = ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
+        meas = ap.Measurement(s.roll_rad, s.pitch_rad, s.p_radps, s.q_radps, s.airspeed_mps,
+                              s.alt_agl_m, -s.vd_mps)
+        self.inner, self.controls = ap.inner_step(TICK_S, self.inner, meas, target,
+                                                  self.params)
+        vmax = self.motor.max_volts_v
+        thr = self.controls.throttle * max(self.battery.voltage_v, 0.0) / vmax
+        self.fdm.set_controls(self.controls.elevator_rad, self.controls.aileron_rad,
+                              min(thr, 1.0))
+        self._set_wind(self.t_s)
+        self.fdm.step(SUBSTEPS)
+        self.state = self.fdm.state()
+        self.motor_power_w = motor_power_w(self.state.prop_rpm, self.state.prop_torque_nm,
+                                           self.motor, self.scenario.vehicle.esc_efficiency)
+        self.payload_power_w = self.payload.power_w(TICK_S)
+        self.total_power_w = (self.motor_power_w + self.payload_power_w
+                              + self.scenario.vehicle.avionics_power_w)
+        self.battery = bat.step(self.t_s, TICK_S, self.battery, self.total_power_w,
+                                self.scenario.battery)
+        self.tick_count += 1
+        self.t_s = self.tick_count * TICK_S
+        self._sensor_battery()
+        self._battery_failsafe()
+
+    def _battery_failsafe(self) -> None:
+        """Low voltage held for the timer → RTL, once (ArduPlane BATT_FS_LOW_ACT = RTL)."""
+        v = self.scenario.vehicle
+        if self.failsafe or v.battery_low_cell_v <= 0:
+            return
+        if self.sensed_voltage_v < v.battery_low_cell_v * self.scenario.battery.cells:
+            if self._low_since_s is None:
+                self._low_since_s = self.t_s
+            elif self.t_s - self._low_since_s >= v.battery_low_timer_s:
+                self.failsafe = True
+                self.set_mode(int(ap.PlaneMode.RTL))
+                log.warning("battery_failsafe", extra={"t_s": self.t_s,
+                                                       "voltage_v": self.sensed_voltage_v})
+        else:
+            self._low_since_s = None
+
+    @property
+    def crashed(self) -> bool:
+        return self.state.alt_agl_m < 0.5
+
+    TRUTH_FIELDS = ("t_s", "mode", "lat_deg", "lon_deg", "alt_m", "rel_alt_m", "north_m",
+                    "east_m", "airspeed_mps", "groundspeed_mps", "roll_deg", "power_w",
+                    "motor_w", "payload_w", "voltage_v", "current_a", "energy_j", "soc",
+                    "remaining_wh", "wind_n_mps", "wind_e_mps", "failsafe")
+
+    def truth_row(self) -> dict[str, float | str]:
+        """Ground truth for logs: true power and energy, not what the sensors report.
+
+        ``remaining_wh`` is the open-circuit energy left in the pack (Q·∫OCV dSoC).
+        """
+        s, b = self.state, self.battery
+        row: dict[str, float | str] = {
+            "t_s": round(self.t_s, 3), "mode": self.nav.mode.name, "lat_deg": s.lat_deg,
+            "lon_deg": s.lon_deg, "alt_m": s.alt_amsl_m, "rel_alt_m": s.alt_agl_m,
+            "north_m": s.north_m, "east_m": s.east_m, "airspeed_mps": s.airspeed_mps,
+            "groundspeed_mps": math.hypot(s.vn_mps, s.ve_mps),
+            "roll_deg": math.degrees(s.roll_rad), "power_w": self.total_power_w,
+            "motor_w": self.motor_power_w, "payload_w": self.payload_power_w,
+            "voltage_v": b.voltage_v, "current_a": b.current_a, "energy_j": b.energy_used_j,
+            "soc": b.soc,
+            "remaining_wh": bat.open_circuit_energy_j(self.scenario.battery, b.soc) / 3600.0,
+            "wind_n_mps": s.wind_n_mps, "wind_e_mps": s.wind_e_mps,
+            "failsafe": int(self.failsafe)}
+        for p, v in zip(self.payload.params, self.payload.qos, strict=True):
+            row[f"qos_{p.name}"] = float(v)
+        return row
+
+    def run_for(self, duration_s: float) -> None:
+        """Advance ``duration_s`` of simulated time as fast as possible."""
+        end = self.tick_count + round(duration_s / TICK_S)
+        while self.tick_count < end:
+            self.step()
+
+    def run(self, duration_s: float | None, speedup: float,
+            should_stop: Callable[[], bool] = lambda: False,
+            every_s: tuple[float, Callable[[Bridge], None]] | None = None) -> None:
+        """Run paced to the wall clock (``speedup`` × real time; 0 = as fast as possible).
+
+        ``every_s = (period, fn)`` calls ``fn(self)`` every ``period`` simulated seconds
+        (a truth logger, say), on ticks that are multiples of the period since boot.
+        """
+        end = None if duration_s is None else self.tick_count + round(duration_s / TICK_S)
+        t0_wall = time.monotonic()
+        t0_sim = self.t_s
+        every_ticks = 0 if every_s is None else max(round(every_s[0] / TICK_S), 1)
+        while (end is None or self.tick_count < end) and not should_stop():
+            if every_s is not None and self.tick_count % every_ticks == 0:
+                every_s[1](self)
+            self.step()
+            if speedup > 0:
+                ahead = (self.t_s - t0_sim) / speedup - (time.monotonic() - t0_wall)
+                if ahead > 0:
+                    time.sleep(ahead)

@@ -1,0 +1,388 @@
+"""The bridge seen from a plain pymavlink client over loopback UDP (lockstep, in-process).
+
+The bridge sends to the client's UDP port (like MAVProxy ``--out``); the client answers to the
+address it heard from.  The test advances simulated time in small chunks and drains the
+client's socket in between, so the run is deterministic and fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from emplan_sim.bridge import Bridge
+from emplan_sim.mavlink_endpoint import UdpOut
+from emplan_sim.scenario import load_scenario
+
+ROLL_ONLY_MASK = 0b11000110  # attitude ignored, roll-rate bit clear: roll from q only
+
+
+class Client:
+    def __init__(self, scenario_name: str = "default", **kw: Any) -> None:
+        self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255,
+                                               source_component=190, dialect="ardupilotmega")
+        port = self.conn.port.getsockname()[1]
+        self.transport = UdpOut("127.0.0.1", port)
+        self.bridge = Bridge(replace(load_scenario(scenario_name), **kw), self.transport)
+        self.msgs: list[Any] = []
+        self.advance(1.0)  # first packets: the client learns the bridge's address
+
+    def drain(self) -> list[Any]:
+        out = []
+        while (m := self.conn.recv_match(blocking=False)) is not None:
+            if m.get_type() != "BAD_DATA":
+                out.append(m)
+        self.msgs.extend(out)
+        return out
+
+    def advance(self, seconds: float, chunk_s: float = 0.1) -> list[Any]:
+        out = []
+        for _ in range(round(seconds / chunk_s)):
+            self.bridge.run_for(chunk_s)
+            out.extend(self.drain())
+        return out
+
+    def ack(self, command: int, within_s: float = 0.2) -> int:
+        for m in self.advance(within_s, 0.02):
+            if m.get_type() == "COMMAND_ACK" and m.command == command:
+                return int(m.result)
+        raise AssertionError(f"no COMMAND_ACK for {command}")
+
+    def set_mode(self, mode: int) -> int:
+        self.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0,
+                                        mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
+                                        0, 0, 0, 0, 0)
+        return self.ack(mav.MAV_CMD_DO_SET_MODE)
+
+    def close(self) -> None:
+        self.conn.close()
+        self.transport.close()
+
+
+@pytest.fixture
+def client() -> Iterator[Client]:
+    c = Client()
+    yield c
+    c.close()
+
+
+def _last(msgs: list[Any], kind: str) -> Any:
+    return [m for m in msgs if m.get_type() == kind][-1]
+
+
+def _q_roll(roll_rad: float) -> list[float]:
+    return [math.cos(roll_rad / 2), math.sin(roll_rad / 2), 0.0, 0.0]
+
+
+def test_heartbeat_and_streams(client: Client) -> None:
+    msgs = client.advance(4.0)
+    kinds = {m.get_type() for m in msgs}
+    for k in ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "GLOBAL_POSITION_INT",
+              "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD", "WIND", "SYSTEM_TIME"):
+        assert k in kinds
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1][-1]
+    assert (hb.type, hb.autopilot, hb.custom_mode) == (
+        mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 12)
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 100 for m in msgs)
+    att = [m for m in msgs if m.get_type() == "ATTITUDE"]
+    assert 36 <= len(att) <= 44  # 10 Hz default over 4 s
+    # the simulated clock: time_boot_ms and SYSTEM_TIME follow sim time
+    st = _last(msgs, "SYSTEM_TIME")
+    assert st.time_boot_ms == pytest.approx(client.bridge.t_s * 1000, abs=1100)
+    assert st.time_unix_usec - st.time_boot_ms * 1000 == int(1_780_000_000 * 1e6)
+    wind = _last(msgs, "WIND")
+    assert wind.direction == pytest.approx(-90.0, abs=45.0)  # default wind FROM the west
+
+
+def test_mode_change_to_guided_is_acknowledged(client: Client) -> None:
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    assert client.set_mode(99) == mav.MAV_RESULT_FAILED
+    client.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 12)
+    assert client.ack(mav.MAVLINK_MSG_ID_SET_MODE) == mav.MAV_RESULT_ACCEPTED  # as ArduPilot
+    client.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 15)
+    client.ack(mav.MAVLINK_MSG_ID_SET_MODE)
+    msgs = client.advance(1.2)
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1][-1]
+    assert hb.custom_mode == 15
+
+
+def test_roll_only_attitude_target_then_loiter_after_timeout(client: Client) -> None:
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    entry = _last(client.msgs, "LOCAL_POSITION_NED")
+    alt0 = _last(client.msgs, "GLOBAL_POSITION_INT").relative_alt / 1000.0
+    roll_cmd = math.radians(30.0)
+    rolls: list[tuple[float, float]] = []
+    alts: list[float] = []
+    t_start = client.bridge.t_s
+    for _ in range(100):  # 10 s at 10 Hz
+        client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK, _q_roll(roll_cmd),
+                                                 0, 0, 0, 0)
+        for m in client.advance(0.1):
+            if m.get_type() == "ATTITUDE":
+                rolls.append((m.time_boot_ms / 1000.0 - t_start, m.roll))
+            elif m.get_type() == "GLOBAL_POSITION_INT":
+                alts.append(m.relative_alt / 1000.0)
+    reached = [t for t, r in rolls if abs(r - roll_cmd) < math.radians(3.0)]
+    assert reached
+    assert reached[0] < 2.0
+    assert all(abs(r - roll_cmd) < math.radians(4.0) for t, r in rolls if t > 2.5)
+    assert max(abs(a - alt0) for a in alts) < 3.0
+    # stream stops: still banked for the 3 s timeout, then loiters about the guided point
+    t_stop = client.bridge.t_s
+    after = client.advance(2.5)
+    assert all(abs(m.roll - roll_cmd) < math.radians(5.0) for m in after
+               if m.get_type() == "ATTITUDE" and m.time_boot_ms / 1000.0 > t_stop + 0.5)
+    assert client.bridge.nav_target_source() == "forced"
+    client.advance(1.0)
+    assert client.bridge.nav_target_source() == "loiter"
+    client.advance(45.0)
+    pos = [m for m in client.advance(20.0) if m.get_type() == "LOCAL_POSITION_NED"]
+    r = [math.hypot(m.x - entry.x, m.y - entry.y) for m in pos]
+    assert abs(sum(r) / len(r) - 60.0) < 10.0
+    hb = [m for m in client.msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    assert hb[-1].custom_mode == 15
+
+
+def test_attitude_mask_semantics(client: Client) -> None:
+    b = client.bridge
+    client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK, _q_roll(0.3), 0, 0, 0, 0)
+    client.advance(0.1)
+    assert b.nav.forced_roll_t_s < 0  # ignored outside GUIDED
+    client.set_mode(15)
+    q = [math.cos(0.1), math.sin(0.1), 0.0, 0.0]  # roll 0.2 rad
+    client.conn.mav.set_attitude_target_send(0, 1, 1, 0b00000111, q, 0, 0, 0, 0.7)
+    client.advance(0.1)
+    assert b.nav.forced_roll_rad == pytest.approx(0.2, abs=1e-5)
+    assert b.nav.forced_pitch_t_s > 0
+    assert b.nav.forced_throttle == pytest.approx(0.7)
+    t_pitch = b.nav.forced_pitch_t_s
+    client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK, _q_roll(-0.4), 0, 0, 0,
+                                             0)
+    client.advance(0.1)
+    assert b.nav.forced_roll_rad == pytest.approx(-0.4, abs=1e-5)
+    assert b.nav.forced_pitch_t_s == t_pitch  # roll only
+
+
+def test_guided_commands_ack_like_arduplane(client: Client) -> None:
+    c = client.conn.mav
+    speed = mav.MAV_CMD_GUIDED_CHANGE_SPEED
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, 20.0, 0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_FAILED  # not in GUIDED
+    lat, lon = 55.4700 + 200 / 111_320, 10.3300
+    repo = mav.MAV_CMD_DO_REPOSITION
+    c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1, 0, 80, 0,
+                       int(lat * 1e7), int(lon * 1e7), 110.0)
+    assert client.ack(repo) == mav.MAV_RESULT_FAILED  # no CHANGE_MODE flag, not GUIDED
+    c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1,
+                       mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 80, 0,
+                       int(lat * 1e7), int(lon * 1e7), 110.0)
+    assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.custom_mode == 15
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, 20.0, 0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_ACCEPTED
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, 40.0, 0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_FAILED  # outside the airspeed envelope
+    c.command_int_send(1, 1, 0, speed, 0, 0, 1, 15.0, 0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_DENIED  # ground speed: unsupported type
+    alt = mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE
+    c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, alt, 0, 0, 0, 0, 0, 0,
+                       0, 0, 0.0)
+    assert client.ack(alt) == mav.MAV_RESULT_DENIED
+    hdg = mav.MAV_CMD_GUIDED_CHANGE_HEADING
+    c.command_int_send(1, 1, 0, hdg, 0, 0, 1, 400.0, 0, 0, 0, 0, 0)
+    assert client.ack(hdg) == mav.MAV_RESULT_DENIED
+    client.advance(70.0)
+    pos = [m for m in client.advance(25.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+    d = [math.hypot((m.lat * 1e-7 - lat) * 111_320,
+                    (m.lon * 1e-7 - lon) * 111_320 * math.cos(math.radians(lat))) for m in pos]
+    assert abs(sum(d) / len(d) - 80.0) < 12.0
+    assert abs(pos[-1].relative_alt / 1000.0 - 110.0) < 4.0
+    vfr = _last(client.msgs, "VFR_HUD")
+    assert vfr.airspeed == pytest.approx(20.0, abs=1.5)
+    # a course over ground replaces the loiter until HEADING_TYPE_DEFAULT
+    c.command_int_send(1, 1, 0, hdg, 0, 0, 0, 90.0, 0, 0, 0, 0, 0)
+    assert client.ack(hdg) == mav.MAV_RESULT_ACCEPTED
+    client.advance(20.0)
+    gpi = [m for m in client.advance(5.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+    course = [math.degrees(math.atan2(m.vy, m.vx)) for m in gpi]
+    assert all(abs(cg - 90.0) < 12.0 for cg in course)
+    c.command_int_send(1, 1, 0, hdg, 0, 0, 2, 0.0, 0, 0, 0, 0, 0)
+    assert client.ack(hdg) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.nav_target_source() == "loiter"
+
+
+@pytest.mark.parametrize("scenario", ["calm", "default"])
+def test_battery_status_units_and_energy_integral(scenario: str) -> None:
+    client = Client(scenario)
+    try:
+        _battery_status_checks(client, noisy=scenario != "calm")
+    finally:
+        client.close()
+
+
+def _battery_status_checks(client: Client, noisy: bool) -> None:
+    c = client.conn.mav
+    c.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                        mav.MAVLINK_MSG_ID_BATTERY_STATUS, 100_000, 0, 0, 0, 0, 0)
+    assert client.ack(mav.MAV_CMD_SET_MESSAGE_INTERVAL) == mav.MAV_RESULT_ACCEPTED
+    msgs = client.advance(60.0)
+    # BATTERY_STATUS has no timestamp: take the ATTITUDE sent in the same 20 ms tick after it
+    bs, times = [], []
+    for i, m in enumerate(msgs):
+        if m.get_type() == "BATTERY_STATUS":
+            nxt = next((a for a in msgs[i:] if a.get_type() == "ATTITUDE"), None)
+            if nxt is not None:
+                bs.append(m)
+                times.append(nxt.time_boot_ms / 1000.0)
+    assert 588 <= len(bs) <= 610  # 10 Hz honoured
+    last = bs[-1]
+    b = client.bridge
+    tol_mv, tol_ca = (60, 25) if noisy else (10, 5)
+    assert last.voltages[0] == pytest.approx(b.sensed_voltage_v * 1000, abs=tol_mv)  # mV
+    assert 12_000 < last.voltages[0] < 17_000
+    assert list(last.voltages[1:]) == [65535] * 9
+    assert list(last.voltages_ext) == [0, 0, 0, 0]
+    assert last.temperature == 32767
+    if not noisy:  # steady flight: the last report is the present current
+        assert last.current_battery == pytest.approx(b.battery.current_a * 100, abs=tol_ca)
+    assert 300 < last.current_battery < 1000
+    assert last.current_consumed == pytest.approx(b.sensed_mah, abs=1.0)  # mAh
+    assert last.battery_remaining == int(100 * (1 - b.sensed_mah / 5000.0))
+    assert last.time_remaining == 0
+    sys = _last(msgs, "SYS_STATUS")
+    assert sys.voltage_battery == pytest.approx(last.voltages[0], abs=60)
+    # energy_consumed (hJ) agrees with the integral of V·I over the stream
+    e_int = 0.0
+    assert all(t1 - t0 == pytest.approx(0.1, abs=1e-6) for t0, t1 in itertools.pairwise(times))
+    for k, (a, z) in enumerate(itertools.pairwise(bs)):
+        dt = times[k + 1] - times[k]
+        e_int += dt * 0.5 * (a.voltages[0] * a.current_battery + z.voltages[0]
+                             * z.current_battery) * 1e-5
+    e_rep = (bs[-1].energy_consumed - bs[0].energy_consumed) * 100.0
+    # the report is whole hJ: ±100 J quantisation at each end, plus 0.5 % for 10 Hz sampling
+    assert e_rep == pytest.approx(e_int, abs=200.0 + 0.005 * e_int)
+    assert 40.0 < e_int / 60.0 < 140.0  # watts: the aircraft is really flying on it
+    c.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                        mav.MAVLINK_MSG_ID_BATTERY_STATUS, -1, 0, 0, 0, 0, 0)
+    client.ack(mav.MAV_CMD_SET_MESSAGE_INTERVAL)
+    assert not [m for m in client.advance(3.0) if m.get_type() == "BATTERY_STATUS"]
+
+
+def test_payload_component_params_and_power(client: Client) -> None:
+    c = client.conn.mav
+    b = client.bridge
+    p_before = b.payload.power_w(0.0)
+    c.param_set_send(1, 100, b"QOS_RATE", 3.0, mav.MAV_PARAM_TYPE_REAL32)
+    pv = [m for m in client.advance(0.2) if m.get_type() == "PARAM_VALUE"]
+    assert pv
+    assert pv[-1].get_srcComponent() == 100
+    assert (pv[-1].param_id, pv[-1].param_value, pv[-1].param_count) == ("QOS_RATE", 3.0, 1)
+    assert b.payload.power_w(0.0) == pytest.approx(p_before + 4.0, abs=1.0)
+    c.param_set_send(1, 100, b"QOS_RATE", 9.0, mav.MAV_PARAM_TYPE_REAL32)  # out of range
+    pv = [m for m in client.advance(0.2) if m.get_type() == "PARAM_VALUE"]
+    assert pv[-1].param_value == 3.0
+    c.param_request_list_send(1, 100)
+    c.param_request_read_send(1, 100, b"QOS_RATE", -1)
+    pv = [m for m in client.advance(0.2) if m.get_type() == "PARAM_VALUE"]
+    assert [(m.param_id, m.param_value, m.param_index) for m in pv] == [("QOS_RATE", 3.0, 0)] * 2
+    c.param_set_send(1, 1, b"QOS_RATE", 0.0, mav.MAV_PARAM_TYPE_REAL32)  # not the payload
+    client.advance(0.2)
+    assert float(b.payload.qos[0]) == 3.0
+
+
+def _telemetry_digest(seed: int, seconds: float) -> str:
+    """SHA-256 of every byte the bridge sends, with the same inputs at the same ticks."""
+    h = hashlib.sha256()
+    sc = replace(load_scenario("default"), seed=seed)
+    b = Bridge(sc, None, tap=h.update)
+    enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    b.run_for(min(seconds, 60.0))
+    b.endpoint.feed(enc.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 15, 0, 0, 0,
+                                            0, 0).pack(enc), b.telemetry())
+    for _ in range(100):
+        b.endpoint.feed(enc.set_attitude_target_encode(0, 1, 1, ROLL_ONLY_MASK,
+                                                       _q_roll(-0.4), 0, 0, 0, 0).pack(enc),
+                        b.telemetry())
+        b.run_for(0.1)
+    b.run_for(max(seconds - b.t_s, 0.0))
+    return h.hexdigest()
+
+
+def test_ten_minute_flight_is_reproducible_bit_for_bit() -> None:
+    a = _telemetry_digest(3, 600.0)
+    assert a == _telemetry_digest(3, 600.0)
+    assert _telemetry_digest(3, 30.0) != _telemetry_digest(4, 30.0)
+
+
+def test_tcp_server_endpoint() -> None:
+    from emplan_sim.mavlink_endpoint import TcpServer
+
+    server = TcpServer(0)
+    bridge = Bridge(load_scenario("calm"), server)
+    conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{server.local_port}",
+                                      source_system=255, dialect="ardupilotmega")
+    try:
+        bridge.run_for(1.0)
+        conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 15, 0, 0, 0, 0, 0)
+        got = []
+        for _ in range(20):
+            bridge.run_for(0.1)
+            while (m := conn.recv_match(blocking=False)) is not None:
+                got.append(m)
+        assert any(m.get_type() == "COMMAND_ACK" and m.result == 0 for m in got)
+        assert bridge.custom_mode == 15
+    finally:
+        conn.close()
+        server.close()
+
+
+def test_cli_streams_to_udp_with_mission_and_truth_log(tmp_path: Path) -> None:
+    import csv
+    import socket
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{root / '.devpath'}"}
+    # the subcommand module alone (configure/run), as emplan_mav.cli drives it
+    runner = ("import argparse, sys; from emplan_sim import cli; "
+              "p = argparse.ArgumentParser(); cli.configure(p); "
+              "sys.exit(cli.run(p.parse_args(sys.argv[1:])))")
+    mission = root / "missions" / "agriculture.yaml"
+    extra = ["--mission", str(mission)] if mission.is_file() else []
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.settimeout(20.0)
+    port = sink.getsockname()[1]
+    truth = tmp_path / "truth.csv"
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", runner, "--scenario", "calm", "--speedup", "0",
+             "--duration", "5", "--seed", "5", "--out", f"udp:127.0.0.1:{port}",
+             "--truth-log", str(truth), "--stop-on-failsafe", *extra],
+            env=env, cwd=root, capture_output=True, timeout=60, check=False)
+        assert proc.returncode == 0, proc.stderr
+        parser = mav.MAVLink(None)
+        msgs = parser.parse_buffer(sink.recv(65536)) or []
+        assert any(m.get_type() == "HEARTBEAT" for m in msgs)
+    finally:
+        sink.close()
+    rows = list(csv.DictReader(truth.open()))
+    assert [float(r["t_s"]) for r in rows] == [float(k) for k in range(5)]
+    assert float(rows[-1]["energy_j"]) > 200.0
+    bad = subprocess.run(
+        [sys.executable, "-c", runner, "--mission", str(tmp_path / "missing.yaml"),
+         "--speedup", "0", "--duration", "1"],
+        env=env, cwd=root, capture_output=True, timeout=60, check=False)
+    assert bad.returncode == 2
+    assert b"missing.yaml" in bad.stderr
