@@ -1,0 +1,130 @@
+"""Battery: energy counting + OCV fusion, voltage sag at cut-off, counter resets."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+
+from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams
+from emplan_mav.core.records import BatteryRecord
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+FLIGHT = (SHARED / "reference-data/energy-planning-paper/data/flightsw1/"
+          "uav_2020-09-10-1253_HEID-0162_battery_status_0.csv")
+
+PACK = BatteryParams(capacity_j=200_000.0, cell_count=4, cutoff_v=13.6, r_internal_ohm=0.05)
+
+
+def rec(t: float, v: float | None, i: float | None, e: float | None = None,
+        mah: float | None = None) -> BatteryRecord:
+    return BatteryRecord(t_s=t, voltage_v=v, current_a=i, energy_consumed_j=e,
+                         current_consumed_mah=mah)
+
+
+def test_full_pack_at_rest() -> None:
+    b = BatteryEstimator(PACK)
+    s = b.update(rec(0.0, 16.8, 0.0, 0.0))
+    assert s.soc == pytest.approx(1.0, abs=1e-6)
+    assert s.ocv_v == pytest.approx(16.8)
+    # at rest the cut-off is reached at OCV = 13.6 V = 3.4 V/cell → s_cut = 0.025
+    assert s.cutoff_soc == pytest.approx(0.025, abs=1e-6)
+    assert s.usable_energy_j == pytest.approx(0.975 * 200_000.0, rel=1e-6)
+    assert 0 < s.usable_std_j < 0.1 * s.usable_energy_j
+
+
+def test_energy_counting_and_voltage_sag() -> None:
+    b = BatteryEstimator(PACK)
+    b.update(rec(0.0, 16.8, 0.0, 0.0))
+    # draw 50 kJ (a quarter) at 10 A; voltage consistent with OCV(0.75) − I·R
+    ocv = PACK.ocv_v(0.75)
+    s = b.update(rec(600.0, ocv - 10 * 0.05, 10.0, 50_000.0))
+    assert s.consumed_j == pytest.approx(50_000.0)
+    assert s.soc == pytest.approx(0.75, abs=0.01)
+    # more current → higher cut-off SoC → less usable energy (sag and I²R loss)
+    low = BatteryEstimator(PACK)
+    low.update(rec(0.0, 16.8, 0.0, 0.0))
+    s_low = low.update(rec(600.0, ocv - 2 * 0.05, 2.0, 50_000.0))
+    assert s.cutoff_soc > s_low.cutoff_soc
+    assert s.usable_energy_j < s_low.usable_energy_j
+    assert s.loaded_voltage_v == pytest.approx(s.ocv_v - 0.5)
+
+
+def test_integrates_power_when_no_energy_counter() -> None:
+    b = BatteryEstimator(PACK)
+    t = 0.0
+    b.update(rec(t, 16.0, 5.0))
+    for _ in range(100):
+        t += 1.0
+        s = b.update(rec(t, 16.0, 5.0))
+    assert s.consumed_j == pytest.approx(80.0 * 100.0)
+    # a long silent gap is not integrated but widens the uncertainty
+    std_before = s.soc_std
+    s2 = b.update(rec(t + 60.0, 16.0, 5.0))
+    assert s2.consumed_j == pytest.approx(s.consumed_j)
+    assert s2.soc_std > std_before
+
+
+def test_charge_counter_when_no_energy_counter() -> None:
+    b = BatteryEstimator(PACK)
+    b.update(rec(0.0, 16.0, 5.0, None, 0.0))
+    s = b.update(rec(3600.0, 16.0, 5.0, None, 1000.0))  # 1 Ah at 16 V = 57.6 kJ
+    assert s.consumed_j == pytest.approx(57_600.0)
+    assert s.consumed_mah == 1000.0
+    s2 = b.update(rec(3601.0, 16.0, 5.0, None, 3.0))  # reboot of the charge counter
+    assert s2.resets == 1
+    assert s2.consumed_j == pytest.approx(57_600.0)
+
+
+def test_counter_reset_is_detected_and_widens_uncertainty() -> None:
+    b, twin = BatteryEstimator(PACK), BatteryEstimator(PACK)
+    for est in (b, twin):
+        est.update(rec(0.0, 16.4, 5.0, 0.0))
+        s1 = est.update(rec(100.0, 16.3, 5.0, 20_000.0))
+    s2 = b.update(rec(101.0, 16.3, 5.0, 50.0))  # autopilot rebooted: counter restarts
+    t2 = twin.update(rec(101.0, 16.3, 5.0, 20_050.0))
+    assert s2.resets == 1
+    assert t2.resets == 0
+    assert s2.consumed_j == pytest.approx(s1.consumed_j)
+    assert s2.soc_std > 1.2 * t2.soc_std
+    s3 = b.update(rec(201.0, 16.2, 5.0, 8_050.0))
+    assert s3.consumed_j == pytest.approx(s1.consumed_j + 8_000.0)
+
+
+def test_near_cutoff_nothing_usable() -> None:
+    b = BatteryEstimator(PACK)
+    s = b.update(rec(0.0, 13.7, 20.0))  # loaded 13.7 V at 20 A: OCV 14.7 V
+    s_cut = s.cutoff_soc
+    assert s.soc > s_cut
+    s2 = b.update(rec(1.0, 13.0, 20.0, None))
+    assert s2.usable_energy_j < s.usable_energy_j
+    assert s2.usable_energy_j >= 0.0
+
+
+def test_unknown_voltage_first() -> None:
+    b = BatteryEstimator(PACK)
+    s = b.update(rec(0.0, None, 3.0))
+    assert math.isnan(s.soc)
+    assert s.usable_energy_j == 0.0
+    assert math.isinf(s.usable_std_j)
+    s = b.update(rec(1.0, 16.0, 3.0))
+    assert 0.0 < s.soc < 1.0
+
+
+@pytest.mark.refdata
+@pytest.mark.skipif(not FLIGHT.exists(), reason="../shared reference data absent")
+def test_real_flight_energy_counting() -> None:
+    b = BatteryEstimator(BatteryParams(capacity_j=60 * 3600.0, cell_count=4, cutoff_v=13.2,
+                                       r_internal_ohm=0.03))
+    t0 = None
+    with FLIGHT.open() as fh:
+        for row in csv.DictReader(fh):
+            t = float(row["timestamp"]) * 1e-6
+            t0 = t if t0 is None else t0
+            s = b.update(rec(t - t0, float(row["voltage_v"]), float(row["current_a"])))
+    # the README: V·I integrated over the log is about 39.7 Wh
+    assert s.consumed_j / 3600.0 == pytest.approx(39.7, abs=0.3)
+    assert 0.0 < s.soc < 1.0
+    assert s.usable_energy_j > 0.0
