@@ -161,6 +161,17 @@ class _Nav:
     alt_rel_m: float
 
 
+Policy = Literal["mpc", "static", "greedy"]
+#: ``mpc``: the robust MPC over the rest of the mission (the product);
+#: ``static``: maximum QoS and nominal path, no planning (today's state of practice);
+#: ``greedy``: the draft paper's scheme, QoS by a short-horizon MPC on a proportional
+#: share of the energy, path parameters stepped by a drain-time check (a baseline).
+POLICIES: tuple[str, ...] = ("mpc", "static", "greedy")
+#: the greedy baseline's MPC horizon (the draft planned QoS over 6 s)
+GREEDY_HORIZON_S = 6.0
+#: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
+GREEDY_NOTCH = 0.1
+
 #: climbs cost m·g·Δh / η ahead of time (descents are not credited: conservative)
 CLIMB_EFFICIENCY = 0.45
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
@@ -228,7 +239,10 @@ def build_tee(path: PathSpec) -> Tee:
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
-    def __init__(self, mission: Mission) -> None:
+    def __init__(self, mission: Mission, *, policy: Policy = "mpc") -> None:
+        if policy not in POLICIES:
+            raise ValueError(f"unknown policy {policy!r} (expected one of {POLICIES})")
+        self.policy: Policy = policy
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
@@ -270,6 +284,8 @@ class MissionEngine:
             for t in p.tunables:
                 self._tee_now[f"{p.name}.{t.name}"] = t.nominal
         self._tee_target = dict(self._tee_now)
+        if self.policy == "static":
+            self._apply_static(mission.stages[0])
         self._z_alpha = z_for_confidence(mission.planner.confidence)
 
     @property
@@ -377,6 +393,8 @@ class MissionEngine:
                 events.append(MissionComplete(t_s, self.mission.name))
             else:
                 events.append(StageChanged(t_s, previous, self.stage.name))
+                if self.policy == "static":
+                    self._apply_static(self.stage)
                 self._next_plan_t_s = t_s  # re-plan at once for the new stage
                 self._update_period(t_s)
         return events
@@ -424,7 +442,56 @@ class MissionEngine:
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
-        return self.active and not self.complete and t_s >= self._next_plan_t_s
+        return (self.policy != "static" and self.active and not self.complete
+                and t_s >= self._next_plan_t_s)
+
+    def _apply_static(self, stage: StageSpec) -> None:
+        """Static baseline: every QoS at the stage's maximum, tunables at nominal."""
+        for name in self.qos_names:
+            self._qos[name] = self.mission.bound(stage, name).max
+
+    def greedy_step(self, t_s: float) -> list[Event]:
+        """The greedy baseline's planning step (the draft's scheme, see ``POLICIES``)."""
+        m = self.mission
+        self._next_plan_t_s = t_s + m.planner.period_s
+        remaining = sum(d for _, d in self._remaining_stage_times_s(t_s))
+        est = self.estimator.estimate(t_s)
+        available = self._usable_j() - m.battery.reserve_j
+        power = est.flight_power_w + self.compute_power_w()
+        drain_s = available / max(power, 1.0)
+        # path parameters: one notch towards less (or more) power by the drain-time check
+        direction = -1.0 if drain_s < remaining else (1.0 if drain_s > 1.1 * remaining else 0.0)
+        path = self._path()
+        for t in path.tunables:
+            if not t.energy_w_per_unit:
+                continue
+            name = f"{path.name}.{t.name}"
+            b = m.bound(self.stage, name)
+            notch = GREEDY_NOTCH * (b.max - b.min)
+            cheaper = -math.copysign(1.0, t.energy_w_per_unit)
+            self._tee_target[name] = float(np.clip(
+                self._tee_target[name] + direction * cheaper * notch, b.min, b.max))
+        # QoS: a one-step MPC over the next few seconds on the proportional energy share
+        full = self.make_problem(t_s)
+        share = available * GREEDY_HORIZON_S / max(remaining, GREEDY_HORIZON_S)
+        energy, _ = est.predict_steps(GREEDY_HORIZON_S, 1)
+        tee_now = full.tee_now
+        short = PlanningProblem(
+            step_s=np.array([GREEDY_HORIZON_S]),
+            qos=dataclasses.replace(full.qos, lower=full.qos.lower[:1], upper=full.qos.upper[:1]),
+            tee=dataclasses.replace(full.tee, lower=full.tee.lower[:1] * 0 + (
+                tee_now if tee_now is not None else full.tee.nominal),
+                upper=full.tee.upper[:1] * 0 + (
+                    tee_now if tee_now is not None else full.tee.nominal)),
+            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=np.zeros(1),
+            usable_energy_j=m.battery.reserve_j + share, reserve_j=m.battery.reserve_j,
+            z_alpha=0.0, power_tables=full.power_tables, change_penalty=0.0,
+            qos_now=full.qos_now, tee_now=tee_now, time_limit_s=m.planner.time_limit_s)
+        p = plan(short)
+        for j, name in enumerate(self.qos_names):
+            self._qos[name] = float(p.qos[0, j])
+        return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
+            else []
 
     def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
         """(stage, remaining duration) for the current and every later stage."""
@@ -637,7 +704,7 @@ class MissionEngine:
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
         p = self._plan
-        if p is None:
+        if p is None or self.policy != "mpc":
             return
         k = int(min(max((t_s - self._plan_t0_s) // self._plan_step_s, 0), p.n_steps - 1))
         for j, name in enumerate(self.qos_names):

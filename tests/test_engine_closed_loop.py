@@ -1,0 +1,212 @@
+"""Layer 2: the whole core (engine: estimator + planner + guidance) in closed loop with the
+kinematic aircraft of draft eq. 1 and a synthetic battery, lockstep and seeded."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emplan_mav.core.engine import (
+    MissionComplete,
+    MissionEngine,
+    Policy,
+    StageChanged,
+)
+from emplan_mav.core.evaluation import score, variable_weights
+from emplan_mav.core.guidance.frames import LocalFrame
+from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
+from emplan_mav.core.mission import Mission, parse_mission
+from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _mission(survey_s: float, capacity_mah: float, *, bias_walk: float | None = None
+             ) -> Mission:
+    text = (REPO / "missions" / "agriculture.yaml").read_text()
+    if bias_walk is not None:  # the synthetic battery's power level is steady
+        text = text.replace("bias_walk_w_per_sqrt_s: 0.3", f"bias_walk_w_per_sqrt_s: {bias_walk}")
+    text = text.replace("end: {duration_s: 1800}", f"end: {{duration_s: {survey_s:g}}}")
+    text = text.replace("capacity_mah: 5000", f"capacity_mah: {capacity_mah:g}")
+    return parse_mission(text, source="test")
+
+
+@dataclass
+class Flight:
+    engine: MissionEngine
+    events: list[object]
+    qos_log: list[tuple[float, float]]
+    crosstrack: list[tuple[float, str, float]]
+    energy_used_j: float
+    t_end_s: float
+
+
+def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
+         static_qos: bool = False, seed: int = 1, policy: Policy = "mpc") -> Flight:
+    """10 Hz lockstep: kinematic aircraft, battery power = flight(turn) + g(QoS) + noise."""
+    rng = np.random.default_rng(seed)
+    engine = MissionEngine(mission, policy=policy)
+    frame = LocalFrame(mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_amsl_m)
+    kp = KinematicParams(airspeed_mps=mission.vehicle.airspeed_mps, wind_n_mps=wind_ne[0],
+                         wind_e_mps=wind_ne[1])
+    x = np.array([-400.0, 300.0, 0.0, 0.0])
+    dt = 0.1
+    t = 0.0
+    used = 0.0
+    events: list[object] = []
+    qos_log: list[tuple[float, float]] = []
+    xtrack: list[tuple[float, str, float]] = []
+    roll_cmd = 0.0
+    wind_from = math.atan2(-wind_ne[1], -wind_ne[0])
+    events += engine.activate(t)
+    k = 0
+    while t < max_t_s and not engine.complete:
+        vel = ground_velocity(x, kp)
+        lat, lon, alt = frame.to_geodetic(np.array([x[0], x[1], -80.0]))
+        events += engine.on_nav(NavRecord(t, lat, lon, alt, 80.0, float(vel[0]), float(vel[1]),
+                                          0.0))
+        engine.on_attitude(AttitudeRecord(t, float(x[3]), 0.0, float(x[2])))
+        if k % 5 == 0:
+            engine.on_wind(WindRecord(t, wind_from, math.hypot(*wind_ne)))
+        # battery: level flight 80 W, induced power rises with the load factor squared
+        n_load = 1.0 / math.cos(float(x[3]))
+        qos = engine.qos_now()
+        if static_qos:
+            qos = {name: 10.0 for name in qos}
+        g = engine.table.power_w(np.array([qos["detector.fps"]]))
+        power = 55.0 + 25.0 * n_load**2 + g
+        used += power * dt
+        if k % 2 == 0:  # 5 Hz BATTERY_STATUS
+            v = 16.4 - 3.0 * used / mission.battery.capacity_j - 0.045 * power / 15.5
+            meas = power + rng.normal(0.0, 2.0)
+            events += engine.on_battery(BatteryRecord(t, v, meas / v, None, used))
+        if engine.planning_due(t):
+            if policy == "greedy":
+                events += engine.greedy_step(t)
+            else:
+                events += engine.apply_plan(t, engine.solve(engine.make_problem(t)))
+        cmd = engine.guidance(t)
+        if cmd is not None:
+            roll_cmd = cmd.roll_rad
+            if k % 10 == 0:
+                qos_log.append((t, engine.qos_now()["detector.fps"]))
+                xtrack.append((t, cmd.stage, cmd.crosstrack_m))
+        x = _rk4_kinematic(x, roll_cmd, dt, kp)
+        t += dt
+        k += 1
+    return Flight(engine, events, qos_log, xtrack, used, t)
+
+
+def test_mission_flies_all_stages_and_converges() -> None:
+    m = _mission(survey_s=600.0, capacity_mah=5000.0)
+    f = _fly(m, wind_ne=(3.0, -2.0), max_t_s=1500.0)
+    kinds = [type(e).__name__ for e in f.events]
+    assert "StageChanged" in kinds
+    assert isinstance(f.events[-1], MissionComplete)
+    survey = [abs(d) for t, s, d in f.crosstrack if s == "survey" and t > 200.0]
+    assert survey, "no survey samples after convergence"
+    assert float(np.sqrt(np.mean(np.square(survey)))) < 3.0
+    # plenty of energy: the planner keeps the detector at its maximum in the survey
+    survey_qos = [q for t, q in f.qos_log if 60.0 < t < 550.0]
+    assert min(survey_qos) == 10.0
+    # landing stage bound (eq. 14): at most 4 FPS
+    changed = next(e for e in f.events if isinstance(e, StageChanged))
+    landing_qos = [q for t, q in f.qos_log if t > changed.t_s + 1.0]
+    assert landing_qos
+    assert max(landing_qos) <= 4.0
+
+
+def test_tight_budget_lowers_qos_and_keeps_reserve() -> None:
+    """A pack 3 % too small for the static maximum-QoS mission: the plan lowers the frame
+    rate and keeps the reserve, where the static mission eats into it."""
+    survey_s = 900.0
+    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                 max_t_s=2000.0, static_qos=True)
+    need_wh = probe.energy_used_j / 3600.0
+    capacity_mah = 0.97 * need_wh / 0.8 / 14.8 * 1000.0  # reserve 20 %, nominal 14.8 V
+    m = _mission(survey_s, capacity_mah, bias_walk=0.1)
+    reserve_j = m.battery.reserve_j
+    cap = m.battery.capacity_j
+    static = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0, static_qos=True)
+    planned = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0)
+    assert isinstance(planned.events[-1], MissionComplete)
+    assert cap - static.energy_used_j < reserve_j, "scenario must be tight for static QoS"
+    assert cap - planned.energy_used_j >= reserve_j
+    qs = [q for _, q in planned.qos_log]
+    assert min(qs) < 10.0
+    # integer QoS: whole frames per second only
+    assert all(q == int(q) for q in qs)
+    # the planner does not throw value away: some survey time is flown above the minimum
+    assert max(q for t, q in planned.qos_log if t < survey_s) > 2.0
+
+
+def test_checkpoint_round_trip_resumes_state() -> None:
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    f = _fly(m, wind_ne=(0.0, 0.0), max_t_s=120.0)
+    data = f.engine.checkpoint()
+    fresh = MissionEngine(m)
+    fresh.restore(data)
+    a = f.engine.status(f.t_end_s)
+    b = fresh.status(f.t_end_s)
+    assert b.stage == a.stage
+    assert b.qos == a.qos
+    assert b.flight_power_w == pytest.approx(a.flight_power_w, rel=1e-9)
+    other = _mission(survey_s=300.0, capacity_mah=5000.0)
+    other = parse_mission((REPO / "missions" / "search-and-relay.yaml").read_text(),
+                          source="x")
+    with pytest.raises(ValueError, match="mission"):
+        MissionEngine(other).restore(data)
+
+
+def test_climb_is_charged_ahead() -> None:
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    e = MissionEngine(m)
+    e.activate(0.0)
+    frame = LocalFrame(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_amsl_m)
+    lat, lon, alt = frame.to_geodetic(np.array([0.0, 0.0, -20.0]))
+    e.on_nav(NavRecord(0.0, lat, lon, alt, 20.0, 16.0, 0.0, 0.0))
+    prob = e.make_problem(0.0)
+    mass = m.vehicle.mass_kg
+    assert mass is not None
+    climb = mass * G_MPS2 * (80.0 - 20.0) / 0.45
+    base = e.estimator.estimate(0.0).predict_steps(m.planner.horizon_step_s, 2)[0][1]
+    assert prob.flight_energy_j[0] == pytest.approx(base + climb, rel=0.05)
+
+
+def test_static_and_greedy_baselines() -> None:
+    survey_s = 600.0
+    m = _mission(survey_s, 5000.0)
+    static = _fly(m, wind_ne=(2.0, 0.0), max_t_s=1200.0, policy="static")
+    assert isinstance(static.events[-1], MissionComplete)
+    fps = [q for t, q in static.qos_log]
+    # maximum of each stage's bounds: 10 FPS in the survey, 4 FPS on the landing line
+    assert set(fps) <= {10.0, 4.0}
+    assert max(q for t, q in static.qos_log if t < survey_s) == 10.0
+    # the greedy scheme on a pack that is too small lowers the frame rate
+    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                 max_t_s=1200.0, static_qos=True)
+    cap_mah = 0.9 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
+    greedy = _fly(_mission(survey_s, cap_mah, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                  max_t_s=1200.0, policy="greedy")
+    assert min(q for _, q in greedy.qos_log) < 10.0
+
+
+def test_mission_value_scoring() -> None:
+    m = _mission(600.0, 5000.0)
+    t = [0.0, 300.0, 600.0]
+    full = score(m, t, {"detector.fps": [10, 10, 10]}, 600.0)
+    low = score(m, t, {"detector.fps": [2, 2, 2]}, 600.0)
+    half = score(m, t, {"detector.fps": [10, 2, 2]}, 600.0)
+    w = variable_weights(m)
+    share = w["detector.fps"] / sum(abs(x) for x in w.values())
+    assert full.value == pytest.approx(share)
+    assert low.value == pytest.approx(0.0)
+    assert half.value == pytest.approx(share / 2)
+    # the survey tunables score only while the survey path is flown
+    flown = score(m, t, {"survey.a_m": [220, 220, 220]}, 600.0, ["survey", "approach", "x"])
+    assert flown.value == pytest.approx(0.5 * w["survey.a_m"] / sum(w.values()))
