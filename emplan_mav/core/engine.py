@@ -209,6 +209,35 @@ def estimator_params(mission: Mission) -> EstimatorParams:
     )
 
 
+def _stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
+                         ) -> tuple[np.ndarray, list[StageSpec]]:
+    """Horizon steps of ``step_s`` that never straddle a stage boundary.
+
+    Each remaining stage gets whole steps and one partial last step, so every step has one
+    stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
+    stages (``max_endurance``) extends the last stage.
+    """
+    durations = [d for _, d in stages]
+    extra = max(total_s - sum(durations), 0.0)
+    if extra > 0:
+        durations[-1] += extra
+    n_needed = sum(max(1, math.ceil(d / step_s - 1e-9)) for d in durations if d > 0)
+    if n_needed > MAX_STEPS:
+        step_s *= n_needed / MAX_STEPS * 1.05
+    lengths: list[float] = []
+    owner: list[StageSpec] = []
+    for (st, _), d in zip(stages, durations, strict=True):
+        if d <= 0:
+            continue
+        k = max(1, math.ceil(d / step_s - 1e-9))
+        part = [step_s] * (k - 1) + [max(d - step_s * (k - 1), 1.0)]
+        lengths += part
+        owner += [st] * k
+    if not lengths:  # nothing left to fly: one short step in the current stage
+        lengths, owner = [1.0], [stages[0][0]]
+    return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
+
+
 def battery_params(spec: BatterySpec) -> BatteryParams:
     """The battery estimator's settings from the mission's ``battery`` section."""
     c = spec.circuit
@@ -259,7 +288,8 @@ class MissionEngine:
         self._last_t_s = 0.0
         self._plan: Plan | None = None
         self._plan_t0_s = 0.0
-        self._plan_step_s = mission.planner.horizon_step_s
+        self._plan_edges_s = np.zeros(0)
+        self._problem_edges_s = np.zeros(0)
         self._plan_failures = 0
         self._problem_t_s = 0.0
         self._next_plan_t_s = -math.inf
@@ -538,14 +568,8 @@ class MissionEngine:
             est = self.estimator.estimate(t_s)
             usable = self._usable_j() - m.battery.reserve_j
             total = max(total, usable / max(est.flight_power_w, 1.0))
-        n = int(min(MAX_STEPS, max(1, math.ceil(max(total, step) / step - 1e-9))))
-        step_s = np.full(n, step)
-        if total > step and n < MAX_STEPS:
-            step_s[-1] = max(total - step * (n - 1), 1.0)
-        # which stage each step belongs to (by its mid-point)
-        mids = np.cumsum(step_s) - 0.5 * step_s
-        ends = np.cumsum([d for _, d in stages])
-        stage_of = [stages[min(int(np.searchsorted(ends, x)), len(stages) - 1)][0] for x in mids]
+        step_s, stage_of = _stage_aligned_steps(stages, step, total)
+        n = step_s.size
 
         # QoS variables
         q_specs = m.payload.qos_specs()
@@ -597,12 +621,13 @@ class MissionEngine:
         # flight energy: the estimator's prediction (at the tunables' nominal values, the
         # planner adds the sensitivities), plus the known cost of commanded climbs
         est = self.estimator.estimate(t_s)
-        energy, cum_std = est.predict_steps(step, n)
-        energy = energy * (step_s / step)
+        cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
+        energy = np.diff(np.concatenate(([0.0], cum)))
         energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
         energy = energy + self._climb_energy_j(stage_of)
         battery_std = 0.0 if self._battery_state is None else self._battery_state.usable_std_j
         self._problem_t_s = t_s
+        self._problem_edges_s = np.cumsum(step_s)
         return PlanningProblem(
             step_s=step_s, qos=qos, tee=tee,
             flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
@@ -684,6 +709,7 @@ class MissionEngine:
         self._plan_failures = 0
         self._plan = plan_
         self._plan_t0_s = self._problem_t_s
+        self._plan_edges_s = self._problem_edges_s
         self._plan_tee_names = self._current_tee_names()
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
@@ -706,7 +732,8 @@ class MissionEngine:
         p = self._plan
         if p is None or self.policy != "mpc":
             return
-        k = int(min(max((t_s - self._plan_t0_s) // self._plan_step_s, 0), p.n_steps - 1))
+        k = min(int(np.searchsorted(self._plan_edges_s, t_s - self._plan_t0_s, side="right")),
+                p.n_steps - 1)
         for j, name in enumerate(self.qos_names):
             b = self.mission.bound(self.stage, name)
             self._qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
@@ -762,6 +789,13 @@ class MissionEngine:
         lat, lon, _ = self.frame.to_geodetic(np.array([n, e, -alt]))
         return GuidedPoint(lat, lon, alt, radius, path.direction == "cw")
 
+    def predict_energy_j(self, t_s: float, horizon_s: float) -> tuple[float, float]:
+        """(mean, std) of the battery energy over [t_s, t_s + horizon_s] at the QoS in use:
+        the estimator's flight-energy prediction plus g(QoS)·H."""
+        mean, std = self.estimator.estimate(max(t_s, self._last_t_s)).predict_energy_j(
+            horizon_s)
+        return mean + self.compute_power_w() * horizon_s, std
+
     def qos_now(self) -> dict[str, float]:
         """The QoS each node should run now, by dotted name (``node.qos``)."""
         return dict(self._qos)
@@ -795,7 +829,8 @@ class MissionEngine:
             "qos": dict(self._qos), "tee_now": dict(self._tee_now),
             "tee_target": dict(self._tee_target),
             "plan": None if p is None else {
-                "t0_s": self._plan_t0_s, "qos": p.qos.tolist(), "tee": p.tee.tolist(),
+                "t0_s": self._plan_t0_s, "edges_s": self._plan_edges_s.tolist(),
+                "qos": p.qos.tolist(), "tee": p.tee.tolist(),
                 "tee_names": list(self._plan_tee_names), "status": p.status.value,
                 "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
                 "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
@@ -834,5 +869,8 @@ class MissionEngine:
                 margin_j=float(p["margin_j"]), shortfall_j=float(p["shortfall_j"]),
                 objective=float(p["objective"]), solve_time_s=0.0, message="restored")
             self._plan_t0_s = float(p["t0_s"])
+            self._plan_edges_s = np.array(p["edges_s"], dtype=float)
+            if self._plan_edges_s.size != self._plan.n_steps:
+                raise ValueError("checkpoint plan steps do not match its edges")
             self._plan_tee_names = tuple(p["tee_names"])
         self._next_plan_t_s = -math.inf

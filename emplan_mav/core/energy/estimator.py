@@ -199,11 +199,18 @@ class EnergyEstimate:
         if not step_s > 0 or n_steps < 0:
             raise ValueError("step_s must be > 0 and n_steps >= 0")
         h = step_s * np.arange(1, n_steps + 1, dtype=np.float64)
+        cum, std = self.predict_cumulative(h)
+        return np.diff(np.concatenate(([0.0], cum))), std
+
+    def predict_cumulative(self, horizons_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std of the flight energy over [t_s, t_s + h] for each h (increasing)."""
+        h = np.asarray(horizons_s, dtype=np.float64)
+        if h.ndim != 1 or np.any(h < 0):
+            raise ValueError("horizons_s must be a 1-D array of non-negative horizons")
         g = fm.energy_gains(h, self.model)
         cum = g @ self.q
-        energy = np.diff(np.concatenate(([0.0], cum)))
         var = np.einsum("ij,jk,ik->i", g, self.P, g) + fm.energy_noise_vars(h, self.model)
-        return energy, np.sqrt(np.maximum(var, 0.0))
+        return cum, np.sqrt(np.maximum(var, 0.0))
 
 
 def _joseph_update(x: np.ndarray, p: np.ndarray, ph: np.ndarray, h: np.ndarray, nu: float,

@@ -1,0 +1,1180 @@
+"""``emplan-mav run``: the companion daemon (asyncio).
+
+One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
+
+* **reader**: link bytes → :class:`Codec` → :class:`Decoder` → records → ``engine.on_*``
+  (every battery message updates the estimator); vehicle heartbeat, mode and armed state;
+  COMMAND_ACK / PARAM_VALUE / MESSAGE_INTERVAL routing; the .tlog of every frame.
+* **guidance**: at 25 Hz of *vehicle* time, woken by position messages, while the vehicle
+  is in GUIDED (ArduPlane custom_mode 15), the link is up and the mission is active:
+  SET_ATTITUDE_TARGET roll-only (or GUIDED_CHANGE_HEADING in course mode), speed and
+  altitude with GUIDED_CHANGE_* when they change, DO_REPOSITION to the guided point on
+  entering GUIDED and on stage changes. Outside GUIDED the vehicle is never commanded.
+* **planner**: every planning period of vehicle time, ``make_problem`` in the loop,
+  ``solve`` in a worker thread with a vehicle-time deadline; late or failed →
+  ``apply_plan(t, None)``. QoS changes go to the sinks.
+* **telemetry** (1 Hz vehicle time): NAMED_VALUE_FLOAT energy figures and QoS; systemd
+  STATUS.
+* **checkpoint**: every ``checkpoint_period_s`` of vehicle time, an atomic write (tmp +
+  fsync + rename + directory fsync) with a SHA-256 checksum; restored at start when valid.
+* **heartbeat**: 1 Hz (vehicle time, and at least every wall second when the vehicle is
+  silent) as MAV_TYPE_ONBOARD_CONTROLLER from component 191.
+* **watch** (wall clock, link timeouts only): link loss after 2 s without a vehicle
+  heartbeat (streaming stops; on recovery: STATUSTEXT, stream rates re-requested, guided
+  point re-sent), command and PARAM_SET retries, systemd WATCHDOG.
+* **control**: the Unix control socket (upload, status); SIGHUP reloads the mission file.
+
+Vehicle time: periodic tasks wait on a :class:`VehicleTimer` advanced by the decoded
+``time_boot_ms`` and act once vehicle time has passed their next deadline, so the daemon
+runs unchanged at any SITL speed-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import functools
+import hashlib
+import heapq
+import itertools
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from emplan_mav.core.engine import (
+    Event,
+    GuidanceCommand,
+    MissionComplete,
+    MissionEngine,
+    MissionStarted,
+    MissionSwapped,
+    PlanFallback,
+    PlanInfeasible,
+    StageChanged,
+)
+from emplan_mav.core.mission import Mission, MissionError
+from emplan_mav.core.planner.problem import Plan, PlanningProblem
+from emplan_mav.core.records import (
+    AirDataRecord,
+    AttitudeRecord,
+    BatteryRecord,
+    HeartbeatRecord,
+    NavRecord,
+    WindRecord,
+)
+from emplan_mav.shell.config import (
+    DaemonConfig,
+    add_override_arguments,
+    apply_overrides,
+    load_config,
+)
+from emplan_mav.shell.control import ControlServer
+from emplan_mav.shell.link.codec import (
+    Codec,
+    SigningConfig,
+    key_from_passphrase,
+    load_key_file,
+    message_id,
+    plane_mode_name,
+)
+from emplan_mav.shell.link.decode import (
+    CommandAck,
+    Decoder,
+    LinkMonitor,
+    MessageInterval,
+    ParamValue,
+    StatusText,
+    VehicleRebooted,
+)
+from emplan_mav.shell.link.tlog import TlogWriter
+from emplan_mav.shell.link.transport import Link, LinkError, open_link
+from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
+from emplan_mav.shell.runlog import RunLog
+from emplan_mav.shell.service import Notifier
+from emplan_mav.shell.sinks import QosPublisher, SinkReport
+
+log = logging.getLogger("emplan_mav.daemon")
+
+PLANE_MODE_GUIDED = 15
+MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_AUTOPILOT1 = 1
+GUIDANCE_RATE_HZ = 25.0
+SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 3, 4, 5, 6
+
+#: what we ask the vehicle for (message name → Hz)
+STREAM_RATES_HZ: dict[str, float] = {
+    "GLOBAL_POSITION_INT": 25.0,
+    "ATTITUDE": 25.0,
+    "BATTERY_STATUS": 10.0,
+    "WIND": 2.0,
+    "VFR_HUD": 5.0,
+}
+#: a stream below this fraction of the requested rate is "not honoured"
+RATE_TOLERANCE = 0.7
+RATE_WINDOW_S = 5.0
+
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_DO_REPOSITION = 192
+CMD_GUIDED_CHANGE_SPEED = 43000
+CMD_GUIDED_CHANGE_ALTITUDE = 43001
+
+CHECKPOINT_FORMAT = "emplan-mav-checkpoint"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.json"
+ACTIVE_MISSION_NAME = "active-mission.yaml"
+
+
+# ======================================================================== vehicle time
+
+
+class VehicleTimer:
+    """Wakes waiters when the vehicle clock reaches their deadline (``t_s`` seconds)."""
+
+    def __init__(self) -> None:
+        self.t_s: float | None = None
+        self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._seq = itertools.count()
+
+    def advance(self, t_s: float) -> bool:
+        """Move the clock forward (never back); True when a waiter was woken."""
+        if self.t_s is not None and t_s < self.t_s:
+            return False
+        self.t_s = t_s
+        fired = False
+        heap = self._heap
+        while heap and heap[0][0] <= t_s:
+            _, _, fut = heapq.heappop(heap)
+            if not fut.done():
+                fut.set_result(None)
+                fired = True
+        return fired
+
+    def reset(self, t_s: float) -> None:
+        """The vehicle rebooted: the clock goes back; every waiter is woken to re-plan."""
+        self.t_s = t_s
+        while self._heap:
+            _, _, fut = heapq.heappop(self._heap)
+            if not fut.done():
+                fut.set_result(None)
+
+    def at(self, t_s: float) -> asyncio.Future[None]:
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        if self.t_s is not None and self.t_s >= t_s:
+            fut.set_result(None)
+        else:
+            heapq.heappush(self._heap, (t_s, next(self._seq), fut))
+        return fut
+
+    async def until(self, t_s: float) -> None:
+        fut = self.at(t_s)
+        try:
+            await fut
+        finally:
+            fut.cancel()
+
+
+class Ticker:
+    """Periodic deadlines on a :class:`VehicleTimer`; never bursts to catch up."""
+
+    def __init__(self, timer: VehicleTimer, period_s: float) -> None:
+        self.timer = timer
+        self.period_s = period_s
+        self.slack_s = 0.25 * period_s  # a sample a hair early still counts
+        self.next_s: float | None = None
+
+    async def tick(self) -> float:
+        while True:
+            t = self.timer.t_s
+            if t is None:
+                await self.timer.until(-math.inf)
+                continue
+            if self.next_s is None or self.next_s - t > 2.0 * self.period_s:
+                self.next_s = t  # first tick, or the clock went back (vehicle reboot)
+            if t >= self.next_s - self.slack_s:
+                self.next_s += self.period_s
+                if self.next_s <= t:
+                    self.next_s = t + self.period_s  # fell behind: skip, do not burst
+                return t
+            await self.timer.until(self.next_s - self.slack_s)
+
+
+# ======================================================================== checkpoint
+
+
+def write_checkpoint(path: Path, body: dict[str, Any]) -> None:
+    """Atomically replace ``path``: JSON line, SHA-256 line; tmp + fsync + rename."""
+    line = json.dumps(body, separators=(",", ":"), sort_keys=True, allow_nan=False)
+    digest = hashlib.sha256(line.encode()).hexdigest()
+    data = f"{line}\n{digest}\n".encode()
+    _atomic_write(path, data)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
+    try:
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view)
+            view = view[n:]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    try:
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def read_checkpoint(path: Path) -> dict[str, Any] | None:
+    """The checkpoint body, or None (missing, truncated, corrupted: each logged)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        log.warning("checkpoint unreadable: ignored", extra={"path": str(path),
+                                                             "error": str(exc)})
+        return None
+    try:
+        text = data.decode("utf-8")
+        line, digest, rest = text.split("\n", 2)
+        if rest or hashlib.sha256(line.encode()).hexdigest() != digest:
+            raise ValueError("checksum mismatch")
+        body = json.loads(line)
+        if not isinstance(body, dict) or body.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError("not an emplan-mav checkpoint")
+        if body.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"unsupported checkpoint version {body.get('version')!r}")
+        if not isinstance(body.get("engine"), dict):
+            raise ValueError("no engine state")
+    except (UnicodeDecodeError, ValueError) as exc:
+        log.warning("checkpoint corrupted: ignored", extra={"path": str(path),
+                                                            "error": str(exc)})
+        return None
+    return body
+
+
+def mission_digest(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+# ======================================================================== small helpers
+
+
+@dataclass(slots=True)
+class _PendingCommand:
+    command: int
+    frame: Callable[[], bytes]
+    what: str
+    sent_wall_s: float
+    attempts: int
+
+
+class CommandTracker:
+    """COMMAND_INT/LONG awaiting COMMAND_ACK; retried on the wall clock, then reported."""
+
+    def __init__(self, send: Callable[[bytes], None], *, retry_s: float = 1.0,
+                 max_attempts: int = 3, clock: Callable[[], float] = time.monotonic) -> None:
+        self._send = send
+        self._retry_s = retry_s
+        self._max = max_attempts
+        self._clock = clock
+        self._pending: collections.deque[_PendingCommand] = collections.deque(maxlen=64)
+        self.denied = 0
+        self.unanswered = 0
+
+    def send(self, command: int, frame: Callable[[], bytes], what: str, *,
+             replace: bool = True) -> None:
+        if replace:  # a newer value of the same command supersedes the old one
+            self._pending = collections.deque(
+                (p for p in self._pending if p.command != command), maxlen=64)
+        self._pending.append(_PendingCommand(command, frame, what, self._clock(), 1))
+        self._send(frame())
+
+    def on_ack(self, ack: CommandAck) -> None:
+        for p in self._pending:
+            if p.command == ack.command:
+                self._pending.remove(p)
+                if ack.result == 5:  # MAV_RESULT_IN_PROGRESS: final ack will follow
+                    self._pending.appendleft(p)
+                elif not ack.accepted:
+                    self.denied += 1
+                    log.warning("command refused by the vehicle",
+                                extra={"command": p.what, "result": ack.result})
+                return
+
+    def poll(self) -> None:
+        now = self._clock()
+        for p in list(self._pending):
+            if now - p.sent_wall_s < self._retry_s:
+                continue
+            if p.attempts >= self._max:
+                self._pending.remove(p)
+                self.unanswered += 1
+                log.warning("command not acknowledged", extra={"command": p.what,
+                                                               "attempts": p.attempts})
+                continue
+            p.attempts += 1
+            p.sent_wall_s = now
+            self._send(p.frame())
+
+    def clear(self) -> None:
+        self._pending.clear()
+
+
+class RateMonitor:
+    """Counts each requested stream over windows of vehicle time; flags slow streams."""
+
+    def __init__(self, requested_hz: dict[int, float], names: dict[int, str]) -> None:
+        self.requested_hz = requested_hz
+        self.names = names
+        self._counts: dict[int, int] = dict.fromkeys(requested_hz, 0)
+        self._window_start: float | None = None
+        self.measured_hz: dict[int, float] = {}
+        self.not_honoured: set[int] = set()
+
+    def restart(self, t_s: float | None) -> None:
+        self._window_start = t_s
+        self._counts = dict.fromkeys(self.requested_hz, 0)
+
+    def count(self, msg_id: int, t_s: float) -> list[int] | None:
+        """Count one message; at the end of a window return the ids below tolerance."""
+        if msg_id in self._counts:
+            self._counts[msg_id] += 1
+        if self._window_start is None or t_s < self._window_start:
+            self.restart(t_s)
+            return None
+        span = t_s - self._window_start
+        if span < RATE_WINDOW_S:
+            return None
+        self.measured_hz = {k: n / span for k, n in self._counts.items()}
+        slow = [k for k, hz in self.measured_hz.items()
+                if hz < RATE_TOLERANCE * self.requested_hz[k]]
+        self.not_honoured = set(slow)
+        self.restart(t_s)
+        return slow
+
+
+class _StopError(Exception):
+    """Raised inside the TaskGroup to end the daemon cleanly."""
+
+
+# ======================================================================== the daemon
+
+
+class Daemon:
+    """The asyncio shell around one :class:`MissionEngine`."""
+
+    def __init__(self, cfg: DaemonConfig, mission: Mission, mission_text: str, *,
+                 notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.mission = mission
+        self.mission_text = mission_text
+        self.engine = MissionEngine(mission, policy=cfg.policy)
+        self.notifier = notifier or Notifier()
+        self.clock = VehicleTimer()  # every time-carrying vehicle message
+        self.nav_clock = VehicleTimer()  # position messages only: guidance wakes on these
+        self.monitor = LinkMonitor(cfg.link_timeout_s)
+        self.vehicle_system_id: int | None = cfg.vehicle_system_id
+        self.system_id: int | None = cfg.system_id or cfg.vehicle_system_id
+        self.signing = _signing_config(cfg)
+        self.codec = self._make_codec(self.system_id or 1)
+        self.decoder = Decoder(vehicle_system_id=self.vehicle_system_id)
+        self.link: Link | None = None
+        self.tlog: TlogWriter | None = None
+        self.control: ControlServer | None = None
+        self.publisher = self._make_publisher(mission)
+        self.commands = CommandTracker(self._send)
+        ids = {message_id(n): n for n in STREAM_RATES_HZ}
+        self.rates = RateMonitor({message_id(n): hz for n, hz in STREAM_RATES_HZ.items()}, ids)
+        self._rate_requests = 0
+        self.mode: int | None = None
+        self.armed = False
+        self.link_up = False
+        self._pending_swap: tuple[Mission, str] | None = None
+        self._reload = asyncio.Event()
+        self._stop = asyncio.Event()
+        self._tg: asyncio.TaskGroup | None = None
+        self._guided = False
+        self._nav_wall_s = 0.0
+        self._last_cmd: GuidanceCommand | None = None
+        self._sent_speed: float | None = None
+        self._sent_alt: float | None = None
+        self._sent_course: tuple[float, float] | None = None  # (course, vehicle t)
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
+        self.setpoints = 0
+        self.reader_errors = 0
+        self.restored_from: float | None = None
+        self.measured_power_w: float | None = None
+        self.run_log: RunLog | None = None
+
+    # -------------------------------------------------------------- construction helpers
+
+    def _make_codec(self, system_id: int) -> Codec:
+        accept = None if self.vehicle_system_id is None else [self.vehicle_system_id]
+        return Codec(system_id=system_id, component_id=self.cfg.component_id,
+                     accept_systems=accept, signing=self.signing, datagram=True)
+
+    def _make_publisher(self, mission: Mission) -> QosPublisher:
+        return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks)
+
+    # -------------------------------------------------------------- sending
+
+    def _send(self, frame: bytes) -> None:
+        if self.link is None:
+            return
+        self.link.send(frame)
+        if self.tlog is not None:
+            self.tlog.write(frame)
+
+    def _target(self) -> int:
+        return self.vehicle_system_id or 1
+
+    def _send_param_set(self, component_id: int, param_id: str, value: float) -> None:
+        if self.link_up:
+            self._send(self.codec.param_set(self._target(), component_id, param_id, value))
+
+    def statustext(self, text: str, severity: int = SEV_INFO) -> None:
+        if self.link is None:
+            return
+        for frame in self.codec.statustext("emplan: " + text, severity):
+            self._send(frame)
+
+    # -------------------------------------------------------------- startup
+
+    def restore_checkpoint(self) -> None:
+        path = self.cfg.state_dir / CHECKPOINT_NAME
+        body = read_checkpoint(path)
+        if body is None:
+            return
+        digest = body.get("mission_sha256")
+        if digest != mission_digest(self.mission_text):
+            stored = self._stored_active_mission(digest)
+            if stored is None:
+                log.warning("checkpoint is for another mission: ignored",
+                            extra={"checkpoint_mission": body.get("mission"),
+                                   "mission": self.mission.name})
+                return
+            self.mission, self.mission_text = stored
+            self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+            self.publisher.close()
+            self.publisher = self._make_publisher(self.mission)
+        try:
+            self.engine.restore(body["engine"])
+        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            log.warning("checkpoint does not fit the mission: ignored",
+                        extra={"error": str(exc)})
+            self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+            return
+        self.restored_from = float(body.get("t_s", 0.0))
+        log.info("resumed from checkpoint", extra={
+            "mission": self.mission.name, "checkpoint_t_s": self.restored_from,
+            "stage": self.engine.stage.name, "active": self.engine.active})
+
+    def _stored_active_mission(self, digest: object) -> tuple[Mission, str] | None:
+        path = self.cfg.state_dir / ACTIVE_MISSION_NAME
+        try:
+            text = read_mission_text(path)
+        except MissionError:
+            return None
+        if mission_digest(text) != digest:
+            return None
+        try:
+            return parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent), text
+        except MissionError as exc:
+            log.warning("stored active mission invalid: ignored", extra={"error": str(exc)})
+            return None
+
+    def checkpoint_body(self) -> dict[str, Any]:
+        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                "mission": self.mission.name,
+                "mission_sha256": mission_digest(self.mission_text),
+                "t_s": self.clock.t_s, "engine": self.engine.checkpoint()}
+
+    async def write_checkpoint(self) -> None:
+        try:
+            body = self.checkpoint_body()
+            await asyncio.to_thread(write_checkpoint, self.cfg.state_dir / CHECKPOINT_NAME,
+                                    body)
+        except (OSError, ValueError, TypeError) as exc:
+            log.error("checkpoint not written", extra={"error": str(exc)})
+
+    # -------------------------------------------------------------- main
+
+    async def run(self) -> int:
+        cfg = self.cfg
+        cfg.state_dir.mkdir(parents=True, exist_ok=True)
+        self.restore_checkpoint()
+        try:
+            self.link = await open_link(cfg.connection, confirm_peer=True)
+        except LinkError as exc:
+            log.error("cannot open the link", extra={"error": str(exc)})
+            return 1
+        if cfg.tlog is not None:
+            cfg.tlog.parent.mkdir(parents=True, exist_ok=True)
+            self.tlog = TlogWriter(cfg.tlog)
+        if cfg.run_log is not None:
+            self.run_log = RunLog(cfg.run_log, self.engine)
+        self.control = ControlServer(cfg.control_socket, self.on_upload, self.status_dict)
+        try:
+            self.control.open()
+        except OSError as exc:
+            log.error("cannot open the control socket", extra={"error": str(exc)})
+            self._close()
+            return 1
+        loop = asyncio.get_running_loop()
+        installed: list[signal.Signals] = []
+        code = 0
+        for sig, fn in ((signal.SIGTERM, self._stop.set), (signal.SIGINT, self._stop.set),
+                        (signal.SIGHUP, self._reload.set)):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, fn)
+                installed.append(sig)
+        log.info("daemon started", extra={
+            "connection": cfg.connection, "mission": self.mission.name,
+            "component_id": cfg.component_id, "guidance": cfg.guidance,
+            "signing": self.signing is not None, "control_socket": str(cfg.control_socket)})
+        self.notifier.ready(f"link {cfg.connection} open, mission {self.mission.name}; "
+                            "waiting for the vehicle")
+        try:
+            async with asyncio.TaskGroup() as tg:
+                self._tg = tg
+                tg.create_task(self._reader(), name="reader")
+                tg.create_task(self._heartbeat(), name="heartbeat")
+                tg.create_task(self._guidance(), name="guidance")
+                tg.create_task(self._planner(), name="planner")
+                tg.create_task(self._telemetry(), name="telemetry")
+                tg.create_task(self._checkpointer(), name="checkpoint")
+                tg.create_task(self._watch(), name="watch")
+                tg.create_task(self._reloader(), name="reload")
+                tg.create_task(self.control.serve(tg), name="control")
+                tg.create_task(self._stopper(), name="stop")
+        except* _StopError:
+            log.info("daemon stopping")
+        except* LinkError as eg:
+            log.error("link failed", extra={"error": str(eg.exceptions[0])})
+            code = 1
+        finally:
+            self._tg = None
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            self.notifier.stopping()
+            if self.clock.t_s is not None:
+                await self.write_checkpoint()
+            self._close()
+        return code
+
+    def _close(self) -> None:
+        if self.control is not None:
+            self.control.close()
+        if self.link is not None:
+            self.link.close()
+        if self.tlog is not None:
+            self.tlog.close()
+        if self.run_log is not None:
+            self.run_log.close()
+        self.publisher.close()
+        self.notifier.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def _stopper(self) -> None:
+        await self._stop.wait()
+        raise _StopError
+
+    # -------------------------------------------------------------- reader
+
+    async def _reader(self) -> None:
+        assert self.link is not None
+        n = 0
+        while True:
+            data = await self.link.recv()
+            wall = time.perf_counter()
+            try:
+                woke = self.on_datagram(data, wall)
+            except Exception:  # a bug must not take the link down
+                self.reader_errors += 1
+                log.exception("reader error")
+                woke = False
+            n += 1
+            if woke or n % 16 == 0:
+                await asyncio.sleep(0)  # let the woken task run now (setpoint latency)
+
+    def on_datagram(self, data: bytes, wall_s: float) -> bool:
+        """Process one received chunk; True when a vehicle-time waiter was woken."""
+        woke = False
+        for msg in self.codec.feed(data):
+            if self.tlog is not None:
+                self.tlog.write(msg.frame)
+            if (self.vehicle_system_id is None and msg.name == "HEARTBEAT"
+                    and msg.component_id == MAV_COMP_ID_AUTOPILOT1
+                    and int(msg.get("autopilot")) != MAV_AUTOPILOT_INVALID):
+                self._adopt_vehicle(msg.system_id)
+            for item in self.decoder.decode(msg):
+                try:
+                    woke |= self._dispatch(item, wall_s)
+                except Exception:
+                    self.reader_errors += 1
+                    log.exception("error handling a record", extra={"record": type(item)
+                                                                     .__name__})
+            t = self.decoder.clock.t_s
+            if t is not None and self.decoder.is_autopilot(msg):
+                slow = self.rates.count(msg.msg_id, t)
+                if slow:
+                    self._streams_slow(slow)
+                woke |= self.clock.advance(t)
+        return woke
+
+    def _adopt_vehicle(self, system_id: int) -> None:
+        self.vehicle_system_id = system_id
+        self.decoder.vehicle_system_id = system_id
+        if self.system_id is None:
+            self.system_id = system_id
+        self.codec = self._make_codec(self.system_id)
+        log.info("vehicle found", extra={"vehicle_system_id": system_id,
+                                         "system_id": self.system_id})
+
+    def _dispatch(self, item: object, wall_s: float) -> bool:
+        e = self.engine
+        if isinstance(item, NavRecord):
+            self._nav_wall_s = wall_s
+            self._events(e.on_nav(item))
+            return self.nav_clock.advance(item.t_s)
+        if isinstance(item, AttitudeRecord):
+            e.on_attitude(item)
+        elif isinstance(item, BatteryRecord):
+            self.measured_power_w = item.power_w
+            self._events(e.on_battery(item))
+        elif isinstance(item, AirDataRecord):
+            e.on_air(item)
+        elif isinstance(item, WindRecord):
+            e.on_wind(item)
+        elif isinstance(item, HeartbeatRecord):
+            if (item.system_id == self.vehicle_system_id
+                    and item.component_id == MAV_COMP_ID_AUTOPILOT1):
+                self._vehicle_heartbeat(item)
+        elif isinstance(item, CommandAck):
+            self.commands.on_ack(item)
+        elif isinstance(item, ParamValue):
+            for r in self.publisher.on_param_value(item):
+                self._sink_report(r)
+        elif isinstance(item, MessageInterval):
+            log.debug("message interval", extra={"msg_id": item.msg_id,
+                                                 "rate_hz": item.rate_hz})
+        elif isinstance(item, StatusText):
+            log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
+                                            "component_id": item.component_id})
+        elif isinstance(item, VehicleRebooted):
+            log.warning("vehicle rebooted", extra={"t_s": item.t_s,
+                                                   "previous_t_s": item.previous_t_s})
+            self.clock.reset(item.t_s)
+            self.nav_clock.reset(item.t_s)
+            self.rates.restart(item.t_s)
+        return False
+
+    def _vehicle_heartbeat(self, hb: HeartbeatRecord) -> None:
+        assert self.link is not None
+        self.link.accept_sender()
+        first = self.mode is None
+        restored = self.monitor.heartbeat(time.monotonic())
+        prev_mode, self.mode = self.mode, hb.custom_mode
+        prev_armed, self.armed = self.armed, hb.armed
+        if first or restored is not None:
+            self.link_up = True
+            self.request_streams()
+        if first:
+            log.info("vehicle heartbeat", extra={"mode": plane_mode_name(hb.custom_mode),
+                                                 "armed": hb.armed})
+            self.notifier.status(f"vehicle {self.vehicle_system_id} in "
+                                 f"{plane_mode_name(hb.custom_mode)}; mission "
+                                 f"{self.mission.name}")
+        if restored is not None:
+            log.warning("link restored", extra={"outage_s": round(restored.outage_s, 2)})
+            self.statustext(f"link restored after {restored.outage_s:.1f} s", SEV_NOTICE)
+            self.publisher.forget()
+            self._publish_qos(self.clock.t_s or 0.0)
+            if self._guided:
+                self.send_guided_point()
+        if prev_mode is not None and prev_mode != hb.custom_mode:
+            log.info("vehicle mode", extra={"mode": plane_mode_name(hb.custom_mode),
+                                            "previous": plane_mode_name(prev_mode)})
+        if prev_armed != hb.armed and not first:
+            log.info("vehicle armed" if hb.armed else "vehicle disarmed")
+
+    def request_streams(self) -> None:
+        self._rate_requests += 1
+        for name, hz in STREAM_RATES_HZ.items():
+            mid = message_id(name)
+            self.commands.send(CMD_SET_MESSAGE_INTERVAL,
+                               functools.partial(self._interval_frame, mid, hz),
+                               f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz", replace=False)
+        self.rates.restart(self.clock.t_s)
+
+    def _interval_frame(self, msg_id: int, rate_hz: float) -> bytes:
+        return self.codec.set_message_interval(self._target(), MAV_COMP_ID_AUTOPILOT1, msg_id,
+                                               rate_hz)
+
+    def _streams_slow(self, slow: list[int]) -> None:
+        measured = {self.rates.names[k]: round(self.rates.measured_hz[k], 1) for k in slow}
+        log.warning("stream rates not honoured", extra={
+            "measured_hz": measured,
+            "requested_hz": {self.rates.names[k]: self.rates.requested_hz[k] for k in slow},
+            "request": self._rate_requests})
+        if self._rate_requests < 3 and self.link_up:
+            self.request_streams()
+
+    # -------------------------------------------------------------- events and QoS
+
+    def _events(self, events: list[Event]) -> None:
+        for ev in events:
+            if isinstance(ev, MissionStarted):
+                log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s})
+                self.statustext(f"mission {ev.mission} started")
+                self.notifier.status(f"flying {ev.mission}")
+            elif isinstance(ev, StageChanged):
+                log.info("stage changed", extra={"previous": ev.previous,
+                                                 "stage": ev.current, "t_s": ev.t_s})
+                self.statustext(f"stage {ev.previous} -> {ev.current}")
+                if self._guided:
+                    self.send_guided_point()
+            elif isinstance(ev, MissionComplete):
+                log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
+                self.statustext(f"mission {ev.mission} complete")
+                if self.run_log is not None:
+                    self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+                if self.cfg.exit_on_complete:
+                    self.stop()
+            elif isinstance(ev, PlanInfeasible):
+                log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
+                                                      "t_s": ev.t_s})
+                self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
+                                SEV_WARNING)
+            elif isinstance(ev, PlanFallback):
+                log.warning("planner fallback", extra={
+                    "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
+                if ev.consecutive_failures >= 3:
+                    self.statustext(f"planner failing ({ev.consecutive_failures}x): "
+                                    "minimum-energy QoS", SEV_WARNING)
+            elif isinstance(ev, MissionSwapped):
+                self._swapped(ev)
+        if events:
+            self._publish_qos(events[-1].t_s)
+
+    def _swapped(self, ev: MissionSwapped) -> None:
+        pending = self._pending_swap
+        if pending is not None and pending[0].name == ev.current:
+            self.mission, self.mission_text = pending
+            self._pending_swap = None
+        else:
+            self.mission = self.engine.mission
+        self.publisher.close()
+        self.publisher = self._make_publisher(self.mission)
+        log.info("mission swapped", extra={"previous": ev.previous, "mission": ev.current,
+                                           "t_s": ev.t_s})
+        self.statustext(f"mission {ev.previous} -> {ev.current}")
+        try:
+            _atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
+                          self.mission_text.encode("utf-8"))
+        except OSError as exc:
+            log.error("active mission not stored", extra={"error": str(exc)})
+        if self._guided:
+            self.send_guided_point()
+
+    def _publish_qos(self, t_s: float) -> None:
+        if self.link_up or self.publisher.udp:
+            self.publisher.publish(self.engine.qos_now(), t_s)
+
+    def _sink_report(self, r: SinkReport) -> None:
+        if r.outcome == "confirmed":
+            log.debug("qos confirmed", extra={"node": r.node, "qos": r.qos, "value": r.value})
+            return
+        log.warning("qos not confirmed", extra={"node": r.node, "qos": r.qos,
+                                                "value": r.value, "outcome": r.outcome,
+                                                "attempts": r.attempts, "echoed": r.echoed})
+        self.statustext(f"node {r.node} did not confirm {r.qos}={r.value:g} ({r.outcome})",
+                        SEV_WARNING)
+
+    # -------------------------------------------------------------- guidance
+
+    def send_guided_point(self) -> None:
+        gp = self.engine.guided_point()
+        self.commands.send(CMD_DO_REPOSITION, lambda: self.codec.do_reposition(
+            self._target(), MAV_COMP_ID_AUTOPILOT1, gp.lat_deg, gp.lon_deg, gp.altitude_m,
+            radius_m=gp.radius_m, ccw=not gp.clockwise), "DO_REPOSITION")
+        log.info("guided point", extra={"lat_deg": round(gp.lat_deg, 7),
+                                        "lon_deg": round(gp.lon_deg, 7),
+                                        "altitude_m": gp.altitude_m, "radius_m": gp.radius_m})
+
+    async def _guidance(self) -> None:
+        ticker = Ticker(self.nav_clock, 1.0 / GUIDANCE_RATE_HZ)
+        while True:
+            t = await ticker.tick()
+            self.guidance_step(t)
+
+    def guidance_step(self, t_s: float) -> None:
+        in_guided = self.link_up and self.mode == PLANE_MODE_GUIDED
+        if not in_guided:
+            if self._guided:
+                log.info("not commanding the vehicle", extra={
+                    "mode": None if self.mode is None else plane_mode_name(self.mode),
+                    "link_up": self.link_up})
+            self._guided = False
+            return
+        e = self.engine
+        if not self._guided:
+            self._guided = True
+            self._sent_speed = self._sent_alt = None
+            self._sent_course = None
+            if not e.active and not e.complete and self.armed:
+                self._events(e.activate(t_s))
+            if e.active:
+                self.send_guided_point()
+        if not e.active or e.complete:
+            return
+        cmd = e.guidance(t_s)
+        if cmd is None:
+            return
+        tgt = self._target()
+        if self.cfg.guidance == "roll":
+            self._send(self.codec.set_attitude_target_roll(tgt, MAV_COMP_ID_AUTOPILOT1,
+                                                           cmd.roll_rad))
+        else:
+            last = self._sent_course
+            if (last is None or abs(_wrap_pi(cmd.course_rad - last[0])) > math.radians(1.0)
+                    or t_s - last[1] >= 1.0):
+                self._send(self.codec.guided_change_heading(tgt, MAV_COMP_ID_AUTOPILOT1,
+                                                            cmd.course_rad))
+                self._sent_course = (cmd.course_rad, t_s)
+        self.setpoints += 1
+        self.latency_ms.append((time.perf_counter() - self._nav_wall_s) * 1e3)
+        self._last_cmd = cmd
+        if self._sent_speed is None or abs(cmd.airspeed_mps - self._sent_speed) > 0.1:
+            self._sent_speed = cmd.airspeed_mps
+            v = cmd.airspeed_mps
+            self.commands.send(CMD_GUIDED_CHANGE_SPEED, lambda: self.codec.guided_change_speed(
+                tgt, MAV_COMP_ID_AUTOPILOT1, v), f"GUIDED_CHANGE_SPEED {v:.1f}")
+        if self._sent_alt is None or abs(cmd.altitude_m - self._sent_alt) > 0.5:
+            self._sent_alt = cmd.altitude_m
+            a = cmd.altitude_m
+            self.commands.send(CMD_GUIDED_CHANGE_ALTITUDE,
+                               lambda: self.codec.guided_change_altitude(
+                                   tgt, MAV_COMP_ID_AUTOPILOT1, a),
+                               f"GUIDED_CHANGE_ALTITUDE {a:.1f}")
+
+    # -------------------------------------------------------------- planner
+
+    async def _planner(self) -> None:
+        assert self._tg is not None
+        ticker = Ticker(self.clock, 0.25)
+        solving: asyncio.Task[Plan | None] | None = None
+        while True:
+            t = await ticker.tick()
+            if solving is not None and not solving.done():
+                continue  # a late solve is still running: one at a time
+            if not self.engine.planning_due(t):
+                continue
+            if self.engine.policy == "greedy":  # the baseline's one-step plan: in the loop
+                self._events(self.engine.greedy_step(t))
+                self._publish_qos(t)
+                continue
+            try:
+                problem = self.engine.make_problem(t)
+            except Exception:
+                log.exception("planning problem could not be built")
+                self._events(self.engine.apply_plan(t, None))
+                continue
+            deadline = self.cfg.planner_deadline_s or self.engine.mission.planner.period_s
+            solving = self._tg.create_task(self._solve(problem), name="solve")
+            timeout: asyncio.Future[Any] = self.clock.at(t + deadline)
+            try:
+                await asyncio.wait({solving, timeout}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                timeout.cancel()
+            now = self.clock.t_s or t
+            plan = solving.result() if solving.done() else None
+            if not solving.done():
+                log.warning("planner late", extra={"deadline_s": deadline, "t_s": now})
+            self._events(self.engine.apply_plan(now, plan))
+            self._publish_qos(now)
+            if plan is not None:
+                log.info("plan", extra={"status": plan.status.value,
+                                        "margin_j": round(plan.margin_j),
+                                        "solve_ms": round(plan.solve_time_s * 1e3, 1),
+                                        "qos": self.engine.qos_now()})
+
+    async def _solve(self, problem: PlanningProblem) -> Plan | None:
+        try:
+            return await asyncio.to_thread(self.engine.solve, problem)
+        except Exception:
+            log.exception("planner failed")
+            return None
+
+    # -------------------------------------------------------------- periodic
+
+    async def _telemetry(self) -> None:
+        ticker = Ticker(self.clock, 1.0)
+        while True:
+            t = await ticker.tick()
+            if self.run_log is not None:
+                try:
+                    self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd)
+                except Exception:
+                    log.exception("run log failed")
+            if not self.link_up:
+                continue
+            try:
+                s = self.engine.status(t)
+            except Exception:
+                log.exception("status failed")
+                continue
+            ms = int(t * 1000) & 0xFFFFFFFF
+            values = {"E_USE_WH": s.usable_energy_j / 3600.0,
+                      "E_END_WH": s.predicted_to_end_j / 3600.0,
+                      "MARGIN_WH": s.margin_j / 3600.0}
+            for node in self.mission.payload.nodes:
+                for q in node.qos:
+                    v = s.qos.get(f"{node.name}.{q.name}")
+                    if v is not None:
+                        values[q.param_id[:10]] = v
+            for name, v in values.items():
+                if math.isfinite(v):
+                    self._send(self.codec.named_value_float(name, v, time_boot_ms=ms))
+
+    async def _checkpointer(self) -> None:
+        ticker = Ticker(self.clock, self.cfg.checkpoint_period_s)
+        await ticker.tick()  # not at t0: the first one after a period
+        while True:
+            await ticker.tick()
+            await self.write_checkpoint()
+
+    async def _heartbeat(self) -> None:
+        """1 Hz of vehicle time; at least once a wall second while the vehicle is silent."""
+        while True:
+            self._send(self.codec.heartbeat())
+            t = self.clock.t_s
+            if t is None:
+                await asyncio.sleep(1.0)
+                continue
+            due = self.clock.at(t + 1.0)
+            try:
+                await asyncio.wait({due}, timeout=1.0)
+            finally:
+                due.cancel()
+
+    async def _watch(self) -> None:
+        interval = 0.25
+        wd = self.notifier.watchdog_interval_s
+        last_wd = 0.0
+        while True:
+            await asyncio.sleep(interval)
+            now = time.monotonic()
+            lost = self.monitor.poll(now)
+            if lost is not None:
+                self.link_up = False
+                self.commands.clear()
+                log.warning("link lost: not commanding the vehicle",
+                            extra={"silence_s": round(lost.silence_s, 2)})
+                self.statustext("link lost", SEV_WARNING)
+                self.notifier.status("link lost: waiting for the vehicle")
+            self.commands.poll()
+            for r in self.publisher.poll():
+                self._sink_report(r)
+            if wd is not None and now - last_wd >= wd / 2.0:
+                self.notifier.watchdog()
+                last_wd = now
+
+    async def _reloader(self) -> None:
+        while True:
+            await self._reload.wait()
+            self._reload.clear()
+            self.notifier.reloading()
+            path = self.cfg.mission
+            log.info("SIGHUP: reloading the mission file", extra={"path": str(path)})
+            try:
+                text = await asyncio.to_thread(read_mission_text, path)
+            except MissionError as exc:
+                log.error("reload rejected: the running mission goes on",
+                          extra={"error": str(exc)})
+            else:
+                ok, detail = await self.on_upload(text, str(path), False)
+                if not ok:
+                    log.error("reload rejected: the running mission goes on",
+                              extra={"error": detail})
+            self.notifier.ready()
+
+    # -------------------------------------------------------------- control socket
+
+    async def on_upload(self, text: str, source: str, now: bool) -> tuple[bool, str]:
+        base = self.cfg.mission.parent
+        try:
+            mission = await asyncio.to_thread(parse_uploaded, text, source=source,
+                                              base_dir=base)
+        except MissionError as exc:
+            log.warning("mission rejected", extra={"source": source, "error": str(exc)})
+            return False, str(exc)
+        if mission_digest(text) == mission_digest(self.mission_text) and self._pending_swap is None:
+            return True, f"{mission.name} is already the running mission"
+        self._pending_swap = (mission, text)
+        self.engine.request_swap(mission, now=now)
+        when = "now" if now else ("at once (mission not flying)" if not self.engine.active
+                                  or self.engine.complete else "at the end of the stage")
+        log.info("mission accepted", extra={"source": source, "mission": mission.name,
+                                            "when": when})
+        return True, f"{mission.name} will be swapped in {when}"
+
+    def status_dict(self) -> dict[str, Any]:
+        t = self.clock.t_s or 0.0
+        out: dict[str, Any] = {
+            "t_s": t, "mission": self.mission.name, "link_up": self.link_up,
+            "vehicle_system_id": self.vehicle_system_id,
+            "mode": None if self.mode is None else plane_mode_name(self.mode),
+            "armed": self.armed, "guiding": self._guided, "setpoints": self.setpoints,
+            "pending_swap": None if self._pending_swap is None else self._pending_swap[0].name,
+            "restored_from_t_s": self.restored_from,
+            "streams_hz": {self.rates.names[k]: round(v, 2)
+                           for k, v in self.rates.measured_hz.items()},
+            "codec": asdict(self.codec.stats()), "decoder": asdict(self.decoder.stats()),
+            "reader_errors": self.reader_errors,
+        }
+        if self.latency_ms:
+            lat = sorted(self.latency_ms)
+            out["setpoint_latency_ms"] = {"p50": lat[len(lat) // 2],
+                                          "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
+                                          "n": len(lat)}
+        try:
+            s = self.engine.status(t)
+            out["engine"] = asdict(s)
+        except Exception as exc:
+            out["engine_error"] = str(exc)
+        return out
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _signing_config(cfg: DaemonConfig) -> SigningConfig | None:
+    s = cfg.signing
+    if s is None:
+        return None
+    key = load_key_file(s.key_file) if s.key_file is not None else key_from_passphrase(
+        s.passphrase or "")
+    return SigningConfig(key=key, link_id=s.link_id, require_signed=s.require_signed)
+
+
+# ======================================================================== logging
+
+
+_STD_ATTRS = frozenset(vars(logging.LogRecord("x", 0, "", 0, "", None, None))) | {
+    "message", "asctime", "taskName"}
+_PRIORITY = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6,
+             logging.DEBUG: 7}
+
+
+class StructuredFormatter(logging.Formatter):
+    """``level logger: message key=value ...``; with journald, a ``<N>`` priority prefix
+    (systemd's SyslogLevelPrefix) instead of a timestamp."""
+
+    def __init__(self, journald: bool) -> None:
+        super().__init__()
+        self.journald = journald
+
+    def format(self, record: logging.LogRecord) -> str:
+        fields = " ".join(f"{k}={_fmt(v)}" for k, v in record.__dict__.items()
+                          if k not in _STD_ATTRS and not k.startswith("_"))
+        text = record.getMessage()
+        if fields:
+            text = f"{text} {fields}"
+        if record.exc_info:
+            text += " " + self.formatException(record.exc_info).replace("\n", " | ")
+        if self.journald:
+            return f"<{_PRIORITY.get(record.levelno, 6)}>{record.name}: {text}"
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(record.created))
+        return f"{stamp} {record.levelname} {record.name}: {text}"
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, str):
+        return json.dumps(v) if (not v or any(c in v for c in ' ="')) else v
+    try:
+        return json.dumps(v, separators=(",", ":"), default=str)
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+def setup_logging(verbose: int) -> None:
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(StructuredFormatter(journald=bool(os.environ.get("JOURNAL_STREAM"))))
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO)
+
+
+# ======================================================================== command
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE", help="daemon config (YAML)")
+    add_override_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(getattr(args, "verbose", 0))
+    try:
+        cfg = load_config(args.config) if args.config is not None else None
+        cfg = apply_overrides(cfg, args)
+        text = read_mission_text(cfg.mission)
+        mission = load_mission(cfg.mission)
+    except MissionError as exc:
+        log.error("invalid configuration or mission", extra={"error": str(exc)})
+        sys.stderr.write(f"emplan-mav run: {exc}\n")
+        return 2
+    try:
+        daemon = Daemon(cfg, mission, text)
+    except (OSError, ValueError) as exc:  # e.g. the signing key file
+        sys.stderr.write(f"emplan-mav run: {exc}\n")
+        return 2
+
+    async def main() -> int:
+        return await daemon.run()
+
+    return asyncio.run(main())
+
+
+__all__ = ["CommandTracker", "Daemon", "RateMonitor", "Ticker", "VehicleTimer", "configure",
+           "main", "mission_digest", "read_checkpoint", "run", "write_checkpoint"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m emplan_mav.shell.daemon`` (same as ``emplan-mav run``)."""
+    parser = argparse.ArgumentParser(prog="emplan-mav run")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    configure(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

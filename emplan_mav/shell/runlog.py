@@ -1,0 +1,56 @@
+"""The daemon's run log: a CSV of its estimates, predictions and decisions (1 Hz vehicle time).
+
+Read by ``emplan-mav sim`` (``shell/runreport.py``) and ``emplan-mav replay``; columns
+``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import IO
+
+from emplan_mav.core.engine import GuidanceCommand, MissionEngine
+
+FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flight_power_w",
+                 "compute_power_w", "predicted_60s_j", "predicted_300s_j", "usable_energy_j",
+                 "usable_std_j", "predicted_to_end_j", "margin_j", "plan_status",
+                 "crosstrack_m", "roll_cmd_rad")
+
+
+class RunLog:
+    """Append-only CSV; the header is fixed by the mission the log was opened with."""
+
+    def __init__(self, path: Path, engine: MissionEngine) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[str] = path.open("w", newline="", encoding="utf-8")
+        self._qos = tuple(engine.qos_now())
+        self._tee = tuple(engine.status(0.0).tee)
+        self._writer = csv.writer(self._fh)
+        self._writer.writerow([*FIXED_COLUMNS, *(f"qos:{n}" for n in self._qos),
+                               *(f"tee:{n}" for n in self._tee)])
+
+    def write(self, t_s: float, engine: MissionEngine, measured_power_w: float | None,
+              cmd: GuidanceCommand | None) -> None:
+        s = engine.status(t_s)
+        p60, _ = engine.predict_energy_j(t_s, 60.0)
+        p300, _ = engine.predict_energy_j(t_s, 300.0)
+        row: list[object] = [
+            f"{t_s:.3f}", s.stage, int(s.active), int(s.complete),
+            _num(measured_power_w), _num(s.flight_power_w), _num(engine.compute_power_w()),
+            _num(p60), _num(p300), _num(s.usable_energy_j), _num(s.usable_std_j),
+            _num(s.predicted_to_end_j), _num(s.margin_j), s.plan_status,
+            _num(None if cmd is None else cmd.crosstrack_m),
+            _num(None if cmd is None else cmd.roll_rad)]
+        row += [_num(s.qos.get(n)) for n in self._qos]
+        row += [_num(s.tee.get(n)) for n in self._tee]
+        self._writer.writerow(row)
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def _num(v: float | None) -> str:
+    return "" if v is None or not math.isfinite(v) else f"{v:.6g}"

@@ -1,0 +1,252 @@
+"""Integration: the SITL bridge and the daemon as separate processes over loopback UDP.
+
+One flight per module (speed-up 10): the tests run in order against it. Everything is
+judged from the outside: the daemon's .tlog (every frame it received and sent), its control
+socket, and its checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
+from emplan_mav.core.engine import MissionEngine
+from emplan_mav.shell.control import request
+from emplan_mav.shell.link.codec import Codec
+from emplan_mav.shell.link.tlog import iter_frames
+from emplan_mav.shell.missionfile import load_mission
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+SPEEDUP = 10.0
+ENV = {**os.environ, "PYTHONPATH": f"{REPO}:{REPO / '.devpath'}"}
+
+_SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.ArgumentParser()\n"
+         "cli.configure(p)\nsys.exit(cli.run(p.parse_args(sys.argv[1:])))\n")
+
+
+_free_udp_port = free_udp_port
+_mission_text = sitl_mission_text
+
+
+@dataclass
+class Flight:
+    root: Path
+    port: int
+    sitl: subprocess.Popen[bytes]
+    daemon: subprocess.Popen[bytes] | None = None
+    logs: list[Path] = field(default_factory=list)
+
+    @property
+    def socket(self) -> Path:
+        return self.root / "state" / "control.sock"
+
+    @property
+    def tlog(self) -> Path:
+        return self.root / "state" / "flight.tlog"
+
+    def start_daemon(self) -> None:
+        log = self.root / f"daemon{len(self.logs)}.log"
+        self.logs.append(log)
+        with log.open("wb") as out:
+            self.daemon = subprocess.Popen(
+                [sys.executable, "-m", "emplan_mav.shell.daemon", "--config",
+                 str(self.root / "daemon.yaml")], stdout=out, stderr=subprocess.STDOUT,
+                env=ENV, cwd=self.root)
+
+    def status(self) -> dict[str, Any]:
+        answer = request(self.socket, {"cmd": "status"}, timeout_s=10)
+        assert answer["ok"], answer
+        st: dict[str, Any] = answer["status"]
+        return st
+
+    def wait_status(self, pred: Any, timeout_s: float, what: str) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            assert self.sitl.poll() is None, "SITL exited"
+            assert self.daemon is not None
+            assert self.daemon.poll() is None, self.log_text()
+            try:
+                last = self.status()
+            except (OSError, ValueError):
+                time.sleep(0.2)
+                continue
+            if pred(last):
+                return last
+            time.sleep(0.2)
+        pytest.fail(f"timed out waiting for {what}; last status: {last}\n{self.log_text()}")
+
+    def log_text(self) -> str:
+        return "\n".join(p.read_text(errors="replace")[-3000:] for p in self.logs)
+
+    def upload(self, text: str, now: bool = True) -> dict[str, Any]:
+        body = text.encode()
+        return request(self.socket, {"cmd": "upload", "name": "u.yaml", "size": len(body),
+                                     "now": now}, body, timeout_s=20)
+
+    def frames(self) -> list[Any]:
+        codec = Codec(datagram=True)
+        out = []
+        for _, frame in iter_frames(self.tlog):
+            out.extend(codec.feed(frame))
+        return out
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
+    root = tmp_path_factory.mktemp("sitl")
+    (root / "mission.yaml").write_text(_mission_text())
+    scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
+    (root / "scenario.yaml").write_text(
+        scenario.replace("initial_mode: LOITER", "initial_mode: GUIDED"))
+    port = _free_udp_port()
+    (root / "daemon.yaml").write_text(
+        f"connection: udpin:127.0.0.1:{port}\nmission: mission.yaml\nstate_dir: state\n"
+        "tlog: state/flight.tlog\ncheckpoint_period_s: 2\n")
+    sitl_log = (root / "sitl.log").open("wb")
+    sitl = subprocess.Popen(
+        [sys.executable, "-c", _SITL, "--scenario", str(root / "scenario.yaml"), "--speedup",
+         str(SPEEDUP), "--duration", "3000", "--out", f"udp:127.0.0.1:{port}"],
+        stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
+    f = Flight(root, port, sitl)
+    f.start_daemon()
+    try:
+        yield f
+    finally:
+        for p in (f.daemon, sitl):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        sitl_log.close()
+
+
+def _vehicle_times(frames: list[Any]) -> np.ndarray:
+    return np.array([m.get("time_boot_ms") / 1000.0 for m in frames
+                     if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1])
+
+
+def test_heartbeat_and_roll_stream(flight: Flight) -> None:
+    st = flight.wait_status(lambda s: s["t_s"] > 60 and s["guiding"], 60, "60 s of guidance")
+    assert st["link_up"]
+    assert st["mode"] == "GUIDED"
+    frames = flight.frames()
+    ours = [m for m in frames if m.component_id == 191]
+    hb = [m for m in ours if m.name == "HEARTBEAT"]
+    assert hb, "no heartbeat from component 191"
+    assert all(m.get("type") == 18 for m in hb)  # MAV_TYPE_ONBOARD_CONTROLLER
+    acks = [m for m in frames if m.name == "COMMAND_ACK" and m.component_id == 1]
+    assert acks, "the vehicle never acknowledged a command"
+    assert all(m.get("result") == 0 for m in acks), [m.fields() for m in acks]
+    t = _vehicle_times(frames)
+    n_roll = sum(1 for m in ours if m.name == "SET_ATTITUDE_TARGET")
+    rate = n_roll / (t[-1] - t[0])
+    assert 23.0 <= rate <= 26.0, rate
+    assert all(m.get("type_mask") == 0xC6 for m in ours if m.name == "SET_ATTITUDE_TARGET")
+    streams = st["streams_hz"]
+    assert streams["GLOBAL_POSITION_INT"] == pytest.approx(25.0, rel=0.1)
+    assert streams["BATTERY_STATUS"] >= 5.0
+
+
+def test_converges_to_the_ellipse(flight: Flight) -> None:
+    flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+    mission = load_mission(flight.root / "mission.yaml")
+    engine = MissionEngine(mission)
+    tee = engine.tees["survey"]
+    params = np.array([220.0, 140.0])
+    errs = []
+    for m in flight.frames():
+        if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1 and m.get(
+                "time_boot_ms") > 100_000:
+            ned = engine.frame.to_ned(m.get("lat") * 1e-7, m.get("lon") * 1e-7,
+                                      m.get("alt") / 1000.0)
+            errs.append(float(tee.distance_m(np.array([ned[0], ned[1]]), params)))
+    assert errs
+    assert float(np.median(errs)) < 15.0, np.percentile(errs, [50, 90, 100])
+
+
+def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
+    before = flight.status()
+    broken = _mission_text("broken").replace("cell_count: 4", "cell_count: four")
+    answer = flight.upload(broken)
+    assert not answer["ok"]
+    assert "battery.cell_count" in answer["error"]
+    after = flight.wait_status(lambda s: s["setpoints"] > before["setpoints"] + 25, 20,
+                               "guidance going on")
+    assert after["mission"] == "sitl-survey"
+    assert after["pending_swap"] is None
+
+
+def test_upload_with_a_cut_budget_changes_the_payload_qos(flight: Flight) -> None:
+    answer = flight.upload(_mission_text("sitl-tight", reserve=0.90), now=True)
+    assert answer["ok"], answer
+    st = flight.wait_status(lambda s: s["mission"] == "sitl-tight"
+                            and s["engine"]["qos"]["detector.rate"] < 4.0, 40,
+                            "the tight mission flying with a lower QoS")
+    assert st["guiding"]
+    # the payload component (100) confirmed the lowered value over MAVLink
+    deadline = time.monotonic() + 20
+    echoed: list[float] = []
+    low = st["engine"]["qos"]["detector.rate"]
+    while time.monotonic() < deadline:
+        low = flight.status()["engine"]["qos"]["detector.rate"]
+        echoed = [m.get("param_value") for m in flight.frames()
+                  if m.name == "PARAM_VALUE" and m.component_id == 100]
+        if echoed and echoed[-1] == low:
+            break
+        time.sleep(0.5)
+    assert echoed, "no PARAM_VALUE from the payload"
+    assert echoed[-1] == low
+    assert low < 4.0
+    assert max(echoed) > low  # it ran higher before the budget was cut
+
+
+def test_sighup_reload(flight: Flight) -> None:
+    assert flight.daemon is not None
+    mission_file = flight.root / "mission.yaml"
+    mission_file.write_text(_mission_text("sitl-reloaded").replace("cutoff_v: 13.2",
+                                                                   "cutoff_v: [13.2]"))
+    flight.daemon.send_signal(signal.SIGHUP)  # invalid: the running mission goes on
+    time.sleep(1.0)
+    st = flight.status()
+    assert st["mission"] == "sitl-tight"
+    assert st["pending_swap"] is None
+    mission_file.write_text(_mission_text("sitl-reloaded"))
+    flight.daemon.send_signal(signal.SIGHUP)
+    st = flight.wait_status(lambda s: s["pending_swap"] == "sitl-reloaded"
+                            or s["mission"] == "sitl-reloaded", 20, "the reloaded mission")
+    assert "reload rejected" in flight.log_text()
+
+
+def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
+    assert flight.daemon is not None
+    before = flight.status()
+    t_kill = before["t_s"]
+    flight.daemon.send_signal(signal.SIGKILL)
+    flight.daemon.wait(10)
+    flight.start_daemon()
+    st = flight.wait_status(lambda s: s["guiding"] and s["setpoints"] > 25, 60,
+                            "the restarted daemon guiding")
+    restored = st["restored_from_t_s"]
+    assert restored is not None, flight.log_text()
+    assert t_kill - restored <= 3.0 + 0.5, (t_kill, restored)  # status itself is polled
+    assert st["engine"]["active"]
+    assert st["mission"] == before["mission"]
+    assert math.isfinite(st["engine"]["flight_power_w"])
