@@ -513,3 +513,24 @@ def test_shrinking_horizon_reuses_one_structure_per_bucket() -> None:
     structures = list(cache._structures.values())
     assert len(structures) == 1
     assert structures[0].rebuilds == 1
+
+
+def test_minimum_energy_plan_ignores_the_change_penalty() -> None:
+    """Infeasible with the QoS at its maximum now: the fallback is the true minimum from the
+    first step, not a ramp down held up by the change penalty."""
+    n = 10
+    table = Table(("det.fps",), (np.array([2.0, 10.0]),), np.array([4.8, 9.8]))
+    prob = PlanningProblem(
+        step_s=np.full(n, 30.0),
+        qos=QosVariables(names=("det.fps",), node_names=("det",),
+                         lower=np.full((n, 1), 2.0), upper=np.full((n, 1), 10.0),
+                         weights=np.ones(1), integer=(True,), level_step=np.ones(1)),
+        tee=TeeVariables(names=(), lower=np.zeros((n, 0)), upper=np.zeros((n, 0)),
+                         max_change_per_step=np.zeros(0), weights=np.zeros(0),
+                         sensitivity_w_per_unit=np.zeros(0), nominal=np.zeros(0)),
+        flight_energy_j=np.full(n, 90.0 * 30.0), cumulative_std_j=np.zeros(n),
+        usable_energy_j=10_000.0, reserve_j=0.0, z_alpha=0.0, power_tables=(table,),
+        change_penalty=1.0, qos_now=np.array([10.0]))
+    p = plan(prob)
+    assert p.status is PlanStatus.INFEASIBLE_MIN_PLAN
+    np.testing.assert_array_equal(p.qos[:, 0], np.full(n, 2.0))

@@ -316,7 +316,8 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
         w = np.concatenate([problem.qos.weights, problem.tee.weights])
         coef = np.where(span > 0, frac[:, None] * w[None, :] / np.where(span > 0, span, 1.0), 0)
         q[var_all] = -coef.reshape(-1)
-    lam = problem.change_penalty
+    # The minimum-energy plan is the minimum: no change penalty may hold the QoS up.
+    lam = 0.0 if energy_objective else problem.change_penalty
     rng = st.ranges
     inv2 = np.where(rng > 0, 1.0 / np.where(rng > 0, rng, 1.0) ** 2, 0.0)
     has_now = np.concatenate([
