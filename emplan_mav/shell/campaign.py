@@ -1,0 +1,164 @@
+"""``emplan-mav campaign``: many simulated missions, one table.
+
+Each run is one ``emplan-mav sim`` process (the SITL bridge and the daemon as separate
+processes inside it), so a campaign exercises exactly what a single run does. Runs go to
+local worker processes by default, or to a Dask distributed cluster with ``--dask``
+(optional: ``pip install distributed``). A run that crashes is reported in the table, never
+dropped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import statistics
+import subprocess
+import sys
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True, slots=True)
+class RunSpec:
+    mission: str
+    scenario: str
+    seed: int
+    speedup: float
+    baselines: str
+    out_dir: str
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """One simulated mission; returns its summary or a record of the crash."""
+    cmd = [sys.executable, "-m", "emplan_mav", "sim", spec.mission, "--scenario",
+           spec.scenario, "--seed", str(spec.seed), "--speedup", f"{spec.speedup:g}",
+           "--baselines", spec.baselines, "--out", spec.out_dir, "--json"]
+    base: dict[str, Any] = {"scenario": spec.scenario, "seed": spec.seed,
+                            "out_dir": spec.out_dir}
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
+    except subprocess.TimeoutExpired:
+        return {**base, "crashed": True, "error": "timed out"}
+    try:
+        summary: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        return {**base, "crashed": True,
+                "error": f"exit {r.returncode}: {r.stderr.strip()[-500:]}"}
+    return {**base, "crashed": False, "exit": r.returncode, **summary}
+
+
+def _median(xs: list[float]) -> float | None:
+    return statistics.median(xs) if xs else None
+
+
+def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The campaign's figures over all runs (crashed runs count as failures)."""
+    n = len(results)
+    ok = [r for r in results if not r.get("crashed")]
+    ratios = [r["value_ratio"] for r in ok if r.get("value_ratio") is not None]
+    xt = [r["crosstrack_rms_m"] for r in ok if r.get("crosstrack_rms_m") is not None]
+    ext = []
+    for r in ok:
+        st = r.get("baselines", {}).get("static", {})
+        if st.get("flight_time_s") and r.get("flight_time_s"):
+            ext.append((r["flight_time_s"] - st["flight_time_s"]) / 60.0)
+    return {
+        "runs": n,
+        "crashed": n - len(ok),
+        "completion_rate": sum(1 for r in ok if r.get("completed")) / n if n else None,
+        "reserve_violations": sum(1 for r in ok if r.get("reserve_violated")),
+        "static_reserve_violations": sum(
+            1 for r in ok if r.get("baselines", {}).get("static", {}).get("reserve_violated")),
+        "value_ratio_median": _median(ratios),
+        "value_ratio_worst": min(ratios) if ratios else None,
+        "extension_vs_static_min_median": _median(ext),
+        "crosstrack_rms_m_median": _median(xt),
+        "crosstrack_rms_m_worst": max(xt) if xt else None,
+        "crashes": [{"scenario": r["scenario"], "seed": r["seed"], "error": r.get("error")}
+                    for r in results if r.get("crashed")],
+    }
+
+
+def _local(specs: list[RunSpec], workers: int,
+           progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+    # threads are enough: each run is its own set of processes
+    out: list[dict[str, Any]] = []
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures: list[Future[dict[str, Any]]] = [pool.submit(run_one, s) for s in specs]
+        for f in as_completed(futures):
+            res = f.result()
+            progress(res)
+            out.append(res)
+    return out
+
+
+def _dask(specs: list[RunSpec], address: str,
+          progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise SystemExit("emplan-mav campaign --dask needs the 'distributed' package "
+                         "(pip install distributed)") from None
+    client = Client(address)
+    try:
+        out = []
+        for f in dask_completed(client.map(run_one, specs, pure=False)):
+            res = f.result()
+            progress(res)
+            out.append(res)
+        return out
+    finally:
+        client.close()
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mission", default="missions/agriculture.yaml")
+    parser.add_argument("--scenarios", default="default",
+                        help="glob of scenario files, or a bundled name (default)")
+    parser.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 1..N")
+    parser.add_argument("--workers", type=int, default=1, metavar="K",
+                        help="local runs in parallel (each uses about one core)")
+    parser.add_argument("--dask", metavar="SCHEDULER_ADDRESS",
+                        help="run on a Dask distributed cluster instead")
+    parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--baselines", default="static")
+    parser.add_argument("--out", default="runs/campaign", metavar="DIR")
+    parser.add_argument("--json", action="store_true")
+
+
+def _scenarios(pattern: str) -> Iterable[str]:
+    matches = sorted(glob.glob(pattern))
+    return matches if matches else [pattern]
+
+
+def run(args: argparse.Namespace) -> int:
+    specs = [RunSpec(args.mission, sc, seed, args.speedup, args.baselines,
+                     str(Path(args.out) / f"{Path(sc).stem}-seed{seed}"))
+             for sc in _scenarios(args.scenarios) for seed in range(1, args.seeds + 1)]
+
+    def progress(r: dict[str, Any]) -> None:
+        if not args.json:
+            state = "CRASHED" if r.get("crashed") else (
+                "completed" if r.get("completed") else "not completed")
+            sys.stderr.write(f"  {r['scenario']} seed {r['seed']}: {state}\n")
+
+    results = (_dask(specs, args.dask, progress) if args.dask
+               else _local(specs, max(1, args.workers), progress))
+    table = tabulate(results)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "campaign.json").write_text(
+        json.dumps({"table": table, "runs": results}, indent=2) + "\n")
+    if args.json:
+        sys.stdout.write(json.dumps(table) + "\n")
+    else:
+        for k, v in table.items():
+            if k != "crashes":
+                sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
+        for c in table["crashes"]:
+            sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
+    return 0 if table["crashed"] == 0 else 1

@@ -1,0 +1,299 @@
+"""Scoring simulated flights from their logs: ``summary.json`` and ``report.md``.
+
+Inputs per flight (see :mod:`emplan_mav.shell.simrun`): ``truth.csv`` written by the SITL
+bridge (ground truth: position, true power, energy drawn, energy left in the pack) and
+``run.csv`` written by the daemon (its estimates, predictions, plan and decisions).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emplan_mav.core.engine import MissionEngine
+from emplan_mav.core.evaluation import score
+from emplan_mav.core.guidance.frames import LocalFrame
+from emplan_mav.core.mission.derived import summarize
+from emplan_mav.core.mission.model import Mission
+from emplan_mav.core.planner.mpc import plan_oracle
+from emplan_mav.core.records import NavRecord
+
+#: cross-track error is reported after the aircraft had this long to join the path
+CONVERGENCE_S = 120.0
+#: the estimator's predictions are scored after this much flight
+PREDICTION_WARMUP_S = 120.0
+
+
+@dataclass(frozen=True, slots=True)
+class FlightLogs:
+    policy: str
+    folder: Path
+    daemon_rc: int
+    sitl_rc: int
+
+
+def read_csv(path: Path) -> dict[str, list[str]]:
+    """Columns of a CSV file by header name (empty when the file is missing)."""
+    if not path.exists():
+        return {}
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return {}
+    header = rows[0]
+    cols: dict[str, list[str]] = {h: [] for h in header}
+    for r in rows[1:]:
+        if len(r) != len(header):
+            continue  # a torn last line of a killed process
+        for h, v in zip(header, r, strict=True):
+            cols[h].append(v)
+    return cols
+
+
+def floats(cols: dict[str, list[str]], name: str) -> np.ndarray:
+    return np.array([float(v) if v not in ("", "nan", "None") else math.nan
+                     for v in cols.get(name, [])], dtype=np.float64)
+
+
+def _active_window(run: dict[str, list[str]]) -> tuple[float, float] | None:
+    t = floats(run, "t_s")
+    active = floats(run, "active")
+    idx = np.flatnonzero(active > 0.5)
+    if idx.size == 0:
+        return None
+    return float(t[idx[0]]), float(t[idx[-1]])
+
+
+def _energy_between(truth_t: np.ndarray, truth_e: np.ndarray, t0: float, t1: float) -> float:
+    return float(np.interp(t1, truth_t, truth_e) - np.interp(t0, truth_t, truth_e))
+
+
+def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
+    """The per-flight figures of ``summary.json``."""
+    run = read_csv(logs.folder / "run.csv")
+    truth = read_csv(logs.folder / "truth.csv")
+    planned_s = summarize(mission).planned_duration_s
+    out: dict[str, Any] = {"policy": logs.policy, "daemon_exit": logs.daemon_rc,
+                           "sitl_exit": logs.sitl_rc}
+    window = _active_window(run) if run else None
+    if not truth or window is None:
+        out.update(completed=False, error="no flight data (see daemon.log / sitl.log)")
+        return out
+    t_run = floats(run, "t_s")
+    complete = floats(run, "complete")
+    tt = floats(truth, "t_s")
+    energy_j = floats(truth, "energy_j")
+    remaining_wh = floats(truth, "remaining_wh")
+    t0, t1 = window
+    completed = bool(complete.size and complete[-1] > 0.5)
+    reserve_left = float(remaining_wh[-1])
+    out.update(
+        completed=completed,
+        flight_time_s=float(tt[-1] - tt[0]),
+        mission_time_s=t1 - t0,
+        energy_used_wh=float(energy_j[-1] / 3600.0),
+        reserve_left_wh=reserve_left,
+        reserve_required_wh=mission.battery.reserve_wh,
+        reserve_violated=bool(reserve_left < mission.battery.reserve_wh),
+        failsafe=bool(truth.get("mode") and truth["mode"][-1] not in ("GUIDED", "LOITER")),
+    )
+    # mission value from the decisions the daemon published
+    values = {k[4:]: floats(run, k).tolist() for k in run if k.startswith("qos:")}
+    values.update({k[4:]: floats(run, k).tolist() for k in run if k.startswith("tee:")})
+    stage_path = {s.name: s.path for s in mission.stages}
+    active = floats(run, "active") > 0.5
+    sel = np.flatnonzero(active)
+    flown = [stage_path.get(run["stage"][i], "") for i in sel]
+    sc = score(mission, t_run[sel].tolist(),
+               {k: [v[i] for i in sel] for k, v in values.items()}, planned_s, flown)
+    out["mission_value"] = sc.value
+    # cross-track error on the first stage after convergence
+    xt = floats(run, "crosstrack_m")
+    first = mission.stages[0].name
+    mask = np.array([s == first for s in run["stage"]]) & active & (t_run > t0 + CONVERGENCE_S)
+    out["crosstrack_rms_m"] = (float(np.sqrt(np.nanmean(xt[mask] ** 2)))
+                               if mask.any() else None)
+    # the estimator's 60 s prediction against the true energy drawn
+    pred = floats(run, "predicted_60s_j")
+    errs = []
+    for t, p in zip(t_run, pred, strict=True):
+        if t < t0 + PREDICTION_WARMUP_S or t + 60.0 > tt[-1] or not math.isfinite(p):
+            continue
+        actual = _energy_between(tt, energy_j, t, t + 60.0)
+        if actual > 0:
+            errs.append(abs(p - actual) / actual)
+    out["prediction_mape_60s"] = float(100.0 * np.mean(errs)) if errs else None
+    return out
+
+
+def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
+    """The planner's problem at mission start, solved with the true flight power."""
+    run = read_csv(logs.folder / "run.csv")
+    truth = read_csv(logs.folder / "truth.csv")
+    window = _active_window(run) if run else None
+    if not truth or window is None:
+        return None
+    t0 = window[0]
+    tt = floats(truth, "t_s")
+    flight_w = floats(truth, "power_w") - floats(truth, "payload_w")
+    engine = MissionEngine(mission)
+    engine.activate(t0)
+    i0 = int(np.searchsorted(tt, t0))
+    lat, lon = floats(truth, "lat_deg")[i0], floats(truth, "lon_deg")[i0]
+    alt = floats(truth, "alt_m")[i0]
+    rel = floats(truth, "rel_alt_m")[i0]
+    engine.on_nav(NavRecord(t0, float(lat), float(lon), float(alt), float(rel), 0.0, 0.0, 0.0))
+    problem = engine.make_problem(t0)
+    edges = t0 + np.concatenate(([0.0], np.cumsum(problem.step_s)))
+    # true flight energy per step (past the flight's end: its last minute's mean power)
+    cum = np.concatenate(([0.0], np.cumsum(0.5 * (flight_w[1:] + flight_w[:-1]) * np.diff(tt))))
+    tail_w = float(np.nanmean(flight_w[tt > tt[-1] - 60.0]))
+    e_at = np.interp(np.minimum(edges, tt[-1]), tt, cum) + tail_w * np.maximum(edges - tt[-1], 0)
+    true_flight = np.diff(e_at)
+    usable_j = float(floats(truth, "remaining_wh")[i0]) * 3600.0
+    p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j)
+    times = np.concatenate(([0.0], np.cumsum(problem.step_s)))
+    values: dict[str, list[float]] = {}
+    for j, name in enumerate(problem.qos.names):
+        values[name] = [*p.qos[:, j].tolist(), float(p.qos[-1, j])]
+    for j, name in enumerate(problem.tee.names):
+        values[name] = [*p.tee[:, j].tolist(), float(p.tee[-1, j])]
+    stage_of = _stage_paths(mission, problem.step_s)
+    planned_s = summarize(mission).planned_duration_s
+    return score(mission, times.tolist(), values, planned_s, [*stage_of, stage_of[-1]]).value
+
+
+def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
+    s = summarize(mission)
+    ends = np.cumsum(s.stage_durations_s)
+    mids = np.cumsum(step_s) - 0.5 * step_s
+    return [mission.stages[min(int(np.searchsorted(ends, x)), len(mission.stages) - 1)].path
+            for x in mids]
+
+
+def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any]:
+    figures = {f.policy: flight_figures(mission, f) for f in flights}
+    main = figures.get("mpc", {})
+    oracle = oracle_value(mission, flights[0]) if flights else None
+    out: dict[str, Any] = dict(main)
+    out["oracle_value"] = oracle
+    value = main.get("mission_value")
+    out["value_ratio"] = (value / oracle if value is not None and oracle else None)
+    out["baselines"] = {k: v for k, v in figures.items() if k != "mpc"}
+    for v in out["baselines"].values():
+        if v.get("mission_value") is not None and oracle:
+            v["value_ratio"] = v["mission_value"] / oracle
+    out["mission"] = mission.name
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return "–" if v is None else str(v)
+
+
+def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str, Any],
+                 out_dir: Path) -> Path:
+    """``report.md`` with a results table and, when matplotlib is there, PNG figures."""
+    rows = [("planner (mpc)", summary)] + [(k, v) for k, v in summary["baselines"].items()]
+    keys = ["completed", "flight_time_s", "energy_used_wh", "reserve_left_wh",
+            "reserve_required_wh", "reserve_violated", "mission_value", "value_ratio",
+            "crosstrack_rms_m", "prediction_mape_60s"]
+    lines = [f"# emplan-mav simulated flight: {mission.name}", "",
+             f"oracle value: {_fmt(summary.get('oracle_value'))}", "",
+             "| policy | " + " | ".join(keys) + " |",
+             "|---" * (len(keys) + 1) + "|"]
+    for name, fig in rows:
+        lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    figs = _figures(mission, flights, out_dir)
+    if figs:
+        lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
+    else:
+        lines += ["", "(install the `plot` extra for figures: `pip install '.[plot]'`)"]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list[Path]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    frame = LocalFrame(mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_amsl_m)
+    out: list[Path] = []
+    # ground track
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for f in flights:
+        truth = read_csv(f.folder / "truth.csv")
+        if not truth:
+            continue
+        lat, lon = floats(truth, "lat_deg"), floats(truth, "lon_deg")
+        ne = np.array([frame.to_ned(a, b, 0.0)[:2] for a, b in zip(lat, lon, strict=True)])
+        ax.plot(ne[:, 1], ne[:, 0], lw=0.6, label=f.policy)
+    for p in mission.paths.values():
+        if p.kind.value == "line":
+            c = math.radians(p.rotation_deg)
+            ax.plot([p.centre.east_m, p.centre.east_m + p.length_m * math.sin(c)],
+                    [p.centre.north_m, p.centre.north_m + p.length_m * math.cos(c)], "k--",
+                    lw=1)
+        else:
+            th = np.linspace(0, 2 * math.pi, 200)
+            a, b = (p.a_m, p.b_m) if p.kind.value == "ellipse" else (p.radius_m, p.radius_m)
+            r = math.radians(p.rotation_deg)
+            n = a * np.cos(th) * math.cos(r) - b * np.sin(th) * math.sin(r)
+            e = a * np.cos(th) * math.sin(r) + b * np.sin(th) * math.cos(r)
+            ax.plot(p.centre.east_m + e, p.centre.north_m + n, "k--", lw=1)
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal")
+    ax.legend()
+    ax.set_title("ground track (dashed: nominal paths)")
+    out.append(_save(fig, out_dir / "ground_track.png"))
+    # power, energy, decisions, cross-track for the planner's flight
+    main = flights[0]
+    run = read_csv(main.folder / "run.csv")
+    truth = read_csv(main.folder / "truth.csv")
+    if run and truth:
+        t = floats(run, "t_s")
+        fig, axs = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
+        axs[0].plot(floats(truth, "t_s"), floats(truth, "power_w"), lw=0.4, label="measured")
+        axs[0].plot(t, floats(run, "flight_power_w") + floats(run, "compute_power_w"),
+                    label="estimator")
+        axs[0].set_ylabel("power [W]")
+        axs[0].legend()
+        axs[1].plot(t, floats(run, "usable_energy_j") / 3600, label="usable (estimated)")
+        axs[1].plot(t, floats(run, "predicted_to_end_j") / 3600, label="predicted to end")
+        axs[1].axhline(mission.battery.reserve_wh, color="r", ls="--", label="reserve")
+        axs[1].set_ylabel("energy [Wh]")
+        axs[1].legend()
+        for k in run:
+            if k.startswith(("qos:", "tee:")):
+                axs[2].plot(t, floats(run, k), label=k[4:])
+        axs[2].set_ylabel("decisions")
+        axs[2].legend()
+        axs[3].plot(t, floats(run, "crosstrack_m"))
+        axs[3].set_ylabel("cross-track [m]")
+        axs[3].set_xlabel("vehicle time [s]")
+        out.append(_save(fig, out_dir / "flight.png"))
+    return out
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path

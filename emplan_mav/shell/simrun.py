@@ -1,0 +1,223 @@
+"""``emplan-mav sim``: fly a mission against the SITL with the daemon, plus baselines, and report.
+
+Each policy (the planner ``mpc`` and the baselines ``static`` and ``greedy``) is flown in
+its own pair of processes, the SITL bridge and the daemon, talking MAVLink over loopback
+UDP exactly as on the aircraft, on the same scenario and seed. The clairvoyant ``oracle``
+is the planner's problem solved once with the true flight power of the ``mpc`` flight.
+
+The run folder holds, per policy, ``flight.tlog``, ``run.csv`` (the daemon's estimates and
+plans, 1 Hz vehicle time), ``truth.csv`` (the simulator's ground truth), then
+``summary.json`` and ``report.md`` (with PNG figures when matplotlib is installed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.resources
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from emplan_mav.core.mission import Mission, MissionError
+from emplan_mav.shell.missionfile import load_mission
+from emplan_mav.shell.runreport import FlightLogs, summarize_runs, write_report
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MISSION = Path("missions") / "agriculture.yaml"
+DEFAULT_SCENARIO = "default"
+POLICIES = ("mpc", "static", "greedy")
+#: wall-clock allowance per simulated second at the requested speed-up, plus start-up
+WALL_MARGIN = 3.0
+STARTUP_S = 60.0
+
+
+@dataclass(frozen=True, slots=True)
+class FlightSpec:
+    policy: str
+    mission_path: Path
+    scenario: str
+    seed: int | None
+    speedup: float
+    max_sim_s: float
+    out_dir: Path
+
+
+def resolve_scenario(name_or_path: str) -> Path:
+    """A scenario file, or the name of one bundled with the SITL (``default``, ``windy``…)."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    bundled = Path(str(importlib.resources.files("emplan_sim"))) / "scenarios" / f"{p}.yaml"
+    if not p.suffix and bundled.is_file():
+        return bundled
+    raise FileNotFoundError(f"no scenario {name_or_path!r} (a file, or one of the bundled "
+                            "names: default, calm, windy)")
+
+
+def flight_scenario(source: Path, out_dir: Path) -> Path:
+    """The scenario as flown: the operator has switched the vehicle to GUIDED at the start.
+
+    Written to the run folder, so the folder records exactly what was flown.
+    """
+    raw = yaml.safe_load(source.read_text(encoding="utf-8"))
+    if not isinstance(raw, dict):
+        raise ValueError(f"{source}: a scenario is a mapping")
+    raw.setdefault("name", source.stem)
+    raw["initial_mode"] = "GUIDED"
+    path = out_dir / "scenario.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
+    return path
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
+    """SIGINT, then SIGTERM, then SIGKILL: every child is reaped."""
+    if proc.poll() is None:
+        for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 5.0)):
+            proc.send_signal(sig)
+            try:
+                return proc.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        proc.kill()
+    return proc.wait()
+
+
+def _progress_line(run_csv: Path) -> str | None:
+    try:
+        with run_csv.open("rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 4096))
+            lines = f.read().decode("utf-8", errors="replace").splitlines()
+        header = run_csv.open(encoding="utf-8").readline().strip().split(",")
+    except OSError:
+        return None
+    if len(lines) < 2:
+        return None
+    row = dict(zip(header, lines[-1].split(","), strict=False))
+    try:
+        return (f"t={float(row['t_s']):7.0f} s  stage={row.get('stage', '?'):10s} "
+                f"usable={float(row['usable_energy_j']) / 3600:6.1f} Wh  "
+                f"margin={float(row['margin_j']) / 3600:6.1f} Wh")
+    except (KeyError, ValueError):
+        return None
+
+
+def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
+    """Fly one policy: start the bridge and the daemon, wait for the end, stop both."""
+    out = spec.out_dir / spec.policy
+    out.mkdir(parents=True, exist_ok=True)
+    port = free_udp_port()
+    py = sys.executable
+    sitl_cmd = [py, "-m", "emplan_mav", "sitl", "--mission", str(spec.mission_path),
+                "--scenario", spec.scenario, "--speedup", f"{spec.speedup:g}",
+                "--out", f"udp:127.0.0.1:{port}", "--duration", f"{spec.max_sim_s:g}",
+                "--truth-log", str(out / "truth.csv"), "--stop-on-failsafe"]
+    if spec.seed is not None:
+        sitl_cmd += ["--seed", str(spec.seed)]
+    daemon_cmd = [py, "-m", "emplan_mav", "run", "--connection", f"udpin:127.0.0.1:{port}",
+                  "--mission", str(spec.mission_path), "--state-dir", str(out / "state"),
+                  "--socket", str(out / "control.sock"), "--tlog", str(out / "flight.tlog"),
+                  "--policy", spec.policy, "--run-log", str(out / "run.csv"),
+                  "--exit-on-complete"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with (out / "daemon.log").open("wb") as dlog, (out / "sitl.log").open("wb") as slog:
+        daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=subprocess.STDOUT, env=env)
+        time.sleep(0.5)  # the daemon listens before the vehicle starts talking
+        sitl = subprocess.Popen(sitl_cmd, stdout=slog, stderr=subprocess.STDOUT, env=env)
+        wall_limit = STARTUP_S + WALL_MARGIN * spec.max_sim_s / max(spec.speedup, 20.0)
+        start = time.monotonic()
+        last_progress = 0.0
+        try:
+            while daemon.poll() is None and sitl.poll() is None:
+                if time.monotonic() - start > wall_limit:
+                    log.error("flight timed out", extra={"policy": spec.policy})
+                    break
+                if show_progress and time.monotonic() - last_progress > 2.0:
+                    line = _progress_line(out / "run.csv")
+                    if line:
+                        sys.stderr.write(f"  [{spec.policy:6s}] {line}\n")
+                    last_progress = time.monotonic()
+                time.sleep(0.2)
+        finally:
+            daemon_rc = _stop(daemon)
+            sitl_rc = _stop(sitl)
+    return FlightLogs(policy=spec.policy, folder=out, daemon_rc=daemon_rc, sitl_rc=sitl_rc)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", nargs="?", type=Path, default=DEFAULT_MISSION,
+                        help=f"mission file (default: {DEFAULT_MISSION})")
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                        help="scenario file or bundled name (default: default, with wind)")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="run folder (default: runs/<mission>-<time>)")
+    parser.add_argument("--speedup", type=float, default=0.0, metavar="X",
+                        help="SITL speed-up; 0 = as fast as possible (default)")
+    parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
+    parser.add_argument("--baselines", default="static,greedy",
+                        help="comma-separated baselines to fly besides the planner "
+                             "(static, greedy; empty for none)")
+    parser.add_argument("--max-sim-s", type=float, default=None, metavar="S",
+                        help="stop a flight after S simulated seconds (default: mission time "
+                             "+ 50 %%)")
+    parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        mission: Mission = load_mission(args.mission)
+    except MissionError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    from emplan_mav.core.mission.derived import summarize
+
+    planned_s = summarize(mission).planned_duration_s
+    max_sim = args.max_sim_s if args.max_sim_s is not None else 1.5 * planned_s + 300.0
+    out_dir = args.out or Path("runs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        scenario = flight_scenario(resolve_scenario(args.scenario), out_dir)
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    baselines = [b for b in args.baselines.split(",") if b]
+    for b in baselines:
+        if b not in POLICIES[1:]:
+            sys.stderr.write(f"error: unknown baseline {b!r} (expected static, greedy)\n")
+            return 2
+    flights: list[FlightLogs] = []
+    for policy in ["mpc", *baselines]:
+        sys.stderr.write(f"emplan-mav sim: flying {mission.name} with policy {policy} "
+                         f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated)\n")
+        flights.append(fly(FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
+                                      args.speedup, max_sim, out_dir),
+                           show_progress=not args.json))
+    summary: dict[str, Any] = summarize_runs(mission, flights)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    report = write_report(mission, flights, summary, out_dir)
+    if args.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        sys.stdout.write(report.read_text(encoding="utf-8").split("\n## ", 1)[0] + "\n")
+        sys.stdout.write(f"run folder: {out_dir}\n")
+    ok = all(f.daemon_rc == 0 for f in flights[:1])
+    return 0 if ok else 1

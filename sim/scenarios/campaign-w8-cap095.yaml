@@ -1,0 +1,56 @@
+# Campaign scenario: steady wind 8 m/s from 315 deg, gusts 2.4 m/s, pack at 95 % of nominal capacity.
+seed: 1
+initial_mode: LOITER
+start_unix_s: 1780000000.0
+start:
+  lat_deg: 55.47
+  lon_deg: 10.33
+  ground_amsl_m: 20.0
+  alt_agl_m: 100.0
+  heading_deg: 0.0
+  airspeed_mps: 16.0
+wind:
+  speed_mps: 8.0
+  direction_from_deg: 315.0
+  gust_peak_mps: 2.4
+  gust_mean_interval_s: 40.0
+  gust_duration_s: 4.0
+  turbulence: milspec
+  turbulence_windspeed_20ft_mps: 8.0
+  turbulence_severity: 1
+battery:
+  cells: 4
+  capacity_ah: 5.0
+  capacity_factor: 0.95
+  r0_ohm: 0.04
+  r1_ohm: 0.015
+  tau1_s: 30.0
+  r2_ohm: 0.01
+  tau2_s: 400.0
+  resistance_factor: 1.0
+battery_soc0: 1.0
+payload:
+  component_id: 100
+  idle_power_w: 5.0
+  power_noise_std_w: 0.3
+  power_noise_tc_s: 5.0
+  qos:
+  - name: QOS_RATE
+    default: 1.0
+    minimum: 0.0
+    maximum: 4.0
+    power_w_per_unit: 2.0
+sensors:
+  battery_voltage_noise_v: 0.01
+  battery_current_noise_a: 0.05
+vehicle:
+  avionics_power_w: 2.5
+  esc_efficiency: 0.95
+  loiter_radius_m: 60.0
+  airspeed_cruise_mps: 16.0
+  airspeed_min_mps: 12.0
+  airspeed_max_mps: 25.0
+  bank_limit_deg: 45.0
+  battery_low_cell_v: 3.4
+  battery_low_timer_s: 10.0
+name: campaign-w8-cap095
