@@ -10,10 +10,10 @@ vehicle:
   airspeed_min_mps: 13.0
   airspeed_max_mps: 22.0
   mass_kg: 2.5
-  bank_limit_deg: 35.0
+  bank_limit_deg: 45.0
   altitude_min_m: 30.0
   altitude_max_m: 120.0
-  guidance: {k_e: 0.05, k_d: 1.5}
+  guidance: {k_e: 0.03, k_d: 1.0}
 
 battery:
   capacity_mah: 5000
@@ -29,10 +29,10 @@ energy_model:
   fourier_order: 3
   initial: learn
   learn_window_s: 120
-  noise:
-    measurement_std_w: 4.0
-    bias_walk_w_per_sqrt_s: 0.3
-    harmonic_walk_w_per_sqrt_s: 0.05
+  noise:  # the estimator's defaults, checked on a real flight (docs/algorithm.md §1)
+    measurement_std_w: 1.0
+    bias_walk_w_per_sqrt_s: 0.22
+    harmonic_walk_w_per_sqrt_s: 0.045
     gate_sigma: 5.0
 
 payload:
@@ -52,14 +52,16 @@ paths:
     type: ellipse
     centre: {north_m: 0.0, east_m: 0.0}
     a_m: 220.0
-    b_m: 140.0
+    b_m: 160.0
     rotation_deg: 30.0
     direction: cw
     altitude_m: 80.0
     tunable:
-      # a bigger ellipse covers more of the field; shallower turns cost slightly less
-      a_m: {min: 160.0, max: 220.0, max_rate_per_s: 1.0, energy_w_per_unit: -0.01}
-      b_m: {min: 110.0, max: 140.0, max_rate_per_s: 1.0, energy_w_per_unit: -0.02}
+      # a bigger ellipse covers more of the field; shallower turns cost slightly less.
+      # Bounds keep the tightest turn (b²/a ≥ 82 m) flyable within the bank limit at
+      # 16 m/s in 8 m/s of wind.
+      a_m: {min: 180.0, max: 240.0, max_rate_per_s: 1.0, energy_w_per_unit: -0.01}
+      b_m: {min: 140.0, max: 170.0, max_rate_per_s: 1.0, energy_w_per_unit: -0.02}
   approach:
     type: line
     start: {north_m: 250.0, east_m: -350.0}

@@ -12,7 +12,7 @@ vehicle:
   bank_limit_deg: 40.0
   altitude_min_m: 40.0
   altitude_max_m: 150.0
-  guidance: {k_e: 0.05, k_d: 1.5}
+  guidance: {k_e: 0.03, k_d: 1.0}
 
 battery:
   capacity_wh: 88.8
@@ -25,10 +25,10 @@ energy_model:
   initial:
     bias_w: 95.0
     harmonics_w: [[3.0, 0.0], [1.0, 0.0]]
-  noise:
-    measurement_std_w: 5.0
-    bias_walk_w_per_sqrt_s: 0.4
-    harmonic_walk_w_per_sqrt_s: 0.05
+  noise:  # the estimator's defaults, checked on a real flight (docs/algorithm.md §1)
+    measurement_std_w: 1.0
+    bias_walk_w_per_sqrt_s: 0.22
+    harmonic_walk_w_per_sqrt_s: 0.045
 
 payload:
   nodes:

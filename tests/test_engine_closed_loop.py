@@ -30,7 +30,10 @@ def _mission(survey_s: float, capacity_mah: float, *, bias_walk: float | None = 
              ) -> Mission:
     text = (REPO / "missions" / "agriculture.yaml").read_text()
     if bias_walk is not None:  # the synthetic battery's power level is steady
-        text = text.replace("bias_walk_w_per_sqrt_s: 0.3", f"bias_walk_w_per_sqrt_s: {bias_walk}")
+        assert "bias_walk_w_per_sqrt_s: 0.22" in text
+        text = text.replace("bias_walk_w_per_sqrt_s: 0.22", f"bias_walk_w_per_sqrt_s: {bias_walk}")
+    assert "end: {duration_s: 1800}" in text
+    assert "capacity_mah: 5000" in text
     text = text.replace("end: {duration_s: 1800}", f"end: {{duration_s: {survey_s:g}}}")
     text = text.replace("capacity_mah: 5000", f"capacity_mah: {capacity_mah:g}")
     return parse_mission(text, source="test")

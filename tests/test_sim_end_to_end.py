@@ -16,6 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def ten_minute_mission(tmp_path_factory: pytest.TempPathFactory) -> Path:
     text = (REPO / "missions" / "agriculture.yaml").read_text()
+    assert "end: {duration_s: 1800}" in text
     text = text.replace("end: {duration_s: 1800}", "end: {duration_s: 540}")
     path = tmp_path_factory.mktemp("mission") / "agriculture-10min.yaml"
     path.write_text(text)

@@ -33,6 +33,7 @@ def _describe(mission: Mission) -> dict[str, Any]:
                        "path_type": mission.paths[st.path].kind.value,
                        "end": st.end.kind.value, "duration_guess_s": dur, "bounds": bounds})
     return {"name": mission.name, "source": mission.source, "mode": mission.objective.mode.value,
+            "bank_limit_deg": mission.vehicle.bank_limit_deg,
             "stages": stages, "summary": asdict(s)}
 
 
@@ -73,6 +74,14 @@ def run(args: argparse.Namespace) -> int:
                        f"endurance ~{_fmt_min(s['endurance_min_qos_s'])} at minimum QoS, "
                        f"~{_fmt_min(s['endurance_max_qos_s'])} at maximum QoS; "
                        f"mission needs ~{_fmt_min(s['planned_duration_s'])}")
+            limit = d["bank_limit_deg"]
+            out.append(f"  tightest turn: {s['tightest_turn_bank_deg']:.0f}° bank in still air, "
+                       f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half the "
+                       f"airspeed (bank limit {limit:g}°)")
+            if s["tightest_turn_bank_in_wind_deg"] > 0.8 * limit:
+                out.append("  warning: in strong wind the tightest turn needs more than 80 % of "
+                           "the bank limit; guidance will saturate there (larger radii or a "
+                           "higher limit)")
             sys.stdout.write("\n".join(out) + "\n")
     for e in errors:
         sys.stderr.write(f"error: {e}\n")

@@ -92,6 +92,30 @@ def stage_duration_guess_s(mission: Mission, stage: StageSpec, start_ne_m: tuple
                                end.point.east_m - start_ne_m[1]) - end.radius_m) / v
 
 
+#: ground speed over airspeed at which turns are checked (wind at half the airspeed)
+TURN_CHECK_GROUNDSPEED_FACTOR = 1.5
+
+
+def tightest_radius_m(path: PathSpec) -> float:
+    """Smallest radius of curvature the path can take within its tunable bounds."""
+    if path.kind is PathKind.LINE:
+        return math.inf
+    bounds = {t.name: (t.min, t.max) for t in path.tunables}
+    if path.kind is PathKind.CIRCLE:
+        return bounds.get("radius_m", (path.radius_m, path.radius_m))[0]
+    a_lo, a_hi = bounds.get("a_m", (path.a_m, path.a_m))
+    b_lo, b_hi = bounds.get("b_m", (path.b_m, path.b_m))
+    # an ellipse's tightest curvature is at the end of its major axis: minor² / major
+    return min(b_lo**2 / a_hi, a_lo**2 / b_hi)
+
+
+def turn_bank_deg(radius_m: float, groundspeed_mps: float) -> float:
+    """Bank of a coordinated level turn of ``radius_m`` at ``groundspeed_mps``."""
+    if not math.isfinite(radius_m):
+        return 0.0
+    return math.degrees(math.atan(groundspeed_mps**2 / (G_MPS2 * radius_m)))
+
+
 @dataclass(frozen=True, slots=True)
 class MissionSummary:
     flight_power_w: float
@@ -103,6 +127,10 @@ class MissionSummary:
     endurance_max_qos_s: float
     planned_duration_s: float
     stage_durations_s: tuple[float, ...]
+    #: bank needed on the tightest turn of any path, at cruise airspeed in still air and at
+    #: 1.5 × airspeed ground speed (wind at half the airspeed); compare with the bank limit
+    tightest_turn_bank_deg: float
+    tightest_turn_bank_in_wind_deg: float
 
 
 def summarize(mission: Mission) -> MissionSummary:
@@ -120,6 +148,8 @@ def summarize(mission: Mission) -> MissionSummary:
         else:
             c = mission.paths[st.path].centre
             pos = (c.north_m, c.east_m)
+    r_min = min(tightest_radius_m(p) for p in mission.paths.values())
+    v = mission.vehicle.airspeed_mps
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
         compute_power_min_w=p_min, compute_power_max_w=p_max,
@@ -128,4 +158,6 @@ def summarize(mission: Mission) -> MissionSummary:
         endurance_max_qos_s=usable_wh * 3600.0 / (flight + p_max),
         planned_duration_s=float(sum(durations)),
         stage_durations_s=tuple(durations),
+        tightest_turn_bank_deg=turn_bank_deg(r_min, v),
+        tightest_turn_bank_in_wind_deg=turn_bank_deg(r_min, TURN_CHECK_GROUNDSPEED_FACTOR * v),
     )
