@@ -7,6 +7,7 @@ socket, and its checkpoint.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import signal
@@ -39,7 +40,8 @@ _SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.Argumen
 
 
 _free_udp_port = free_udp_port
-_mission_text = sitl_mission_text
+_mission_text = functools.partial(sitl_mission_text,
+                                  source=REPO / "missions" / "agriculture.yaml")
 
 
 @dataclass
@@ -166,11 +168,13 @@ def test_heartbeat_and_roll_stream(flight: Flight) -> None:
 
 
 def test_converges_to_the_ellipse(flight: Flight) -> None:
-    flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+    status = flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
     mission = load_mission(flight.root / "mission.yaml")
     engine = MissionEngine(mission)
     tee = engine.tees["survey"]
-    params = np.array([220.0, 140.0])
+    # the ellipse as the planner has sized it (its tunables slew within the first minute)
+    sized = status["engine"]["tee"]
+    params = np.array([sized["survey.a_m"], sized["survey.b_m"]])
     errs = []
     for m in flight.frames():
         if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1 and m.get(

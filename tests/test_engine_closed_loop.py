@@ -15,6 +15,7 @@ from emplan_mav.core.engine import (
     MissionEngine,
     Policy,
     StageChanged,
+    battery_params,
 )
 from emplan_mav.core.evaluation import score, variable_weights
 from emplan_mav.core.guidance.frames import LocalFrame
@@ -26,9 +27,16 @@ from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, Wi
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _mission(survey_s: float, capacity_mah: float, *, bias_walk: float | None = None
-             ) -> Mission:
+def _mission(survey_s: float, capacity_mah: float, *, bias_walk: float | None = None,
+             capacity_std: float | None = None, big_payload: bool = False) -> Mission:
     text = (REPO / "missions" / "agriculture.yaml").read_text()
+    if big_payload:  # an AGX-class board: compute is about a quarter of the power
+        assert "power_w: [4.80, 5.90, 7.10, 8.40, 9.80]" in text
+        text = text.replace("power_w: [4.80, 5.90, 7.10, 8.40, 9.80]",
+                            "power_w: [14.4, 17.7, 21.3, 25.2, 29.4]")
+    if capacity_std is not None:  # a pack whose capacity was measured
+        text = text.replace("  reserve_fraction: 0.20\n",
+                            f"  reserve_fraction: 0.20\n  capacity_std_fraction: {capacity_std}\n")
     if bias_walk is not None:  # the synthetic battery's power level is steady
         assert "bias_walk_w_per_sqrt_s: 0.22" in text
         text = text.replace("bias_walk_w_per_sqrt_s: 0.22", f"bias_walk_w_per_sqrt_s: {bias_walk}")
@@ -50,10 +58,11 @@ class Flight:
 
 
 def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
-         static_qos: bool = False, seed: int = 1, policy: Policy = "mpc") -> Flight:
+         seed: int = 1, policy: Policy = "mpc") -> Flight:
     """10 Hz lockstep: kinematic aircraft, battery power = flight(turn) + g(QoS) + noise."""
     rng = np.random.default_rng(seed)
     engine = MissionEngine(mission, policy=policy)
+    pack = battery_params(mission.battery)
     frame = LocalFrame(mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_amsl_m)
     kp = KinematicParams(airspeed_mps=mission.vehicle.airspeed_mps, wind_n_mps=wind_ne[0],
                          wind_e_mps=wind_ne[1])
@@ -79,13 +88,13 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
         # battery: level flight 80 W, induced power rises with the load factor squared
         n_load = 1.0 / math.cos(float(x[3]))
         qos = engine.qos_now()
-        if static_qos:
-            qos = {name: 10.0 for name in qos}
         g = engine.table.power_w(np.array([qos["detector.fps"]]))
         power = 55.0 + 25.0 * n_load**2 + g
         used += power * dt
         if k % 2 == 0:  # 5 Hz BATTERY_STATUS
-            v = 16.4 - 3.0 * used / mission.battery.capacity_j - 0.045 * power / 15.5
+            # a LiPo pack: the open-circuit curve of the battery model, 45 mOhm
+            soc = max(1.0 - used / mission.battery.capacity_j, 0.0)
+            v = pack.ocv_v(soc) - 0.045 * power / 15.5
             meas = power + rng.normal(0.0, 2.0)
             events += engine.on_battery(BatteryRecord(t, v, meas / v, None, used))
         if engine.planning_due(t):
@@ -125,17 +134,18 @@ def test_mission_flies_all_stages_and_converges() -> None:
 
 
 def test_tight_budget_lowers_qos_and_keeps_reserve() -> None:
-    """A pack 3 % too small for the static maximum-QoS mission: the plan lowers the frame
+    """A pack 1 % too small for the static maximum-QoS mission: the plan lowers the frame
     rate and keeps the reserve, where the static mission eats into it."""
     survey_s = 900.0
-    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
-                 max_t_s=2000.0, static_qos=True)
+    kw = {"bias_walk": 0.1, "capacity_std": 0.01, "big_payload": True}
+    probe = _fly(_mission(survey_s, 5000.0, **kw), wind_ne=(2.0, 0.0),  # type: ignore[arg-type]
+                 max_t_s=2000.0, policy="static")
     need_wh = probe.energy_used_j / 3600.0
-    capacity_mah = 0.97 * need_wh / 0.8 / 14.8 * 1000.0  # reserve 20 %, nominal 14.8 V
-    m = _mission(survey_s, capacity_mah, bias_walk=0.1)
+    capacity_mah = 0.99 * need_wh / 0.8 / 14.8 * 1000.0  # reserve 20 %, nominal 14.8 V
+    m = _mission(survey_s, capacity_mah, **kw)  # type: ignore[arg-type]
     reserve_j = m.battery.reserve_j
     cap = m.battery.capacity_j
-    static = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0, static_qos=True)
+    static = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0, policy="static")
     planned = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0)
     assert isinstance(planned.events[-1], MissionComplete)
     assert cap - static.energy_used_j < reserve_j, "scenario must be tight for static QoS"
@@ -192,7 +202,7 @@ def test_static_and_greedy_baselines() -> None:
     assert max(q for t, q in static.qos_log if t < survey_s) == 10.0
     # the greedy scheme on a pack that is too small lowers the frame rate
     probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
-                 max_t_s=1200.0, static_qos=True)
+                 max_t_s=1200.0, policy="static")
     cap_mah = 0.9 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
     greedy = _fly(_mission(survey_s, cap_mah, bias_walk=0.1), wind_ne=(2.0, 0.0),
                   max_t_s=1200.0, policy="greedy")
@@ -211,5 +221,5 @@ def test_mission_value_scoring() -> None:
     assert low.value == pytest.approx(0.0)
     assert half.value == pytest.approx(share / 2)
     # the survey tunables score only while the survey path is flown
-    flown = score(m, t, {"survey.a_m": [220, 220, 220]}, 600.0, ["survey", "approach", "x"])
+    flown = score(m, t, {"survey.a_m": [240, 240, 240]}, 600.0, ["survey", "approach", "x"])
     assert flown.value == pytest.approx(0.5 * w["survey.a_m"] / sum(w.values()))

@@ -30,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
+from emplan_mav.shell.simrun import resolve_scenario
 
-REPO = Path(__file__).resolve().parents[2]
+#: the example mission, relative to the repository root (run the bench from there)
+MISSION = Path("missions") / "agriculture.yaml"
 SPEEDUP = 5.0
 
 _SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.ArgumentParser()\n"
@@ -39,10 +41,10 @@ _SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.Argumen
 
 
 def sitl_mission_text(name: str = "sitl-survey", reserve: float = 0.20,
-                      survey_s: float = 900.0) -> str:
+                      survey_s: float = 900.0, *, source: Path = MISSION) -> str:
     """``missions/agriculture.yaml`` moved over the SITL's field, with the SITL payload's
     parameter (QOS_RATE 0..4 on component 100)."""
-    s = (REPO / "missions" / "agriculture.yaml").read_text()
+    s = source.read_text()
     s = s.replace("name: agriculture-survey", f"name: {name}")
     s = s.replace("origin: {lat_deg: 55.4720, lon_deg: 10.3250, alt_amsl_m: 20.0}",
                   "origin: {lat_deg: 55.4700, lon_deg: 10.3300, alt_amsl_m: 20.0}")
@@ -69,7 +71,7 @@ def free_udp_port() -> int:
 
 
 def child_env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": f"{REPO}:{REPO / '.devpath'}"}
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
 def _cpu_s(pid: int) -> float:
@@ -91,7 +93,7 @@ def _fly(mode: str, windows: int, window_sim_s: float) -> tuple[np.ndarray, dict
     with tempfile.TemporaryDirectory(prefix="emplan-bench-") as tmp:
         root = Path(tmp)
         (root / "mission.yaml").write_text(sitl_mission_text())
-        scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
+        scenario = resolve_scenario("default").read_text()
         (root / "scenario.yaml").write_text(
             scenario.replace("initial_mode: LOITER", f"initial_mode: {mode}"))
         port = free_udp_port()

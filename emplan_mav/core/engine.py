@@ -240,17 +240,16 @@ def _stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, t
 
 def battery_params(spec: BatterySpec) -> BatteryParams:
     """The battery estimator's settings from the mission's ``battery`` section."""
+    base = BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
+                         cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction)
     c = spec.circuit
     if c is None:
-        return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
-                             cutoff_v=spec.cutoff_v)
+        return base
     r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
     if c.ocv_soc:
-        return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
-                             cutoff_v=spec.cutoff_v, r_internal_ohm=r, ocv_soc=c.ocv_soc,
-                             ocv_v_per_cell=c.ocv_cell_v)
-    return BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
-                         cutoff_v=spec.cutoff_v, r_internal_ohm=r)
+        return dataclasses.replace(base, r_internal_ohm=r, ocv_soc=c.ocv_soc,
+                                   ocv_v_per_cell=c.ocv_cell_v)
+    return dataclasses.replace(base, r_internal_ohm=r)
 
 
 def build_tee(path: PathSpec) -> Tee:

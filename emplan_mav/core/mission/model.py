@@ -76,6 +76,8 @@ class BatterySpec:
     nominal_voltage_v: float
     capacity_mah: float
     circuit: EquivalentCircuit | None = None
+    #: how well the pack's capacity is known (1 sigma, fraction of capacity)
+    capacity_std_fraction: float = 0.05
 
     @property
     def capacity_j(self) -> float:

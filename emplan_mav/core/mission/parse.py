@@ -389,9 +389,11 @@ def _battery(n: _Node) -> BatterySpec:
         circuit = EquivalentCircuit(r_internal_ohm=c.req("r_internal_ohm").float_(min=0.0, max=5.0),
                                     rc_pairs=tuple(pairs), ocv_soc=soc, ocv_cell_v=ocv)
         c.done()
+    std_frac = _opt_float(n, "capacity_std_fraction", 0.05, min=0.0, max=0.5)
     n.done()
     return BatterySpec(capacity_wh=wh, cell_count=cells, cutoff_v=cutoff, reserve_wh=reserve_wh,
-                       nominal_voltage_v=nominal, capacity_mah=mah, circuit=circuit)
+                       nominal_voltage_v=nominal, capacity_mah=mah, circuit=circuit,
+                       capacity_std_fraction=std_frac)
 
 
 def _energy_model(n: _Node) -> EnergyModelSpec:

@@ -7,9 +7,10 @@ first ``n_eq`` rows followed by a non-negative cone (``A x <= b``) over the rest
 :class:`QpStructure` is built once per sparsity pattern (from COO triplets in a fixed
 order); each solve passes only the triplet *values* in that same order, which are scattered
 into the CSC data arrays with cached index arrays. The first solve constructs a
-``clarabel.DefaultSolver``; later solves use ``DefaultSolver.update`` (Clarabel >= 0.7; data
-updates need presolve off and structural zeros kept), which reuses the symbolic
-factorisation of the KKT system. If the installed Clarabel refuses the update, the solver is
+``clarabel.DefaultSolver``; later solves use ``DefaultSolver.update`` (data updates need
+presolve off and structural zeros kept; the setting ``input_sparse_dropzeros`` needs
+Clarabel >= 0.11, see docs/dependencies.md), which reuses the symbolic factorisation of the
+KKT system. If the installed Clarabel refuses the update, the solver is
 rebuilt from the cached structure.
 """
 
