@@ -10,9 +10,12 @@ model of the engine file (``I = τ/K_t + I0``, ``V = ω/K_v + I·R``, ``P = V·I
 JSBSim's own ``current-amperes`` uses a different torque constant, so it is not used.  The
 motor sees ``throttle · V_batt`` (the throttle is scaled by the battery's terminal voltage).
 
-Fault injection (packet loss, delay, duplication, corruption, link cuts, battery-sensor
-dropout or stuck values, reboot) plugs in at :meth:`Bridge._sensor_battery` and the
-transport; not implemented yet.
+Fault injection (:mod:`emplan_sim.faults`: packet loss, delay, duplication, corruption,
+link cuts, battery-sensor dropout, stuck values and spikes, vehicle reboot, message floods)
+comes from the scenario's ``faults:`` section. Link faults wrap the transport
+(:class:`~emplan_sim.faults.FaultyTransport`); battery faults act in
+:meth:`Bridge._sensor_battery` and :meth:`Bridge.telemetry`; reboots and floods in
+:meth:`Bridge.step`. Without faults none of this runs and the bytes are unchanged.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import numpy as np
 
 from emplan_sim import autopilot as ap
 from emplan_sim import battery as bat
+from emplan_sim.faults import FaultInjector, FaultyTransport
 from emplan_sim.fdm import AIRCRAFT_ROOT, EARTH_RADIUS_M, FdmState, InitialCondition, JsbsimFdm
 from emplan_sim.mavlink_endpoint import Telemetry, Transport, VehicleEndpoint
 from emplan_sim.payload import PayloadComputer, PowerTable, QosParam, linear_power
@@ -90,7 +94,7 @@ class Bridge:
                  power_table: PowerTable | None = None,
                  qos_params: tuple[QosParam, ...] | None = None,
                  tap: Callable[[bytes], None] | None = None,
-                 model: str = "emx8") -> None:
+                 model: str = "emx8", signing_key: bytes | None = None) -> None:
         self.scenario = sc = scenario
         v = sc.vehicle
         self.params = ap.AutopilotParams(
@@ -138,8 +142,16 @@ class Bridge:
         self.sensed_wh = 0.0
         self.failsafe = False
         self._low_since_s: float | None = None
+        #: simulated time of the last (re)boot: ``time_boot_ms`` counts from here
+        self._boot_t_s = 0.0
+        self.faults: FaultInjector | None = None
+        if not sc.faults.empty:
+            self.faults = FaultInjector(sc.faults, sc.seed, lambda: self.t_s)
+            if transport is not None and (sc.faults.needs_transport or sc.faults.reboots):
+                transport = FaultyTransport(transport, self.faults)
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
-                                        payload_component_id=sc.payload.component_id, tap=tap)
+                                        payload_component_id=sc.payload.component_id, tap=tap,
+                                        signing_key=signing_key)
 
     # ---------------------------------------------------------------- Vehicle protocol
     @property
@@ -217,13 +229,15 @@ class Bridge:
         return ap.NavInput(s.north_m, s.east_m, s.alt_agl_m, s.vn_mps, s.ve_mps)
 
     def _sensor_battery(self) -> None:
-        """Battery monitor readings (noise now; the place for dropout/stuck faults later)."""
+        """Battery monitor readings: noise, then the stuck / spike faults of the scenario."""
         sn = self.scenario.sensors
         v, i = self.battery.voltage_v, self.battery.current_a
         if sn.battery_voltage_noise_v > 0:
             v += sn.battery_voltage_noise_v * float(self._rng.standard_normal())
         if sn.battery_current_noise_a > 0:
             i += sn.battery_current_noise_a * float(self._rng.standard_normal())
+        if self.faults is not None:
+            v, i = self.faults.battery_reading(self.t_s, v, i)
         self.sensed_voltage_v, self.sensed_current_a = v, i
         self.sensed_mah += i * TICK_S / 3.6
         self.sensed_wh += v * i * TICK_S / 3600.0
@@ -234,8 +248,10 @@ class Bridge:
         wn, we, wd = s.wind_n_mps, s.wind_e_mps, s.wind_d_mps
         cap_mah = sc.battery.capacity_ah * 1000.0
         t_ms = round(self.t_s * 1000.0)
+        boot_ms = t_ms if self._boot_t_s == 0.0 else round((self.t_s - self._boot_t_s) * 1000.0)
+        reported = self.faults is None or self.faults.battery_reported(self.t_s)
         return Telemetry(
-            time_boot_ms=t_ms,
+            time_boot_ms=boot_ms,
             time_unix_usec=round(sc.start_unix_s * 1e6) + t_ms * 1000,
             lat_deg=s.lat_deg, lon_deg=s.lon_deg, alt_amsl_m=s.alt_amsl_m,
             relative_alt_m=s.alt_agl_m, north_m=s.north_m, east_m=s.east_m, down_m=s.down_m,
@@ -244,15 +260,20 @@ class Bridge:
             r_radps=s.r_radps, airspeed_mps=s.airspeed_mps,
             throttle_frac=self.controls.throttle,
             wind_from_rad=math.atan2(-we, -wn), wind_speed_mps=math.hypot(wn, we),
-            wind_down_mps=wd, battery_voltage_v=self.sensed_voltage_v,
-            battery_current_a=self.sensed_current_a, consumed_mah=self.sensed_mah,
-            consumed_wh=self.sensed_wh,
-            remaining_pct=max(0.0, 100.0 * (1.0 - self.sensed_mah / cap_mah)),
-            custom_mode=int(self.nav.mode))
+            wind_down_mps=wd, battery_voltage_v=self.sensed_voltage_v if reported else None,
+            battery_current_a=self.sensed_current_a if reported else None,
+            consumed_mah=self.sensed_mah if reported else None,
+            consumed_wh=self.sensed_wh if reported else None,
+            remaining_pct=max(0.0, 100.0 * (1.0 - self.sensed_mah / cap_mah))
+            if reported else None,
+            custom_mode=int(self.nav.mode), battery_reported=reported)
 
     def step(self) -> None:
         """One 20 ms tick: link in, navigation, inner loop, FDM, battery, link out."""
-        self.endpoint.tick(self.telemetry())
+        if self.faults is None:
+            self.endpoint.tick(self.telemetry())
+        else:
+            self._faulty_link_tick()
         s = self.state
         target = ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
         meas = ap.Measurement(s.roll_rad, s.pitch_rad, s.p_radps, s.q_radps, s.airspeed_mps,
@@ -277,6 +298,28 @@ class Bridge:
         self.t_s = self.tick_count * TICK_S
         self._sensor_battery()
         self._battery_failsafe()
+
+    def _faulty_link_tick(self) -> None:
+        """The endpoint's tick under reboot and flood faults."""
+        f = self.faults
+        assert f is not None
+        phase, reboot = f.reboot_step(self.t_s)
+        if phase == "down":
+            self.endpoint.discard_inbound()  # a booting autopilot hears nothing
+            return
+        if phase == "up":
+            assert reboot is not None
+            self._boot_t_s = self.t_s
+            self.sensed_mah = 0.0
+            self.sensed_wh = 0.0
+            self.endpoint.reboot()
+            if reboot.mode is not None:
+                self.set_mode(int(ap.PlaneMode[reboot.mode]))
+            log.warning("vehicle rebooted", extra={"t_s": self.t_s})
+        n = f.flood_count(self.t_s, TICK_S)
+        if n:
+            self.endpoint.send_flood(n)
+        self.endpoint.tick(self.telemetry())
 
     def _battery_failsafe(self) -> None:
         """Low voltage held for the timer → RTL, once (ArduPlane BATT_FS_LOW_ACT = RTL)."""

@@ -4,13 +4,24 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import logging
+import math
 import signal
 import sys
 from dataclasses import replace
+from pathlib import Path
 from types import FrameType
 
-from emplan_sim.scenario import SCENARIO_DIR, ScenarioError, load_scenario
+from emplan_sim.faults import (
+    BATTERY_KINDS,
+    BatteryFault,
+    Cut,
+    FaultPlan,
+    Flood,
+    Reboot,
+)
+from emplan_sim.scenario import SCENARIO_DIR, Scenario, ScenarioError, load_scenario
 
 log = logging.getLogger(__name__)
 
@@ -21,6 +32,79 @@ def _parse_out(text: str) -> tuple[str, int]:
     if kind != "udp" or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected udp:HOST:PORT, got {text!r}")
     return host, int(port)
+
+
+def _prob(text: str) -> float:
+    v = _finite(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}")
+    return v
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
+def _fields(text: str, n_min: int, n_max: int, what: str) -> list[str]:
+    parts = text.split(":")
+    if not n_min <= len(parts) <= n_max:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return parts
+
+
+def _cut(text: str) -> Cut:
+    at, dur = (_finite(x) for x in _fields(text, 2, 2, "AT_S:DURATION_S"))
+    return Cut(at, dur)
+
+
+def _battery(text: str) -> BatteryFault:
+    parts = _fields(text, 3, 5, "KIND:AT_S:DURATION_S[:SPIKE_A[:EVERY_S]]")
+    if parts[0] not in BATTERY_KINDS:
+        raise argparse.ArgumentTypeError(f"battery fault kind: one of {', '.join(BATTERY_KINDS)}")
+    spike_a = float(parts[3]) if len(parts) > 3 else 0.0
+    if parts[0] == "spikes" and not spike_a:
+        raise argparse.ArgumentTypeError("spikes:AT_S:DURATION_S:SPIKE_A[:EVERY_S]")
+    every = _finite(parts[4]) if len(parts) > 4 else 1.0
+    if every < 0.02:
+        raise argparse.ArgumentTypeError("spike interval must be >= 0.02 s")
+    return BatteryFault(parts[0], _finite(parts[1]), _finite(parts[2]), spike_a=spike_a,
+                        spike_every_s=every)
+
+
+def _reboot(text: str) -> Reboot:
+    parts = _fields(text, 1, 3, "AT_S[:DOWN_S[:MODE]]")
+    return Reboot(_finite(parts[0]), _finite(parts[1]) if len(parts) > 1 else 2.0,
+                  parts[2].upper() if len(parts) > 2 else None)
+
+
+def _flood(text: str) -> Flood:
+    at, dur, rate = (_finite(x) for x in _fields(text, 3, 3, "AT_S:DURATION_S:RATE_HZ"))
+    return Flood(at, dur, rate)
+
+
+def with_fault_flags(scenario: Scenario, args: argparse.Namespace) -> Scenario:
+    """The scenario's fault plan with the command-line fault flags applied on top."""
+    f = scenario.faults
+    link = f.link
+    changes = {k: getattr(args, f"fault_{k}") for k in ("loss", "delay_ms", "duplicate",
+                                                        "corrupt", "truncate")
+               if getattr(args, f"fault_{k}", None) is not None}
+    if changes:
+        link = replace(link, **changes)
+    plan = FaultPlan(
+        seed=args.fault_seed if getattr(args, "fault_seed", None) is not None else f.seed,
+        link=link,
+        cuts=f.cuts + tuple(getattr(args, "fault_cut", None) or ()),
+        battery=f.battery + tuple(getattr(args, "fault_battery", None) or ()),
+        reboots=f.reboots + tuple(getattr(args, "fault_reboot", None) or ()),
+        floods=f.floods + tuple(getattr(args, "fault_flood", None) or ()))
+    return replace(scenario, faults=plan)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -42,6 +126,32 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="write the simulator's ground truth (1 Hz sim time) to this CSV")
     parser.add_argument("--stop-on-failsafe", action="store_true",
                         help="stop when the battery failsafe triggers (RTL)")
+    sig = parser.add_mutually_exclusive_group()
+    sig.add_argument("--signing-key-file", type=Path, metavar="FILE",
+                     help="MAVLink 2 signing key (32 raw bytes or 64 hex digits): sign every "
+                          "frame and ignore frames not signed with it")
+    sig.add_argument("--signing-passphrase", metavar="TEXT",
+                     help="signing key = SHA-256 of the passphrase (as MAVProxy)")
+    fl = parser.add_argument_group(
+        "fault injection (simulated time; added to the scenario's faults: section)")
+    fl.add_argument("--fault-loss", type=_prob, metavar="P", help="lose each frame with P")
+    fl.add_argument("--fault-delay-ms", type=_finite, metavar="MS", help="delay every datagram")
+    fl.add_argument("--fault-duplicate", type=_prob, metavar="P", help="send a frame twice")
+    fl.add_argument("--fault-corrupt", type=_prob, metavar="P", help="flip a bit in a frame")
+    fl.add_argument("--fault-truncate", type=_prob, metavar="P", help="cut a frame short")
+    fl.add_argument("--fault-cut", type=_cut, action="append", metavar="AT_S:DURATION_S",
+                    help="cut the link both ways (repeatable)")
+    fl.add_argument("--fault-battery", type=_battery, action="append",
+                    metavar="KIND:AT_S:DUR_S[:SPIKE_A[:EVERY_S]]",
+                    help=f"battery sensor fault, KIND one of {', '.join(BATTERY_KINDS)}")
+    fl.add_argument("--fault-reboot", type=_reboot, action="append",
+                    metavar="AT_S[:DOWN_S[:MODE]]", help="reboot the autopilot")
+    fl.add_argument("--fault-flood", type=_flood, action="append",
+                    metavar="AT_S:DURATION_S:RATE_HZ", help="flood the link with extra frames")
+    fl.add_argument("--fault-seed", type=int, metavar="N",
+                    help="seed of the fault draws (default: the scenario's)")
+    fl.add_argument("--fault-stats", type=Path, metavar="JSON",
+                    help="write the counts of injected faults here when the run ends")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,6 +166,21 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.seed is not None:
         scenario = replace(scenario, seed=args.seed)
+    scenario = with_fault_flags(scenario, args)
+    for r in scenario.faults.reboots:
+        if r.mode is not None and r.mode not in ap_modes():
+            sys.stderr.write(f"emplan-mav sitl: unknown reboot mode {r.mode!r}\n")
+            return 2
+    signing_key: bytes | None = None
+    if getattr(args, "signing_key_file", None) is not None:
+        try:
+            signing_key = _load_key_file(args.signing_key_file)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"emplan-mav sitl: {exc}\n")
+            return 2
+    elif getattr(args, "signing_passphrase", None) is not None:
+        import hashlib
+        signing_key = hashlib.sha256(args.signing_passphrase.encode("utf-8")).digest()
     qos_params = power_table = None
     if args.mission is not None:
         from emplan_mav.core.mission import MissionError
@@ -95,8 +220,11 @@ def run(args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGINT, _stop)
     old_term = signal.signal(signal.SIGTERM, _stop)
     truth_file = None
+    made: list[Bridge] = []
     try:
-        bridge = Bridge(scenario, transport, power_table=power_table, qos_params=qos_params)
+        bridge = Bridge(scenario, transport, power_table=power_table, qos_params=qos_params,
+                        signing_key=signing_key)
+        made.append(bridge)
         log.info("sitl_started", extra={"link": where, "scenario": scenario.name,
                                            "seed": scenario.seed, "speedup": args.speedup})
         sys.stderr.write(f"emplan-mav sitl: scenario {scenario.name}, seed {scenario.seed}, "
@@ -133,6 +261,47 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, old)
         signal.signal(signal.SIGTERM, old_term)
         transport.close()
+        _write_fault_stats(args, made[0] if made else None)
         if truth_file is not None:
             truth_file.close()
     return 0
+
+
+def ap_modes() -> tuple[str, ...]:
+    from emplan_sim.autopilot import PlaneMode
+    return tuple(PlaneMode.__members__)
+
+
+def _write_fault_stats(args: argparse.Namespace, bridge: object) -> None:
+    path = getattr(args, "fault_stats", None)
+    faults = getattr(bridge, "faults", None)
+    if path is None:
+        return
+    stats = {} if faults is None else faults.stats.as_dict()
+    endpoint = getattr(bridge, "endpoint", None)
+    body = {"t_s": getattr(bridge, "t_s", 0.0), "faults": stats,
+            "total": 0 if faults is None else faults.stats.total,
+            "vehicle_received": getattr(endpoint, "received", 0),
+            "vehicle_rejected": getattr(endpoint, "rejected", 0)}
+    try:
+        Path(path).write_text(json.dumps(body, sort_keys=True) + "\n", encoding="utf-8")
+    except OSError as exc:
+        sys.stderr.write(f"emplan-mav sitl: {path}: {exc}\n")
+
+
+def _load_key_file(path: Path) -> bytes:
+    """32 raw bytes or 64 hex digits, readable by its owner only (as the daemon requires)."""
+    import stat
+    mode = path.stat().st_mode
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ValueError(f"{path}: signing key must be readable only by its owner")
+    data = path.read_bytes()
+    if len(data) == 32:
+        return data
+    try:
+        key = bytes.fromhex(data.strip().decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != 32:
+        raise ValueError(f"{path}: signing key must be 32 raw bytes or 64 hex digits")
+    return key

@@ -31,6 +31,16 @@ What it emulates, with ArduPlane's units and sentinels:
   PARAM_VALUE (REAL32; index and count within that component).  A refused PARAM_SET (out of
   range) is answered with the value still in force, as a parameter server does.
 
+Signing (``signing_key``, 32 bytes): every frame sent is signed (MAVLink 2, link id 0,
+timestamps from the wall clock as the signing spec asks), and inbound frames that are not
+correctly signed are ignored, as ArduPilot does with a key set.
+
+Fault hooks (:mod:`emplan_sim.faults`, used by the bridge): :meth:`VehicleEndpoint.reboot`
+(intervals back to their defaults, pending one-shot requests forgotten),
+:meth:`VehicleEndpoint.discard_inbound` (a booting autopilot hears nothing),
+:meth:`VehicleEndpoint.send_flood` and ``Telemetry.battery_reported`` (BATTERY_STATUS held
+back during a sensor dropout).
+
 Transports: :class:`UdpOut` (like MAVProxy ``--out udp:HOST:PORT``: sends to the daemon's
 port and receives the replies on its own socket) and :class:`TcpServer`.
 """
@@ -41,6 +51,7 @@ import errno
 import logging
 import math
 import socket
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -49,6 +60,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 log = logging.getLogger(__name__)
 
+SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z (MAVLink signing timestamps)
 UINT16_MAX = 0xFFFF
 INT16_MAX = 0x7FFF
 MAX_CELL_MV = 0xFFFE
@@ -102,6 +114,8 @@ class Telemetry:
     consumed_wh: float | None
     remaining_pct: float | None
     custom_mode: int
+    #: False during a battery-sensor dropout fault: BATTERY_STATUS is not sent
+    battery_reported: bool = True
 
 
 class Vehicle(Protocol):
@@ -261,7 +275,8 @@ class VehicleEndpoint:
 
     def __init__(self, transport: Transport | None, vehicle: Vehicle, payload: Payload | None,
                  *, system_id: int = 1, component_id: int = 1, payload_component_id: int = 100,
-                 tap: Callable[[bytes], None] | None = None) -> None:
+                 tap: Callable[[bytes], None] | None = None,
+                 signing_key: bytes | None = None) -> None:
         self._transport = transport
         self._vehicle = vehicle
         self._payload = payload
@@ -276,6 +291,16 @@ class VehicleEndpoint:
                     for c in comps}
         self._rx = mav.MAVLink(None)
         self._rx.robust_parsing = True
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("MAVLink signing key must be 32 bytes")
+            ts = int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+            for enc in (self._ap, *self._pl.values(), self._rx):
+                enc.signing.secret_key = signing_key
+                enc.signing.link_id = 0
+                enc.signing.timestamp = ts
+                enc.signing.sign_outgoing = enc is not self._rx
+        self.signing = signing_key is not None
         self.system_id = system_id
         self.component_id = component_id
         self.payload_component_id = payload_component_id
@@ -285,11 +310,17 @@ class VehicleEndpoint:
         self._once: list[int] = []
         self._tap = tap
         self.received = 0
+        self.rejected = 0  # bad data and badly signed or unsigned frames (with a key)
+        self._flood_pool: list[bytes] | None = None
+        self._flood_i = 0
 
     # ------------------------------------------------------------------ inbound
     def feed(self, data: bytes, tel: Telemetry) -> None:
         """Parse bytes from the link and act on each message (also used by tests)."""
         for msg in self._rx.parse_buffer(data) or []:
+            if msg.get_type() == "BAD_DATA":
+                self.rejected += 1
+                continue
             self.received += 1
             try:
                 self._handle(msg, tel)
@@ -474,10 +505,14 @@ class VehicleEndpoint:
         now = tel.time_boot_ms
         due = [m for m, t in self._next_ms.items() if now >= t and self._intervals_ms[m] > 0]
         for m in due:
+            if m == mav.MAVLINK_MSG_ID_BATTERY_STATUS and not tel.battery_reported:
+                continue
             self._send(m, tel)
             nxt = self._next_ms[m] + self._intervals_ms[m]
             self._next_ms[m] = nxt if nxt > now else now + self._intervals_ms[m]
         for m in self._once:
+            if m == mav.MAVLINK_MSG_ID_BATTERY_STATUS and not tel.battery_reported:
+                continue
             self._send(m, tel)
         self._once.clear()
         if self._pl and now >= self._pl_next_hb_ms:
@@ -487,6 +522,64 @@ class VehicleEndpoint:
                     mav.MAV_STATE_ACTIVE))
             self._pl_next_hb_ms = now + 1000
         self.flush()
+
+    # ------------------------------------------------------------------ fault hooks
+    def reboot(self) -> None:
+        """The autopilot restarted: default stream intervals, nothing pending."""
+        self._intervals_ms = dict(DEFAULT_INTERVALS_MS)
+        self._next_ms = dict.fromkeys(self._intervals_ms, 0)
+        self._pl_next_hb_ms = 0
+        self._once.clear()
+
+    def discard_inbound(self) -> None:
+        if self._transport is not None:
+            self._transport.recv()
+
+    def _build_flood_pool(self) -> list[bytes]:
+        """Frames a busy or hostile link carries: vehicle messages nobody asked for, other
+        systems' traffic, unknown message ids, bad CRCs (fixed content: reproducible)."""
+        sink = _Sink()
+        own = mav.MAVLink(sink, srcSystem=self.system_id, srcComponent=self.component_id)
+        other = mav.MAVLink(sink, srcSystem=42, srcComponent=1)
+        if self.signing:
+            own.signing.secret_key = self._ap.signing.secret_key
+            own.signing.timestamp = self._ap.signing.timestamp
+            own.signing.sign_outgoing = True
+        pool: list[bytes] = []
+
+        def take(enc: Any, msg: Any) -> bytes:
+            sink.buf.clear()
+            enc.send(msg)
+            return bytes(sink.buf)
+
+        for k in range(50):
+            pool.append(take(own, own.raw_imu_encode(k * 1000, k, -k, 1000, 1, 2, 3, 100,
+                                                     200, 300)))
+            pool.append(take(own, own.scaled_pressure_encode(k, 1013.0, 0.1, 2000)))
+            pool.append(take(other, other.heartbeat_encode(
+                mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                mav.MAV_STATE_ACTIVE)))
+            pool.append(take(other, other.global_position_int_encode(
+                k, 0, 0, 0, 0, 0, 0, 0, 0)))
+            bad = bytearray(pool[-1])
+            bad[-1] ^= 0xFF  # wrong CRC
+            pool.append(bytes(bad))
+            unk = bytearray(pool[-4])
+            unk[7:10] = (0xFFFE00 + k).to_bytes(3, "little")  # unknown message id
+            pool.append(bytes(unk))
+        return pool
+
+    def send_flood(self, n: int) -> None:
+        """Send ``n`` flood frames, one datagram each (bypassing the link faults)."""
+        if self._transport is None or n <= 0:
+            return
+        if self._flood_pool is None:
+            self._flood_pool = self._build_flood_pool()
+        pool = self._flood_pool
+        send = getattr(self._transport, "send_raw", self._transport.send)
+        for _ in range(n):
+            send(pool[self._flood_i % len(pool)])
+            self._flood_i += 1
 
     def flush(self) -> None:
         if not self._sink.buf:

@@ -2,7 +2,9 @@
 
 A scenario fixes everything the world does that the mission does not: wind, battery size and
 health, payload power noise, sensor noise, the seed, the start point and the initial mode.
-See ``scenarios/default.yaml`` for every key with its default.
+See ``scenarios/default.yaml`` for every key with its default. The optional ``faults:``
+section (packet loss, delay, duplication, corruption, link cuts, battery-sensor faults,
+reboots, floods) is described in :mod:`emplan_sim.faults`; it is validated as strictly.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import yaml
 
 from emplan_sim.autopilot import PlaneMode
 from emplan_sim.battery import BatteryParams
+from emplan_sim.faults import FaultError, FaultPlan, parse_faults
 from emplan_sim.wind import WindParams
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -87,6 +90,7 @@ class Scenario:
     payload: PayloadParams = field(default_factory=PayloadParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
+    faults: FaultPlan = field(default_factory=FaultPlan)
 
     @property
     def mode(self) -> PlaneMode:
@@ -109,7 +113,12 @@ def _build(cls: type, raw: Any, where: str) -> Any:
             raise ScenarioError(f"{where}.{key}: unknown key (known: {', '.join(sorted(known))})")
         path = f"{where}.{key}"
         default = getattr(cls(), key)
-        if cls is Scenario and key in _NESTED:
+        if cls is Scenario and key == "faults":
+            try:
+                kw[key] = parse_faults(value, path)
+            except FaultError as exc:
+                raise ScenarioError(str(exc)) from None
+        elif cls is Scenario and key in _NESTED:
             kw[key] = _build(_NESTED[key], value, path)
         elif cls is PayloadParams and key == "qos":
             if not isinstance(value, list):
@@ -163,6 +172,10 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("start: alt_agl_m >= 10, airspeed_mps in [10, 30]")
     if not 0 < s.vehicle.esc_efficiency <= 1:
         raise ScenarioError("vehicle.esc_efficiency: in (0, 1]")
+    for i, r in enumerate(s.faults.reboots):
+        if r.mode is not None and r.mode not in PlaneMode.__members__:
+            raise ScenarioError(f"faults.reboots[{i}].mode: one of "
+                                f"{', '.join(PlaneMode.__members__)}")
 
 
 def from_dict(raw: Any, name: str = "scenario") -> Scenario:

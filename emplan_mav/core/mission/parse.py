@@ -125,7 +125,14 @@ class _Node:
         tag, value = self._scalar()
         if tag != _INT:
             self.fail(f"expected a whole number, got {value!r}")
-        x = int(value.replace("_", ""), 0)
+        digits = value.lstrip("+-")
+        if len(digits) > 1 and digits.isdigit() and digits.startswith("0"):
+            self.fail(f"a whole number with a leading zero is ambiguous (YAML 1.1 reads it "
+                      f"as octal), got {value!r}")
+        try:
+            x = int(value.replace("_", ""), 10 if digits.isdigit() else 0)
+        except ValueError:  # YAML 1.1 sexagesimal (1:30) and friends
+            self.fail(f"expected a whole number in decimal, got {value!r}")
         if min is not None and x < min:
             self.fail(f"expected a whole number >= {min}, got {x}")
         if max is not None and x > max:
@@ -217,8 +224,16 @@ def _kind(node: yaml.Node) -> str:
 def _check_tags(node: yaml.Node, source: str) -> None:
     """Reject every non-plain tag (``!!python/object``, custom ``!tags``) before anything else."""
     stack: list[tuple[yaml.Node, str]] = [(node, "")]
+    seen: set[int] = set()
     while stack:
         n, path = stack.pop()
+        if id(n) in seen:
+            # an alias: PyYAML shares the anchored node; refusing a second visit keeps the
+            # walk linear (an "alias bomb" would otherwise expand exponentially)
+            m = n.start_mark
+            raise MissionError("YAML anchors and aliases (&name, *name) are not allowed",
+                               source=source, line=m.line + 1, column=m.column + 1, field=path)
+        seen.add(id(n))
         if n.tag not in _ALLOWED_TAGS:
             m = n.start_mark
             raise MissionError(f"YAML tag {n.tag!r} is not allowed (only plain values, lists "
@@ -233,14 +248,27 @@ def _check_tags(node: yaml.Node, source: str) -> None:
                 stack.extend(((k, child), (v, child)))
 
 
+def _line_column(text: str, offset: int) -> tuple[int, int]:
+    """1-based line and column of character ``offset`` in ``text``."""
+    line = text.count("\n", 0, offset) + 1
+    return line, offset - (text.rfind("\n", 0, offset) + 1) + 1
+
+
 def compose_yaml(text: str, source: str) -> _Node:
     """Compose ``text`` safely into a root :class:`_Node` (no object construction)."""
     if len(text.encode("utf-8", errors="replace")) > MAX_MISSION_BYTES:
         raise MissionError(f"file is larger than {MAX_MISSION_BYTES} bytes", source=source)
     if "\x00" in text:
-        raise MissionError("not a YAML text file (contains NUL bytes)", source=source)
+        line, column = _line_column(text, text.index("\x00"))
+        raise MissionError("not valid YAML: NUL bytes are not allowed", source=source,
+                           line=line, column=column)
     try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.reader.ReaderError as exc:
+        line, column = _line_column(text, exc.position)
+        char = exc.character if isinstance(exc.character, str) else chr(exc.character)
+        raise MissionError(f"not valid YAML: control character {char!r} is not allowed",
+                           source=source, line=line, column=column) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         detail = str(exc.problem or exc.context)

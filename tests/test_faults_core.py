@@ -1,0 +1,300 @@
+"""Battery-telemetry faults at the core (issue 9): pure, fast, seeded.
+
+Two engines fly the same synthetic battery (agriculture mission, 10 Hz, a steady 110 W
+± 1 W noise, Rint cell model with the mission's own OCV table; steady, because the usable
+energy depends on the instantaneous current, ~0.9 kJ per A here, so a power pattern would
+compare unlike moments): one gets the true
+telemetry, the other the same telemetry with a fault (dropout, stuck readings, current or
+voltage spikes, an energy_consumed reset, a vehicle clock restart). At the same vehicle
+time both build their planning problem; under a fault the problem must be at least as
+conservative as without it: every step's tightened budget (``PlanningProblem.budget_j``,
+usable − reserve − z·sigma) no higher; where the fault hides information the uncertainty
+(``sigma_j``) must also be no smaller.
+
+Where the core is not conservative the test is ``xfail(strict=True)`` with the reason and
+the figures measured here, so a fix turns it into a failure that asks for the mark to go.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emplan_mav.core.energy.battery import BatteryEstimator
+from emplan_mav.core.energy.estimator import UpdateOutcome
+from emplan_mav.core.engine import MissionEngine, battery_params
+from emplan_mav.core.mission import Mission, parse_mission
+from emplan_mav.core.planner.problem import PlanningProblem
+from emplan_mav.core.records import BatteryRecord
+
+REPO = Path(__file__).resolve().parents[1]
+DT_S = 0.1
+T_FAULT_S = 150.0  # after the estimator's 120 s learning window
+FAULT_S = 40.0
+QUERIES_S = (T_FAULT_S + 0.1, T_FAULT_S + 20.0, T_FAULT_S + FAULT_S + 1.0)
+SPIKE_EVERY_S = 2.0
+
+
+@cache
+def _mission() -> Mission:
+    return parse_mission((REPO / "missions" / "agriculture.yaml").read_text(), source="test")
+
+
+class Truth:
+    """Pack at 95 % with the mission's OCV and resistance; a steady power draw."""
+
+    def __init__(self, seed: int) -> None:
+        self.bp = battery_params(_mission().battery)
+        self.rng = np.random.default_rng(seed)
+        self.soc = 0.95
+        self.energy_j = 0.0
+        self.mah = 0.0
+
+    def step(self, t_s: float) -> tuple[float, float]:
+        del t_s
+        p = 110.0 + 1.0 * float(self.rng.standard_normal())
+        ocv = self.bp.ocv_v(self.soc)
+        r = self.bp.r_internal_ohm
+        i = (ocv - math.sqrt(ocv * ocv - 4.0 * r * p)) / (2.0 * r)  # V·I = p, V = OCV − I·R
+        v = ocv - i * r
+        self.soc -= (p + i * i * r) * DT_S / self.bp.capacity_j
+        self.energy_j += p * DT_S
+        self.mah += i * DT_S / 3.6
+        return v, i
+
+
+@dataclass(frozen=True)
+class Pair:
+    clean: PlanningProblem
+    faulty: PlanningProblem
+    engine: MissionEngine
+
+
+def _record(t: float, v: float, i: float, energy_j: float, mah: float) -> BatteryRecord:
+    # ArduPilot: energy_consumed in hJ (100 J), current_consumed in whole mAh
+    return BatteryRecord(t, v, i, current_consumed_mah=float(math.floor(mah)),
+                         energy_consumed_j=math.floor(energy_j / 100.0) * 100.0)
+
+
+def _fly(fault: str, query_s: float, seed: int = 1) -> Pair:
+    return _flight(fault, seed)[query_s]
+
+
+@cache
+def _flight(fault: str, seed: int = 1) -> dict[float, Pair]:
+    """Both engines to the last of ``QUERIES_S``, their problems at each; the fault acts
+    over [T_FAULT_S, T_FAULT_S + FAULT_S)."""
+    truth = Truth(seed)
+    clean = MissionEngine(_mission())
+    faulty = MissionEngine(_mission())
+    clean.activate(0.0)
+    faulty.activate(0.0)
+    stuck: tuple[float, float] | None = None
+    base = (0.0, 0.0)
+    out: dict[float, Pair] = {}
+    for k in range(round(QUERIES_S[-1] / DT_S) + 1):
+        t = round(k * DT_S, 6)
+        v, i = truth.step(t)
+        clean.on_battery(_record(t, v, i, truth.energy_j, truth.mah))
+        during = T_FAULT_S <= t < T_FAULT_S + FAULT_S
+        spike = during and math.isclose((t - T_FAULT_S) % SPIKE_EVERY_S, 0.0, abs_tol=1e-6)
+        if fault == "reset" and math.isclose(t, T_FAULT_S):
+            base = (truth.energy_j, truth.mah)  # the autopilot rebooted: counters from 0
+        if fault == "stuck" and during:
+            stuck = stuck or (v, i)
+            v, i = stuck
+        if fault == "current_spikes" and spike:
+            i += 80.0
+        if fault == "voltage_spikes" and spike:
+            v += 3.0
+        if not (fault == "dropout" and during):
+            faulty.on_battery(_record(t, v, i, truth.energy_j - base[0], truth.mah - base[1]))
+        for q in QUERIES_S:
+            if math.isclose(t, q):
+                out[q] = Pair(clean.make_problem(q), faulty.make_problem(q), faulty)
+    assert len(out) == len(QUERIES_S)
+    return out
+
+
+def _conservative(p: Pair, *, sigma: bool = False) -> tuple[bool, str]:
+    db = p.faulty.budget_j - p.clean.budget_j
+    ds = p.faulty.sigma_j - p.clean.sigma_j
+    msg = (f"budget higher by up to {db.max():.0f} J, sigma lower by up to {-ds.min():.0f} J "
+           f"(usable {p.faulty.usable_energy_j - p.clean.usable_energy_j:+.0f} J)")
+    return bool(db.max() <= 0.0 and (not sigma or ds.min() >= 0.0)), msg
+
+
+def _assert_conservative(p: Pair, *, sigma: bool = False) -> None:
+    assert p.faulty.n_steps == p.clean.n_steps
+    ok, msg = _conservative(p, sigma=sigma)
+    assert ok, msg
+
+
+# ----------------------------------------------------------------------------- no fault
+
+
+def test_the_pair_agrees_without_a_fault() -> None:
+    p = _fly("none", QUERIES_S[1])
+    np.testing.assert_array_equal(p.faulty.budget_j, p.clean.budget_j)
+    assert _conservative(p)[0]
+    # the check can fail: two different flights are not both conservative w.r.t. each other
+    other = _fly("none", QUERIES_S[1], seed=2).clean
+    assert not (_conservative(Pair(p.clean, other, p.engine))[0]
+                and _conservative(Pair(other, p.clean, p.engine))[0])
+
+
+# ----------------------------------------------------------------------------- dropout
+
+
+def test_dropout_counts_a_gap_and_widens_sigma_after_it() -> None:
+    p = _fly("dropout", QUERIES_S[2])
+    counters = p.engine.estimator.estimate(QUERIES_S[2]).counters
+    assert counters.gaps == 1
+    ds = p.faulty.sigma_j - p.clean.sigma_j
+    assert ds.min() > 0.0
+    assert ds[-1] > 10.0  # 1 s after 40 s unobserved (tens of J wider at the mission end)
+
+
+def test_dropout_end_of_mission_budget_is_tighter_during_the_dropout() -> None:
+    p = _fly("dropout", QUERIES_S[1])
+    assert p.faulty.budget_j[-1] < p.clean.budget_j[-1] - 100.0
+    assert p.faulty.sigma_j[-1] > p.clean.sigma_j[-1] + 100.0
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "engine.make_problem uses the usable energy of the last BatteryState as if it were "
+    "now: during a dropout the energy used since the last sample (~2.2 kJ after 20 s at "
+    "110 W) is not taken off, so the first steps' budget is ~1.95 kJ above the "
+    "fault-free one at 20 s (sigma only ~110 J wider there); propagate usable_energy_j "
+    "with the predicted flight + compute energy over [battery_state.t_s, t_s] and add "
+    "its variance"))
+def test_dropout_every_step_is_conservative() -> None:
+    _assert_conservative(_fly("dropout", QUERIES_S[1]), sigma=True)
+
+
+# ----------------------------------------------------------------------------- stuck
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "a frozen voltage/current reading is not detected (no check for a noiseless sensor): "
+    "the filters keep shrinking their variance (sigma ~5 J below the fault-free one 20 s "
+    "into the fault) and the frozen voltage drags the SoC: 1 s after the fault the budget "
+    "is ~240 J above; treat N identical readings from a noisy sensor as a dropout"))
+def test_stuck_reading_widens_sigma() -> None:
+    _assert_conservative(_fly("stuck", QUERIES_S[1]), sigma=True)
+    _assert_conservative(_fly("stuck", QUERIES_S[2]), sigma=True)
+
+
+# ----------------------------------------------------------------------------- spikes
+
+
+def test_current_spikes_are_gated_by_the_energy_estimator() -> None:
+    p = _fly("current_spikes", QUERIES_S[2])
+    c = p.engine.estimator.estimate(QUERIES_S[2]).counters
+    assert c.rejected_gate >= FAULT_S / SPIKE_EVERY_S
+    assert c.readmitted == 0
+
+
+def test_current_spike_is_conservative() -> None:
+    _assert_conservative(_fly("current_spikes", QUERIES_S[1]))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BatteryEstimator has no gate: one 80 A current sample puts the cut-off SoC (computed "
+    "from the instantaneous current) above the pack's full voltage, so usable energy "
+    "collapses from ~220 kJ to ~0 until the next sample (a false 'battery empty' that "
+    "makes the plan infeasible); gate the current like the power, or low-pass it for "
+    "the cut-off"))
+def test_single_current_spike_does_not_empty_the_battery() -> None:
+    p = _fly("current_spikes", QUERIES_S[1])  # the last sample is a spike
+    assert p.faulty.usable_energy_j > 0.9 * p.clean.usable_energy_j
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BatteryEstimator's voltage update has no innovation gate: +3 V single-sample spikes "
+    "pull the SoC up: the budget is ~100 J above the fault-free one during the spikes "
+    "and ~170 J above 1 s after them; gate (v + I·R) innovations at a few "
+    "sigma as EnergyEstimator does"))
+def test_voltage_spikes_are_conservative() -> None:
+    _assert_conservative(_fly("voltage_spikes", QUERIES_S[1]))
+
+
+# ----------------------------------------------------------------------------- reset
+
+
+def test_energy_counter_reset_is_detected_and_widens_the_battery_std() -> None:
+    p = _fly("reset", QUERIES_S[0])
+    assert p.engine._battery_state is not None
+    assert p.engine._battery_state.resets == 1
+    assert p.faulty.battery_std_j > p.clean.battery_std_j + 30.0
+    # the consumed count goes on from where it was (no jump of the used energy)
+    assert abs(p.faulty.usable_energy_j - p.clean.usable_energy_j) < 200.0
+
+
+def test_energy_counter_reset_is_conservative() -> None:
+    _assert_conservative(_fly("reset", QUERIES_S[1]), sigma=True)
+
+
+def test_battery_estimator_reset_detection_direct() -> None:
+    """The battery estimator alone: a counter drop is a reset, a small jitter is not."""
+    est = BatteryEstimator(battery_params(_mission().battery))
+    truth = Truth(3)
+    std = []
+    for k in range(600):
+        t = k * DT_S
+        v, i = truth.step(t)
+        e = truth.energy_j if k < 300 else truth.energy_j - 20_000.0
+        st = est.update(_record(t, v, i, e, truth.mah))
+        std.append(st.usable_std_j)
+    assert st.resets == 1
+    assert std[300] > std[299] + 1000.0
+
+
+# ----------------------------------------------------------------------------- reboot clock
+
+
+def _rebooted_engine() -> tuple[MissionEngine, float]:
+    """150 s of flight, an autopilot reboot (3 s down), then 30 s on the new clock."""
+    truth = Truth(1)
+    e = MissionEngine(_mission())
+    e.activate(0.0)
+    for k in range(1501):
+        t = k * DT_S
+        v, i = truth.step(t)
+        e.on_battery(_record(t, v, i, truth.energy_j, truth.mah))
+        if e.planning_due(t):
+            e.apply_plan(t, None)
+    base = (truth.energy_j, truth.mah)
+    tb = 0.0
+    for k in range(1, 301):
+        tb = 3.0 + k * DT_S
+        v, i = truth.step(153.0 + tb)
+        e.on_battery(_record(tb, v, i, truth.energy_j - base[0], truth.mah - base[1]))
+    return e, tb
+
+
+def test_vehicle_clock_restart_is_seen_by_both_estimators() -> None:
+    e, tb = _rebooted_engine()
+    assert e.estimator.estimate(tb).counters.clock_resets == 1
+    assert e._battery_state is not None
+    assert e._battery_state.resets == 1
+    outcome = e.estimator.update(tb + 0.1, 120.0, e.compute_power_w())
+    assert outcome in (UpdateOutcome.ACCEPTED, UpdateOutcome.REJECTED_GATE)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "MissionEngine keeps stage start and next-planning times on the old vehicle clock: "
+    "after a reboot at t = 150 s the clock restarts at 0, planning_due() stays False "
+    "until the new clock passes 160 s (no plan for ~2 minutes) and the survey stage is "
+    "extended by the 150 s flown before the reboot; the shell should feed a continuous "
+    "clock (offset by the pre-reboot time at VehicleRebooted) or the engine re-base"))
+def test_engine_keeps_planning_after_a_vehicle_clock_restart() -> None:
+    e, tb = _rebooted_engine()
+    assert e.planning_due(tb)
+    remaining = sum(d for _, d in e._remaining_stage_times_s(tb))
+    assert remaining < 1800.0 - 150.0 + 60.0
