@@ -166,13 +166,6 @@ def test_dropout_end_of_mission_budget_is_tighter_during_the_dropout() -> None:
     assert p.faulty.sigma_j[-1] > p.clean.sigma_j[-1] + 100.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine.make_problem uses the usable energy of the last BatteryState as if it were "
-    "now: during a dropout the energy used since the last sample (~2.2 kJ after 20 s at "
-    "110 W) is not taken off, so the first steps' budget is ~1.95 kJ above the "
-    "fault-free one at 20 s (sigma only ~110 J wider there); propagate usable_energy_j "
-    "with the predicted flight + compute energy over [battery_state.t_s, t_s] and add "
-    "its variance"))
 def test_dropout_every_step_is_conservative() -> None:
     _assert_conservative(_fly("dropout", QUERIES_S[1]), sigma=True)
 

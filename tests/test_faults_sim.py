@@ -131,14 +131,7 @@ def test_faulted_run_is_reproducible_and_seeded() -> None:
     assert _digest(cap) not in digests
 
 
-@pytest.mark.parametrize("kind", [
-    "corrupt",
-    pytest.param("truncate", marks=pytest.mark.xfail(strict=True, reason=(
-        "codec: a false frame start inside a truncated frame's remains with an unknown "
-        "message id makes Codec._parse skip the claimed frame length (i += flen), which "
-        "swallows the intact frames behind it (10 of 1504 here); resync by one byte "
-        "instead, as after a bad CRC"))),
-])
+@pytest.mark.parametrize("kind", ["corrupt", "truncate"])
 def test_every_damaged_frame_is_dropped_and_no_intact_frame_is(kind: str) -> None:
     b, cap = _bridge({"link": {"loss": 0.05, kind: 0.08, "corrupt_bits": 3}})
     b.run_for(60.0)

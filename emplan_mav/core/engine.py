@@ -485,7 +485,7 @@ class MissionEngine:
         self._next_plan_t_s = t_s + m.planner.period_s
         remaining = sum(d for _, d in self._remaining_stage_times_s(t_s))
         est = self.estimator.estimate(t_s)
-        available = self._usable_j() - m.battery.reserve_j
+        available = self._usable_j(t_s) - m.battery.reserve_j
         power = est.flight_power_w + self.compute_power_w()
         drain_s = available / max(power, 1.0)
         # path parameters: one notch towards less (or more) power by the drain-time check
@@ -565,7 +565,7 @@ class MissionEngine:
         if m.objective.mode is PlannerMode.MAX_ENDURANCE:
             # horizon: as long as the usable energy could last at the lowest power
             est = self.estimator.estimate(t_s)
-            usable = self._usable_j() - m.battery.reserve_j
+            usable = self._usable_j(t_s) - m.battery.reserve_j
             total = max(total, usable / max(est.flight_power_w, 1.0))
         step_s, stage_of = _stage_aligned_steps(stages, step, total)
         n = step_s.size
@@ -624,13 +624,13 @@ class MissionEngine:
         energy = np.diff(np.concatenate(([0.0], cum)))
         energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
         energy = energy + self._climb_energy_j(stage_of)
-        battery_std = 0.0 if self._battery_state is None else self._battery_state.usable_std_j
+        usable_j, battery_std = self._usable(t_s)
         self._problem_t_s = t_s
         self._problem_edges_s = np.cumsum(step_s)
         return PlanningProblem(
             step_s=step_s, qos=qos, tee=tee,
             flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
-            usable_energy_j=self._usable_j(), reserve_j=m.battery.reserve_j,
+            usable_energy_j=usable_j, reserve_j=m.battery.reserve_j,
             z_alpha=self._z_alpha, power_tables=(self.table,),
             mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
             battery_std_j=battery_std,
@@ -681,10 +681,27 @@ class MissionEngine:
             previous = st
         return out
 
-    def _usable_j(self) -> float:
-        if self._battery_state is None:
-            return self.mission.battery.capacity_j
-        return self._battery_state.usable_energy_j
+    def _usable(self, t_s: float) -> tuple[float, float]:
+        """(mean, std) of the usable energy at ``t_s``.
+
+        The battery estimate is as of its last sample; the energy drawn since (a telemetry
+        dropout, or simply the sample's age) is taken off at the estimated power, and its
+        uncertainty added, so a silent sensor can only make the plan more conservative.
+        """
+        b = self._battery_state
+        if b is None:
+            return self.mission.battery.capacity_j, (
+                self.mission.battery.capacity_std_fraction * self.mission.battery.capacity_j)
+        gap = max(t_s - b.t_s, 0.0)
+        if gap == 0.0:
+            return b.usable_energy_j, b.usable_std_j
+        est = self.estimator.estimate(max(t_s, self._last_t_s))
+        drawn = max(est.flight_power_w + self.compute_power_w(), 0.0) * gap
+        return (max(b.usable_energy_j - drawn, 0.0),
+                math.hypot(b.usable_std_j, est.flight_power_std_w * gap))
+
+    def _usable_j(self, t_s: float) -> float:
+        return self._usable(t_s)[0]
 
     def solve(self, problem: PlanningProblem) -> Plan:
         """Pure; safe to run in a worker thread (one solve at a time per engine)."""
@@ -805,8 +822,7 @@ class MissionEngine:
         remaining = sum(d for _, d in self._remaining_stage_times_s(t_s)) if self.active else 0.0
         flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
         predicted = flight_j + self.compute_power_w() * remaining
-        usable = self._usable_j()
-        std = 0.0 if self._battery_state is None else self._battery_state.usable_std_j
+        usable, std = self._usable(t_s)
         return EngineStatus(
             t_s=t_s, mission=self.mission.name, active=self.active, complete=self.complete,
             stage=self.stage.name, stage_index=self.stage_index,

@@ -330,8 +330,10 @@ class Codec:
                 continue
             cls = _mav.mavlink_map.get(msgid)
             if cls is None:
-                self._drop("unknown_msgid", flen)  # cannot check its CRC: skip the frame
-                i += flen
+                # Its CRC cannot be checked, so its length cannot be trusted either: it may be
+                # a false start inside a damaged frame. Resynchronise one byte on.
+                self._drop("unknown_msgid", 1)
+                i += 1
                 continue
             crc = _mav.x25crc(buf[i + 1:i + hdr + plen])
             crc.accumulate(bytes((cls.crc_extra,)))
