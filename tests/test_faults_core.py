@@ -280,12 +280,6 @@ def test_vehicle_clock_restart_is_seen_by_both_estimators() -> None:
     assert outcome in (UpdateOutcome.ACCEPTED, UpdateOutcome.REJECTED_GATE)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "MissionEngine keeps stage start and next-planning times on the old vehicle clock: "
-    "after a reboot at t = 150 s the clock restarts at 0, planning_due() stays False "
-    "until the new clock passes 160 s (no plan for ~2 minutes) and the survey stage is "
-    "extended by the 150 s flown before the reboot; the shell should feed a continuous "
-    "clock (offset by the pre-reboot time at VehicleRebooted) or the engine re-base"))
 def test_engine_keeps_planning_after_a_vehicle_clock_restart() -> None:
     e, tb = _rebooted_engine()
     assert e.planning_due(tb)

@@ -16,6 +16,7 @@ counts the bridge writes with ``--fault-stats``.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -309,9 +310,9 @@ def test_battery_dropout_stuck_spikes_and_reboot(battery_flight: BatteryFlight) 
     assert injected["battery_dropout_ticks"] == pytest.approx(20.0 / 0.02, abs=2)
     assert "vehicle rebooted" in f.rig.log()
     before = samples[:f.reboot_index]
-    # during the dropout guidance goes on and the battery state is frozen (the stale usable
-    # energy of test_faults_core.test_dropout_every_step_is_conservative); after it the
-    # battery estimate moves again
+    # during the dropout guidance goes on and the usable energy keeps falling at the
+    # estimated power (test_faults_core.test_dropout_every_step_is_conservative); after it
+    # the battery estimate follows the samples again
     pre = [s for s in before if 45 < s["t_s"] < 60]
     drop = [s for s in before if 62 < s["t_s"] < 80]
     rec = [s for s in before if 82 < s["t_s"] < 95]
@@ -319,8 +320,9 @@ def test_battery_dropout_stuck_spikes_and_reboot(battery_flight: BatteryFlight) 
     assert drop
     assert rec
     assert all(s["guiding"] for s in drop)
-    frozen = {round(s["engine"]["usable_energy_j"]) for s in drop}
-    assert len(frozen) == 1, frozen
+    usable = [s["engine"]["usable_energy_j"] for s in drop]
+    assert all(b <= a + 1.0 for a, b in itertools.pairwise(usable)), usable
+    assert usable[0] - usable[-1] > 1000.0, usable  # ~18 s at ~90 W taken off
     assert len({round(s["engine"]["usable_energy_j"]) for s in rec}) > 3
     # stuck and spikes: the daemon goes on guiding; with a stuck monitor its usable energy
     # stays plausible (a status taken just after a current spike can read 0 J: see
@@ -338,12 +340,6 @@ def test_battery_dropout_stuck_spikes_and_reboot(battery_flight: BatteryFlight) 
     assert after[-1]["setpoints"] > after[0]["setpoints"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Daemon._streams_slow re-requests the stream rates only while _rate_requests < 3, a "
-    "budget for the daemon's lifetime: the BATTERY_STATUS dropout (0 Hz for 20 s) spends "
-    "it, and after the reboot (the autopilot back at its default intervals) the position "
-    "stream stays at 4 Hz and guidance with it; on VehicleRebooted the daemon should "
-    "reset the budget and call request_streams() at once"))
 def test_streams_recover_after_a_reboot(battery_flight: BatteryFlight) -> None:
     f = battery_flight
     after = f.samples[f.reboot_index:]
@@ -359,11 +355,6 @@ def test_streams_recover_after_a_reboot(battery_flight: BatteryFlight) -> None:
     assert n_roll / (tail[-1][1] - tail[0][1]) >= 0.9 * 25.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "after a vehicle reboot the daemon hands the engine the restarted vehicle clock: "
-    "MissionEngine's next planning time is still on the old clock (~180 s), so no plan is "
-    "made in the 30 s after the reboot (see test_faults_core."
-    "test_engine_keeps_planning_after_a_vehicle_clock_restart)"))
 def test_planning_goes_on_after_a_reboot(battery_flight: BatteryFlight) -> None:
     after = battery_flight.rig.log().split("vehicle rebooted", 1)[1]
     assert after.count("plan status=") >= 2  # period 10 s: 3 plans in 30 s

@@ -180,6 +180,8 @@ MAX_PLAN_FAILURES = 3
 MAX_STEPS = 480
 #: a line's REACH end also counts as reached when passed within this cross-track distance
 LINE_PASS_WIDTH_M = 100.0
+#: the vehicle clock going back by more than this is a restart (reboot), not jitter
+CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
 PERIOD_CHANGE = 0.03
 
@@ -275,6 +277,7 @@ class MissionEngine:
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
         self._battery_state: BatteryState | None = None
+        self.battery_records_empty = 0
         self.active = False
         self.complete = False
         self.stage_index = 0
@@ -341,6 +344,12 @@ class MissionEngine:
     def on_battery(self, rec: BatteryRecord) -> list[Event]:
         self._tick(rec.t_s)
         self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
+        if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
+                and rec.current_consumed_mah is None):
+            # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
+            # and the last real sample's time must stay, so its age is accounted for
+            self.battery_records_empty += 1
+            return []
         self._battery_state = self.battery.update(rec)
         return []
 
@@ -367,7 +376,21 @@ class MissionEngine:
         self._update_period(rec.t_s)
 
     def _tick(self, t_s: float) -> None:
+        if t_s < self._last_t_s - CLOCK_RESTART_S:
+            self._rebase(t_s - self._last_t_s)
         self._last_t_s = max(self._last_t_s, t_s)
+
+    def _rebase(self, delta_s: float) -> None:
+        """The vehicle clock restarted (autopilot reboot): shift every time the engine keeps
+        by ``delta_s`` so stage timing and the planning schedule continue where they were.
+        The estimator re-bases itself (it treats the restart as a gap)."""
+        self.stage_start_t_s += delta_s
+        self._next_plan_t_s += delta_s
+        self._plan_t0_s += delta_s
+        self._problem_t_s += delta_s
+        if self._guidance_t_s is not None:
+            self._guidance_t_s += delta_s
+        self._last_t_s += delta_s
 
     # -- mission control ------------------------------------------------------------------
     def activate(self, t_s: float) -> list[Event]:
@@ -695,10 +718,11 @@ class MissionEngine:
         gap = max(t_s - b.t_s, 0.0)
         if gap == 0.0:
             return b.usable_energy_j, b.usable_std_j
-        est = self.estimator.estimate(max(t_s, self._last_t_s))
-        drawn = max(est.flight_power_w + self.compute_power_w(), 0.0) * gap
-        return (max(b.usable_energy_j - drawn, 0.0),
-                math.hypot(b.usable_std_j, est.flight_power_std_w * gap))
+        # the flight energy over [sample, t_s] as the model predicts it (harmonics integrate
+        # over the gap), plus the payload's
+        flight_j, flight_std_j = self.estimator.estimate(b.t_s).predict_energy_j(gap)
+        drawn = max(flight_j, 0.0) + self.compute_power_w() * gap
+        return (max(b.usable_energy_j - drawn, 0.0), math.hypot(b.usable_std_j, flight_std_j))
 
     def _usable_j(self, t_s: float) -> float:
         return self._usable(t_s)[0]

@@ -689,6 +689,11 @@ class Daemon:
             self.clock.reset(item.t_s)
             self.nav_clock.reset(item.t_s)
             self.rates.restart(item.t_s)
+            # a rebooted autopilot is back at its default stream intervals: ask again, with
+            # a fresh budget of re-requests for the new boot
+            self._rate_requests = 0
+            if self.link is not None and self.vehicle_system_id is not None:
+                self.request_streams()
         return False
 
     def _vehicle_heartbeat(self, hb: HeartbeatRecord) -> None:
