@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
-from emplan_mav.shell.simrun import resolve_scenario
+from emplan_mav.shell.simrun import free_udp_port, resolve_scenario
 
 #: the example mission, relative to the repository root (run the bench from there)
 MISSION = Path("missions") / "agriculture.yaml"
@@ -62,12 +61,6 @@ def sitl_mission_text(name: str = "sitl-survey", reserve: float = 0.20,
     if "QOS_RATE" not in s or f"name: {name}" not in s:
         raise RuntimeError("missions/agriculture.yaml changed: update sitl_mission_text")
     return s
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def child_env() -> dict[str, str]:

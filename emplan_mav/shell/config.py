@@ -31,8 +31,8 @@ from typing import Any, cast
 
 from emplan_mav.core.engine import POLICIES, Policy
 from emplan_mav.core.mission import MissionError
-from emplan_mav.core.mission.model import PublishKind, PublishSpec
-from emplan_mav.core.mission.parse import _Node, compose_yaml
+from emplan_mav.core.mission.model import PublishSpec
+from emplan_mav.core.mission.parse import _Node, _publish, compose_yaml
 from emplan_mav.shell.link.transport import LinkError, parse_url
 
 MAX_CONFIG_BYTES = 64 * 1024
@@ -89,26 +89,6 @@ def _connection(n: _Node) -> str:
     return url
 
 
-def _sink(n: _Node) -> PublishSpec:
-    keys = n.keys()
-    if len(keys) != 1 or keys[0] not in ("mavlink", "udp_json"):
-        n.fail("expected exactly one of 'mavlink: {component_id}' or 'udp_json: {host, port}'")
-    if keys[0] == "mavlink":
-        m = n.req("mavlink")
-        spec = PublishSpec(PublishKind.MAVLINK_PARAM,
-                           component_id=m.req("component_id").int_(min=1, max=255))
-    else:
-        m = n.req("udp_json")
-        host = m.req("host").str_()
-        if not host:
-            m.req("host").fail("expected a host name or address")
-        spec = PublishSpec(PublishKind.UDP_JSON, host=host,
-                           port=m.req("port").int_(min=1, max=65535))
-    m.done()
-    n.done()
-    return spec
-
-
 def _signing(n: _Node, base: Path) -> SigningSpec:
     kf, pp = n.get("key_file"), n.get("passphrase")
     if (kf is None) == (pp is None):
@@ -155,7 +135,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         for name, sn in sinks_node.items():
             if not name.isidentifier():
                 sn.fail(f"expected a payload node name, got {name!r}")
-            sinks[name] = _sink(sn)
+            sinks[name] = _publish(sn)
     sig = root.get("signing")
     tlog = root.get("tlog")
     cp = root.get("checkpoint_period_s")

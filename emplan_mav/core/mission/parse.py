@@ -472,7 +472,10 @@ def _publish(n: _Node) -> PublishSpec:
         m.done()
     else:
         u = n.req("udp_json")
-        spec = PublishSpec(PublishKind.UDP_JSON, host=u.req("host").str_(),
+        host = u.req("host").str_()
+        if not host:
+            u.req("host").fail("expected a host name or address")
+        spec = PublishSpec(PublishKind.UDP_JSON, host=host,
                            port=u.req("port").int_(min=1, max=65535))
         u.done()
     n.done()
