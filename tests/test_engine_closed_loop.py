@@ -15,6 +15,7 @@ from emplan_mav.core.engine import (
     MissionEngine,
     Policy,
     StageChanged,
+    StageCut,
     battery_params,
 )
 from emplan_mav.core.evaluation import score, variable_weights
@@ -223,3 +224,21 @@ def test_mission_value_scoring() -> None:
     # the survey tunables score only while the survey path is flown
     flown = score(m, t, {"survey.a_m": [240, 240, 240]}, 600.0, ["survey", "approach", "x"])
     assert flown.value == pytest.approx(0.5 * w["survey.a_m"] / sum(w.values()))
+
+
+def test_reserve_guard_cuts_the_survey_short() -> None:
+    """A pack far too small for the mission: even the minimum-energy plan cannot finish the
+    survey, so the engine ends it early and flies the landing with the reserve intact."""
+    survey_s = 900.0
+    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                 max_t_s=2000.0, policy="static")
+    capacity_mah = 0.75 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
+    m = _mission(survey_s, capacity_mah, bias_walk=0.1)
+    planned = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0)
+    cuts = [e for e in planned.events if isinstance(e, StageCut)]
+    assert len(cuts) == 1
+    assert cuts[0].stage == "survey"
+    assert cuts[0].t_s < survey_s
+    assert isinstance(planned.events[-1], MissionComplete)
+    assert planned.engine.stages_cut == 1
+    assert m.battery.capacity_j - planned.energy_used_j >= m.battery.reserve_j

@@ -101,7 +101,17 @@ class MissionSwapped:
     current: str
 
 
+@dataclass(frozen=True, slots=True)
+class StageCut:
+    """The current stage was ended early: finishing it would have eaten into the reserve."""
+
+    t_s: float
+    stage: str
+    shortfall_j: float
+
+
 Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
+         | StageCut
          | MissionSwapped)
 
 
@@ -151,6 +161,7 @@ class EngineStatus:
     plan_status: str
     qos: dict[str, float]
     tee: dict[str, float]
+    stages_cut: int = 0  # stages ended early to keep the reserve
 
 
 @dataclass(slots=True)
@@ -278,6 +289,10 @@ class MissionEngine:
         self.battery = BatteryEstimator(battery_params(mission.battery))
         self._battery_state: BatteryState | None = None
         self.battery_records_empty = 0
+        self.stages_cut = 0
+        self._cut_requested = False
+        self._problem: PlanningProblem | None = None
+        self._problem_stage_of: list[StageSpec] = []
         self.active = False
         self.complete = False
         self.stage_index = 0
@@ -432,7 +447,8 @@ class MissionEngine:
             events += self._swap(t_s)
         if not self.active or self.complete:
             return events
-        if self._stage_done(t_s):
+        if self._stage_done(t_s) or self._cut_requested:
+            self._cut_requested = False
             previous = self.stage.name
             if self._pending is not None:
                 events += self._swap(t_s)
@@ -650,7 +666,8 @@ class MissionEngine:
         usable_j, battery_std = self._usable(t_s)
         self._problem_t_s = t_s
         self._problem_edges_s = np.cumsum(step_s)
-        return PlanningProblem(
+        self._problem_stage_of = stage_of
+        self._problem = PlanningProblem(
             step_s=step_s, qos=qos, tee=tee,
             flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
             usable_energy_j=usable_j, reserve_j=m.battery.reserve_j,
@@ -662,6 +679,7 @@ class MissionEngine:
             previous_plan=self._plan_if_compatible(nq, nt),
             time_limit_s=m.planner.time_limit_s,
         )
+        return self._problem
 
     def _plan_if_compatible(self, nq: int, nt: int) -> Plan | None:
         p = self._plan
@@ -753,10 +771,33 @@ class MissionEngine:
         self._plan_tee_names = self._current_tee_names()
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
+            events += self._reserve_guard(t_s, plan_)
         elif plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
             events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
         self._follow_plan(t_s)
         return events
+
+    def _reserve_guard(self, t_s: float, plan_: Plan) -> list[Event]:
+        """End the current stage now if even the minimum-energy plan cannot fly one more step
+        of it and still fly the later stages (the landing) with the reserve intact.
+
+        The mission is then not completed, but the reserve is kept: what a pilot would do
+        when the battery will not last (docs/algorithm.md §4).
+        """
+        prob = self._problem
+        if (prob is None or self.policy != "mpc" or self.complete
+                or self.stage_index >= len(self.mission.stages) - 1
+                or len(self._problem_stage_of) != plan_.n_steps):
+            return []
+        current = self.stage
+        later = np.array([st is not current for st in self._problem_stage_of])
+        e_later = float(np.sum(plan_.energy_j[later]))
+        need = float(plan_.energy_j[0]) + e_later
+        if later[0] or need <= float(prob.budget_j[-1]):
+            return []
+        self._cut_requested = True
+        self.stages_cut += 1
+        return [StageCut(t_s, current.name, need - float(prob.budget_j[-1]))]
 
     def _current_tee_names(self) -> tuple[str, ...]:
         names: list[str] = []
@@ -854,7 +895,7 @@ class MissionEngine:
             margin_j=usable - self.mission.battery.reserve_j - predicted,
             flight_power_w=est.flight_power_w, period_s=est.period_s,
             plan_status="none" if p is None else p.status.value,
-            qos=dict(self._qos), tee=dict(self._tee_now))
+            qos=dict(self._qos), tee=dict(self._tee_now), stages_cut=self.stages_cut)
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -865,6 +906,7 @@ class MissionEngine:
             "estimator": self.estimator.to_checkpoint(),
             "active": self.active, "complete": self.complete,
             "stage_index": self.stage_index, "stage_start_t_s": self.stage_start_t_s,
+            "stages_cut": self.stages_cut,
             "qos": dict(self._qos), "tee_now": dict(self._tee_now),
             "tee_target": dict(self._tee_target),
             "plan": None if p is None else {
@@ -893,6 +935,7 @@ class MissionEngine:
         self.complete = bool(data["complete"])
         self.stage_index = stage_index
         self.stage_start_t_s = float(data["stage_start_t_s"])
+        self.stages_cut = int(data.get("stages_cut", 0))
         self._qos = qos
         for src, dst in (("tee_now", self._tee_now), ("tee_target", self._tee_target)):
             for k, v in data[src].items():

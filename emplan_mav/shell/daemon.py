@@ -61,6 +61,7 @@ from emplan_mav.core.engine import (
     PlanFallback,
     PlanInfeasible,
     StageChanged,
+    StageCut,
 )
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.planner.problem import Plan, PlanningProblem
@@ -779,6 +780,11 @@ class Daemon:
                 if ev.consecutive_failures >= 3:
                     self.statustext(f"planner failing ({ev.consecutive_failures}x): "
                                     "minimum-energy QoS", SEV_WARNING)
+            elif isinstance(ev, StageCut):
+                log.warning("stage cut short to keep the reserve", extra={
+                    "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
+                self.statustext(f"{ev.stage} cut short: reserve kept "
+                                f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
             elif isinstance(ev, MissionSwapped):
                 self._swapped(ev)
         if events:

@@ -90,10 +90,14 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     energy_j = floats(truth, "energy_j")
     remaining_wh = floats(truth, "remaining_wh")
     t0, t1 = window
-    completed = bool(complete.size and complete[-1] > 0.5)
+    cut = floats(run, "stages_cut")
+    stages_cut = int(cut[-1]) if cut.size and math.isfinite(cut[-1]) else 0
+    # completed: every stage flown to its end (a stage cut short to keep the reserve is not)
+    completed = bool(complete.size and complete[-1] > 0.5) and stages_cut == 0
     reserve_left = float(remaining_wh[-1])
     out.update(
         completed=completed,
+        stages_cut=stages_cut,
         flight_time_s=float(tt[-1] - tt[0]),
         mission_time_s=t1 - t0,
         energy_used_wh=float(energy_j[-1] / 3600.0),
