@@ -37,6 +37,8 @@ log = logging.getLogger(__name__)
 DEFAULT_MISSION = Path("missions") / "agriculture.yaml"
 DEFAULT_SCENARIO = "default"
 POLICIES = ("mpc", "static", "greedy")
+#: a speed-up at which the daemon keeps up with the telemetry on a 2-core machine
+DEFAULT_SPEEDUP = 10.0
 #: wall-clock allowance per simulated second at the requested speed-up, plus start-up
 WALL_MARGIN = 3.0
 STARTUP_S = 60.0
@@ -170,8 +172,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="scenario file or bundled name (default: default, with wind)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="run folder (default: runs/<mission>-<time>)")
-    parser.add_argument("--speedup", type=float, default=0.0, metavar="X",
-                        help="SITL speed-up; 0 = as fast as possible (default)")
+    parser.add_argument("--speedup", type=float, default=DEFAULT_SPEEDUP, metavar="X",
+                        help=f"SITL speed-up (default {DEFAULT_SPEEDUP:g}). The daemon "
+                             "follows the vehicle clock at any speed-up as long as it keeps "
+                             "up with the telemetry: at about 10x it uses a quarter of a "
+                             "core; as fast as possible (0) it falls behind and its "
+                             "guidance degrades")
     parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
     parser.add_argument("--baselines", default="static,greedy",
                         help="comma-separated baselines to fly besides the planner "
