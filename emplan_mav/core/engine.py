@@ -191,6 +191,8 @@ MAX_PLAN_FAILURES = 3
 MAX_STEPS = 480
 #: a line's REACH end also counts as reached when passed within this cross-track distance
 LINE_PASS_WIDTH_M = 100.0
+#: consecutive plans that must find the shortfall before the reserve guard ends a stage
+GUARD_CONFIRMATIONS = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
@@ -291,6 +293,8 @@ class MissionEngine:
         self.battery_records_empty = 0
         self.stages_cut = 0
         self._cut_requested = False
+        self._guard_strikes = 0
+        self._activated_t_s = 0.0
         self._problem: PlanningProblem | None = None
         self._problem_stage_of: list[StageSpec] = []
         self.active = False
@@ -401,6 +405,7 @@ class MissionEngine:
         The estimator re-bases itself (it treats the restart as a gap)."""
         self.stage_start_t_s += delta_s
         self._next_plan_t_s += delta_s
+        self._activated_t_s += delta_s
         self._plan_t0_s += delta_s
         self._problem_t_s += delta_s
         if self._guidance_t_s is not None:
@@ -414,6 +419,7 @@ class MissionEngine:
             return []
         self.active = True
         self.stage_start_t_s = t_s
+        self._activated_t_s = t_s
         self._next_plan_t_s = t_s
         self._update_period(t_s)
         return [MissionStarted(t_s, self.mission.name)]
@@ -511,7 +517,17 @@ class MissionEngine:
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
         return (self.policy != "static" and self.active and not self.complete
-                and t_s >= self._next_plan_t_s)
+                and t_s >= self._next_plan_t_s and self.estimator_ready(t_s))
+
+    def estimator_ready(self, t_s: float) -> bool:
+        """Whether the energy estimate can be planned on: given in the mission, or learned
+        from the first ``learn_window_s`` of flight (until then the QoS stays at its
+        defaults: a plan on the first few samples would be noise)."""
+        em = self.mission.energy_model
+        if not em.learn:
+            return True
+        return (self.estimator.estimate(max(t_s, self._last_t_s)).learned
+                or t_s - self._activated_t_s >= em.learn_window_s)
 
     def _apply_static(self, stage: StageSpec) -> None:
         """Static baseline: every QoS at the stage's maximum, tunables at nominal."""
@@ -772,8 +788,10 @@ class MissionEngine:
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
             events += self._reserve_guard(t_s, plan_)
-        elif plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
-            events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
+        else:
+            self._guard_strikes = 0
+            if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
+                events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
         self._follow_plan(t_s)
         return events
 
@@ -794,7 +812,13 @@ class MissionEngine:
         e_later = float(np.sum(plan_.energy_j[later]))
         need = float(plan_.energy_j[0]) + e_later
         if later[0] or need <= float(prob.budget_j[-1]):
+            self._guard_strikes = 0
             return []
+        # a shortfall must persist over several plans before the stage is given up
+        self._guard_strikes += 1
+        if self._guard_strikes < GUARD_CONFIRMATIONS:
+            return []
+        self._guard_strikes = 0
         self._cut_requested = True
         self.stages_cut += 1
         return [StageCut(t_s, current.name, need - float(prob.budget_j[-1]))]
