@@ -518,6 +518,16 @@ class Daemon:
         except (OSError, ValueError, TypeError) as exc:
             log.error("checkpoint not written", extra={"error": str(exc)})
 
+    def checkpoint_now(self) -> None:
+        """Persist at once after a state transition (mission swap, stage change): a crash
+        right after it must not resume the state before it. A small file, written rarely."""
+        if self.clock.t_s is None:
+            return
+        try:
+            write_checkpoint(self.cfg.state_dir / CHECKPOINT_NAME, self.checkpoint_body())
+        except (OSError, ValueError, TypeError) as exc:
+            log.error("checkpoint not written", extra={"error": str(exc)})
+
     # -------------------------------------------------------------- main
 
     async def run(self) -> int:
@@ -760,6 +770,7 @@ class Daemon:
                 log.info("stage changed", extra={"previous": ev.previous,
                                                  "stage": ev.current, "t_s": ev.t_s})
                 self.statustext(f"stage {ev.previous} -> {ev.current}")
+                self.checkpoint_now()
                 if self._guided:
                     self.send_guided_point()
             elif isinstance(ev, MissionComplete):
@@ -807,6 +818,7 @@ class Daemon:
                           self.mission_text.encode("utf-8"))
         except OSError as exc:
             log.error("active mission not stored", extra={"error": str(exc)})
+        self.checkpoint_now()
         if self._guided:
             self.send_guided_point()
 
