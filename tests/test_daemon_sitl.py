@@ -252,5 +252,7 @@ def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
     assert restored is not None, flight.log_text()
     assert t_kill - restored <= 3.0 + 0.5, (t_kill, restored)  # status itself is polled
     assert st["engine"]["active"]
-    assert st["mission"] == before["mission"]
+    # the running mission, or the swap it had pending (SIGHUP above), which may take effect
+    # at a stage boundary after the restart: the tight mission's survey can be cut short
+    assert st["mission"] in (before["mission"], before["pending_swap"]), (before, st["mission"])
     assert math.isfinite(st["engine"]["flight_power_w"])
