@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
+from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     PlanningProblem,
@@ -33,19 +33,12 @@ from emplan_mav.core.planner.problem import (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class _Table:
-    axis_names: tuple[str, ...]
-    axes: tuple[np.ndarray, ...]
-    values_w: np.ndarray
-
-
-def _table() -> _Table:
+def _table() -> ComputePowerTable:
     fps = np.array([2.0, 4.0, 6.0, 8.0, 10.0])
     lvl = np.array([2.0, 4.0, 6.0, 8.0, 10.0])
     f, lv = np.meshgrid(fps, lvl, indexing="ij")
     vals = 4.75 + 0.95 * (f - 2) - 0.04 * (f - 2) ** 2 + 0.06 * (lv - 2)
-    return _Table(("detector_fps", "encoder_level"), (fps, lvl), vals)
+    return ComputePowerTable(("detector_fps", "encoder_level"), (fps, lvl), vals)
 
 
 def make_problem(n: int, seed: int) -> PlanningProblem:

@@ -18,6 +18,7 @@ inside an ``asyncio.TaskGroup`` and is cleaned up by :meth:`Link.close`.
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import collections
 import contextlib
@@ -81,7 +82,7 @@ def parse_url(url: str) -> LinkUrl:
     return LinkUrl(kind, host=host, port=number)
 
 
-class Link:
+class Link(abc.ABC):
     """A bidirectional byte link. Use :func:`open_link` to make one."""
 
     def __init__(self, url: str, *, datagram: bool, max_rx_chunks: int, max_rx_bytes: int,
@@ -131,7 +132,7 @@ class Link:
             self._c["tx_dropped"] += 1
         return ok
 
-    def accept_sender(self) -> None:
+    def accept_sender(self) -> None:  # noqa: B027 - a no-op except for udpin links
         """Make the sender of the last chunk returned by recv() the reply peer (udpin)."""
 
     def close(self) -> None:
@@ -186,11 +187,13 @@ class Link:
         self._c["errors"] += 1
         log.debug("link error", extra={"url": self.url, "error": str(exc)})
 
+    @abc.abstractmethod
     def _write(self, data: bytes) -> bool:
-        raise NotImplementedError
+        """Hand ``data`` to the transport; False when it had to be dropped."""
 
+    @abc.abstractmethod
     def _close_transport(self) -> None:
-        raise NotImplementedError
+        """Close the underlying transport."""
 
 
 # ------------------------------------------------------------------------ UDP
