@@ -11,6 +11,8 @@ import pytest
 from scipy.optimize import linprog
 from scipy.sparse import lil_matrix
 
+from emplan_mav.core.planner import mpc
+from emplan_mav.core.planner.clarabel_adapter import QpStructure
 from emplan_mav.core.planner.convex_power import fit_convex_cover
 from emplan_mav.core.planner.mpc import (
     PlanCache,
@@ -190,6 +192,55 @@ def test_matches_independent_lp(seed: int) -> None:
     assert np.all(np.abs(np.diff(out.tee, axis=0)) <= p.tee.max_change_per_step + 1e-7)
     assert np.all(out.qos >= p.qos.lower - 1e-9)
     assert np.all(out.qos <= p.qos.upper + 1e-9)
+
+
+def test_one_budget_row_when_it_implies_the_others() -> None:
+    # Growing sigma and non-negative step energies: the last budget row is the only one.
+    p = random_problem(3)
+    st = mpc._setup(p, PlanCache())
+    assert mpc._final_budget_suffices(p, st, p.qos.lower, p.qos.upper)
+    out = plan(p, PlanCache())
+    assert out.objective == pytest.approx(independent_lp(p), abs=1e-5)
+    assert np.all(out.cumulative_j <= p.budget_j + 1e-6)
+
+
+@pytest.mark.parametrize("case", ["sigma_shrinks", "negative_energy_possible"])
+def test_every_budget_row_when_the_last_does_not_imply_them(case: str) -> None:
+    base = random_problem(4)
+    n = base.n_steps
+    if case == "sigma_shrinks":
+        # A tight budget early (large sigma) that relaxes later: an early row binds. The
+        # first three steps may spend only a quarter of their QoS energy range (with the
+        # TEE parameters at their least-power bounds, where the optimum puts them).
+        tee = np.where(base.tee.sensitivity_w_per_unit < 0, base.tee.upper, base.tee.lower)
+        c_lo = mpc.evaluate_plan(base, base.qos.lower, tee)[1][2]
+        c_hi = mpc.evaluate_plan(base, base.qos.upper, tee)[1][2]
+        final = base.usable_energy_j - base.reserve_j
+        target = np.where(np.arange(n) < 3, c_lo + 0.25 * (c_hi - c_lo), final)
+        std = np.sqrt(np.maximum(((final - target) / base.z_alpha) ** 2
+                                 - base.battery_std_j**2, 0.0))
+        p = dataclasses.replace(base, cumulative_std_j=std)
+    else:
+        # A TEE sensitivity so large that some step's energy could be negative in the box.
+        tee = dataclasses.replace(base.tee, sensitivity_w_per_unit=np.array([-40.0, 0.2]))
+        p = dataclasses.replace(base, tee=tee)
+    st = mpc._setup(p, PlanCache())
+    assert not mpc._final_budget_suffices(p, st, p.qos.lower, p.qos.upper)
+    out = plan(p, PlanCache())
+    assert out.status is PlanStatus.OPTIMAL
+    assert out.objective == pytest.approx(independent_lp(p), abs=1e-5)
+    assert np.all(out.cumulative_j <= p.budget_j + 1e-6)
+    if case == "sigma_shrinks":
+        # The check matters: the one-row form would overspend an early step here.
+        asm = mpc._assemble(p, st, p.qos.lower, p.qos.upper, budget=True,
+                            energy_objective=False, pattern=True, final_only=True)
+        s = QpStructure(asm.n, asm.p_rows, asm.p_cols, asm.a_rows, asm.a_cols, asm.n_rows,
+                        asm.n_eq, time_limit_s=1.0)
+        res = s.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
+        m = mpc._block(p, st, accumulate=False)
+        x = res.x.reshape(-1, m)[:n]
+        margin = mpc.evaluate_plan(p, x[:, :2], x[:, 2:4], covers=st.covers)[2]
+        assert margin < -1.0
 
 
 def test_reused_structure_gives_the_same_answer() -> None:

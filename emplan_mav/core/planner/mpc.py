@@ -194,17 +194,53 @@ def _t_index(st: _Setup) -> list[int | None]:
     return out
 
 
-def _block(problem: PlanningProblem, st: _Setup) -> int:
-    return problem.qos.n + problem.tee.n + sum(i is not None for i in _t_index(st)) + 1
+def _block(problem: PlanningProblem, st: _Setup, *, accumulate: bool = True) -> int:
+    """Variables per step; the cumulative-energy variable ``c_k`` only if ``accumulate``."""
+    return (problem.qos.n + problem.tee.n + sum(i is not None for i in _t_index(st))
+            + (1 if accumulate else 0))
+
+
+def _final_budget_suffices(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray,
+                           qos_hi: FloatArray) -> bool:
+    """True when the last budget row implies all the others (an exact reduction).
+
+    If every step's energy is >= 0 at every point the QP allows, the cumulative energy
+    ``c_k`` is non-decreasing; if moreover the tightened budget ``B_k`` is non-increasing
+    (the cumulative standard deviation grows along the horizon), then ``c_N <= B_N`` gives
+    ``c_k <= c_N <= B_N <= B_k`` for every k. The QP then needs one budget row and no
+    accumulator: 2N fewer rows and N fewer variables (docs/algorithm.md, section 2).
+    The energy bound is taken over the box: the TEE term at its least-energy corner and, for
+    each table, the largest over its cover's planes of the plane's minimum on the QoS box
+    (the epigraph variable is at least every plane).
+    """
+    if np.any(np.diff(problem.budget_j) > 0):
+        return False
+    step = problem.step_s
+    sens, nom = problem.tee.sensitivity_w_per_unit, problem.tee.nominal
+    tee_min = (np.minimum(sens * (st.tee_lo - nom), sens * (st.tee_hi - nom)).sum(axis=1)
+               if problem.tee.n else np.zeros(problem.n_steps))
+    power_min = tee_min
+    for cov, cc in zip(st.covers, st.cols, strict=True):
+        lo, hi = qos_lo[:, list(cc)], qos_hi[:, list(cc)]
+        # (N, pieces): min over the box of each plane; the cover is at least the largest.
+        plane_min = (np.minimum(lo[:, None, :] * cov.slopes[None], hi[:, None, :]
+                                * cov.slopes[None]).sum(axis=2) + cov.offsets_w[None, :])
+        power_min = power_min + plane_min.max(axis=1)
+    return bool(np.all(problem.flight_energy_j + step * power_min >= 0.0))
 
 
 def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: FloatArray,
-              *, budget: bool, energy_objective: bool, pattern: bool) -> _Assembled:
+              *, budget: bool, energy_objective: bool, pattern: bool,
+              final_only: bool = False) -> _Assembled:
     """Clarabel data (triplets in a fixed order); row/column indices only if ``pattern``.
 
     A cover with a single piece is affine: it is folded into the energy row instead of an
-    epigraph variable and row.
+    epigraph variable and row. With ``final_only`` (see :func:`_final_budget_suffices`;
+    needs ``budget`` and not ``energy_objective``) the budget is one inequality row on the
+    total energy and there is no accumulator ``c_k``.
     """
+    if final_only and (not budget or energy_objective):
+        raise ValueError("final_only needs the budget and the value objective")
     nq, nt = problem.qos.n, problem.tee.n
     n_real = problem.n_steps
     n_steps = padded_steps(n_real)
@@ -215,7 +251,7 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
         return np.concatenate([a, np.repeat(a[-1:], ghosts, axis=0)]) if ghosts else a
 
     tidx = _t_index(st)
-    m = _block(problem, st)
+    m = _block(problem, st, accumulate=not final_only)
     n = n_steps * m
     ks = np.arange(n_steps)
     base = ks * m
@@ -242,28 +278,40 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
             rows.append(np.broadcast_to(ri, np.shape(vv)).reshape(-1))
             cols.append(np.broadcast_to(ci, np.shape(vv)).reshape(-1))
 
-    # Zero cone: energy accumulation.
+    # Energy of step k: const_k + (its terms in tee_k, t_k or the folded qos_k). With the
+    # accumulator these are zero-cone rows  c_k - c_{k-1} - terms_k = const_k; with
+    # ``final_only`` one row  sum_k terms_k <= B_N - sum_k const_k.
     ic = base + m - 1
-    add(lambda: ks, lambda: ic, np.ones(n_steps))
-    add(lambda: ks[1:], lambda: ic[:-1], -np.ones(n_steps - 1))
+    sign = 1.0 if final_only else -1.0
+    erow = np.zeros(n_steps, np.int64) if final_only else ks
+    if not final_only:
+        add(lambda: ks, lambda: ic, np.ones(n_steps))
+        add(lambda: ks[1:], lambda: ic[:-1], -np.ones(n_steps - 1))
     if nt:
-        add(lambda: ks[:, None], lambda: base[:, None] + nq + np.arange(nt),
-            -step[:, None] * sens[None, :] / es)
+        add(lambda: erow[:, None], lambda: base[:, None] + nq + np.arange(nt),
+            sign * step[:, None] * sens[None, :] / es)
     folded_offset = np.zeros(n_steps)
     for mi, (cov, cc) in enumerate(zip(st.covers, st.cols, strict=True)):
         ti = tidx[mi]
         if ti is None:
-            add(ks[:, None], base[:, None] + np.asarray(cc)[None, :],
-                -step[:, None] * cov.slopes[0][None, :] / es)
+            add(erow[:, None], base[:, None] + np.asarray(cc)[None, :],
+                sign * step[:, None] * cov.slopes[0][None, :] / es)
             folded_offset += step * float(cov.offsets_w[0])
         else:
-            add(ks, base + nq + nt + ti, -step / es)
+            add(erow, base + nq + nt + ti, sign * step / es)
     flight = np.concatenate([problem.flight_energy_j, np.zeros(ghosts)])
-    bs.append((flight - step * float(sens @ nom) + folded_offset) / es)
-    r = n_steps
-    n_eq = r
-    # Budget (chance constraint).
-    if budget:
+    const = (flight - step * float(sens @ nom) + folded_offset) / es
+    if final_only:
+        # A hair inside the budget so the solver's feasibility tolerance cannot overspend.
+        bs.append(np.array([problem.budget_j[-1] / es - float(const.sum()) - _BUDGET_GUARD]))
+        r = 1
+        n_eq = 0
+    else:
+        bs.append(const)
+        r = n_steps
+        n_eq = r
+    # Budget (chance constraint), per step on the accumulator.
+    if budget and not final_only:
         add(lambda: r + ks, lambda: ic, np.ones(n_steps))
         # A hair inside the budget so the solver's feasibility tolerance cannot overspend.
         bs.append(pad(problem.budget_j) / es - _BUDGET_GUARD)
@@ -352,11 +400,14 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
 def _solve(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: FloatArray,
            qos_hi: FloatArray, *, budget: bool, energy_objective: bool) -> tuple[
                SolveResult, FloatArray, FloatArray]:
+    final_only = (budget and not energy_objective
+                  and _final_budget_suffices(problem, st, qos_lo, qos_hi))
     key = (padded_steps(problem.n_steps), problem.qos.n, problem.tee.n, st.cols,
-           tuple(c.n_pieces for c in st.covers), budget, problem.time_limit_s)
+           tuple(c.n_pieces for c in st.covers), budget, final_only, problem.time_limit_s)
     structure = cache.lookup(key)
     asm = _assemble(problem, st, qos_lo, qos_hi, budget=budget,
-                    energy_objective=energy_objective, pattern=structure is None)
+                    energy_objective=energy_objective, pattern=structure is None,
+                    final_only=final_only)
     if structure is None:
         structure = cache.structure(key, asm, problem.time_limit_s)
     res = structure.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
@@ -367,12 +418,13 @@ def _solve(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: Float
         robust = cache.lookup(key, robust=True)
         if robust is None:
             full = _assemble(problem, st, qos_lo, qos_hi, budget=budget,
-                             energy_objective=energy_objective, pattern=True)
+                             energy_objective=energy_objective, pattern=True,
+                             final_only=final_only)
             robust = cache.structure(key, full, problem.time_limit_s, robust=True)
         res = robust.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
         res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
                                   iterations=res.iterations + first.iterations)
-    m = _block(problem, st)
+    m = _block(problem, st, accumulate=not final_only)
     n_pad = padded_steps(problem.n_steps)
     x = (res.x.reshape(n_pad, m) if res.x.size == asm.n else np.full((n_pad, m), np.nan))
     x = x[:problem.n_steps]
