@@ -6,7 +6,7 @@
 # serial:DEVICE:BAUD (e.g. serial:/dev/ttyAMA0:921600 on a flight-controller TELEM port).
 connection: udpin:127.0.0.1:14550
 
-# vehicle_system_id: 1     # default: the first autopilot heard
+# vehicle_system_id: 1     # the autopilot's SYSID_THISMAV (default 1)
 # system_id: 1             # our own system id; default: the vehicle's
 component_id: 191          # MAV_COMP_ID_ONBOARD_COMPUTER
 

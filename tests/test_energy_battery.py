@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams
+from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams, FrozenReadingGate
 from emplan_mav.core.records import BatteryRecord
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -50,6 +50,82 @@ def test_energy_counting_and_voltage_sag() -> None:
     assert s.cutoff_soc > s_low.cutoff_soc
     assert s.usable_energy_j < s_low.usable_energy_j
     assert s.loaded_voltage_v == pytest.approx(s.ocv_v - 0.5)
+
+
+def _cruise(b: BatteryEstimator, t0: float, n: int, i: float = 8.0, soc: float = 0.8,
+            dt: float = 0.1) -> float:
+    """Feed ``n`` consistent samples at ``i`` A (no counter: SoC stays); return the time."""
+    t = t0
+    for k in range(n):
+        b.update(rec(t, PACK.ocv_v(soc) - i * PACK.r_internal_ohm + 0.01 * (k % 3 - 1), i))
+        t += dt
+    return t
+
+
+def test_current_spike_is_gated_and_a_real_step_is_adopted() -> None:
+    b = BatteryEstimator(PACK)
+    t = _cruise(b, 0.0, 20)
+    before = b.update(rec(t, PACK.ocv_v(0.8) - 0.4, 8.0))
+    spike = b.update(rec(t + 0.1, PACK.ocv_v(0.8) - 0.4, 88.0))
+    assert spike.current_gated == 1
+    assert spike.cutoff_soc == pytest.approx(before.cutoff_soc)
+    assert spike.usable_energy_j == pytest.approx(before.usable_energy_j, rel=0.01)
+    # full throttle for real: held out for readmit_after_s, then adopted
+    t += 0.2
+    states = []
+    for _ in range(15):
+        states.append(b.update(rec(t, PACK.ocv_v(0.8) - 30 * PACK.r_internal_ohm, 30.0)))
+        t += 0.1
+    assert states[0].cutoff_soc == pytest.approx(before.cutoff_soc)
+    assert states[-1].cutoff_soc > before.cutoff_soc + 0.05
+    assert states[-1].voltage_used
+
+
+def test_voltage_spike_is_gated_and_a_persistent_shift_is_admitted() -> None:
+    b = BatteryEstimator(PACK)
+    t = _cruise(b, 0.0, 20)
+    soc0 = b.update(rec(t, PACK.ocv_v(0.8) - 0.4, 8.0)).soc
+    spike = b.update(rec(t + 0.1, PACK.ocv_v(0.8) - 0.4 + 3.0, 8.0))
+    assert not spike.voltage_used
+    assert spike.voltage_gated == 1
+    assert spike.soc == pytest.approx(soc0, abs=1e-4)  # counting only (12 J)
+    # the pack really is lower than the state says (e.g. a cold pack): admitted after 1 s
+    t += 0.2
+    low = PACK.ocv_v(0.5) - 0.4
+    states = []
+    for _ in range(30):
+        states.append(b.update(rec(t, low, 8.0)))
+        t += 0.1
+    assert not states[0].voltage_used
+    assert states[-1].voltage_used
+    assert states[-1].soc < soc0 - 0.1
+    assert states[-1].voltage_gated < 15
+
+
+def test_frozen_reading_gate_holds_releases_and_drops() -> None:
+    g = FrozenReadingGate(hold_s=2.0, min_current_a=0.5)
+    assert g.admit(rec(0.0, 15.0, 8.0)) == [rec(0.0, 15.0, 8.0)]
+    # a repeat or two is held, then released with the next distinct reading
+    assert g.admit(rec(0.1, 15.0, 8.0)) == []
+    assert g.admit(rec(0.2, 15.0, 8.0)) == []
+    out = g.admit(rec(0.3, 15.01, 8.0))
+    assert [r.t_s for r in out] == [0.1, 0.2, 0.3]
+    # repeats for 2 s: the monitor froze; they and every further repeat are dropped
+    t = 0.4
+    while t < 3.0:
+        assert g.admit(rec(t, 15.01, 8.0)) == []
+        t = round(t + 0.1, 6)
+    assert g.frozen
+    assert g.stuck_events == 1
+    assert g.dropped == 26
+    assert g.admit(rec(3.0, 14.9, 7.9)) == [rec(3.0, 14.9, 7.9)]
+    assert not g.frozen
+    # at rest (no load) identical readings are normal; unknown fields pass through
+    assert g.admit(rec(3.1, 16.8, 0.0)) == [rec(3.1, 16.8, 0.0)]
+    assert g.admit(rec(3.2, 16.8, 0.0)) == [rec(3.2, 16.8, 0.0)]
+    assert g.admit(rec(3.3, None, None)) == [rec(3.3, None, None)]
+    with pytest.raises(ValueError, match="hold_s"):
+        FrozenReadingGate(hold_s=0.0)
 
 
 def test_integrates_power_when_no_energy_counter() -> None:

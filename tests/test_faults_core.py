@@ -23,7 +23,6 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from emplan_mav.core.energy.battery import BatteryEstimator
 from emplan_mav.core.energy.estimator import UpdateOutcome
@@ -173,14 +172,17 @@ def test_dropout_every_step_is_conservative() -> None:
 # ----------------------------------------------------------------------------- stuck
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a frozen voltage/current reading is not detected (no check for a noiseless sensor): "
-    "the filters keep shrinking their variance (sigma ~5 J below the fault-free one 20 s "
-    "into the fault) and the frozen voltage drags the SoC: 1 s after the fault the budget "
-    "is ~240 J above; treat N identical readings from a noisy sensor as a dropout"))
 def test_stuck_reading_widens_sigma() -> None:
+    # A frozen monitor is a dropout from its first repeat (FrozenReadingGate): without the
+    # gate the filters grew confident on the frozen value (sigma ~5 J below the fault-free
+    # one 20 s in) and the budget was ~240 J above it 1 s after the fault.
     _assert_conservative(_fly("stuck", QUERIES_S[1]), sigma=True)
-    _assert_conservative(_fly("stuck", QUERIES_S[2]), sigma=True)
+    p = _fly("stuck", QUERIES_S[2])
+    _assert_conservative(p, sigma=True)
+    gate = p.engine.frozen_gate  # the engine as it is at the end of the flight
+    assert gate.stuck_events == 1
+    assert not gate.frozen
+    assert gate.dropped >= (FAULT_S - gate.hold_s) / DT_S
 
 
 # ----------------------------------------------------------------------------- spikes
@@ -197,24 +199,23 @@ def test_current_spike_is_conservative() -> None:
     _assert_conservative(_fly("current_spikes", QUERIES_S[1]))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BatteryEstimator has no gate: one 80 A current sample puts the cut-off SoC (computed "
-    "from the instantaneous current) above the pack's full voltage, so usable energy "
-    "collapses from ~220 kJ to ~0 until the next sample (a false 'battery empty' that "
-    "makes the plan infeasible); gate the current like the power, or low-pass it for "
-    "the cut-off"))
 def test_single_current_spike_does_not_empty_the_battery() -> None:
+    # Ungated, one 80 A sample put the cut-off SoC above full: usable ~220 kJ -> ~0.
     p = _fly("current_spikes", QUERIES_S[1])  # the last sample is a spike
     assert p.faulty.usable_energy_j > 0.9 * p.clean.usable_energy_j
+    b = p.engine._battery_state
+    assert b is not None
+    assert b.current_gated >= FAULT_S / 2 / SPIKE_EVERY_S
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BatteryEstimator's voltage update has no innovation gate: +3 V single-sample spikes "
-    "pull the SoC up: the budget is ~100 J above the fault-free one during the spikes "
-    "and ~170 J above 1 s after them; gate (v + I·R) innovations at a few "
-    "sigma as EnergyEstimator does"))
 def test_voltage_spikes_are_conservative() -> None:
-    _assert_conservative(_fly("voltage_spikes", QUERIES_S[1]))
+    # Ungated, +3 V spikes pulled the SoC up: the budget was ~100 J above the fault-free one.
+    p = _fly("voltage_spikes", QUERIES_S[1])
+    _assert_conservative(p)
+    b = p.engine._battery_state
+    assert b is not None
+    assert b.voltage_gated >= FAULT_S / 2 / SPIKE_EVERY_S
+    _assert_conservative(_fly("voltage_spikes", QUERIES_S[2]))
 
 
 # ----------------------------------------------------------------------------- reset

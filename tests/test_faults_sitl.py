@@ -324,14 +324,25 @@ def test_battery_dropout_stuck_spikes_and_reboot(battery_flight: BatteryFlight) 
     assert all(b <= a + 1.0 for a, b in itertools.pairwise(usable)), usable
     assert usable[0] - usable[-1] > 1000.0, usable  # ~18 s at ~90 W taken off
     assert len({round(s["engine"]["usable_energy_j"]) for s in rec}) > 3
-    # stuck and spikes: the daemon goes on guiding; with a stuck monitor its usable energy
-    # stays plausible (a status taken just after a current spike can read 0 J: see
-    # test_faults_core.test_single_current_spike_does_not_empty_the_battery)
+    # stuck: detected within 2 s and then treated as a dropout (usable energy taken off at
+    # the estimated power, never up), reported on the log; the daemon goes on guiding
     later = [s for s in before if 100 < s["t_s"] < 169]
-    stuck = [s for s in later if s["t_s"] < 130]
+    stuck = [s for s in later if 103 < s["t_s"] < 130]
     assert stuck
     assert all(s["guiding"] for s in later)
-    assert min(s["engine"]["usable_energy_j"] for s in stuck) > 0.5 * pre[-1]["engine"][
+    usable = [s["engine"]["usable_energy_j"] for s in stuck]
+    assert all(b <= a + 1.0 for a, b in itertools.pairwise(usable)), usable
+    assert usable[0] - usable[-1] > 1000.0, usable
+    assert st["engine"]["battery_stuck_events"] == 1
+    assert st["engine"]["battery_dropped"] >= 27 * 10  # BATTERY_STATUS at 10 Hz
+    assert "battery monitor stuck" in f.rig.log()
+    assert "battery monitor reads again" in f.rig.log()
+    # spikes (+60 A): held out by the battery estimator's gate, so no status reads a false
+    # "empty" (before the gate, one taken just after a spike read 0 J)
+    assert st["engine"]["battery_current_gated"] >= 4
+    spikes = [s for s in later if 139 < s["t_s"] < 152]
+    assert spikes
+    assert min(s["engine"]["usable_energy_j"] for s in spikes) > 0.8 * pre[-1]["engine"][
         "usable_energy_j"]
     # after the reboot: the link is up and the daemon guides on the new clock
     after = samples[f.reboot_index:]
@@ -406,20 +417,15 @@ def test_flood_keeps_guidance_at_25_hz_and_memory_flat(rig: Rig) -> None:
           f"{cpu_pct:.0f} %, RSS {rss} kB")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Daemon.on_datagram adopts the first system whose component 1 sends an autopilot "
-    "HEARTBEAT when vehicle_system_id is not configured: another system's heartbeat heard "
-    "before the vehicle's (here in a flood from t = 0; a second aircraft or a spoofer on an "
-    "unsigned link) captures the daemon for good - the codec then drops the real vehicle as "
-    "other_system, the link never comes up and the foreign MANUAL mode is reported; make "
-    "vehicle_system_id required (or 1 by default), or adopt only a system heard steadily "
-    "and re-adopt when it falls silent while another streams"))
+# Before vehicle_system_id defaulted to 1, the first autopilot heartbeat heard was adopted:
+# a flood of another system's heartbeats from t = 0 captured the daemon for good (the real
+# vehicle was then dropped as other_system and the link never came up).
 def test_a_foreign_autopilot_heard_first_does_not_capture_the_daemon(rig: Rig) -> None:
     rig.start({"floods": [{"at_s": 0.0, "duration_s": 5.0, "rate_hz": 500.0}]},
               speedup=2.0, duration_s=120.0)
-    st = rig.wait(lambda s: s["t_s"] > 0.0 or s["vehicle_system_id"] is not None, 30,
-                  "a vehicle")
+    rig.wait(lambda s: s["t_s"] > 0.0, 30, "vehicle time")
     time.sleep(6.0)  # the flood is over: the vehicle alone is streaming
     st = rig.status()
     assert st["vehicle_system_id"] == 1, st["vehicle_system_id"]
     assert st["link_up"]
+    assert st["codec"]["other_system"] > 100  # the foreign heartbeats came, and were dropped

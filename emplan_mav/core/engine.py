@@ -21,7 +21,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams, BatteryState
+from emplan_mav.core.energy.battery import (
+    BatteryEstimator,
+    BatteryParams,
+    BatteryState,
+    FrozenReadingGate,
+)
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator, EstimatorParams
 from emplan_mav.core.guidance.frames import LocalFrame
@@ -110,9 +115,18 @@ class StageCut:
     shortfall_j: float
 
 
+@dataclass(frozen=True, slots=True)
+class BatteryMonitorStuck:
+    """The battery monitor repeats one reading (stuck: its samples are now dropped), or,
+    with ``stuck=False``, it reads again."""
+
+    t_s: float
+    stuck: bool
+    dropped: int
+
+
 Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
-         | StageCut
-         | MissionSwapped)
+         | StageCut | MissionSwapped | BatteryMonitorStuck)
 
 
 # ----------------------------------------------------------------------------------------
@@ -162,6 +176,11 @@ class EngineStatus:
     qos: dict[str, float]
     tee: dict[str, float]
     stages_cut: int = 0  # stages ended early to keep the reserve
+    battery_stuck_events: int = 0  # times the battery monitor froze
+    battery_dropped: int = 0  # its repeated samples dropped
+    battery_current_gated: int = 0  # current / voltage spikes held out
+    battery_voltage_gated: int = 0
+    battery_records_empty: int = 0  # samples with every field unknown
 
 
 @dataclass(slots=True)
@@ -291,6 +310,7 @@ class MissionEngine:
         self.battery = BatteryEstimator(battery_params(mission.battery))
         self._battery_state: BatteryState | None = None
         self.battery_records_empty = 0
+        self.frozen_gate = FrozenReadingGate()
         self.stages_cut = 0
         self._cut_requested = False
         self._guard_strikes = 0
@@ -362,15 +382,24 @@ class MissionEngine:
     # -- telemetry in -------------------------------------------------------------------
     def on_battery(self, rec: BatteryRecord) -> list[Event]:
         self._tick(rec.t_s)
+        # A stuck monitor's repeats are held back, then dropped: a dropout, not news.
+        gate = self.frozen_gate
+        was = gate.frozen
+        for admitted in gate.admit(rec):
+            self._battery_sample(admitted)
+        if gate.frozen != was:
+            return [BatteryMonitorStuck(rec.t_s, gate.frozen, gate.dropped)]
+        return []
+
+    def _battery_sample(self, rec: BatteryRecord) -> None:
         self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
             # and the last real sample's time must stay, so its age is accounted for
             self.battery_records_empty += 1
-            return []
+            return
         self._battery_state = self.battery.update(rec)
-        return []
 
     def on_nav(self, rec: NavRecord) -> list[Event]:
         self._tick(rec.t_s)
@@ -912,6 +941,7 @@ class MissionEngine:
         flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
         predicted = flight_j + self.compute_power_w() * remaining
         usable, std = self._usable(t_s)
+        b = self._battery_state
         return EngineStatus(
             t_s=t_s, mission=self.mission.name, active=self.active, complete=self.complete,
             stage=self.stage.name, stage_index=self.stage_index,
@@ -919,7 +949,12 @@ class MissionEngine:
             margin_j=usable - self.mission.battery.reserve_j - predicted,
             flight_power_w=est.flight_power_w, period_s=est.period_s,
             plan_status="none" if p is None else p.status.value,
-            qos=dict(self._qos), tee=dict(self._tee_now), stages_cut=self.stages_cut)
+            qos=dict(self._qos), tee=dict(self._tee_now), stages_cut=self.stages_cut,
+            battery_stuck_events=self.frozen_gate.stuck_events,
+            battery_dropped=self.frozen_gate.dropped,
+            battery_current_gated=0 if b is None else b.current_gated,
+            battery_voltage_gated=0 if b is None else b.voltage_gated,
+            battery_records_empty=self.battery_records_empty)
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

@@ -8,7 +8,7 @@ YAML values, lists and mappings are accepted. Command-line flags override the fi
 Example (``systemd/emplan-mav.yaml``)::
 
     connection: udpin:0.0.0.0:14550
-    vehicle_system_id: 1          # optional: default = the first autopilot heard
+    vehicle_system_id: 1          # the autopilot's SYSID_THISMAV (default 1)
     system_id: null               # our MAVLink system id; default = the vehicle's
     component_id: 191             # MAV_COMP_ID_ONBOARD_COMPUTER
     mission: /etc/emplan-mav/mission.yaml
@@ -56,7 +56,9 @@ class DaemonConfig:
     state_dir: Path
     control_socket: Path
     system_id: int | None = None  # None: the vehicle's
-    vehicle_system_id: int | None = None  # None: the first autopilot heard
+    # The vehicle's MAVLink system id (ArduPilot's SYSID_THISMAV, default 1). Never
+    # guessed from the first heartbeat heard: a second aircraft or a spoofer would win.
+    vehicle_system_id: int = 1
     component_id: int = 191
     guidance: str = "roll"
     sinks: dict[str, PublishSpec] = field(default_factory=dict)
@@ -147,7 +149,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         connection=connection, mission=mission, state_dir=state_dir,
         control_socket=control_socket,
         system_id=_opt_int(root, "system_id", 1, 255),
-        vehicle_system_id=_opt_int(root, "vehicle_system_id", 1, 255),
+        vehicle_system_id=_opt_int(root, "vehicle_system_id", 1, 255) or 1,
         component_id=191 if comp is None else comp.int_(min=1, max=255),
         guidance="roll" if guidance is None else guidance.choice(GUIDANCE_MODES),
         sinks=sinks,

@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from emplan_mav.core.engine import (
+    BatteryMonitorStuck,
     Event,
     GuidanceCommand,
     MissionComplete,
@@ -107,7 +108,6 @@ from emplan_mav.shell.sinks import QosPublisher, SinkReport
 log = logging.getLogger("emplan_mav.daemon")
 
 PLANE_MODE_GUIDED = 15
-MAV_AUTOPILOT_INVALID = 8
 MAV_COMP_ID_AUTOPILOT1 = 1
 GUIDANCE_RATE_HZ = 25.0
 SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 3, 4, 5, 6
@@ -394,10 +394,10 @@ class Daemon:
         self.clock = VehicleTimer()  # every time-carrying vehicle message
         self.nav_clock = VehicleTimer()  # position messages only: guidance wakes on these
         self.monitor = LinkMonitor(cfg.link_timeout_s)
-        self.vehicle_system_id: int | None = cfg.vehicle_system_id
-        self.system_id: int | None = cfg.system_id or cfg.vehicle_system_id
+        self.vehicle_system_id: int = cfg.vehicle_system_id
+        self.system_id: int = cfg.system_id or cfg.vehicle_system_id
         self.signing = _signing_config(cfg)
-        self.codec = self._make_codec(self.system_id or 1)
+        self.codec = self._make_codec(self.system_id)
         self.decoder = Decoder(vehicle_system_id=self.vehicle_system_id)
         self.link: Link | None = None
         self.tlog: TlogWriter | None = None
@@ -430,9 +430,9 @@ class Daemon:
     # -------------------------------------------------------------- construction helpers
 
     def _make_codec(self, system_id: int) -> Codec:
-        accept = None if self.vehicle_system_id is None else [self.vehicle_system_id]
         return Codec(system_id=system_id, component_id=self.cfg.component_id,
-                     accept_systems=accept, signing=self.signing, datagram=True)
+                     accept_systems=[self.vehicle_system_id], signing=self.signing,
+                     datagram=True)
 
     def _make_publisher(self, mission: Mission) -> QosPublisher:
         return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks)
@@ -447,7 +447,7 @@ class Daemon:
             self.tlog.write(frame)
 
     def _target(self) -> int:
-        return self.vehicle_system_id or 1
+        return self.vehicle_system_id
 
     def _send_param_set(self, component_id: int, param_id: str, value: float) -> None:
         if self.link_up:
@@ -636,10 +636,6 @@ class Daemon:
         for msg in self.codec.feed(data):
             if self.tlog is not None:
                 self.tlog.write(msg.frame)
-            if (self.vehicle_system_id is None and msg.name == "HEARTBEAT"
-                    and msg.component_id == MAV_COMP_ID_AUTOPILOT1
-                    and int(msg.get("autopilot")) != MAV_AUTOPILOT_INVALID):
-                self._adopt_vehicle(msg.system_id)
             for item in self.decoder.decode(msg):
                 try:
                     woke |= self._dispatch(item, wall_s)
@@ -654,15 +650,6 @@ class Daemon:
                     self._streams_slow(slow)
                 woke |= self.clock.advance(t)
         return woke
-
-    def _adopt_vehicle(self, system_id: int) -> None:
-        self.vehicle_system_id = system_id
-        self.decoder.vehicle_system_id = system_id
-        if self.system_id is None:
-            self.system_id = system_id
-        self.codec = self._make_codec(self.system_id)
-        log.info("vehicle found", extra={"vehicle_system_id": system_id,
-                                         "system_id": self.system_id})
 
     def _dispatch(self, item: object, wall_s: float) -> bool:
         e = self.engine
@@ -703,7 +690,7 @@ class Daemon:
             # a rebooted autopilot is back at its default stream intervals: ask again, with
             # a fresh budget of re-requests for the new boot
             self._rate_requests = 0
-            if self.link is not None and self.vehicle_system_id is not None:
+            if self.link is not None:
                 self.request_streams()
         return False
 
@@ -798,6 +785,16 @@ class Daemon:
                                 f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
             elif isinstance(ev, MissionSwapped):
                 self._swapped(ev)
+            elif isinstance(ev, BatteryMonitorStuck):
+                if ev.stuck:
+                    log.warning("battery monitor stuck: its samples are dropped",
+                                extra={"t_s": ev.t_s, "dropped": ev.dropped})
+                    self.statustext("battery monitor stuck: planning on the model",
+                                    SEV_WARNING)
+                else:
+                    log.info("battery monitor reads again",
+                             extra={"t_s": ev.t_s, "dropped": ev.dropped})
+                    self.statustext("battery monitor reads again")
         if events:
             self._publish_qos(events[-1].t_s)
 
