@@ -242,3 +242,53 @@ def test_reserve_guard_cuts_the_survey_short() -> None:
     assert isinstance(planned.events[-1], MissionComplete)
     assert planned.engine.stages_cut == 1
     assert m.battery.capacity_j - planned.energy_used_j >= m.battery.reserve_j
+
+
+@pytest.mark.parametrize("policy", ["floor", "mpc"])
+def test_endurance_flies_the_floor_from_the_start(policy: Policy) -> None:
+    """``floor`` (the tables' endurance bound) and ``mpc`` in ``max_endurance`` mode fly
+    minimum QoS and the least-power ellipse from t = 0, before any plan; ``static`` flies
+    maximum QoS at the nominal ellipse."""
+    m = parse_mission((REPO / "missions" / "endurance-jetson.yaml").read_text(), source="test")
+    engine = MissionEngine(m, policy=policy)
+    assert engine.qos_now() == {"detector.fps": 2.0}
+    # energy_w_per_unit < 0 for both semi-axes: the largest ellipse costs least
+    assert engine._tee_target == {"survey.a_m": 240.0, "survey.b_m": 170.0}
+    static = MissionEngine(m, policy="static")
+    assert static.qos_now() == {"detector.fps": 10.0}
+    assert static._tee_target == {"survey.a_m": 220.0, "survey.b_m": 160.0}
+    # a finish_mission mission is not affected: mpc starts at the QoS defaults
+    agri = MissionEngine(_mission(600.0, 5000.0), policy="mpc")
+    assert agri.qos_now() == {"detector.fps": 10.0}
+
+
+def test_endurance_gains_from_the_time_to_the_reserve() -> None:
+    from emplan_mav.shell.runreport import endurance_gains
+
+    # 100 W against 95 W: the same energy lasts 100/95 as long, 3.16 min more per hour
+    figs = {"mpc": {"first_stage_power_w": 95.5}, "static": {"first_stage_power_w": 100.0},
+            "floor": {"first_stage_power_w": 95.0}}
+    g = endurance_gains(figs)
+    assert g["gain_min_per_h"] == pytest.approx(60.0 * (100.0 / 95.5 - 1.0))
+    assert g["bound_gain_min_per_h"] == pytest.approx(60.0 * (100.0 / 95.0 - 1.0))
+    assert g["fraction_of_bound"] == pytest.approx((100.0 / 95.5 - 1.0) / (100.0 / 95.0 - 1.0))
+    assert endurance_gains({"mpc": {"first_stage_power_w": 95.0}})["gain_min_per_h"] is None
+
+
+def test_max_endurance_loiters_until_the_reserve_then_lands() -> None:
+    """max_endurance: the loiter (longer than the pack lasts) is ended by the reserve guard,
+    the landing is flown and the reserve is intact; the loiter lasts most of what the pack
+    allows at the floor's power (not ended early out of caution alone)."""
+    m = parse_mission((REPO / "missions" / "endurance-jetson.yaml").read_text(), source="test")
+    f = _fly(m, wind_ne=(2.0, 0.0), max_t_s=3000.0)
+    cuts = [e for e in f.events if isinstance(e, StageCut)]
+    assert len(cuts) == 1
+    assert cuts[0].stage == "loiter"
+    assert isinstance(f.events[-1], MissionComplete)
+    assert set(q for _, q in f.qos_log) <= {2.0}
+    left_j = m.battery.capacity_j - f.energy_used_j
+    assert left_j >= m.battery.reserve_j
+    # the floor's mean power here is about 84 W (80 W flight + 4.8 W): the pack allows
+    # (capacity - reserve) / 84 W of flight; the guard keeps a robust margin on top
+    allowed_s = (m.battery.capacity_j - m.battery.reserve_j) / (f.energy_used_j / f.t_end_s)
+    assert f.t_end_s > 0.9 * allowed_s, (f.t_end_s, allowed_s, left_j - m.battery.reserve_j)

@@ -191,12 +191,15 @@ class _Nav:
     alt_rel_m: float
 
 
-Policy = Literal["mpc", "static", "greedy"]
+Policy = Literal["mpc", "static", "greedy", "floor"]
 #: ``mpc``: the robust MPC over the rest of the mission (the product);
 #: ``static``: maximum QoS and nominal path, no planning (today's state of practice);
 #: ``greedy``: the draft paper's scheme, QoS by a short-horizon MPC on a proportional
-#: share of the energy, path parameters stepped by a drain-time check (a baseline).
-POLICIES: tuple[str, ...] = ("mpc", "static", "greedy")
+#: share of the energy, path parameters stepped by a drain-time check (a baseline);
+#: ``floor``: every QoS at the mission's minimum value and every path parameter at its
+#: least-power bound from the start, no planning: the endurance bound the power tables
+#: allow (a yardstick for ``max_endurance``).
+POLICIES: tuple[str, ...] = ("mpc", "static", "greedy", "floor")
 #: the greedy baseline's MPC horizon (the draft planned QoS over 6 s)
 GREEDY_HORIZON_S = 6.0
 #: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
@@ -305,6 +308,7 @@ class MissionEngine:
         if policy not in POLICIES:
             raise ValueError(f"unknown policy {policy!r} (expected one of {POLICIES})")
         self.policy: Policy = policy
+        self._plan: Plan | None = None
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
@@ -327,7 +331,6 @@ class MissionEngine:
         self._airspeed_mps: float | None = None
         self._wind_ne_mps = np.zeros(2)
         self._last_t_s = 0.0
-        self._plan: Plan | None = None
         self._plan_t0_s = 0.0
         self._plan_edges_s = np.zeros(0)
         self._problem_edges_s = np.zeros(0)
@@ -355,8 +358,7 @@ class MissionEngine:
             for t in p.tunables:
                 self._tee_now[f"{p.name}.{t.name}"] = t.nominal
         self._tee_target = dict(self._tee_now)
-        if self.policy == "static":
-            self._apply_static(mission.stages[0])
+        self._apply_fixed(mission.stages[0])
         self._z_alpha = z_for_confidence(mission.planner.confidence)
 
     @property
@@ -496,8 +498,7 @@ class MissionEngine:
                 events.append(MissionComplete(t_s, self.mission.name))
             else:
                 events.append(StageChanged(t_s, previous, self.stage.name))
-                if self.policy == "static":
-                    self._apply_static(self.stage)
+                self._apply_fixed(self.stage)
                 self._next_plan_t_s = t_s  # re-plan at once for the new stage
                 self._update_period(t_s)
         return events
@@ -545,7 +546,7 @@ class MissionEngine:
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
-        return (self.policy != "static" and self.active and not self.complete
+        return (self.policy in ("mpc", "greedy") and self.active and not self.complete
                 and t_s >= self._next_plan_t_s and self.estimator_ready(t_s))
 
     def estimator_ready(self, t_s: float) -> bool:
@@ -558,10 +559,30 @@ class MissionEngine:
         return (self.estimator.estimate(max(t_s, self._last_t_s)).learned
                 or t_s - self._activated_t_s >= em.learn_window_s)
 
-    def _apply_static(self, stage: StageSpec) -> None:
-        """Static baseline: every QoS at the stage's maximum, tunables at nominal."""
+    def _apply_fixed(self, stage: StageSpec) -> None:
+        """The settings of the policies that do not plan, at the start of ``stage``.
+
+        ``static``: every QoS at the stage's maximum, tunables at nominal. ``floor``, and
+        ``mpc`` in ``max_endurance`` mode until its first plan (whose QoS and path it is
+        anyway): every QoS at the minimum value, tunables at their least-power bound.
+        """
+        m = self.mission
+        if self.policy == "static":
+            for name in self.qos_names:
+                self._qos[name] = m.bound(stage, name).max
+            return
+        if not (self.policy == "floor" or (self.policy == "mpc" and self._plan is None
+                                           and m.objective.mode is PlannerMode.MAX_ENDURANCE)):
+            return
         for name in self.qos_names:
-            self._qos[name] = self.mission.bound(stage, name).max
+            b = m.bound(stage, name)
+            self._qos[name] = b.min if m.objective.weights.get(name, 1.0) >= 0 else b.max
+        path = m.paths[stage.path]
+        for t in path.tunables:
+            name = f"{path.name}.{t.name}"
+            b = m.bound(stage, name)
+            if t.energy_w_per_unit:
+                self._tee_target[name] = b.min if t.energy_w_per_unit > 0 else b.max
 
     def greedy_step(self, t_s: float) -> list[Event]:
         """The greedy baseline's planning step (the draft's scheme, see ``POLICIES``)."""
@@ -817,6 +838,11 @@ class MissionEngine:
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
             events += self._reserve_guard(t_s, plan_)
+        elif (self.mission.objective.mode is PlannerMode.MAX_ENDURANCE
+              and plan_.status is PlanStatus.OPTIMAL):
+            # Endurance: stay in the stage while one more step of it and the later stages
+            # (the landing) still fit the budget; then go on with the reserve intact.
+            events += self._reserve_guard(t_s, plan_)
         else:
             self._guard_strikes = 0
             if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
@@ -840,7 +866,10 @@ class MissionEngine:
         later = np.array([st is not current for st in self._problem_stage_of])
         e_later = float(np.sum(plan_.energy_j[later]))
         need = float(plan_.energy_j[0]) + e_later
-        if later[0] or need <= float(prob.budget_j[-1]):
+        # the budget as tightened for that much flying: one step, then the later stages
+        # (not the horizon's end, which in max_endurance lies far beyond the landing)
+        budget = float(prob.budget_j[min(int(later.sum()) + 1, plan_.n_steps) - 1])
+        if later[0] or need <= budget:
             self._guard_strikes = 0
             return []
         # a shortfall must persist over several plans before the stage is given up
@@ -850,7 +879,7 @@ class MissionEngine:
         self._guard_strikes = 0
         self._cut_requested = True
         self.stages_cut += 1
-        return [StageCut(t_s, current.name, need - float(prob.budget_j[-1]))]
+        return [StageCut(t_s, current.name, need - budget)]
 
     def _current_tee_names(self) -> tuple[str, ...]:
         names: list[str] = []

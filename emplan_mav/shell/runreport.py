@@ -19,7 +19,7 @@ from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.evaluation import score
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.mission.derived import summarize
-from emplan_mav.core.mission.model import Mission
+from emplan_mav.core.mission.model import Mission, PlannerMode
 from emplan_mav.core.planner.mpc import plan_oracle
 from emplan_mav.core.records import NavRecord
 
@@ -73,6 +73,18 @@ def _energy_between(truth_t: np.ndarray, truth_e: np.ndarray, t0: float, t1: flo
     return float(np.interp(t1, truth_t, truth_e) - np.interp(t0, truth_t, truth_e))
 
 
+def _stage_power_w(run: dict[str, list[str]], stage: str, truth_t: np.ndarray,
+                   truth_e: np.ndarray) -> float | None:
+    """True mean power while ``stage`` was flown (its first and last active rows)."""
+    t = floats(run, "t_s")
+    sel = np.flatnonzero((floats(run, "active") > 0.5)
+                         & np.array([s == stage for s in run["stage"]]))
+    if sel.size < 2 or t[sel[-1]] <= t[sel[0]]:
+        return None
+    t0, t1 = float(t[sel[0]]), float(t[sel[-1]])
+    return _energy_between(truth_t, truth_e, t0, t1) / (t1 - t0)
+
+
 def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     """The per-flight figures of ``summary.json``."""
     run = read_csv(logs.folder / "run.csv")
@@ -92,9 +104,19 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     t0, t1 = window
     cut = floats(run, "stages_cut")
     stages_cut = int(cut[-1]) if cut.size and math.isfinite(cut[-1]) else 0
-    # completed: every stage flown to its end (a stage cut short to keep the reserve is not)
-    completed = bool(complete.size and complete[-1] > 0.5) and stages_cut == 0
+    # completed: every stage flown to its end (a stage cut short to keep the reserve is not,
+    # except in max_endurance, where the loiter is meant to end so)
+    endurance = mission.objective.mode is PlannerMode.MAX_ENDURANCE
+    completed = bool(complete.size and complete[-1] > 0.5) and (stages_cut == 0 or endurance)
     reserve_left = float(remaining_wh[-1])
+    # endurance: when the pack's true remaining energy first reached the reserve
+    below = np.flatnonzero(remaining_wh <= mission.battery.reserve_wh)
+    reserve_reached_s: float | None = None
+    if below.size and below[0] > 0:
+        k = int(below[0])
+        t_cross = float(np.interp(mission.battery.reserve_wh, remaining_wh[k - 1:k + 1][::-1],
+                                  tt[k - 1:k + 1][::-1]))
+        reserve_reached_s = t_cross - float(tt[0])
     out.update(
         completed=completed,
         stages_cut=stages_cut,
@@ -104,6 +126,8 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
         reserve_left_wh=reserve_left,
         reserve_required_wh=mission.battery.reserve_wh,
         reserve_violated=bool(reserve_left < mission.battery.reserve_wh),
+        reserve_reached_s=reserve_reached_s,
+        first_stage_power_w=_stage_power_w(run, mission.stages[0].name, tt, energy_j),
         failsafe=bool(truth.get("mode") and truth["mode"][-1] not in ("GUIDED", "LOITER")),
     )
     # mission value from the decisions the daemon published
@@ -193,7 +217,30 @@ def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any
         if v.get("mission_value") is not None and oracle:
             v["value_ratio"] = v["mission_value"] / oracle
     out["mission"] = mission.name
+    if mission.objective.mode is PlannerMode.MAX_ENDURANCE:
+        out["endurance"] = endurance_gains(figures)
     return out
+
+
+def endurance_gains(figures: dict[str, dict[str, Any]]) -> dict[str, float | None]:
+    """Flight time gained over ``static`` on the same energy, in minutes per hour of its
+    flight, for the planner and for the ``floor`` bound (when flown), and the planner's
+    share of the bound.
+
+    On the same usable energy the flight time is inversely proportional to the mean power,
+    so the gain is ``60 (P_static / P - 1)``, with ``P`` the true mean power over the loiter
+    (the first stage). This compares what each policy controls, its power draw, whatever
+    decides the end of its flight (the planner lands with the reserve and its robust margin
+    intact, ``static`` and ``floor`` fly on to the autopilot's failsafe).
+    """
+    def gain(policy: str) -> float | None:
+        p = figures.get(policy, {}).get("first_stage_power_w")
+        p0 = figures.get("static", {}).get("first_stage_power_w")
+        return None if not p or not p0 else 60.0 * (p0 / p - 1.0)
+
+    mpc, bound = gain("mpc"), gain("floor")
+    return {"gain_min_per_h": mpc, "bound_gain_min_per_h": bound,
+            "fraction_of_bound": (mpc / bound if mpc is not None and bound else None)}
 
 
 def _fmt(v: Any) -> str:
@@ -217,6 +264,14 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    gains = summary.get("endurance")
+    if gains is not None:
+        power = ", ".join(f"{name} {_fmt(fig.get('first_stage_power_w'))} W"
+                          for name, fig in rows)
+        lines += ["", f"Mean power over the loiter: {power}. Gained over static: planner "
+                  f"{_fmt(gains['gain_min_per_h'])} min/h, the tables' bound (`floor`) "
+                  f"{_fmt(gains['bound_gain_min_per_h'])} min/h, fraction of the bound "
+                  f"{_fmt(gains['fraction_of_bound'])}."]
     figs = _figures(mission, flights, out_dir)
     if figs:
         lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]

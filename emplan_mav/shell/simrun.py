@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_MISSION = Path("missions") / "agriculture.yaml"
 DEFAULT_SCENARIO = "default"
-POLICIES = ("mpc", "static", "greedy")
+POLICIES = ("mpc", "static", "greedy", "floor")
 #: a speed-up at which the daemon keeps up with the telemetry on a 2-core machine
 DEFAULT_SPEEDUP = 10.0
 #: wall-clock allowance per simulated second at the requested speed-up, plus start-up
@@ -181,7 +181,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
     parser.add_argument("--baselines", default="static,greedy",
                         help="comma-separated baselines to fly besides the planner "
-                             "(static, greedy; empty for none)")
+                             "(static, greedy, floor; empty for none)")
     parser.add_argument("--max-sim-s", type=float, default=None, metavar="S",
                         help="stop a flight after S simulated seconds (default: mission time "
                              "+ 50 %%)")
@@ -208,7 +208,8 @@ def run(args: argparse.Namespace) -> int:
     baselines = [b for b in args.baselines.split(",") if b]
     for b in baselines:
         if b not in POLICIES[1:]:
-            sys.stderr.write(f"error: unknown baseline {b!r} (expected static, greedy)\n")
+            sys.stderr.write(f"error: unknown baseline {b!r} (expected one of "
+                             f"{', '.join(POLICIES[1:])})\n")
             return 2
     flights: list[FlightLogs] = []
     for policy in ["mpc", *baselines]:
