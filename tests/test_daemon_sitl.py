@@ -108,9 +108,8 @@ class Flight:
         return out
 
 
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
-    root = tmp_path_factory.mktemp("sitl")
+def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
+    """The SITL at speed-up 10 in GUIDED and the daemon on it, stopped at the end."""
     (root / "mission.yaml").write_text(_mission_text())
     scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
     (root / "scenario.yaml").write_text(
@@ -118,7 +117,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
     port = _free_udp_port()
     (root / "daemon.yaml").write_text(
         f"connection: udpin:127.0.0.1:{port}\nmission: mission.yaml\nstate_dir: state\n"
-        "tlog: state/flight.tlog\ncheckpoint_period_s: 2\n")
+        f"tlog: state/flight.tlog\ncheckpoint_period_s: 2\nguidance: {guidance}\n")
     sitl_log = (root / "sitl.log").open("wb")
     sitl = subprocess.Popen(
         [sys.executable, "-c", _SITL, "--scenario", str(root / "scenario.yaml"), "--speedup",
@@ -138,6 +137,11 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
                     p.kill()
                     p.wait()
         sitl_log.close()
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
+    yield from _fly(tmp_path_factory.mktemp("sitl"))
 
 
 def _vehicle_times(frames: list[Any]) -> np.ndarray:
@@ -167,8 +171,8 @@ def test_heartbeat_and_roll_stream(flight: Flight) -> None:
     assert streams["BATTERY_STATUS"] >= 5.0
 
 
-def test_converges_to_the_ellipse(flight: Flight) -> None:
-    status = flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+def _ellipse_errors_m(flight: Flight, status: dict[str, Any], after_ms: int) -> list[float]:
+    """Distance of each vehicle position after ``after_ms`` to the ellipse as sized now."""
     mission = load_mission(flight.root / "mission.yaml")
     engine = MissionEngine(mission)
     tee = engine.tees["survey"]
@@ -178,12 +182,37 @@ def test_converges_to_the_ellipse(flight: Flight) -> None:
     errs = []
     for m in flight.frames():
         if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1 and m.get(
-                "time_boot_ms") > 100_000:
+                "time_boot_ms") > after_ms:
             ned = engine.frame.to_ned(m.get("lat") * 1e-7, m.get("lon") * 1e-7,
                                       m.get("alt") / 1000.0)
             errs.append(float(tee.distance_m(np.array([ned[0], ned[1]]), params)))
+    return errs
+
+
+def test_converges_to_the_ellipse(flight: Flight) -> None:
+    status = flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+    errs = _ellipse_errors_m(flight, status, 100_000)
     assert errs
     assert float(np.median(errs)) < 15.0, np.percentile(errs, [50, 90, 100])
+
+
+def test_course_mode_guides_with_change_heading(tmp_path: Path) -> None:
+    """``guidance: course``: the GVF's course goes out as MAV_CMD_GUIDED_CHANGE_HEADING
+    (COMMAND_INT), no roll stream, and the aircraft converges to the ellipse on its own
+    heading controller."""
+    for f in _fly(tmp_path, guidance="course"):
+        status = f.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+        frames = f.frames()
+        ours = [m for m in frames if m.system_id != 1 or m.component_id != 1]
+        change = [m for m in ours if m.name == "COMMAND_INT"
+                  and m.get("command") == 43002]  # MAV_CMD_GUIDED_CHANGE_HEADING
+        assert len(change) > 100
+        assert not [m for m in ours if m.name == "SET_ATTITUDE_TARGET"]
+        # HEADING_TYPE_COURSE_OVER_GROUND (0), the angle in degrees [0, 360)
+        assert all(m.get("param1") == 0 and 0.0 <= m.get("param2") < 360.0 for m in change)
+        errs = _ellipse_errors_m(f, status, 100_000)
+        assert errs
+        assert float(np.median(errs)) < 15.0, np.percentile(errs, [50, 90, 100])
 
 
 def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
