@@ -18,16 +18,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
+from control_helpers import daemon_in, serve_during, status_as
 
-from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.control import ControlServer, request
-from emplan_mav.shell.daemon import Daemon
-from emplan_mav.shell.missionfile import load_mission, read_mission_text
 
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "agriculture.yaml"
@@ -43,72 +40,21 @@ def open_dir() -> Iterator[Path]:
     shutil.rmtree(d, ignore_errors=True)
 
 
-def _daemon(state: Path) -> Daemon:
-    cfg = DaemonConfig(connection="udpin:127.0.0.1:0", mission=MISSION, state_dir=state,
-                       control_socket=state / "c.sock")
-    return Daemon(cfg, load_mission(MISSION), read_mission_text(MISSION))
-
-
-def _serve(server: ControlServer, body: Callable[[], Awaitable[None]]) -> None:
-    async def main() -> None:
-        server.open()
-        try:
-            async with asyncio.TaskGroup() as tg:
-                serving = tg.create_task(server.serve(tg))
-                try:
-                    await body()
-                finally:
-                    serving.cancel()
-        finally:
-            server.close()
-
-    asyncio.run(main())
-
-
-def _as_user(path: Path, uid: int, gid: int) -> dict[str, Any]:
-    """Fork, become uid/gid, ask for status; the outcome comes back through a pipe."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child: plain syscalls, then _exit
-        try:
-            os.setgroups([])
-            os.setgid(gid)
-            os.setuid(uid)
-            s = socket.socket(socket.AF_UNIX)
-            s.settimeout(10)
-            s.connect(str(path))
-            with contextlib.suppress(BrokenPipeError):
-                s.sendall(b'{"cmd": "status"}\n')
-            s.shutdown(socket.SHUT_WR)
-            os.write(w, s.recv(1 << 20).partition(b"\n")[0])
-        except BaseException as exc:
-            os.write(w, json.dumps({"child_error": type(exc).__name__,
-                                    "errno": getattr(exc, "errno", None)}).encode())
-        finally:
-            os._exit(0)
-    os.close(w)
-    with os.fdopen(r, "rb") as f:
-        data = f.read()
-    os.waitpid(pid, 0)
-    out: dict[str, Any] = json.loads(data)
-    return out
-
-
 @pytest.mark.skipif(not ROOT, reason="needs root to act as other users")
 def test_file_mode_stops_a_stranger_and_admits_the_group(open_dir: Path) -> None:
-    d = _daemon(open_dir)
+    d = daemon_in(open_dir)
     server = ControlServer(open_dir / "c.sock", d.on_upload, d.status_dict)
 
     async def body() -> None:
         assert (server.path.stat().st_mode & 0o777) == 0o660
-        stranger = await asyncio.to_thread(_as_user, server.path, 65534, 65534)
+        stranger = await asyncio.to_thread(status_as, server.path, 65534, 65534)
         assert stranger == {"child_error": "PermissionError", "errno": 13}
-        member = await asyncio.to_thread(_as_user, server.path, 65534, os.getgid())
+        member = await asyncio.to_thread(status_as, server.path, 65534, os.getgid())
         assert member.get("ok") is True, member
         assert member["status"]["mission"] == "agriculture-survey"
         assert server.rejected_peers == 0  # the stranger never got as far as the daemon
 
-    _serve(server, body)
+    serve_during(server, body)
 
 
 def _raw(path: Path, data: bytes, *, shut: bool = True, timeout_s: float = 10) -> bytes:
@@ -129,7 +75,7 @@ def _raw(path: Path, data: bytes, *, shut: bool = True, timeout_s: float = 10) -
 
 
 def test_overlong_header_garbage_and_unknown_commands_are_refused(tmp_path: Path) -> None:
-    d = _daemon(tmp_path)
+    d = daemon_in(tmp_path)
     server = ControlServer(tmp_path / "c.sock", d.on_upload, d.status_dict)
 
     async def body() -> None:
@@ -144,11 +90,11 @@ def test_overlong_header_garbage_and_unknown_commands_are_refused(tmp_path: Path
             assert expect in answer["error"], (data[:30], answer)
         assert d._pending_swap is None
 
-    _serve(server, body)
+    serve_during(server, body)
 
 
 def test_stalled_and_surplus_clients_are_dropped(tmp_path: Path) -> None:
-    d = _daemon(tmp_path)
+    d = daemon_in(tmp_path)
     server = ControlServer(tmp_path / "c.sock", d.on_upload, d.status_dict,
                            io_timeout_s=0.5, max_clients=2)
 
@@ -172,11 +118,11 @@ def test_stalled_and_surplus_clients_are_dropped(tmp_path: Path) -> None:
             for s in stalled:
                 s.close()
 
-    _serve(server, body)
+    serve_during(server, body)
 
 
 def test_yaml_cannot_run_code(tmp_path: Path) -> None:
-    d = _daemon(tmp_path)
+    d = daemon_in(tmp_path)
     server = ControlServer(tmp_path / "c.sock", d.on_upload, d.status_dict)
     marker = tmp_path / "pwned"
     payloads = [
@@ -200,7 +146,7 @@ def test_yaml_cannot_run_code(tmp_path: Path) -> None:
         assert d._pending_swap is None
         assert d.mission.name == "agriculture-survey"
 
-    _serve(server, body)
+    serve_during(server, body)
 
 
 def _alias_bomb(depth: int) -> str:
