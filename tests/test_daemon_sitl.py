@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -21,44 +20,27 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sitl_helpers import ENV, SITL, DaemonRun, stop
 
 from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
 from emplan_mav.core.engine import MissionEngine
 from emplan_mav.shell.control import request
-from emplan_mav.shell.link.codec import Codec
-from emplan_mav.shell.link.tlog import iter_frames
 from emplan_mav.shell.missionfile import load_mission
 
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 SPEEDUP = 10.0
-ENV = {**os.environ, "PYTHONPATH": f"{REPO}:{REPO / '.devpath'}"}
-
-_SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.ArgumentParser()\n"
-         "cli.configure(p)\nsys.exit(cli.run(p.parse_args(sys.argv[1:])))\n")
-
-
 _free_udp_port = free_udp_port
 _mission_text = functools.partial(sitl_mission_text,
                                   source=REPO / "missions" / "agriculture.yaml")
 
 
 @dataclass
-class Flight:
-    root: Path
-    port: int
-    sitl: subprocess.Popen[bytes]
-    daemon: subprocess.Popen[bytes] | None = None
+class Flight(DaemonRun):
+    """The module's flight: the daemon may be restarted (one log per start)."""
+
     logs: list[Path] = field(default_factory=list)
-
-    @property
-    def socket(self) -> Path:
-        return self.root / "state" / "control.sock"
-
-    @property
-    def tlog(self) -> Path:
-        return self.root / "state" / "flight.tlog"
 
     def start_daemon(self) -> None:
         log = self.root / f"daemon{len(self.logs)}.log"
@@ -69,43 +51,18 @@ class Flight:
                  str(self.root / "daemon.yaml")], stdout=out, stderr=subprocess.STDOUT,
                 env=ENV, cwd=self.root)
 
-    def status(self) -> dict[str, Any]:
-        answer = request(self.socket, {"cmd": "status"}, timeout_s=10)
-        assert answer["ok"], answer
-        st: dict[str, Any] = answer["status"]
-        return st
-
-    def wait_status(self, pred: Any, timeout_s: float, what: str) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
-        last: dict[str, Any] = {}
-        while time.monotonic() < deadline:
-            assert self.sitl.poll() is None, "SITL exited"
-            assert self.daemon is not None
-            assert self.daemon.poll() is None, self.log_text()
-            try:
-                last = self.status()
-            except (OSError, ValueError):
-                time.sleep(0.2)
-                continue
-            if pred(last):
-                return last
-            time.sleep(0.2)
-        pytest.fail(f"timed out waiting for {what}; last status: {last}\n{self.log_text()}")
-
-    def log_text(self) -> str:
+    def log(self) -> str:
         return "\n".join(p.read_text(errors="replace")[-3000:] for p in self.logs)
+
+    def check_alive(self) -> None:
+        assert self.sitl is not None
+        assert self.sitl.poll() is None, "SITL exited"
+        super().check_alive()
 
     def upload(self, text: str, now: bool = True) -> dict[str, Any]:
         body = text.encode()
         return request(self.socket, {"cmd": "upload", "name": "u.yaml", "size": len(body),
                                      "now": now}, body, timeout_s=20)
-
-    def frames(self) -> list[Any]:
-        codec = Codec(datagram=True)
-        out = []
-        for _, frame in iter_frames(self.tlog):
-            out.extend(codec.feed(frame))
-        return out
 
 
 def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
@@ -120,7 +77,7 @@ def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
         f"tlog: state/flight.tlog\ncheckpoint_period_s: 2\nguidance: {guidance}\n")
     sitl_log = (root / "sitl.log").open("wb")
     sitl = subprocess.Popen(
-        [sys.executable, "-c", _SITL, "--scenario", str(root / "scenario.yaml"), "--speedup",
+        [sys.executable, "-c", SITL, "--scenario", str(root / "scenario.yaml"), "--speedup",
          str(SPEEDUP), "--duration", "3000", "--out", f"udp:127.0.0.1:{port}"],
         stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
     f = Flight(root, port, sitl)
@@ -128,14 +85,7 @@ def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
     try:
         yield f
     finally:
-        for p in (f.daemon, sitl):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        stop(f.daemon, sitl)
         sitl_log.close()
 
 
@@ -150,10 +100,10 @@ def _vehicle_times(frames: list[Any]) -> np.ndarray:
 
 
 def test_heartbeat_and_roll_stream(flight: Flight) -> None:
-    st = flight.wait_status(lambda s: s["t_s"] > 60 and s["guiding"], 60, "60 s of guidance")
+    st = flight.wait(lambda s: s["t_s"] > 60 and s["guiding"], 60, "60 s of guidance")
     assert st["link_up"]
     assert st["mode"] == "GUIDED"
-    frames = flight.frames()
+    frames = flight.messages()
     ours = [m for m in frames if m.component_id == 191]
     hb = [m for m in ours if m.name == "HEARTBEAT"]
     assert hb, "no heartbeat from component 191"
@@ -180,7 +130,7 @@ def _ellipse_errors_m(flight: Flight, status: dict[str, Any], after_ms: int) -> 
     sized = status["engine"]["tee"]
     params = np.array([sized["survey.a_m"], sized["survey.b_m"]])
     errs = []
-    for m in flight.frames():
+    for m in flight.messages():
         if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1 and m.get(
                 "time_boot_ms") > after_ms:
             ned = engine.frame.to_ned(m.get("lat") * 1e-7, m.get("lon") * 1e-7,
@@ -190,7 +140,7 @@ def _ellipse_errors_m(flight: Flight, status: dict[str, Any], after_ms: int) -> 
 
 
 def test_converges_to_the_ellipse(flight: Flight) -> None:
-    status = flight.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+    status = flight.wait(lambda s: s["t_s"] > 150, 60, "150 s of flight")
     errs = _ellipse_errors_m(flight, status, 100_000)
     assert errs
     assert float(np.median(errs)) < 15.0, np.percentile(errs, [50, 90, 100])
@@ -201,8 +151,8 @@ def test_course_mode_guides_with_change_heading(tmp_path: Path) -> None:
     (COMMAND_INT), no roll stream, and the aircraft converges to the ellipse on its own
     heading controller."""
     for f in _fly(tmp_path, guidance="course"):
-        status = f.wait_status(lambda s: s["t_s"] > 150, 60, "150 s of flight")
-        frames = f.frames()
+        status = f.wait(lambda s: s["t_s"] > 150, 60, "150 s of flight")
+        frames = f.messages()
         ours = [m for m in frames if m.system_id != 1 or m.component_id != 1]
         change = [m for m in ours if m.name == "COMMAND_INT"
                   and m.get("command") == 43002]  # MAV_CMD_GUIDED_CHANGE_HEADING
@@ -221,7 +171,7 @@ def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
     answer = flight.upload(broken)
     assert not answer["ok"]
     assert "battery.cell_count" in answer["error"]
-    after = flight.wait_status(lambda s: s["setpoints"] > before["setpoints"] + 25, 20,
+    after = flight.wait(lambda s: s["setpoints"] > before["setpoints"] + 25, 20,
                                "guidance going on")
     assert after["mission"] == "sitl-survey"
     assert after["pending_swap"] is None
@@ -230,7 +180,7 @@ def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
 def test_upload_with_a_cut_budget_changes_the_payload_qos(flight: Flight) -> None:
     answer = flight.upload(_mission_text("sitl-tight", reserve=0.90), now=True)
     assert answer["ok"], answer
-    st = flight.wait_status(lambda s: s["mission"] == "sitl-tight"
+    st = flight.wait(lambda s: s["mission"] == "sitl-tight"
                             and s["engine"]["qos"]["detector.rate"] < 4.0, 40,
                             "the tight mission flying with a lower QoS")
     assert st["guiding"]
@@ -240,7 +190,7 @@ def test_upload_with_a_cut_budget_changes_the_payload_qos(flight: Flight) -> Non
     low = st["engine"]["qos"]["detector.rate"]
     while time.monotonic() < deadline:
         low = flight.status()["engine"]["qos"]["detector.rate"]
-        echoed = [m.get("param_value") for m in flight.frames()
+        echoed = [m.get("param_value") for m in flight.messages()
                   if m.name == "PARAM_VALUE" and m.component_id == 100]
         if echoed and echoed[-1] == low:
             break
@@ -263,9 +213,9 @@ def test_sighup_reload(flight: Flight) -> None:
     assert st["pending_swap"] is None
     mission_file.write_text(_mission_text("sitl-reloaded"))
     flight.daemon.send_signal(signal.SIGHUP)
-    st = flight.wait_status(lambda s: s["pending_swap"] == "sitl-reloaded"
+    st = flight.wait(lambda s: s["pending_swap"] == "sitl-reloaded"
                             or s["mission"] == "sitl-reloaded", 20, "the reloaded mission")
-    assert "reload rejected" in flight.log_text()
+    assert "reload rejected" in flight.log()
 
 
 def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
@@ -275,10 +225,10 @@ def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
     flight.daemon.send_signal(signal.SIGKILL)
     flight.daemon.wait(10)
     flight.start_daemon()
-    st = flight.wait_status(lambda s: s["guiding"] and s["setpoints"] > 25, 60,
+    st = flight.wait(lambda s: s["guiding"] and s["setpoints"] > 25, 60,
                             "the restarted daemon guiding")
     restored = st["restored_from_t_s"]
-    assert restored is not None, flight.log_text()
+    assert restored is not None, flight.log()
     assert t_kill - restored <= 3.0 + 0.5, (t_kill, restored)  # status itself is polled
     assert st["engine"]["active"]
     # the running mission, or the swap it had pending (SIGHUP above), which may take effect

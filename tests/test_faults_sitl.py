@@ -24,44 +24,28 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
+from sitl_helpers import ENV, SITL, DaemonRun, stop
 
 from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
-from emplan_mav.shell.control import request
 from emplan_mav.shell.link.codec import Codec, Message
-from emplan_mav.shell.link.tlog import iter_frames
 
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": f"{REPO}:{REPO / '.devpath'}"}
-SITL = ("import argparse, sys\nfrom emplan_sim import cli\np = argparse.ArgumentParser()\n"
-        "cli.configure(p)\nsys.exit(cli.run(p.parse_args(sys.argv[1:])))\n")
 
 
 @dataclass
-class Rig:
+class Rig(DaemonRun):
     """One SITL process and one daemon process on a fresh loopback port."""
 
-    root: Path
-    port: int
-    sitl: subprocess.Popen[bytes] | None = None
-    daemon: subprocess.Popen[bytes] | None = None
     handles: list[Any] = field(default_factory=list)
-
-    @property
-    def socket(self) -> Path:
-        return self.root / "state" / "control.sock"
-
-    @property
-    def tlog(self) -> Path:
-        return self.root / "state" / "flight.tlog"
 
     def start(self, faults: dict[str, Any] | None, *, speedup: float, duration_s: float,
               key: bytes | None = None, daemon_args: tuple[str, ...] = ()) -> None:
@@ -96,40 +80,6 @@ class Rig:
              f"udp:127.0.0.1:{self.port}", "--fault-stats", "faults.json", *key_args],
             stdout=slog, stderr=subprocess.STDOUT, env=ENV, cwd=self.root)
 
-    def status(self) -> dict[str, Any]:
-        answer = request(self.socket, {"cmd": "status"}, timeout_s=10)
-        assert answer["ok"], answer
-        st: dict[str, Any] = answer["status"]
-        return st
-
-    def wait(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float, what: str,
-             poll_s: float = 0.2) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
-        last: dict[str, Any] = {}
-        while time.monotonic() < deadline:
-            assert self.daemon is not None
-            assert self.daemon.poll() is None, self.log()
-            try:
-                last = self.status()
-            except (OSError, ValueError):
-                time.sleep(poll_s)
-                continue
-            if pred(last):
-                return last
-            time.sleep(poll_s)
-        pytest.fail(f"timed out waiting for {what}; last status: {last}\n{self.log()}")
-
-    def log(self) -> str:
-        return (self.root / "daemon.log").read_text(errors="replace")
-
-    def frames(self) -> list[tuple[float, Message]]:
-        """(wall time, message) of every frame in the daemon's tlog, sent or received."""
-        out: list[tuple[float, Message]] = []
-        codec = Codec(datagram=True)  # each tlog entry is one whole frame
-        for t, frame in iter_frames(self.tlog):
-            out.extend((t, m) for m in codec.feed(frame))
-        return out
-
     def stop_sitl(self) -> dict[str, Any]:
         if self.sitl is not None and self.sitl.poll() is None:
             self.sitl.send_signal(signal.SIGTERM)
@@ -138,14 +88,7 @@ class Rig:
         return stats
 
     def close(self) -> None:
-        for p in (self.sitl, self.daemon):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        stop(self.sitl, self.daemon)
         for h in self.handles:
             h.close()
 
