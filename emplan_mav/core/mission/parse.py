@@ -702,9 +702,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
     b = n.get("bounds")
     if b is not None:
         for key, bn in b.items():
-            if key not in variables:
-                bn.fail(f"unknown QoS or TEE parameter {key!r} (expected one of: "
-                        f"{', '.join(sorted(variables))})")
+            g = _variable(bn, key, variables)
             owner = key.partition(".")[0]
             if owner in paths and owner != path:
                 bn.fail(f"stage {name!r} flies path {path!r}, not {owner!r}")
@@ -712,7 +710,6 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
             if len(vals) != 2:
                 bn.fail("expected [min, max]")
             lo, hi = vals
-            g = variables[key]
             if lo > hi:
                 bn.fail(f"expected min <= max, got [{lo:g}, {hi:g}]")
             if lo < g.min or hi > g.max:
@@ -723,15 +720,21 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
     return StageSpec(name=name, path=path, end=end, bounds=bounds)
 
 
+def _variable(n: _Node, key: str, variables: dict[str, Bound]) -> Bound:
+    """The global bounds of the QoS or TEE parameter ``key``; an error at ``n`` if unknown."""
+    if key not in variables:
+        n.fail(f"unknown QoS or TEE parameter {key!r} (expected one of: "
+               f"{', '.join(sorted(variables))})")
+    return variables[key]
+
+
 def _objective(n: _Node, variables: dict[str, Bound]) -> ObjectiveSpec:
     mode = PlannerMode(n.req("mode").choice(("finish_mission", "max_endurance")))
     weights: dict[str, float] = {}
     w = n.get("weights")
     if w is not None:
         for key, wn in w.items():
-            if key not in variables:
-                wn.fail(f"unknown QoS or TEE parameter {key!r} (expected one of: "
-                        f"{', '.join(sorted(variables))})")
+            _variable(wn, key, variables)
             weights[key] = wn.float_(min=-100.0, max=100.0)
     n.done()
     return ObjectiveSpec(mode=mode, weights=weights)
