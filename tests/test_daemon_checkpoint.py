@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 from pathlib import Path
@@ -12,6 +13,7 @@ from emplan_mav.core.records import BatteryRecord, NavRecord
 from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.daemon import (
     CHECKPOINT_NAME,
+    PENDING_MISSION_NAME,
     Daemon,
     read_checkpoint,
     write_checkpoint,
@@ -120,3 +122,36 @@ def test_corrupted_daemon_checkpoint_starts_fresh(tmp_path: Path) -> None:
     fresh.restore_checkpoint()
     assert fresh.restored_from is None
     assert not fresh.engine.active
+
+
+def test_a_mission_waiting_for_the_stage_end_survives_a_restart(tmp_path: Path) -> None:
+    """An upload accepted for the end of the stage is kept in the state directory: after a
+    crash the resumed daemon swaps it in as it would have; once swapped it is gone, and a
+    stale one is not applied to a fresh start."""
+    d = _daemon(tmp_path)
+    _fly(d, 30.0)
+    d.clock.advance(30.0)
+    text = read_mission_text(MISSION).replace("name: agriculture-survey", "name: next-survey")
+    assert "name: next-survey" in text
+    ok, detail = asyncio.run(d.on_upload(text, "upload", False))
+    assert ok, detail
+    assert d.status_dict()["pending_swap"] == "next-survey"
+    write_checkpoint(tmp_path / CHECKPOINT_NAME, d.checkpoint_body())
+    # SIGKILL: a new process on the same state
+    fresh = _daemon(tmp_path)
+    fresh.restore_checkpoint()
+    assert fresh.restored_from == 30.0
+    assert fresh.status_dict()["pending_swap"] == "next-survey"
+    assert fresh.mission.name == "agriculture-survey"  # still flying the stage it was in
+    swapped = fresh.engine._swap(31.0)
+    fresh._events(swapped)
+    assert fresh.mission.name == "next-survey"
+    assert fresh.status_dict()["pending_swap"] is None
+    assert not (tmp_path / PENDING_MISSION_NAME).exists()
+    # a pending file left over from another flight is not applied to a fresh start
+    (tmp_path / PENDING_MISSION_NAME).write_text(text)
+    (tmp_path / CHECKPOINT_NAME).unlink()
+    cold = _daemon(tmp_path)
+    cold.restore_checkpoint()
+    assert cold.status_dict()["pending_swap"] is None
+    assert not (tmp_path / PENDING_MISSION_NAME).exists()

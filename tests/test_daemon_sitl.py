@@ -172,7 +172,7 @@ def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
     assert not answer["ok"]
     assert "battery.cell_count" in answer["error"]
     after = flight.wait(lambda s: s["setpoints"] > before["setpoints"] + 25, 20,
-                               "guidance going on")
+                        "guidance going on")
     assert after["mission"] == "sitl-survey"
     assert after["pending_swap"] is None
 
@@ -181,8 +181,8 @@ def test_upload_with_a_cut_budget_changes_the_payload_qos(flight: Flight) -> Non
     answer = flight.upload(_mission_text("sitl-tight", reserve=0.90), now=True)
     assert answer["ok"], answer
     st = flight.wait(lambda s: s["mission"] == "sitl-tight"
-                            and s["engine"]["qos"]["detector.rate"] < 4.0, 40,
-                            "the tight mission flying with a lower QoS")
+                     and s["engine"]["qos"]["detector.rate"] < 4.0, 40,
+                     "the tight mission flying with a lower QoS")
     assert st["guiding"]
     # the payload component (100) confirmed the lowered value over MAVLink
     deadline = time.monotonic() + 20
@@ -214,7 +214,7 @@ def test_sighup_reload(flight: Flight) -> None:
     mission_file.write_text(_mission_text("sitl-reloaded"))
     flight.daemon.send_signal(signal.SIGHUP)
     st = flight.wait(lambda s: s["pending_swap"] == "sitl-reloaded"
-                            or s["mission"] == "sitl-reloaded", 20, "the reloaded mission")
+                     or s["mission"] == "sitl-reloaded", 20, "the reloaded mission")
     assert "reload rejected" in flight.log()
 
 
@@ -226,7 +226,7 @@ def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
     flight.daemon.wait(10)
     flight.start_daemon()
     st = flight.wait(lambda s: s["guiding"] and s["setpoints"] > 25, 60,
-                            "the restarted daemon guiding")
+                     "the restarted daemon guiding")
     restored = st["restored_from_t_s"]
     assert restored is not None, flight.log()
     assert t_kill - restored <= 3.0 + 0.5, (t_kill, restored)  # status itself is polled

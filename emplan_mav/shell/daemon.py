@@ -17,6 +17,8 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   STATUS.
 * **checkpoint**: every ``checkpoint_period_s`` of vehicle time, an atomic write (tmp +
   fsync + rename + directory fsync) with a SHA-256 checksum; restored at start when valid.
+  The mission flying and one accepted for the end of the stage are kept beside it
+  (``active-mission.yaml``, ``pending-mission.yaml``), so a crash loses neither.
 * **heartbeat**: 1 Hz (vehicle time, and at least every wall second when the vehicle is
   silent) as MAV_TYPE_ONBOARD_CONTROLLER from component 191.
 * **watch** (wall clock, link timeouts only): link loss after 2 s without a vehicle
@@ -133,6 +135,8 @@ CHECKPOINT_FORMAT = "emplan-mav-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.json"
 ACTIVE_MISSION_NAME = "active-mission.yaml"
+#: an accepted mission waiting for the end of the stage (kept so that a crash loses nothing)
+PENDING_MISSION_NAME = "pending-mission.yaml"
 
 
 # ======================================================================== vehicle time
@@ -462,6 +466,12 @@ class Daemon:
     # -------------------------------------------------------------- startup
 
     def restore_checkpoint(self) -> None:
+        """Resume the engine from the checkpoint and re-queue the mission that was waiting
+        for the end of the stage; either that does not fit is ignored, with a log line."""
+        self._restore_engine()
+        self._restore_pending()
+
+    def _restore_engine(self) -> None:
         path = self.cfg.state_dir / CHECKPOINT_NAME
         body = read_checkpoint(path)
         if body is None:
@@ -489,6 +499,25 @@ class Daemon:
         log.info("resumed from checkpoint", extra={
             "mission": self.mission.name, "checkpoint_t_s": self.restored_from,
             "stage": self.engine.stage.name, "active": self.engine.active})
+
+    def _restore_pending(self) -> None:
+        path = self.cfg.state_dir / PENDING_MISSION_NAME
+        if not path.exists():
+            return
+        text: str | None = None
+        if self.restored_from is not None:  # pending on the flight we resume, not a new one
+            try:
+                text = read_mission_text(path)
+                mission = parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent)
+            except MissionError as exc:
+                log.warning("stored pending mission invalid: ignored", extra={"error": str(exc)})
+                text = None
+        if text is None or mission_digest(text) == mission_digest(self.mission_text):
+            path.unlink(missing_ok=True)
+            return
+        self._pending_swap = (mission, text)
+        self.engine.request_swap(mission)
+        log.info("pending mission restored", extra={"mission": mission.name})
 
     def _stored_active_mission(self, digest: object) -> tuple[Mission, str] | None:
         path = self.cfg.state_dir / ACTIVE_MISSION_NAME
@@ -813,6 +842,8 @@ class Daemon:
         try:
             _atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
                           self.mission_text.encode("utf-8"))
+            if self._pending_swap is None:
+                (self.cfg.state_dir / PENDING_MISSION_NAME).unlink(missing_ok=True)
         except OSError as exc:
             log.error("active mission not stored", extra={"error": str(exc)})
         self.checkpoint_now()
@@ -1053,6 +1084,10 @@ class Daemon:
             return False, str(exc)
         if mission_digest(text) == mission_digest(self.mission_text) and self._pending_swap is None:
             return True, f"{mission.name} is already the running mission"
+        try:  # before the swap can happen (a small file, as checkpoint_now writes)
+            _atomic_write(self.cfg.state_dir / PENDING_MISSION_NAME, text.encode("utf-8"))
+        except OSError as exc:
+            log.error("pending mission not stored", extra={"error": str(exc)})
         self._pending_swap = (mission, text)
         self.engine.request_swap(mission, now=now)
         when = "now" if now else ("at once (mission not flying)" if not self.engine.active
