@@ -21,6 +21,10 @@ battery:
   cell_count: 4
   cutoff_v: 13.2
   reserve_fraction: 0.20
+  # the campaign's packs lie anywhere within ±10 % of the label, and the OCV table is the
+  # generic one: 8 % (1 σ) makes the 95 % plan cover a 90 % pack to landing
+  # (tests/test_energy_battery.py, docs/algorithm.md §1 "Battery")
+  capacity_std_fraction: 0.08
   equivalent_circuit:
     r_internal_ohm: 0.045
     rc_pairs: [{r_ohm: 0.015, c_f: 2000.0}]

@@ -112,6 +112,37 @@ def open_circuit_energy_j(params: BatteryParams, soc: float) -> float:
     return e * params.capacity_c
 
 
+def deliverable_energy_j(params: BatteryParams, x: BatteryState, power_w: float,
+                         cutoff_v: float, steps: int = 400) -> float:
+    """Energy the pack still delivers to a constant load ``power_w`` before the loaded
+    terminal voltage reaches ``cutoff_v``: the usable energy the planner reasons about
+    (above the cutoff, net of the resistive losses at that load), from the present state
+    including its RC polarisation. About ``steps`` steps of :func:`step` (at least 1 s
+    each); the crossing step is interpolated linearly. At no load, the open-circuit energy
+    above the state of charge where the OCV equals ``cutoff_v``."""
+    oc_j = open_circuit_energy_j(params, x.soc)
+    if power_w <= 0.0:
+        lo = 0.0
+        for s_a, s_b in itertools.pairwise((0.0, *params.ocv_soc, 1.0)):
+            if params.ocv_v(s_b) <= cutoff_v:
+                lo = s_b
+            elif params.ocv_v(s_a) < cutoff_v:
+                va, vb = params.ocv_v(s_a), params.ocv_v(s_b)
+                lo = s_a + (cutoff_v - va) / (vb - va) * (s_b - s_a)
+        return max(oc_j - open_circuit_energy_j(params, lo), 0.0) if x.soc > lo else 0.0
+    dt_s = max(1.0, oc_j / power_w / steps)
+    e = 0.0
+    for _ in range(4 * steps):
+        y = step(0.0, dt_s, x, power_w, params)
+        if y.voltage_v <= cutoff_v or y.soc <= 0.0:
+            drop = x.voltage_v - y.voltage_v
+            frac = (x.voltage_v - cutoff_v) / drop if drop > 0 else 0.0
+            return e + min(max(frac, 0.0), 1.0) * (y.energy_used_j - x.energy_used_j)
+        e += y.energy_used_j - x.energy_used_j
+        x = y
+    return e
+
+
 def endurance_s(params: BatteryParams, power_w: float, cutoff_cell_v: float = 3.3,
                 dt_s: float = 1.0, soc0: float = 1.0) -> float:
     """Time until the loaded voltage reaches ``cutoff_cell_v`` per cell at constant power."""

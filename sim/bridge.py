@@ -42,6 +42,8 @@ from emplan_sim.wind import GustField
 log = logging.getLogger(__name__)
 
 FDM_RATE_HZ = 200
+#: averaging time of the power the truth log's ``usable_wh`` assumes the load keeps drawing
+MEAN_POWER_TC_S = 60.0
 TICK_S = 0.02
 SUBSTEPS = round(TICK_S * FDM_RATE_HZ)
 
@@ -94,8 +96,12 @@ class Bridge:
                  power_table: PowerTable | None = None,
                  qos_params: tuple[QosParam, ...] | None = None,
                  tap: Callable[[bytes], None] | None = None,
-                 model: str = "emx8", signing_key: bytes | None = None) -> None:
+                 model: str = "emx8", signing_key: bytes | None = None,
+                 cutoff_v: float | None = None) -> None:
         self.scenario = sc = scenario
+        #: loaded pack voltage at which the energy counts as used up, for the truth log's
+        #: ``usable_wh`` (the mission's ``cutoff_v``; 3.3 V per cell without a mission)
+        self.cutoff_v = 3.3 * sc.battery.cells if cutoff_v is None else cutoff_v
         v = sc.vehicle
         self.params = ap.AutopilotParams(
             airspeed_cruise_mps=v.airspeed_cruise_mps, airspeed_min_mps=v.airspeed_min_mps,
@@ -135,6 +141,9 @@ class Bridge:
         self.motor_power_w = 0.0
         self.payload_power_w = 0.0
         self.total_power_w = 0.0
+        self.mean_power_w = 0.0  # exponential mean over ``MEAN_POWER_TC_S``
+        self._power_acc = 0.0
+        self._power_weight = 0.0
         # what the battery monitor reports (integrated from its own noisy readings)
         self.sensed_voltage_v = self.battery.voltage_v
         self.sensed_current_a = 0.0
@@ -294,6 +303,11 @@ class Bridge:
                               + self.scenario.vehicle.avionics_power_w)
         self.battery = bat.step(self.t_s, TICK_S, self.battery, self.total_power_w,
                                 self.scenario.battery)
+        # exponential mean with its start-up bias removed (the mean of what there is)
+        decay = math.exp(-TICK_S / MEAN_POWER_TC_S)
+        self._power_acc = decay * self._power_acc + (1.0 - decay) * self.total_power_w
+        self._power_weight = decay * self._power_weight + (1.0 - decay)
+        self.mean_power_w = self._power_acc / self._power_weight
         self.tick_count += 1
         self.t_s = self.tick_count * TICK_S
         self._sensor_battery()
@@ -344,12 +358,14 @@ class Bridge:
     TRUTH_FIELDS = ("t_s", "mode", "lat_deg", "lon_deg", "alt_m", "rel_alt_m", "north_m",
                     "east_m", "airspeed_mps", "groundspeed_mps", "roll_deg", "power_w",
                     "motor_w", "payload_w", "voltage_v", "current_a", "energy_j", "soc",
-                    "remaining_wh", "wind_n_mps", "wind_e_mps", "failsafe")
+                    "remaining_wh", "usable_wh", "wind_n_mps", "wind_e_mps", "failsafe")
 
     def truth_row(self) -> dict[str, float | str]:
         """Ground truth for logs: true power and energy, not what the sensors report.
 
-        ``remaining_wh`` is the open-circuit energy left in the pack (Q·∫OCV dSoC).
+        ``remaining_wh`` is the open-circuit energy left in the pack (Q·∫OCV dSoC);
+        ``usable_wh`` what it can still deliver at the recent mean power before the loaded
+        voltage reaches ``cutoff_v`` (the quantity the reserve is about).
         """
         s, b = self.state, self.battery
         row: dict[str, float | str] = {
@@ -362,6 +378,8 @@ class Bridge:
             "voltage_v": b.voltage_v, "current_a": b.current_a, "energy_j": b.energy_used_j,
             "soc": b.soc,
             "remaining_wh": bat.open_circuit_energy_j(self.scenario.battery, b.soc) / 3600.0,
+            "usable_wh": bat.deliverable_energy_j(self.scenario.battery, b, self.mean_power_w,
+                                                  self.cutoff_v) / 3600.0,
             "wind_n_mps": s.wind_n_mps, "wind_e_mps": s.wind_e_mps,
             "failsafe": int(self.failsafe)}
         for p, v in zip(self.payload.params, self.payload.qos, strict=True):

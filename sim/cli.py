@@ -182,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
         import hashlib
         signing_key = hashlib.sha256(args.signing_passphrase.encode("utf-8")).digest()
     qos_params = power_table = None
+    cutoff_v: float | None = None
     if args.mission is not None:
         from emplan_mav.core.mission import MissionError
         from emplan_sim.mission import (
@@ -199,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         scenario = scenario_with_mission(scenario, mission)
         qos_params, power_table = payload_from_mission(mission)
+        cutoff_v = mission.battery.cutoff_v
     if args.speedup < 0:
         sys.stderr.write("emplan-mav sitl: --speedup must be >= 0\n")
         return 2
@@ -223,7 +225,8 @@ def run(args: argparse.Namespace) -> int:
     made: list[Bridge] = []
     try:
         bridge = Bridge(scenario, transport, power_table=power_table, qos_params=qos_params,
-                        signing_key=signing_key)
+                        signing_key=signing_key,
+                        cutoff_v=cutoff_v)
         made.append(bridge)
         log.info("sitl_started", extra={"link": where, "scenario": scenario.name,
                                            "seed": scenario.seed, "speedup": args.speedup})

@@ -6,6 +6,7 @@ import csv
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams, FrozenReadingGate
@@ -49,7 +50,8 @@ def test_energy_counting_and_voltage_sag() -> None:
     s_low = low.update(rec(600.0, ocv - 2 * 0.05, 2.0, 50_000.0))
     assert s.cutoff_soc > s_low.cutoff_soc
     assert s.usable_energy_j < s_low.usable_energy_j
-    assert s.loaded_voltage_v == pytest.approx(s.ocv_v - 0.5)
+    assert s.resistance_ohm == pytest.approx(0.05, rel=0.1)  # learnt, from its prior
+    assert s.loaded_voltage_v == pytest.approx(s.ocv_v - 10.0 * s.resistance_ohm)
 
 
 def _cruise(b: BatteryEstimator, t0: float, n: int, i: float = 8.0, soc: float = 0.8,
@@ -68,7 +70,7 @@ def test_current_spike_is_gated_and_a_real_step_is_adopted() -> None:
     before = b.update(rec(t, PACK.ocv_v(0.8) - 0.4, 8.0))
     spike = b.update(rec(t + 0.1, PACK.ocv_v(0.8) - 0.4, 88.0))
     assert spike.current_gated == 1
-    assert spike.cutoff_soc == pytest.approx(before.cutoff_soc)
+    assert spike.cutoff_soc == pytest.approx(before.cutoff_soc, abs=1e-3)
     assert spike.usable_energy_j == pytest.approx(before.usable_energy_j, rel=0.01)
     # full throttle for real: held out for readmit_after_s, then adopted
     t += 0.2
@@ -76,7 +78,7 @@ def test_current_spike_is_gated_and_a_real_step_is_adopted() -> None:
     for _ in range(15):
         states.append(b.update(rec(t, PACK.ocv_v(0.8) - 30 * PACK.r_internal_ohm, 30.0)))
         t += 0.1
-    assert states[0].cutoff_soc == pytest.approx(before.cutoff_soc)
+    assert states[0].cutoff_soc == pytest.approx(before.cutoff_soc, abs=1e-3)
     assert states[-1].cutoff_soc > before.cutoff_soc + 0.05
     assert states[-1].voltage_used
 
@@ -159,8 +161,10 @@ def test_counter_reset_is_detected_and_widens_uncertainty() -> None:
     for est in (b, twin):
         est.update(rec(0.0, 16.4, 5.0, 0.0))
         s1 = est.update(rec(100.0, 16.3, 5.0, 20_000.0))
-    s2 = b.update(rec(101.0, 16.3, 5.0, 50.0))  # autopilot rebooted: counter restarts
-    t2 = twin.update(rec(101.0, 16.3, 5.0, 20_050.0))
+    # autopilot rebooted: the counter restarts (no voltage yet in this record, so the
+    # widening is seen before the next voltage sample pulls s back)
+    s2 = b.update(rec(101.0, None, 5.0, 50.0))
+    t2 = twin.update(rec(101.0, None, 5.0, 20_050.0))
     assert s2.resets == 1
     assert t2.resets == 0
     assert s2.consumed_j == pytest.approx(s1.consumed_j)
@@ -191,16 +195,77 @@ def test_unknown_voltage_first() -> None:
 
 @pytest.mark.refdata
 @pytest.mark.skipif(not FLIGHT.exists(), reason="../shared reference data absent")
-def test_real_flight_energy_counting() -> None:
-    b = BatteryEstimator(BatteryParams(capacity_j=60 * 3600.0, cell_count=4, cutoff_v=13.2,
-                                       r_internal_ohm=0.03))
+def test_real_flight_energy_counting_and_consistency() -> None:
+    """The real 4S flight (PX4 log, starts at take-off at 33 A, 34.7 min): the counting
+    matches the log, the take-off sag is not mistaken for a part-empty pack, and the
+    voltage innovations are as large as the filter says they should be (normalised
+    innovation squared ≈ 1 on average; few samples gated)."""
+    b = BatteryEstimator(BatteryParams(
+        capacity_j=BatteryParams.energy_of_charge_j(5000 * 3.6, 4), cell_count=4,
+        cutoff_v=13.2, r_internal_ohm=0.03))
     t0 = None
+    nis, n = [], 0
+    soc_60s = math.nan
     with FLIGHT.open() as fh:
         for row in csv.DictReader(fh):
             t = float(row["timestamp"]) * 1e-6
             t0 = t if t0 is None else t0
             s = b.update(rec(t - t0, float(row["voltage_v"]), float(row["current_a"])))
+            n += 1
+            if math.isfinite(s.voltage_nis):
+                nis.append(s.voltage_nis)
+            if t - t0 <= 60.0:
+                soc_60s = s.soc
     # the README: V·I integrated over the log is about 39.7 Wh
     assert s.consumed_j / 3600.0 == pytest.approx(39.7, abs=0.3)
-    assert 0.0 < s.soc < 1.0
+    assert soc_60s > 0.85  # the pack shows 16.2 V at 2.5 A soon after take-off
+    assert 0.3 < s.soc < 0.8
     assert s.usable_energy_j > 0.0
+    assert 0.5 < float(np.mean(nis)) < 1.5
+    assert s.voltage_gated < 0.01 * n
+    assert 0.03 < s.resistance_ohm < 0.2  # learnt from the 33 A take-off and the turns
+
+
+def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, float, float]]:
+    """A survey's discharge of the SITL's Thevenin pack (its own OCV table, RC pairs) at
+    `health` × the declared capacity, reported at 1 Hz like BATTERY_STATUS; every 20 s
+    (estimated usable, its σ, the true energy still deliverable above the cutoff)."""
+    from emplan_sim import battery as sim_bat
+
+    declared = BatteryParams(capacity_j=BatteryParams.energy_of_charge_j(1600 * 3.6, 4),
+                             cell_count=4, cutoff_v=13.2, r_internal_ohm=0.06)
+    pack = sim_bat.BatteryParams(cells=4, capacity_ah=1.6, capacity_factor=health,
+                                 r0_ohm=0.045, r1_ohm=0.015, tau1_s=30.0, r2_ohm=0.0)
+    est = BatteryEstimator(declared)
+    rng = np.random.default_rng(7)
+    x, t, sensed_j, mean_w = sim_bat.initial_state(pack), 0.0, 0.0, 95.0
+    out = []
+    for k in range(round(seconds / 0.1)):
+        power_w = 95.0 + 12.0 * math.sin(2 * math.pi * t / 75.0)  # turns of an ellipse
+        x = sim_bat.step(t, 0.1, x, power_w, pack)
+        t = (k + 1) * 0.1
+        v, i = x.voltage_v + rng.normal(0, 0.01), x.current_a + rng.normal(0, 0.05)
+        sensed_j += v * i * 0.1
+        mean_w += (power_w - mean_w) * 0.1 / 60.0
+        if (k + 1) % 10 == 0:
+            s = est.update(BatteryRecord(t, v, i, None, float(int(sensed_j / 100) * 100)))
+            if (k + 1) % 200 == 0:
+                truth = sim_bat.deliverable_energy_j(pack, x, mean_w, declared.cutoff_v)
+                out.append((s.usable_energy_j, s.usable_std_j, truth))
+    return out
+
+
+@pytest.mark.parametrize(("health", "max_z"), [(0.9, 3.0), (1.0, 1.5), (1.1, 3.0)])
+def test_capacity_error_is_covered_to_landing(health: float, max_z: float) -> None:
+    """A pack two prior σ (10 %) off its declared capacity: the error in usable energy
+    stays within 3σ from take-off to landing, because σ keeps the capacity term
+    (1 − s_cut)·C·σ_g instead of shrinking with the energy left. (The session-1 filter,
+    s alone over a fixed capacity, reached 5.8σ on the 90 % pack and 7σ on the 110 % one.)
+    """
+    rows = _fly_sitl_pack(health)
+    errs = np.array([(u - truth) / std for u, std, truth in rows])
+    assert np.all(np.abs(errs) <= max_z), errs.round(2)
+    if health != 1.0:  # the capacity error is real and of the expected sign
+        assert np.sign(np.median(errs)) == np.sign(1.0 - health)
+    # σ keeps most of the capacity term σ_g·C·(1 − s_cut) to landing (old filter: 0.27 of it)
+    assert rows[-1][1] > 0.6 * 0.05 * BatteryParams.energy_of_charge_j(1600 * 3.6, 4) * 0.98

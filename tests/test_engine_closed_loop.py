@@ -286,9 +286,16 @@ def test_max_endurance_loiters_until_the_reserve_then_lands() -> None:
     assert cuts[0].stage == "loiter"
     assert isinstance(f.events[-1], MissionComplete)
     assert set(q for _, q in f.qos_log) <= {2.0}
-    left_j = m.battery.capacity_j - f.energy_used_j
+    capacity_j = battery_params(m.battery).capacity_j  # the simulated pack's
+    left_j = capacity_j - f.energy_used_j
     assert left_j >= m.battery.reserve_j
     # the floor's mean power here is about 84 W (80 W flight + 4.8 W): the pack allows
-    # (capacity - reserve) / 84 W of flight; the guard keeps a robust margin on top
-    allowed_s = (m.battery.capacity_j - m.battery.reserve_j) / (f.energy_used_j / f.t_end_s)
-    assert f.t_end_s > 0.9 * allowed_s, (f.t_end_s, allowed_s, left_j - m.battery.reserve_j)
+    # (capacity - reserve) / 84 W of flight; the guard keeps the robust margin on top,
+    # z·σ_g·C for the capacity (it does not shrink with the energy left), and lands within
+    # two 30 s planning steps of it (one step of granularity, the energy below the cutoff)
+    power_w = f.energy_used_j / f.t_end_s
+    allowed_s = (capacity_j - m.battery.reserve_j) / power_w
+    margin_j = 1.645 * m.battery.capacity_std_fraction * capacity_j
+    above_j = left_j - m.battery.reserve_j
+    assert margin_j < above_j < margin_j + 2 * 30.0 * power_w, (above_j, margin_j)
+    assert f.t_end_s > 0.8 * allowed_s, (f.t_end_s, allowed_s)

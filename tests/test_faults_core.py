@@ -120,17 +120,17 @@ def _flight(fault: str, seed: int = 1) -> dict[float, Pair]:
     return out
 
 
-def _conservative(p: Pair, *, sigma: bool = False) -> tuple[bool, str]:
-    db = p.faulty.budget_j - p.clean.budget_j
+def _conservative(p: Pair, *, sigma: bool = False, tol_j: float = 0.0) -> tuple[bool, str]:
+    db = p.faulty.budget_j - p.clean.budget_j - tol_j
     ds = p.faulty.sigma_j - p.clean.sigma_j
     msg = (f"budget higher by up to {db.max():.0f} J, sigma lower by up to {-ds.min():.0f} J "
            f"(usable {p.faulty.usable_energy_j - p.clean.usable_energy_j:+.0f} J)")
     return bool(db.max() <= 0.0 and (not sigma or ds.min() >= 0.0)), msg
 
 
-def _assert_conservative(p: Pair, *, sigma: bool = False) -> None:
+def _assert_conservative(p: Pair, *, sigma: bool = False, tol_j: float = 0.0) -> None:
     assert p.faulty.n_steps == p.clean.n_steps
-    ok, msg = _conservative(p, sigma=sigma)
+    ok, msg = _conservative(p, sigma=sigma, tol_j=tol_j)
     assert ok, msg
 
 
@@ -210,12 +210,14 @@ def test_single_current_spike_does_not_empty_the_battery() -> None:
 
 def test_voltage_spikes_are_conservative() -> None:
     # Ungated, +3 V spikes pulled the SoC up: the budget was ~100 J above the fault-free one.
+    # Gated, each spike is a missing voltage sample: the fault-free filter used one more
+    # sample, which moves its estimate by about a joule either way (of 274 kJ), hence 5 J.
     p = _fly("voltage_spikes", QUERIES_S[1])
-    _assert_conservative(p)
+    _assert_conservative(p, tol_j=5.0)
     b = p.engine._battery_state
     assert b is not None
     assert b.voltage_gated >= FAULT_S / 2 / SPIKE_EVERY_S
-    _assert_conservative(_fly("voltage_spikes", QUERIES_S[2]))
+    _assert_conservative(_fly("voltage_spikes", QUERIES_S[2]), tol_j=5.0)
 
 
 # ----------------------------------------------------------------------------- reset
@@ -238,15 +240,18 @@ def test_battery_estimator_reset_detection_direct() -> None:
     """The battery estimator alone: a counter drop is a reset, a small jitter is not."""
     est = BatteryEstimator(battery_params(_mission().battery))
     truth = Truth(3)
-    std = []
+    std, soc_std = [], []
     for k in range(600):
         t = k * DT_S
         v, i = truth.step(t)
         e = truth.energy_j if k < 300 else truth.energy_j - 20_000.0
         st = est.update(_record(t, v, i, e, truth.mah))
         std.append(st.usable_std_j)
+        soc_std.append(st.soc_std)
     assert st.resets == 1
-    assert std[300] > std[299] + 1000.0
+    # less certain at the reset (the same record's voltage already pulls s back part way)
+    assert std[300] > std[299]
+    assert soc_std[300] > 1.02 * soc_std[299]
 
 
 # ----------------------------------------------------------------------------- reboot clock

@@ -177,6 +177,32 @@ def test_truth_row_energy_is_the_integral_of_power() -> None:
     full = bat.open_circuit_energy_j(b.scenario.battery, 1.0) / 3600.0
     assert 70.0 < full < 80.0  # 4S 5000 mAh ≈ 74 Wh
     assert float(row["remaining_wh"]) < full
+    assert 0.0 < float(row["usable_wh"]) < float(row["remaining_wh"])
+
+
+@pytest.mark.parametrize(("power_w", "health"), [(90.0, 1.0), (150.0, 0.9), (40.0, 1.1)])
+def test_deliverable_energy_is_what_a_discharge_to_cutoff_delivers(power_w: float,
+                                                                    health: float) -> None:
+    """The truth log's usable energy, from a part-used pack with RC polarisation, equals
+    the energy a fine-step constant-power discharge delivers before the loaded voltage hits
+    the cutoff, and it is less than the open-circuit energy (losses, energy below cutoff)."""
+    p = replace(bat.BatteryParams(), capacity_factor=health)
+    x = bat.initial_state(p)
+    for k in range(3000):  # 5 min at a different load: the RC pairs are charged
+        x = bat.step(k * 0.1, 0.1, x, 120.0, p)
+    cutoff_v = 4 * 3.4
+    predicted = bat.deliverable_energy_j(p, x, power_w, cutoff_v)
+    y, e = x, 0.0
+    while True:
+        z = bat.step(0.0, 0.05, y, power_w, p)
+        if z.voltage_v <= cutoff_v:
+            break
+        e, y = e + (z.energy_used_j - y.energy_used_j), z
+    assert predicted == pytest.approx(e, rel=5e-3)
+    assert predicted < bat.open_circuit_energy_j(p, x.soc)
+    # no load: the open-circuit energy above the state of charge whose OCV is the cutoff
+    at_rest = bat.deliverable_energy_j(p, x, 0.0, cutoff_v)
+    assert predicted < at_rest < bat.open_circuit_energy_j(p, x.soc)
 
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"

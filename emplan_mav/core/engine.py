@@ -181,6 +181,8 @@ class EngineStatus:
     battery_current_gated: int = 0  # current / voltage spikes held out
     battery_voltage_gated: int = 0
     battery_records_empty: int = 0  # samples with every field unknown
+    capacity_factor: float = 1.0  # pack capacity / declared, as learnt in flight
+    capacity_factor_std: float = 0.0
 
 
 @dataclass(slots=True)
@@ -276,17 +278,25 @@ def _stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, t
 
 
 def battery_params(spec: BatterySpec) -> BatteryParams:
-    """The battery estimator's settings from the mission's ``battery`` section."""
-    base = BatteryParams(capacity_j=spec.capacity_j, cell_count=spec.cell_count,
-                         cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction)
+    """The battery estimator's settings from the mission's ``battery`` section.
+
+    The energy capacity is the charge times the OCV table's mean voltage, not the nominal
+    voltage on the label: the estimator's s is a fraction of open-circuit energy
+    (docs/algorithm.md §1, "Battery").
+    """
     c = spec.circuit
-    if c is None:
-        return base
-    r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
-    if c.ocv_soc:
-        return dataclasses.replace(base, r_internal_ohm=r, ocv_soc=c.ocv_soc,
-                                   ocv_v_per_cell=c.ocv_cell_v)
-    return dataclasses.replace(base, r_internal_ohm=r)
+    table: dict[str, Any] = {}
+    r = None
+    if c is not None:
+        r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
+        if c.ocv_soc:
+            table = {"ocv_soc": c.ocv_soc, "ocv_v_per_cell": c.ocv_cell_v}
+    capacity_j = BatteryParams.energy_of_charge_j(spec.capacity_mah * 3.6, spec.cell_count,
+                                                  **table)
+    base = BatteryParams(capacity_j=capacity_j, cell_count=spec.cell_count,
+                         cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction,
+                         **table)
+    return base if r is None else dataclasses.replace(base, r_internal_ohm=r)
 
 
 def build_tee(path: PathSpec) -> Tee:
@@ -983,7 +993,10 @@ class MissionEngine:
             battery_dropped=self.frozen_gate.dropped,
             battery_current_gated=0 if b is None else b.current_gated,
             battery_voltage_gated=0 if b is None else b.voltage_gated,
-            battery_records_empty=self.battery_records_empty)
+            battery_records_empty=self.battery_records_empty,
+            capacity_factor=1.0 if b is None else b.capacity_factor,
+            capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
+                                 else b.capacity_factor_std))
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

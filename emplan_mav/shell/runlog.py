@@ -16,7 +16,8 @@ from emplan_mav.core.engine import GuidanceCommand, MissionEngine
 FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flight_power_w",
                  "compute_power_w", "predicted_60s_j", "predicted_300s_j", "usable_energy_j",
                  "usable_std_j", "predicted_to_end_j", "margin_j", "plan_status",
-                 "crosstrack_m", "roll_cmd_rad", "stages_cut")
+                 "crosstrack_m", "roll_cmd_rad", "stages_cut", "capacity_factor",
+                 "capacity_factor_std")
 
 
 class RunLog:
@@ -42,7 +43,8 @@ class RunLog:
             _num(p60), _num(p300), _num(s.usable_energy_j), _num(s.usable_std_j),
             _num(s.predicted_to_end_j), _num(s.margin_j), s.plan_status,
             _num(None if cmd is None else cmd.crosstrack_m),
-            _num(None if cmd is None else cmd.roll_rad), s.stages_cut]
+            _num(None if cmd is None else cmd.roll_rad), s.stages_cut,
+            _num(s.capacity_factor), _num(s.capacity_factor_std)]
         row += [_num(s.qos.get(n)) for n in self._qos]
         row += [_num(s.tee.get(n)) for n in self._tee]
         self._writer.writerow(row)

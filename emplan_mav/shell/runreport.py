@@ -21,6 +21,7 @@ from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.mission.derived import summarize
 from emplan_mav.core.mission.model import Mission, PlannerMode
 from emplan_mav.core.planner.mpc import plan_oracle
+from emplan_mav.core.planner.problem import PlanStatus
 from emplan_mav.core.records import NavRecord
 
 #: cross-track error is reported after the aircraft had this long to join the path
@@ -100,7 +101,9 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     complete = floats(run, "complete")
     tt = floats(truth, "t_s")
     energy_j = floats(truth, "energy_j")
-    remaining_wh = floats(truth, "remaining_wh")
+    # the reserve is usable energy: what the pack still delivers above the cutoff voltage
+    # at its load (the open-circuit ``remaining_wh`` also counts the energy below it)
+    remaining_wh = floats(truth, "usable_wh")
     t0, t1 = window
     cut = floats(run, "stages_cut")
     stages_cut = int(cut[-1]) if cut.size and math.isfinite(cut[-1]) else 0
@@ -183,17 +186,26 @@ def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
     tail_w = float(np.nanmean(flight_w[tt > tt[-1] - 60.0]))
     e_at = np.interp(np.minimum(edges, tt[-1]), tt, cum) + tail_w * np.maximum(edges - tt[-1], 0)
     true_flight = np.diff(e_at)
-    usable_j = float(floats(truth, "remaining_wh")[i0]) * 3600.0
+    usable_j = float(floats(truth, "usable_wh")[i0]) * 3600.0
     p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j)
     times = np.concatenate(([0.0], np.cumsum(problem.step_s)))
+    n = problem.n_steps
+    if p.status is PlanStatus.INFEASIBLE_MIN_PLAN:
+        # not even the least-energy plan keeps the reserve: the oracle flies it until the
+        # reserve is reached and then stops (a stage cut), scoring only the time flown
+        over = np.flatnonzero(p.cumulative_j > usable_j - problem.reserve_j)
+        n = int(over[0]) if over.size else n
+        if n == 0:
+            return 0.0
     values: dict[str, list[float]] = {}
     for j, name in enumerate(problem.qos.names):
-        values[name] = [*p.qos[:, j].tolist(), float(p.qos[-1, j])]
+        values[name] = [*p.qos[:n, j].tolist(), float(p.qos[n - 1, j])]
     for j, name in enumerate(problem.tee.names):
-        values[name] = [*p.tee[:, j].tolist(), float(p.tee[-1, j])]
-    stage_of = _stage_paths(mission, problem.step_s)
+        values[name] = [*p.tee[:n, j].tolist(), float(p.tee[n - 1, j])]
+    stage_of = _stage_paths(mission, problem.step_s)[:n]
     planned_s = summarize(mission).planned_duration_s
-    return score(mission, times.tolist(), values, planned_s, [*stage_of, stage_of[-1]]).value
+    return score(mission, times[:n + 1].tolist(), values, planned_s,
+                 [*stage_of, stage_of[-1]]).value
 
 
 def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
@@ -333,6 +345,8 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
         axs[0].set_ylabel("power [W]")
         axs[0].legend()
         axs[1].plot(t, floats(run, "usable_energy_j") / 3600, label="usable (estimated)")
+        axs[1].plot(floats(truth, "t_s"), floats(truth, "usable_wh"), lw=0.8,
+                    label="usable (true)")
         axs[1].plot(t, floats(run, "predicted_to_end_j") / 3600, label="predicted to end")
         axs[1].axhline(mission.battery.reserve_wh, color="r", ls="--", label="reserve")
         axs[1].set_ylabel("energy [Wh]")

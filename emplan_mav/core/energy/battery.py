@@ -1,27 +1,27 @@
 """Usable battery energy from BATTERY_STATUS: energy counting fused with an OCV model.
 
 Equivalent circuit (Rint): V_term = N·OCV(s) − I·R, with s the state of charge as a
-fraction of the pack's *energy* ``capacity_j`` (∫ N·OCV dQ over the full range) and N cells.
+fraction of the pack's true *energy* g·``capacity_j`` (∫ N·OCV dQ over the full range), N
+cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity_std_frac``.
 
 * Counting: the delivered energy ΔE comes from ``energy_consumed_j`` when the autopilot
   reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt (trapezoid); the
   cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by that
-  over ``capacity_j``. Counting error grows as ``counting_error_frac``·ΔE (current-sensor
+  over g·``capacity_j``. Counting error grows as ``counting_error_frac``·ΔE (current-sensor
   scale error).
-* Voltage: OCV = (V + I·R)/N inverted through the OCV table gives s_v, with variance
-  (σ_V / (N·dOCV/ds))² — large on the flat part of the curve, so the voltage only corrects
-  the counting where it is informative (top and bottom of the curve). The two are fused by
-  a scalar Kalman filter on s. The first sample initialises s from the voltage.
+* Voltage: V = N·OCV(s) − I·R + b + noise, b the model's slowly varying error (a state, so
+  it is not averaged away). The filter is an EKF on [s, g, b] (:class:`BatteryEstimator`).
+  The first sample initialises s from the voltage.
 * Usable energy: the loaded voltage N·OCV(s) − I·R hits ``cutoff_v`` at s_cut; the energy
-  the load can still get is (s − s_cut)·capacity·(1 − I·R/(N·OCV)), i.e. minus the I²R
+  the load can still get is (s − s_cut)·g·capacity·(1 − I·R/(N·OCV)), i.e. minus the I²R
   loss at the present current. The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
-  counter's offset is re-based and the state's variance is widened by ``reset_soc_std``².
+  counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
 * Spikes are gated. A current sample further than ``max(current_gate_a,
   current_gate_frac·|I|)`` from the last accepted current ``I`` is held out (the last
   accepted current stays in use); a voltage sample whose innovation against the predicted
-  terminal voltage N·OCV(s) − I·R exceeds ``gate_chi2`` in χ² terms (variance
-  σ_V² + (dOCV/ds)²·var(s)) is not used. Outliers that persist for ``readmit_after_s`` and
+  terminal voltage exceeds ``gate_chi2`` in χ² terms (its innovation variance) is not
+  used. Outliers that persist for ``readmit_after_s`` and
   at least ``readmit_min_samples`` samples are a real change, not a spike: the current is
   adopted, the voltage admitted with the state's variance widened by the innovation².
   ``current_gated`` and ``voltage_gated`` count what was held out.
@@ -59,7 +59,14 @@ class BatteryParams:
     ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL
     capacity_std_frac: float = 0.05       # capacity known to ±5 %
     counting_error_frac: float = 0.03     # current-sensor scale error
-    voltage_std_v: float = 0.15           # pack voltage error incl. unmodelled dynamics
+    voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
+    voltage_error_tc_s: float = 120.0     # … and its correlation time
+    voltage_noise_v: float = 0.06         # white noise of one voltage sample (set so that
+    #                                     # the innovations on the real flight average χ² ≈ 1)
+    resistance_std_frac: float = 0.5      # R known to ±50 % (at least ±0.01 Ω)
+    resistance_walk_ohm_per_sqrt_s: float = 1e-4  # R drifts (temperature, state of charge)
+    init_window_s: float = 60.0           # s is re-initialised from a sample in this window …
+    init_current_step_a: float = 2.0      # … whose current is this much below the first's
     reset_soc_std: float = 0.05           # added when the consumed counter jumps back
     max_dt_s: float = 10.0                # longer gaps are not integrated with V·I
     current_gate_a: float = 10.0          # a current jump larger than this …
@@ -81,6 +88,16 @@ class BatteryParams:
             raise ValueError("OCV table must be strictly increasing in both SoC and voltage")
         if self.r_internal_ohm < 0:
             raise ValueError("r_internal_ohm must be >= 0")
+
+    @staticmethod
+    def energy_of_charge_j(charge_c: float, cell_count: int,
+                           ocv_soc: tuple[float, ...] = LIPO_OCV_SOC,
+                           ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL) -> float:
+        """Open-circuit energy of a full pack, Q·N·∫₀¹ OCV(s) ds (the table held flat
+        outside its range): what ``capacity_j`` means, since s is a fraction of energy."""
+        s = np.concatenate(([0.0], np.asarray(ocv_soc, dtype=np.float64), [1.0]))
+        v = np.concatenate(([ocv_v_per_cell[0]], np.asarray(ocv_v_per_cell), [ocv_v_per_cell[-1]]))
+        return charge_c * cell_count * float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(s)))
 
     def ocv_v(self, soc: float) -> float:
         """Pack open-circuit voltage at ``soc`` (clamped to the table)."""
@@ -113,6 +130,10 @@ class BatteryState:
     voltage_used: bool
     current_gated: int = 0
     voltage_gated: int = 0
+    capacity_factor: float = 1.0      # true capacity / nominal, as learnt
+    capacity_factor_std: float = 0.0
+    resistance_ohm: float = math.nan  # pack resistance, as learnt
+    voltage_nis: float = math.nan     # last voltage innovation² / its variance (consistency)
 
 
 class _Persistence:
@@ -141,10 +162,23 @@ class _Persistence:
 
 
 class BatteryEstimator:
+    """Extended Kalman filter on x = [s, g, b, r] (docs/algorithm.md §1, "Battery").
+
+    s is the state of charge (fraction of the *true* energy capacity g·``capacity_j``), g
+    the capacity factor (prior 1 ± ``capacity_std_frac``), b the voltage model's slowly
+    varying error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``) and r the error
+    of the pack resistance R (prior ± ``resistance_std_frac``·R, a slow random walk).
+    Counting moves s by −ΔE/(g·C), which correlates s with g; the voltage measures
+    N·OCV(s) − I·(R + r) + b, with white noise ``voltage_noise_v``. Because the model error
+    b is a state, a long run of voltage samples does not average it away, so g is learnt
+    only as far as the change of voltage along the discharge really tells it; r is learnt
+    from how the voltage follows the current (take-off, climbs, turns).
+    """
+
     def __init__(self, params: BatteryParams) -> None:
         self.params = params
-        self._soc = math.nan
-        self._var = 0.0
+        self._x = np.array([math.nan, 1.0, 0.0, 0.0])
+        self._p = np.zeros((4, 4))
         self._t: float | None = None
         self._last_counter_j: float | None = None
         self._consumed_j = 0.0
@@ -154,6 +188,17 @@ class BatteryEstimator:
         self._mah: float | None = None
         self._current_run = _Persistence(params)
         self._voltage_run = _Persistence(params)
+        self._init: tuple[float, float] | None = None  # (time, current) of the s init
+        self._nis = math.nan
+
+    @property
+    def _soc(self) -> float:
+        return float(self._x[0])
+
+    @property
+    def _r_ohm(self) -> float:
+        """Resistance as learnt, R + r (never below 0)."""
+        return max(self.params.r_internal_ohm + float(self._x[3]), 0.0)
 
     def _accept_current(self, t_s: float, i: float) -> None:
         p = self.params
@@ -164,29 +209,72 @@ class BatteryEstimator:
             self._current_run.clear()
             self._current_a = i
 
-    def _voltage_update(self, t_s: float, v: float, i_now: float) -> bool:
-        """Fuse the voltage into s unless it is a spike; True if it was used."""
+    def _init_from_voltage(self, v: float, i_now: float) -> None:
+        """First voltage: s by inverting the OCV. Its error (b + w − I·r)/slope comes from
+        the model error, the noise and the resistance error at this current (large at a
+        take-off current), so P starts with those covariances."""
         p = self.params
-        slope = max(p.ocv_slope_v(self._soc), 1e-3)
+        soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
+        slope = max(p.ocv_slope_v(soc), 1e-3)
+        vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
+        self._x = np.array([soc, 1.0, 0.0, 0.0])
+        self._p = np.array([
+            [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
+             i_now * vr / slope],
+            [0.0, p.capacity_std_frac**2, 0.0, 0.0],
+            [-vb / slope, 0.0, vb, 0.0],
+            [i_now * vr / slope, 0.0, 0.0, vr]])
+
+    def _r_std_ohm(self) -> float:
+        p = self.params
+        return max(p.resistance_std_frac * p.r_internal_ohm, 0.01)
+
+    def _predict(self, d_cells_j: float, dt_s: float) -> None:
+        """Counting step: s −= ΔE/(g·C); b decays towards 0 (Gauss–Markov); r walks."""
+        p = self.params
+        g = float(self._x[1])
+        dt_s = max(dt_s, 0.0)
+        f = np.eye(4)
+        f[0, 1] = d_cells_j / (g * g * p.capacity_j)
+        phi = math.exp(-dt_s / p.voltage_error_tc_s)
+        f[2, 2] = phi
+        self._x[0] -= d_cells_j / (g * p.capacity_j)
+        self._x[2] *= phi
+        q = np.diag([(p.counting_error_frac * d_cells_j / (g * p.capacity_j)) ** 2, 0.0,
+                     (1.0 - phi * phi) * p.voltage_std_v**2,
+                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s])
+        self._p = f @ self._p @ f.T + q
+
+    def _voltage_update(self, t_s: float, v: float, i_now: float) -> bool:
+        """Fuse the voltage unless it is a spike; True if it was used."""
+        p = self.params
         soc = min(max(self._soc, 0.0), 1.0)
-        nu_v = v - (p.ocv_v(soc) - i_now * p.r_internal_ohm)
-        s_v = p.voltage_std_v**2 + slope**2 * self._var
+        slope = max(p.ocv_slope_v(soc), 1e-3)
+        h = np.array([slope, 0.0, 1.0, -i_now])
+        nu_v = v - (p.ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
+        s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
+        self._nis = nu_v * nu_v / s_v
         if nu_v * nu_v > p.gate_chi2 * s_v:
             if not self._voltage_run.real(t_s):
                 return False
-            self._var += (nu_v / slope) ** 2  # a real change: let the voltage pull
+            # a real change, of the state of charge or of the model (a cold pack, a
+            # sensor offset): both may take it, as the samples that follow tell
+            self._p[0, 0] += (nu_v / slope) ** 2
+            self._p[2, 2] += nu_v * nu_v
+            s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
         else:
             self._voltage_run.clear()
-        soc_v = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
-        r = (p.voltage_std_v / slope) ** 2
-        k = self._var / (self._var + r)
-        self._soc += k * (soc_v - self._soc)
-        self._var *= 1.0 - k
+        k = self._p @ h / s_v
+        self._x = self._x + k * nu_v
+        self._x[1] = min(max(float(self._x[1]), 0.5), 1.5)
+        ikh = np.eye(4) - np.outer(k, h)
+        # Joseph form: stays symmetric positive semi-definite over thousands of samples
+        self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * p.voltage_noise_v**2
         return True
 
     def _cutoff_soc(self, current_a: float) -> float:
         p = self.params
-        target = p.cutoff_v + max(current_a, 0.0) * p.r_internal_ohm
+        target = p.cutoff_v + max(current_a, 0.0) * self._r_ohm
         lo_v = p.ocv_v(p.ocv_soc[0])
         if target <= lo_v:
             return float(p.ocv_soc[0])
@@ -207,7 +295,7 @@ class BatteryEstimator:
             if counter < last - max(100.0, 0.01 * p.capacity_j):
                 # reboot: the counter restarted; continue from where we were
                 self._resets += 1
-                self._var += p.reset_soc_std**2
+                self._p[0, 0] += p.reset_soc_std**2
                 return 0.0
             return max(counter - last, 0.0)
         if mah is not None and math.isfinite(mah) and rec.voltage_v is not None:
@@ -218,12 +306,12 @@ class BatteryEstimator:
             nominal_mah = p.capacity_j / (3.6 * p.ocv_v(0.5))
             if mah < last_mah - max(10.0, 0.01 * nominal_mah):
                 self._resets += 1
-                self._var += p.reset_soc_std**2
+                self._p[0, 0] += p.reset_soc_std**2
                 return 0.0
             return max(mah - last_mah, 0.0) * 3.6 * rec.voltage_v
         pw = rec.power_w
         if self._t is not None and rec.t_s - self._t > p.max_dt_s:
-            self._var += p.reset_soc_std**2  # unobserved gap
+            self._p[0, 0] += p.reset_soc_std**2  # unobserved gap
             return 0.0
         if pw is not None and self._last_power_w is not None and self._t is not None \
                 and rec.t_s > self._t:
@@ -232,6 +320,7 @@ class BatteryEstimator:
 
     def update(self, rec: BatteryRecord) -> BatteryState:
         p = self.params
+        self._nis = math.nan
         v, i = rec.voltage_v, rec.current_a
         if i is not None and math.isfinite(i):
             self._accept_current(rec.t_s, i)
@@ -241,21 +330,27 @@ class BatteryEstimator:
         if rec.power_w is not None:
             self._last_power_w = rec.power_w
         self._consumed_j += d_e
-        # ---- predict
         used_v = False
-        if math.isnan(self._soc):
-            if v is None:
+        fresh = math.isnan(self._soc)
+        if (not fresh and v is not None and math.isfinite(v) and self._init is not None
+                and rec.t_s - self._init[0] <= p.init_window_s
+                and abs(i_now) < abs(self._init[1]) - p.init_current_step_a):
+            fresh = True  # a lighter load than the first sample's: less sag to mistake
+        if fresh:
+            if v is None or not math.isfinite(v):
                 return self._state(rec.t_s, i_now, used_v)
-            self._soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
-            slope = max(p.ocv_slope_v(self._soc), 1e-3)
-            self._var = (p.voltage_std_v / slope) ** 2 + 0.02**2
+            if self._init is None:
+                self._init = (rec.t_s, i_now)
+            else:
+                self._init = (self._init[0], i_now)
+            self._init_from_voltage(v, i_now)
             used_v = True
         else:
-            # delivered energy plus the I²R loss is what leaves the cells: ×OCV/V_term
+            # ---- predict: delivered energy plus the I²R loss is what leaves the cells
             ocv = p.ocv_v(min(max(self._soc, 0.0), 1.0))
-            loss = ocv / max(ocv - max(i_now, 0.0) * p.r_internal_ohm, 0.5 * ocv)
-            self._soc -= d_e * loss / p.capacity_j
-            self._var += (p.counting_error_frac * d_e / p.capacity_j) ** 2
+            loss = ocv / max(ocv - max(i_now, 0.0) * self._r_ohm, 0.5 * ocv)
+            dt = 0.0 if self._t is None else max(rec.t_s - self._t, 0.0)
+            self._predict(d_e * loss, dt)
             # ---- voltage update
             if v is not None and math.isfinite(v):
                 used_v = self._voltage_update(rec.t_s, v, i_now)
@@ -269,20 +364,25 @@ class BatteryEstimator:
                                 math.inf, self._consumed_j, self._mah, self._resets, False,
                                 self._current_run.gated, self._voltage_run.gated)
         soc = min(max(self._soc, 0.0), 1.0)
+        g = float(self._x[1])
         ocv = p.ocv_v(soc)
-        loaded = ocv - max(current_a, 0.0) * p.r_internal_ohm
+        loaded = ocv - max(current_a, 0.0) * self._r_ohm
         s_cut = self._cutoff_soc(current_a)
-        eff = max(0.0, 1.0 - max(current_a, 0.0) * p.r_internal_ohm / ocv)
+        eff = max(0.0, 1.0 - max(current_a, 0.0) * self._r_ohm / ocv)
         span = max(soc - s_cut, 0.0)
-        usable = span * p.capacity_j * eff
-        soc_std = math.sqrt(self._var)
-        std = math.hypot(soc_std * p.capacity_j * eff, usable * p.capacity_std_frac)
-        return BatteryState(t_s=t_s, soc=soc, soc_std=soc_std, ocv_v=ocv,
-                            loaded_voltage_v=loaded, cutoff_soc=s_cut, usable_energy_j=usable,
-                            usable_std_j=std, consumed_j=self._consumed_j,
-                            consumed_mah=self._mah, resets=self._resets, voltage_used=used_v,
+        usable = span * g * p.capacity_j * eff
+        # usable = (s − s_cut)·g·C·eff, linearised in (s, g)
+        grad = np.array([g, span, 0.0, 0.0]) * p.capacity_j * eff
+        std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
+        return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
+                            ocv_v=ocv, loaded_voltage_v=loaded, cutoff_soc=s_cut,
+                            usable_energy_j=usable, usable_std_j=std,
+                            consumed_j=self._consumed_j, consumed_mah=self._mah,
+                            resets=self._resets, voltage_used=used_v,
                             current_gated=self._current_run.gated,
-                            voltage_gated=self._voltage_run.gated)
+                            voltage_gated=self._voltage_run.gated, capacity_factor=g,
+                            capacity_factor_std=math.sqrt(max(self._p[1, 1], 0.0)),
+                            resistance_ohm=self._r_ohm, voltage_nis=self._nis)
 
 
 class FrozenReadingGate:

@@ -1,0 +1,78 @@
+"""The flight report's yardsticks on synthetic logs: the oracle and the reserve check use
+the energy the pack can still deliver above the cutoff (``usable_wh``)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from emplan_mav.core.mission.derived import summarize
+from emplan_mav.shell.missionfile import load_mission
+from emplan_mav.shell.runreport import FlightLogs, flight_figures, oracle_value
+
+MISSION = Path(__file__).resolve().parents[1] / "missions" / "agriculture-short.yaml"
+FLIGHT_W = 95.0
+
+
+def _write(path: Path, rows: list[dict[str, float | str]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float) -> FlightLogs:
+    """A flight at a steady 95 W (+ 8 W payload) over the mission's planned time; the
+    usable energy falls with the energy drawn."""
+    mission = load_mission(MISSION)
+    end_s = summarize(mission).planned_duration_s + 30.0
+    folder.mkdir(parents=True)
+    o = mission.origin
+    truth, run = [], []
+    for k in range(int(end_s) + 1):
+        drawn_wh = k * (FLIGHT_W + 8.0) / 3600.0
+        truth.append({"t_s": float(k), "mode": "GUIDED", "lat_deg": o.lat_deg,
+                      "lon_deg": o.lon_deg, "alt_m": o.alt_amsl_m + 80.0, "rel_alt_m": 80.0,
+                      "power_w": FLIGHT_W + 8.0, "payload_w": 8.0,
+                      "energy_j": 3600.0 * drawn_wh,
+                      "remaining_wh": remaining_start_wh - drawn_wh,
+                      "usable_wh": usable_start_wh - drawn_wh})
+        run.append({"t_s": float(k), "stage": mission.stages[0].name,
+                    "active": 1.0 if k < end_s - 30.0 else 0.0, "complete": 1.0,
+                    "stages_cut": 0.0, "crosstrack_m": 0.5, "predicted_60s_j": "nan"})
+    _write(folder / "truth.csv", truth)
+    _write(folder / "run.csv", run)
+    return FlightLogs("mpc", folder, 0, 0)
+
+
+def test_reserve_is_checked_on_usable_energy_not_open_circuit(tmp_path: Path) -> None:
+    mission = load_mission(MISSION)
+    need_wh = summarize(mission).planned_duration_s * (FLIGHT_W + 8.0) / 3600.0
+    # the open-circuit energy would keep the reserve, the usable energy does not
+    reserve = mission.battery.reserve_wh
+    logs = _logs(tmp_path / "f", reserve + need_wh - 0.5, reserve + need_wh + 2.0)
+    fig = flight_figures(mission, logs)
+    assert fig["reserve_left_wh"] < reserve
+    assert fig["reserve_violated"] is True
+
+
+def test_oracle_that_cannot_keep_the_reserve_stops_when_it_is_reached(tmp_path: Path) -> None:
+    """When not even the least-energy plan fits, the clairvoyant yardstick flies it only
+    until the reserve is reached: its value grows with the energy, from 0 at the reserve."""
+    mission = load_mission(MISSION)
+    need_wh = summarize(mission).planned_duration_s * FLIGHT_W / 3600.0  # < least energy
+    reserve = mission.battery.reserve_wh
+    values = []
+    for k, frac in enumerate((0.0, 0.4, 0.8)):
+        logs = _logs(tmp_path / f"f{k}", reserve + frac * need_wh, 100.0)
+        values.append(oracle_value(mission, logs))
+    assert values[0] == 0.0
+    assert values[1] is not None
+    assert values[2] is not None
+    assert 0.0 < values[1] < values[2]
+    assert values[1] == pytest.approx(0.5 * values[2], rel=0.15)
+    ample = oracle_value(mission, _logs(tmp_path / "ample", reserve + 2.0 * need_wh, 100.0))
+    assert ample is not None
+    assert ample > values[2]
