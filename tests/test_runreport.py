@@ -23,23 +23,28 @@ def _write(path: Path, rows: list[dict[str, float | str]]) -> None:
         w.writerows(rows)
 
 
-def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float) -> FlightLogs:
+def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float,
+          cut_at_s: float | None = None) -> FlightLogs:
     """A flight at a steady 95 W (+ 8 W payload) over the mission's planned time; the
-    usable energy falls with the energy drawn."""
+    usable energy falls with the energy drawn. With ``cut_at_s`` the survey is cut there
+    and the landing glided at 10 W."""
     mission = load_mission(MISSION)
     end_s = summarize(mission).planned_duration_s + 30.0
     folder.mkdir(parents=True)
     o = mission.origin
     truth, run = [], []
+    drawn_wh = 0.0
     for k in range(int(end_s) + 1):
-        drawn_wh = k * (FLIGHT_W + 8.0) / 3600.0
+        cut = cut_at_s is not None and k >= cut_at_s
+        flight_w = 10.0 if cut else FLIGHT_W
+        drawn_wh += 0.0 if k == 0 else (flight_w + 8.0) / 3600.0
         truth.append({"t_s": float(k), "mode": "GUIDED", "lat_deg": o.lat_deg,
                       "lon_deg": o.lon_deg, "alt_m": o.alt_amsl_m + 80.0, "rel_alt_m": 80.0,
-                      "power_w": FLIGHT_W + 8.0, "payload_w": 8.0,
+                      "power_w": flight_w + 8.0, "payload_w": 8.0,
                       "energy_j": 3600.0 * drawn_wh,
                       "remaining_wh": remaining_start_wh - drawn_wh,
                       "usable_wh": usable_start_wh - drawn_wh})
-        run.append({"t_s": float(k), "stage": mission.stages[0].name,
+        run.append({"t_s": float(k), "stage": mission.stages[1 if cut else 0].name,
                     "active": 1.0 if k < end_s - 30.0 else 0.0, "complete": 1.0,
                     "stages_cut": 0.0, "crosstrack_m": 0.5, "predicted_60s_j": "nan"})
     _write(folder / "truth.csv", truth)
@@ -76,3 +81,40 @@ def test_oracle_that_cannot_keep_the_reserve_stops_when_it_is_reached(tmp_path: 
     ample = oracle_value(mission, _logs(tmp_path / "ample", reserve + 2.0 * need_wh, 100.0))
     assert ample is not None
     assert ample > values[2]
+
+
+def test_oracle_is_not_flattered_by_a_cut_flights_landing(tmp_path: Path) -> None:
+    """The oracle takes its future flight power from the flight it scores; after a stage
+    cut that flight glided down at 10 W, which must not make the rest of the survey look
+    cheap: the oracle is the same as for the flight that flew the whole survey."""
+    mission = load_mission(MISSION)
+    need_wh = summarize(mission).planned_duration_s * (FLIGHT_W + 8.0) / 3600.0
+    usable = mission.battery.reserve_wh + 0.9 * need_wh  # tight: not every QoS at maximum
+    whole = oracle_value(mission, _logs(tmp_path / "whole", usable, 100.0))
+    cut = oracle_value(mission, _logs(tmp_path / "cut", usable, 100.0, cut_at_s=300.0))
+    assert whole is not None
+    assert cut is not None
+    assert cut == pytest.approx(whole, abs=0.01)
+
+
+def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
+    from emplan_mav.shell.campaign import tabulate
+
+    runs = [
+        {"crashed": False, "completed": True, "value_ratio": 0.9, "oracle_completes": True,
+         "reserve_violated": False, "crosstrack_rms_m": 0.5},
+        {"crashed": False, "completed": False, "value_ratio": 1.2, "oracle_completes": False,
+         "reserve_violated": False, "crosstrack_rms_m": 1.5},
+        {"crashed": False, "completed": True, "value_ratio": 0.5, "oracle_completes": True,
+         "reserve_violated": True, "crosstrack_rms_m": 0.7},
+        {"crashed": True, "scenario": "x.yaml", "seed": 3, "error": "exit 1"},
+    ]
+    t = tabulate(runs)
+    assert (t["runs"], t["crashed"]) == (4, 1)
+    assert t["completion_rate"] == pytest.approx(0.5)
+    assert t["reserve_violations"] == 1
+    assert t["value_ratio_median"] == pytest.approx(0.9)
+    assert t["oracle_completes"] == 2
+    assert t["value_ratio_median_where_oracle_completes"] == pytest.approx(0.7)
+    assert t["value_ratio_worst_where_oracle_completes"] == pytest.approx(0.5)
+    assert t["crashes"] == [{"scenario": "x.yaml", "seed": 3, "error": "exit 1"}]

@@ -60,6 +60,10 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(results)
     ok = [r for r in results if not r.get("crashed")]
     ratios = [r["value_ratio"] for r in ok if r.get("value_ratio") is not None]
+    # where even the clairvoyant plan cannot fly the whole mission with the reserve kept,
+    # its value is no upper bound: those runs are counted apart
+    feasible = [r["value_ratio"] for r in ok
+                if r.get("value_ratio") is not None and r.get("oracle_completes")]
     xt = [r["crosstrack_rms_m"] for r in ok if r.get("crosstrack_rms_m") is not None]
     ext = []
     for r in ok:
@@ -75,6 +79,9 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
             1 for r in ok if r.get("baselines", {}).get("static", {}).get("reserve_violated")),
         "value_ratio_median": _median(ratios),
         "value_ratio_worst": min(ratios) if ratios else None,
+        "oracle_completes": len(feasible),
+        "value_ratio_median_where_oracle_completes": _median(feasible),
+        "value_ratio_worst_where_oracle_completes": min(feasible) if feasible else None,
         "extension_vs_static_min_median": _median(ext),
         "crosstrack_rms_m_median": _median(xt),
         "crosstrack_rms_m_worst": max(xt) if xt else None,

@@ -21,7 +21,7 @@ from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.mission.derived import summarize
 from emplan_mav.core.mission.model import Mission, PlannerMode
 from emplan_mav.core.planner.mpc import plan_oracle
-from emplan_mav.core.planner.problem import PlanStatus
+from emplan_mav.core.planner.problem import PlanningProblem, PlanStatus
 from emplan_mav.core.records import NavRecord
 
 #: cross-track error is reported after the aircraft had this long to join the path
@@ -162,8 +162,27 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     return out
 
 
+#: how long after activation the truth log's usable energy is read for the oracle
+USABLE_SETTLE_S = 30.0
+
+
 def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
     """The planner's problem at mission start, solved with the true flight power."""
+    o = oracle(mission, logs)
+    return None if o is None else o.value
+
+
+@dataclass(frozen=True, slots=True)
+class Oracle:
+    value: float
+    #: whether the clairvoyant plan flies the whole mission with the reserve kept; when it
+    #: cannot, it flies the least-energy plan until the reserve is reached, which is not
+    #: an upper bound on the value (a planner may trade survey time for QoS)
+    completes: bool
+
+
+def oracle(mission: Mission, logs: FlightLogs) -> Oracle | None:
+    """:func:`oracle_value` with whether the clairvoyant plan completes the mission."""
     run = read_csv(logs.folder / "run.csv")
     truth = read_csv(logs.folder / "truth.csv")
     window = _active_window(run) if run else None
@@ -174,19 +193,25 @@ def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
     flight_w = floats(truth, "power_w") - floats(truth, "payload_w")
     engine = MissionEngine(mission)
     engine.activate(t0)
-    i0 = int(np.searchsorted(tt, t0))
+    # the first truth sample after activation (the row at t = 0 precedes any load, so its
+    # usable energy has no sag and no resistive loss in it)
+    i0 = min(int(np.searchsorted(tt, t0, side="right")), tt.size - 1)
     lat, lon = floats(truth, "lat_deg")[i0], floats(truth, "lon_deg")[i0]
     alt = floats(truth, "alt_m")[i0]
     rel = floats(truth, "rel_alt_m")[i0]
     engine.on_nav(NavRecord(t0, float(lat), float(lon), float(alt), float(rel), 0.0, 0.0, 0.0))
     problem = engine.make_problem(t0)
     edges = t0 + np.concatenate(([0.0], np.cumsum(problem.step_s)))
-    # true flight energy per step (past the flight's end: its last minute's mean power)
-    cum = np.concatenate(([0.0], np.cumsum(0.5 * (flight_w[1:] + flight_w[:-1]) * np.diff(tt))))
-    tail_w = float(np.nanmean(flight_w[tt > tt[-1] - 60.0]))
-    e_at = np.interp(np.minimum(edges, tt[-1]), tt, cum) + tail_w * np.maximum(edges - tt[-1], 0)
-    true_flight = np.diff(e_at)
-    usable_j = float(floats(truth, "usable_wh")[i0]) * 3600.0
+    # the planner's flight energy is at the tunables' nominal values (it adds their
+    # sensitivities itself): refer the flown power to nominal the same way
+    flight_w = flight_w - np.interp(tt, floats(run, "t_s"), _tee_offset_w(mission, run, problem))
+    true_flight = _true_flight_energy_j(mission, run, tt, flight_w, edges)
+    # the usable energy at activation: read 30 s later, when the truth log's mean load is
+    # the flight's (its first seconds hold the launch transient), plus what was drawn since
+    i_ref = min(int(np.searchsorted(tt, t0 + USABLE_SETTLE_S)), tt.size - 1)
+    energy_j = floats(truth, "energy_j")
+    usable_j = float(floats(truth, "usable_wh")[i_ref]) * 3600.0 + float(
+        energy_j[i_ref] - energy_j[i0])
     p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j)
     times = np.concatenate(([0.0], np.cumsum(problem.step_s)))
     n = problem.n_steps
@@ -196,7 +221,7 @@ def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
         over = np.flatnonzero(p.cumulative_j > usable_j - problem.reserve_j)
         n = int(over[0]) if over.size else n
         if n == 0:
-            return 0.0
+            return Oracle(0.0, completes=False)
     values: dict[str, list[float]] = {}
     for j, name in enumerate(problem.qos.names):
         values[name] = [*p.qos[:n, j].tolist(), float(p.qos[n - 1, j])]
@@ -204,8 +229,67 @@ def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
         values[name] = [*p.tee[:n, j].tolist(), float(p.tee[n - 1, j])]
     stage_of = _stage_paths(mission, problem.step_s)[:n]
     planned_s = summarize(mission).planned_duration_s
-    return score(mission, times[:n + 1].tolist(), values, planned_s,
-                 [*stage_of, stage_of[-1]]).value
+    return Oracle(score(mission, times[:n + 1].tolist(), values, planned_s,
+                        [*stage_of, stage_of[-1]]).value,
+                  completes=n == problem.n_steps)
+
+
+def _tee_offset_w(mission: Mission, run: dict[str, list[str]],
+                  problem: PlanningProblem) -> np.ndarray:
+    """Per row of ``run.csv``: Σ sensitivity·(x − nominal) over the tunables of the path
+    being flown, the flight power the tunables' settings added (W, negative when they saved)."""
+    path_of = {st.name: st.path for st in mission.stages}
+    tee = problem.tee
+    out = np.zeros(len(run.get("t_s", [])))
+    for j, name in enumerate(tee.names):
+        x = floats(run, f"tee:{name}")
+        if x.size != out.size:
+            continue
+        on = np.array([path_of.get(st) == name.partition(".")[0] for st in run["stage"]])
+        dx = np.where(on & np.isfinite(x), x - tee.nominal[j], 0.0)
+        out += tee.sensitivity_w_per_unit[j] * dx
+    return out
+
+
+def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.ndarray,
+                          flight_w: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The flight's true energy over each planned step [edges[k], edges[k+1]).
+
+    Where the flight was flying the step's planned stage, the truth log's energy. Where it
+    was not (a stage cut short to keep the reserve and the landing flown instead, or the
+    flight over), the step's length times the true mean flight power while that stage was
+    flown (the first stage's if it never was): a landing's glide must not make the rest of
+    a survey look cheap to the oracle.
+    """
+    t_run = floats(run, "t_s")
+    active = floats(run, "active") > 0.5
+    stage_run = np.array(run["stage"])
+    cum = np.concatenate(([0.0], np.cumsum(0.5 * (flight_w[1:] + flight_w[:-1]) * np.diff(tt))))
+    ends = np.cumsum(summarize(mission).stage_durations_s)
+    names = [st.name for st in mission.stages]
+
+    def mean_w(stage: str) -> float:
+        sel = active & (stage_run == stage)
+        if not sel.any():
+            return math.nan
+        inside = (tt >= t_run[sel].min()) & (tt <= t_run[sel].max())
+        return float(np.nanmean(flight_w[inside])) if inside.any() else math.nan
+
+    fallback = mean_w(names[0])
+    if not math.isfinite(fallback):
+        fallback = float(np.nanmean(flight_w))
+    out = np.empty(edges.size - 1)
+    for k in range(out.size):
+        a, b = float(edges[k]), float(edges[k + 1])
+        planned = names[min(int(np.searchsorted(ends, 0.5 * (a + b) - edges[0])),
+                            len(names) - 1)]
+        j = min(max(int(np.searchsorted(t_run, 0.5 * (a + b))) - 1, 0), t_run.size - 1)
+        if b <= tt[-1] and active[j] and stage_run[j] == planned:
+            out[k] = float(np.interp(b, tt, cum) - np.interp(a, tt, cum))
+        else:
+            w = mean_w(planned)
+            out[k] = (w if math.isfinite(w) else fallback) * (b - a)
+    return out
 
 
 def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
@@ -219,15 +303,17 @@ def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
 def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any]:
     figures = {f.policy: flight_figures(mission, f) for f in flights}
     main = figures.get("mpc", {})
-    oracle = oracle_value(mission, flights[0]) if flights else None
+    o = oracle(mission, flights[0]) if flights else None
+    best = None if o is None else o.value
     out: dict[str, Any] = dict(main)
-    out["oracle_value"] = oracle
+    out["oracle_value"] = best
+    out["oracle_completes"] = None if o is None else o.completes
     value = main.get("mission_value")
-    out["value_ratio"] = (value / oracle if value is not None and oracle else None)
+    out["value_ratio"] = (value / best if value is not None and best else None)
     out["baselines"] = {k: v for k, v in figures.items() if k != "mpc"}
     for v in out["baselines"].values():
-        if v.get("mission_value") is not None and oracle:
-            v["value_ratio"] = v["mission_value"] / oracle
+        if v.get("mission_value") is not None and best:
+            v["value_ratio"] = v["mission_value"] / best
     out["mission"] = mission.name
     if mission.objective.mode is PlannerMode.MAX_ENDURANCE:
         out["endurance"] = endurance_gains(figures)
