@@ -86,6 +86,11 @@ def _stage_power_w(run: dict[str, list[str]], stage: str, truth_t: np.ndarray,
     return _energy_between(truth_t, truth_e, t0, t1) / (t1 - t0)
 
 
+#: the truth log's usable energy needs this long after the start to reflect the flight's
+#: load (its first seconds hold the launch transient)
+USABLE_SETTLE_S = 30.0
+
+
 def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     """The per-flight figures of ``summary.json``."""
     run = read_csv(logs.folder / "run.csv")
@@ -103,7 +108,7 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     energy_j = floats(truth, "energy_j")
     # the reserve is usable energy: what the pack still delivers above the cutoff voltage
     # at its load (the open-circuit ``remaining_wh`` also counts the energy below it)
-    remaining_wh = floats(truth, "usable_wh")
+    usable_wh = floats(truth, "usable_wh")
     t0, t1 = window
     cut = floats(run, "stages_cut")
     stages_cut = int(cut[-1]) if cut.size and math.isfinite(cut[-1]) else 0
@@ -111,13 +116,14 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     # except in max_endurance, where the loiter is meant to end so)
     endurance = mission.objective.mode is PlannerMode.MAX_ENDURANCE
     completed = bool(complete.size and complete[-1] > 0.5) and (stages_cut == 0 or endurance)
-    reserve_left = float(remaining_wh[-1])
+    reserve_left = float(usable_wh[-1])
     # endurance: when the pack's true remaining energy first reached the reserve
-    below = np.flatnonzero(remaining_wh <= mission.battery.reserve_wh)
+    below = np.flatnonzero((usable_wh <= mission.battery.reserve_wh)
+                           & (tt >= tt[0] + USABLE_SETTLE_S))  # not the launch transient
     reserve_reached_s: float | None = None
     if below.size and below[0] > 0:
         k = int(below[0])
-        t_cross = float(np.interp(mission.battery.reserve_wh, remaining_wh[k - 1:k + 1][::-1],
+        t_cross = float(np.interp(mission.battery.reserve_wh, usable_wh[k - 1:k + 1][::-1],
                                   tt[k - 1:k + 1][::-1]))
         reserve_reached_s = t_cross - float(tt[0])
     out.update(
@@ -160,10 +166,6 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
             errs.append(abs(p - actual) / actual)
     out["prediction_mape_60s"] = float(100.0 * np.mean(errs)) if errs else None
     return out
-
-
-#: how long after activation the truth log's usable energy is read for the oracle
-USABLE_SETTLE_S = 30.0
 
 
 def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
@@ -357,7 +359,10 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
             "reserve_required_wh", "reserve_violated", "mission_value", "value_ratio",
             "crosstrack_rms_m", "prediction_mape_60s"]
     lines = [f"# emplan-mav simulated flight: {mission.name}", "",
-             f"oracle value: {_fmt(summary.get('oracle_value'))}", "",
+             f"oracle value: {_fmt(summary.get('oracle_value'))}"
+             + ("" if summary.get("oracle_completes", True)
+                else " (even the oracle cannot fly the whole mission with the reserve)"),
+             "",
              "| policy | " + " | ".join(keys) + " |",
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
