@@ -122,6 +122,20 @@ def test_cli_check_json() -> None:
     assert s["compute_power_min_w"] == pytest.approx(4.8)
     assert s["compute_power_max_w"] == pytest.approx(9.8)
     assert s["endurance_min_qos_s"] > s["endurance_max_qos_s"] > 0
+    # 1.645 · 5 % · 74 Wh kept for the capacity; 30.7 min still fit after it
+    assert s["capacity_margin_wh"] == pytest.approx(1.6449 * 0.05 * 74.0, rel=1e-3)
+    assert s["planned_duration_s"] < s["endurance_min_qos_robust_s"] < s["endurance_min_qos_s"]
+
+
+def test_cli_check_warns_when_the_robust_margin_does_not_fit() -> None:
+    """agriculture-short declares its packs to ±8 %: the 3.1 Wh the planner keeps for that
+    leaves less endurance at minimum QoS than the survey needs (the campaign cuts it)."""
+    tight = _cli("check", str(REPO / "missions" / "agriculture-short.yaml"))
+    assert tight.returncode == 0, tight.stderr
+    assert "warning: at its confidence the planner keeps 3.1 Wh" in tight.stdout
+    roomy = _cli("check", str(REPO / "missions" / "agriculture.yaml"))
+    assert roomy.returncode == 0, roomy.stderr
+    assert "warning: at its confidence" not in roomy.stdout
 
 
 @pytest.mark.parametrize("path", BAD, ids=lambda p: p.name)

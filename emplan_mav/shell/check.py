@@ -74,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
                        f"endurance ~{_fmt_min(s['endurance_min_qos_s'])} at minimum QoS, "
                        f"~{_fmt_min(s['endurance_max_qos_s'])} at maximum QoS; "
                        f"mission needs ~{_fmt_min(s['planned_duration_s'])}")
+            if (d["mode"] == "finish_mission"
+                    and s["endurance_min_qos_robust_s"] < s["planned_duration_s"]):
+                out.append(f"  warning: at its confidence the planner keeps "
+                           f"{s['capacity_margin_wh']:.1f} Wh on top of the reserve for the "
+                           f"capacity's uncertainty; at minimum QoS that leaves "
+                           f"~{_fmt_min(s['endurance_min_qos_robust_s'])} (by the flight power "
+                           "guess), less than the mission needs: expect a stage to be "
+                           "cut short to keep the reserve (a better-known pack, a lower "
+                           "confidence or a shorter mission)")
             limit = d["bank_limit_deg"]
             out.append(f"  tightest turn: {s['tightest_turn_bank_deg']:.0f}° bank in still air, "
                        f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half the "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -125,6 +126,11 @@ class MissionSummary:
     usable_energy_wh: float
     endurance_min_qos_s: float
     endurance_max_qos_s: float
+    #: what the planner keeps on top of the reserve for the capacity's uncertainty at the
+    #: mission's confidence, z·capacity_std_fraction·capacity (the battery filter carries
+    #: it to landing), and the endurance at minimum QoS that is left after it
+    capacity_margin_wh: float
+    endurance_min_qos_robust_s: float
     planned_duration_s: float
     stage_durations_s: tuple[float, ...]
     #: bank needed on the tightest turn of any path, at cruise airspeed in still air and at
@@ -150,12 +156,17 @@ def summarize(mission: Mission) -> MissionSummary:
             pos = (c.north_m, c.east_m)
     r_min = min(tightest_radius_m(p) for p in mission.paths.values())
     v = mission.vehicle.airspeed_mps
+    b = mission.battery
+    margin_wh = (NormalDist().inv_cdf(mission.planner.confidence) * b.capacity_std_fraction
+                 * b.capacity_wh)
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
         compute_power_min_w=p_min, compute_power_max_w=p_max,
         usable_energy_wh=usable_wh,
         endurance_min_qos_s=usable_wh * 3600.0 / (flight + p_min),
         endurance_max_qos_s=usable_wh * 3600.0 / (flight + p_max),
+        capacity_margin_wh=margin_wh,
+        endurance_min_qos_robust_s=max(usable_wh - margin_wh, 0.0) * 3600.0 / (flight + p_min),
         planned_duration_s=float(sum(durations)),
         stage_durations_s=tuple(durations),
         tightest_turn_bank_deg=turn_bank_deg(r_min, v),
