@@ -46,6 +46,7 @@ FDM_RATE_HZ = 200
 MEAN_POWER_TC_S = 60.0
 TICK_S = 0.02
 SUBSTEPS = round(TICK_S * FDM_RATE_HZ)
+MEAN_POWER_DECAY = math.exp(-TICK_S / MEAN_POWER_TC_S)  # per tick
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,9 +305,9 @@ class Bridge:
         self.battery = bat.step(self.t_s, TICK_S, self.battery, self.total_power_w,
                                 self.scenario.battery)
         # exponential mean with its start-up bias removed (the mean of what there is)
-        decay = math.exp(-TICK_S / MEAN_POWER_TC_S)
-        self._power_acc = decay * self._power_acc + (1.0 - decay) * self.total_power_w
-        self._power_weight = decay * self._power_weight + (1.0 - decay)
+        self._power_acc = (MEAN_POWER_DECAY * self._power_acc
+                           + (1.0 - MEAN_POWER_DECAY) * self.total_power_w)
+        self._power_weight = MEAN_POWER_DECAY * self._power_weight + (1.0 - MEAN_POWER_DECAY)
         self.mean_power_w = self._power_acc / self._power_weight
         self.tick_count += 1
         self.t_s = self.tick_count * TICK_S

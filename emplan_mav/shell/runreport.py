@@ -277,7 +277,8 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
         inside = (tt >= t_run[sel].min()) & (tt <= t_run[sel].max())
         return float(np.nanmean(flight_w[inside])) if inside.any() else math.nan
 
-    fallback = mean_w(names[0])
+    stage_w = {name: mean_w(name) for name in names}
+    fallback = stage_w[names[0]]
     if not math.isfinite(fallback):
         fallback = float(np.nanmean(flight_w))
     out = np.empty(edges.size - 1)
@@ -289,7 +290,7 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
         if b <= tt[-1] and active[j] and stage_run[j] == planned:
             out[k] = float(np.interp(b, tt, cum) - np.interp(a, tt, cum))
         else:
-            w = mean_w(planned)
+            w = stage_w[planned]
             out[k] = (w if math.isfinite(w) else fallback) * (b - a)
     return out
 

@@ -9,11 +9,13 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by that
   over g·``capacity_j``. Counting error grows as ``counting_error_frac``·ΔE (current-sensor
   scale error).
-* Voltage: V = N·OCV(s) − I·R + b + noise, b the model's slowly varying error (a state, so
-  it is not averaged away). The filter is an EKF on [s, g, b] (:class:`BatteryEstimator`).
-  The first sample initialises s from the voltage.
-* Usable energy: the loaded voltage N·OCV(s) − I·R hits ``cutoff_v`` at s_cut; the energy
-  the load can still get is (s − s_cut)·g·capacity·(1 − I·R/(N·OCV)), i.e. minus the I²R
+* Voltage: V = N·OCV(s) − I·(R + r) + b + noise, b the model's slowly varying error (a
+  state, so it is not averaged away) and r the error of the declared resistance. The filter
+  is an EKF on [s, g, b, r] (:class:`BatteryEstimator`). The first sample initialises s
+  from the voltage (again within ``init_window_s`` if the load becomes lighter).
+* Usable energy: the loaded voltage N·OCV(s) − I·R hits ``cutoff_v`` at s_cut (R as
+  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − I·R/(N·OCV)),
+  i.e. minus the I²R
   loss at the present current. The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
@@ -339,10 +341,8 @@ class BatteryEstimator:
         if fresh:
             if v is None or not math.isfinite(v):
                 return self._state(rec.t_s, i_now, used_v)
-            if self._init is None:
-                self._init = (rec.t_s, i_now)
-            else:
-                self._init = (self._init[0], i_now)
+            # the window runs from the first initialisation; the current is the latest's
+            self._init = (rec.t_s if self._init is None else self._init[0], i_now)
             self._init_from_voltage(v, i_now)
             used_v = True
         else:

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from statistics import NormalDist
 
 import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.mission.model import EndKind, Mission, PathKind, PathSpec, StageSpec
+from emplan_mav.core.planner.problem import z_for_confidence
 
 G_MPS2 = 9.80665
 #: rough whole-aircraft figures for a first flight-power guess when the mission has no
@@ -157,8 +157,8 @@ def summarize(mission: Mission) -> MissionSummary:
     r_min = min(tightest_radius_m(p) for p in mission.paths.values())
     v = mission.vehicle.airspeed_mps
     b = mission.battery
-    margin_wh = (NormalDist().inv_cdf(mission.planner.confidence) * b.capacity_std_fraction
-                 * b.capacity_wh)
+    z = z_for_confidence(mission.planner.confidence)
+    margin_wh = z * b.capacity_std_fraction * b.capacity_wh
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
         compute_power_min_w=p_min, compute_power_max_w=p_max,
