@@ -235,3 +235,7 @@ def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
     # at a stage boundary after the restart: the tight mission's survey can be cut short
     assert st["mission"] in (before["mission"], before["pending_swap"]), (before, st["mission"])
     assert math.isfinite(st["engine"]["flight_power_w"])
+    # the battery filter resumed too: it goes on counting the energy drawn (a fresh one
+    # starts from 0 and re-reads the state of charge from the loaded voltage)
+    assert st["engine"]["battery_consumed_j"] > before["engine"]["battery_consumed_j"] > 0, (
+        before["engine"]["battery_consumed_j"], st["engine"]["battery_consumed_j"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -224,6 +225,55 @@ def test_real_flight_energy_counting_and_consistency() -> None:
     assert 0.5 < float(np.mean(nis)) < 1.5
     assert s.voltage_gated < 0.01 * n
     assert 0.03 < s.resistance_ohm < 0.2  # learnt from the 33 A take-off and the turns
+
+
+def test_checkpoint_resumes_the_filter() -> None:
+    """A daemon restarted mid-flight goes on from the checkpoint: exactly the filter that
+    never stopped, and after 30 s down within a hair of it (the autopilot's counter kept
+    counting the energy drawn meanwhile), not a state of charge re-read from a loaded
+    voltage with the capacity and resistance learnt so far forgotten."""
+    rng = np.random.default_rng(3)
+
+    def sample(k: int) -> BatteryRecord:
+        t = 1.0 * k
+        i = 8.0 + 3.0 * math.sin(t / 20.0) + (25.0 if k < 20 else 0.0)  # a climb, then turns
+        e = 8.0 * 15.5 * t
+        v = PACK.ocv_v(1.0 - e / PACK.capacity_j) - i * 0.07 + rng.normal(0.0, 0.01)
+        return rec(t, v, i, e)
+
+    samples = [sample(k) for k in range(900)]
+    steady = BatteryEstimator(PACK)
+    for r in samples[:400]:
+        steady.update(r)
+    data = json.loads(json.dumps(steady.to_checkpoint()))  # as the daemon stores it
+    at_once = BatteryEstimator.from_checkpoint(PACK, data)
+    after_gap = BatteryEstimator.from_checkpoint(PACK, data)
+    a_state, b_state = steady.state(), at_once.state()
+    assert a_state is not None
+    assert b_state is not None
+    assert b_state.usable_energy_j == a_state.usable_energy_j
+    assert b_state.usable_std_j == a_state.usable_std_j
+    for r in samples[400:430]:  # after_gap's daemon is down for these 30 s
+        assert at_once.update(r) == steady.update(r)
+    stds = []
+    for r in samples[430:]:
+        a, b = steady.update(r), after_gap.update(r)
+        stds.append(b.usable_std_j)
+        assert b.consumed_j == pytest.approx(a.consumed_j, rel=1e-12)
+        assert b.usable_energy_j == pytest.approx(a.usable_energy_j, rel=2e-3)
+        assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=0.05)
+        assert b.capacity_factor == pytest.approx(a.capacity_factor, abs=2e-3)
+    # what a restart without the checkpoint costs: a fresh filter is less sure of the pack
+    fresh = BatteryEstimator(PACK)
+    worse = [fresh.update(r).usable_std_j / after_gap_std
+             for r, after_gap_std in zip(samples[430:], stds, strict=True)]
+    assert worse[0] > 2.0  # 2.9 here: a planner would drop the QoS or cut the stage on it
+    assert min(worse) > 1.0
+    assert BatteryEstimator(PACK).state() is None
+    with pytest.raises(ValueError, match="size"):
+        BatteryEstimator.from_checkpoint(PACK, dict(data, P=[0.0] * 9))
+    with pytest.raises(ValueError, match="finite"):
+        BatteryEstimator.from_checkpoint(PACK, dict(data, t_s=math.inf))
 
 
 def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, float, float]]:

@@ -3,6 +3,7 @@ kinematic aircraft of draft eq. 1 and a synthetic battery, lockstep and seeded."
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -162,7 +163,7 @@ def test_tight_budget_lowers_qos_and_keeps_reserve() -> None:
 def test_checkpoint_round_trip_resumes_state() -> None:
     m = _mission(survey_s=300.0, capacity_mah=5000.0)
     f = _fly(m, wind_ne=(0.0, 0.0), max_t_s=120.0)
-    data = f.engine.checkpoint()
+    data = json.loads(json.dumps(f.engine.checkpoint()))  # as the daemon stores it
     fresh = MissionEngine(m)
     fresh.restore(data)
     a = f.engine.status(f.t_end_s)
@@ -170,6 +171,16 @@ def test_checkpoint_round_trip_resumes_state() -> None:
     assert b.stage == a.stage
     assert b.qos == a.qos
     assert b.flight_power_w == pytest.approx(a.flight_power_w, rel=1e-9)
+    # the battery filter too: what it counted and learnt, not a pack re-read from a voltage
+    assert b.usable_energy_j == pytest.approx(a.usable_energy_j, rel=1e-9)
+    assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=1e-9)
+    assert b.capacity_factor_std == pytest.approx(a.capacity_factor_std, rel=1e-9)
+    assert a.capacity_factor_std < m.battery.capacity_std_fraction
+    # a checkpoint from before the battery filter was kept still restores (filter afresh)
+    legacy = {k: v for k, v in data.items() if k != "battery"}
+    old = MissionEngine(m)
+    old.restore(legacy)
+    assert old.status(f.t_end_s).stage == a.stage
     other = _mission(survey_s=300.0, capacity_mah=5000.0)
     other = parse_mission((REPO / "missions" / "search-and-relay.yaml").read_text(),
                           source="x")

@@ -183,6 +183,7 @@ class EngineStatus:
     battery_records_empty: int = 0  # samples with every field unknown
     capacity_factor: float = 1.0  # pack capacity / declared, as learnt in flight
     capacity_factor_std: float = 0.0
+    battery_consumed_j: float = 0.0  # energy drawn from the pack, as counted
 
 
 @dataclass(slots=True)
@@ -806,9 +807,9 @@ class MissionEngine:
         uncertainty added, so a silent sensor can only make the plan more conservative.
         """
         b = self._battery_state
-        if b is None:
-            return self.mission.battery.capacity_j, (
-                self.mission.battery.capacity_std_fraction * self.mission.battery.capacity_j)
+        if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
+            bp = self.battery.params
+            return bp.capacity_j, bp.capacity_std_frac * bp.capacity_j
         gap = max(t_s - b.t_s, 0.0)
         if gap == 0.0:
             return b.usable_energy_j, b.usable_std_j
@@ -996,15 +997,17 @@ class MissionEngine:
             battery_records_empty=self.battery_records_empty,
             capacity_factor=1.0 if b is None else b.capacity_factor,
             capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
-                                 else b.capacity_factor_std))
+                                 else b.capacity_factor_std),
+            battery_consumed_j=0.0 if b is None else b.consumed_j)
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
-        """JSON-serialisable state (estimator, stage, plan, QoS and tunables)."""
+        """JSON-serialisable state (estimators, stage, plan, QoS and tunables)."""
         p = self._plan
         return {
             "mission": self.mission.name,
             "estimator": self.estimator.to_checkpoint(),
+            "battery": self.battery.to_checkpoint(),
             "active": self.active, "complete": self.complete,
             "stage_index": self.stage_index, "stage_start_t_s": self.stage_start_t_s,
             "stages_cut": self.stages_cut,
@@ -1025,6 +1028,10 @@ class MissionEngine:
             raise ValueError(f"checkpoint is for mission {data.get('mission')!r}, "
                              f"not {self.mission.name!r}")
         est = EnergyEstimator.from_checkpoint(self.estimator.params, data["estimator"])
+        # a checkpoint written before the battery filter was kept: it starts afresh
+        battery = (BatteryEstimator.from_checkpoint(self.battery.params, data["battery"])
+                   if data.get("battery") is not None
+                   else BatteryEstimator(self.battery.params))
         stage_index = int(data["stage_index"])
         if not 0 <= stage_index < len(self.mission.stages):
             raise ValueError("checkpoint stage index out of range")
@@ -1032,6 +1039,8 @@ class MissionEngine:
         if set(qos) != set(self._qos):
             raise ValueError("checkpoint QoS names do not match the mission")
         self.estimator = est
+        self.battery = battery
+        self._battery_state = battery.state()
         self.active = bool(data["active"])
         self.complete = bool(data["complete"])
         self.stage_index = stage_index

@@ -34,8 +34,10 @@ monitor, the same voltage and current repeated bit for bit under load, into a dr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -356,6 +358,68 @@ class BatteryEstimator:
                 used_v = self._voltage_update(rec.t_s, v, i_now)
         self._t = rec.t_s
         return self._state(rec.t_s, i_now, used_v)
+
+    def state(self) -> BatteryState | None:
+        """The estimate as of the last sample (None before the first); what :meth:`update`
+        returned then, without the per-sample fields (``voltage_used``, ``voltage_nis``)."""
+        if self._t is None or math.isnan(self._soc):
+            return None
+        return dataclasses.replace(self._state(self._t, self._current_a, False),
+                                   voltage_nis=math.nan)
+
+    # -- checkpoint -------------------------------------------------------------------------
+    def to_checkpoint(self) -> dict[str, Any]:
+        """JSON-safe snapshot of the filter and its counters, so that a restarted daemon
+        goes on counting from the autopilot's energy counter instead of re-reading the state
+        of charge from a loaded voltage (and forgetting the capacity and resistance learnt)."""
+        def num(v: float | None) -> float | None:
+            return None if v is None else float(v)
+
+        return {
+            "x": [float(v) for v in self._x],
+            "P": [float(v) for v in self._p.reshape(-1)],
+            "t_s": num(self._t), "last_counter_j": num(self._last_counter_j),
+            "consumed_j": self._consumed_j, "last_power_w": num(self._last_power_w),
+            "current_a": self._current_a, "resets": self._resets, "mah": num(self._mah),
+            "init": None if self._init is None else [float(v) for v in self._init],
+            "current_gated": self._current_run.gated, "voltage_gated": self._voltage_run.gated,
+        }
+
+    @classmethod
+    def from_checkpoint(cls, params: BatteryParams, data: dict[str, Any]) -> BatteryEstimator:
+        """Inverse of :meth:`to_checkpoint`; ``ValueError`` when ``data`` does not fit."""
+        def opt(key: str) -> float | None:
+            v = data[key]
+            if v is None:
+                return None
+            f = float(v)
+            if not math.isfinite(f):
+                raise ValueError(f"battery checkpoint field {key!r} is not finite")
+            return f
+
+        est = cls(params)
+        x = np.array(data["x"], dtype=np.float64)
+        p = np.array(data["P"], dtype=np.float64)
+        if x.shape != (4,) or p.shape != (16,) or not np.all(np.isfinite(p)):
+            raise ValueError("battery checkpoint state has the wrong size or is not finite")
+        if not math.isnan(float(x[0])) and not np.all(np.isfinite(x)):
+            raise ValueError("battery checkpoint state is not finite")
+        est._x = x
+        est._p = p.reshape(4, 4)
+        est._t = opt("t_s")
+        est._last_counter_j = opt("last_counter_j")
+        est._consumed_j = float(data["consumed_j"])
+        est._last_power_w = opt("last_power_w")
+        est._current_a = float(data["current_a"])
+        est._resets = int(data["resets"])
+        est._mah = opt("mah")
+        init = data["init"]
+        if init is not None:
+            a, b = (float(v) for v in init)
+            est._init = (a, b)
+        est._current_run.gated = int(data["current_gated"])
+        est._voltage_run.gated = int(data["voltage_gated"])
+        return est
 
     def _state(self, t_s: float, current_a: float, used_v: bool) -> BatteryState:
         p = self.params
