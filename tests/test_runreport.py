@@ -3,12 +3,14 @@ the energy the pack can still deliver above the cutoff (``usable_wh``)."""
 
 from __future__ import annotations
 
+import argparse
 import csv
 from pathlib import Path
 
 import pytest
 
 from emplan_mav.core.mission.derived import summarize
+from emplan_mav.shell.campaign import configure, run_specs
 from emplan_mav.shell.missionfile import load_mission
 from emplan_mav.shell.runreport import FlightLogs, flight_figures, oracle_value
 
@@ -118,3 +120,16 @@ def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
     assert t["value_ratio_median_where_oracle_completes"] == pytest.approx(0.7)
     assert t["value_ratio_worst_where_oracle_completes"] == pytest.approx(0.5)
     assert t["crashes"] == [{"scenario": "x.yaml", "seed": 3, "error": "exit 1"}]
+
+
+def test_campaign_seeds_extend_without_repeating() -> None:
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    glob = str(MISSION.parents[1] / "sim" / "scenarios" / "campaign-w*.yaml")
+    first = run_specs(parser.parse_args(["--scenarios", glob, "--seeds", "4"]))
+    more = run_specs(parser.parse_args(["--scenarios", glob, "--seeds", "4",
+                                        "--first-seed", "5"]))
+    assert {s.seed for s in first} == {1, 2, 3, 4}
+    assert {s.seed for s in more} == {5, 6, 7, 8}
+    assert len(first) == len(more) == 4 * len({s.scenario for s in first}) > 4
+    assert not {s.out_dir for s in first} & {s.out_dir for s in more}

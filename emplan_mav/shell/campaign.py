@@ -127,7 +127,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission", default="missions/agriculture.yaml")
     parser.add_argument("--scenarios", default="default",
                         help="glob of scenario files, or a bundled name (default)")
-    parser.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 1..N")
+    parser.add_argument("--seeds", type=int, default=3, metavar="N",
+                        help="seeds FIRST..FIRST+N-1 per scenario")
+    parser.add_argument("--first-seed", type=int, default=1, metavar="FIRST",
+                        help="the first seed (default 1): to extend a campaign, or split it "
+                             "between machines, without flying a seed twice")
     parser.add_argument("--workers", type=int, default=1, metavar="K",
                         help="local runs in parallel (each uses about one core)")
     parser.add_argument("--dask", metavar="SCHEDULER_ADDRESS",
@@ -143,10 +147,16 @@ def _scenarios(pattern: str) -> Iterable[str]:
     return matches if matches else [pattern]
 
 
+def run_specs(args: argparse.Namespace) -> list[RunSpec]:
+    """One run per scenario and seed, each in its own folder under ``--out``."""
+    return [RunSpec(args.mission, sc, seed, args.speedup, args.baselines,
+                    str(Path(args.out) / f"{Path(sc).stem}-seed{seed}"))
+            for sc in _scenarios(args.scenarios)
+            for seed in range(args.first_seed, args.first_seed + args.seeds)]
+
+
 def run(args: argparse.Namespace) -> int:
-    specs = [RunSpec(args.mission, sc, seed, args.speedup, args.baselines,
-                     str(Path(args.out) / f"{Path(sc).stem}-seed{seed}"))
-             for sc in _scenarios(args.scenarios) for seed in range(1, args.seeds + 1)]
+    specs = run_specs(args)
 
     def progress(r: dict[str, Any]) -> None:
         if not args.json:
