@@ -80,8 +80,39 @@ def test_current_spike_is_gated_and_a_real_step_is_adopted() -> None:
         states.append(b.update(rec(t, PACK.ocv_v(0.8) - 30 * PACK.r_internal_ohm, 30.0)))
         t += 0.1
     assert states[0].cutoff_soc == pytest.approx(before.cutoff_soc, abs=1e-3)
-    assert states[-1].cutoff_soc > before.cutoff_soc + 0.05
+    assert states[0].mean_current_a == pytest.approx(before.mean_current_a)
     assert states[-1].voltage_used
+    assert states[-1].mean_current_a > before.mean_current_a  # adopted: the mean follows
+    # the usable energy is at the mean load: a minute and more of full throttle raises s_cut
+    for _ in range(180):
+        last = b.update(rec(t, PACK.ocv_v(0.8) - 30 * PACK.r_internal_ohm, 30.0))
+        t += 1.0
+    assert last.mean_current_a == pytest.approx(30.0, rel=0.05)
+    assert last.cutoff_soc > before.cutoff_soc + 0.05
+
+
+def test_usable_energy_is_at_the_mean_load() -> None:
+    """Climbs, turns and gusts swing the current; the energy the rest of the mission can
+    draw depends on its mean load, so the estimate does not swing with them (it did by
+    several kJ between two plans, making the plan's status flip)."""
+    b = BatteryEstimator(PACK)
+    usable, at_present = [], []
+    for k in range(600):
+        t = 1.0 * k
+        i = 8.0 + 6.0 * math.sin(2.0 * math.pi * t / 20.0)  # 8 A ± 6 A every 20 s
+        # a counter standing still: only the load moves (the state of charge stays at 0.8)
+        st = b.update(rec(t, PACK.ocv_v(0.8) - i * PACK.r_internal_ohm, i, 0.0))
+        if k >= 300:
+            usable.append(st.usable_energy_j)
+            # what it would be at the present current
+            span = st.soc - PACK.soc_from_ocv(PACK.cutoff_v + i * st.resistance_ohm)
+            at_present.append(span * st.capacity_factor * PACK.capacity_j
+                              * (1.0 - i * st.resistance_ohm / st.ocv_v))
+        mean_a = st.mean_current_a
+    assert mean_a == pytest.approx(8.0, abs=0.5)
+    swing, swing_present = np.ptp(usable), np.ptp(at_present)
+    assert swing_present > 2000.0  # the effect is real at this pack size …
+    assert swing < 0.15 * swing_present  # … and the mean load takes it out
 
 
 def test_voltage_spike_is_gated_and_a_persistent_shift_is_admitted() -> None:
@@ -256,11 +287,13 @@ def test_checkpoint_resumes_the_filter() -> None:
     for r in samples[400:430]:  # after_gap's daemon is down for these 30 s
         assert at_once.update(r) == steady.update(r)
     stds = []
-    for r in samples[430:]:
+    for k, r in enumerate(samples[430:]):
         a, b = steady.update(r), after_gap.update(r)
         stds.append(b.usable_std_j)
         assert b.consumed_j == pytest.approx(a.consumed_j, rel=1e-12)
-        assert b.usable_energy_j == pytest.approx(a.usable_energy_j, rel=2e-3)
+        # its mean load missed the 30 s: within 1 % at once, 0.2 % two minutes on
+        assert b.usable_energy_j == pytest.approx(a.usable_energy_j,
+                                                  rel=1e-2 if k < 120 else 2e-3)
         assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=0.05)
         assert b.capacity_factor == pytest.approx(a.capacity_factor, abs=2e-3)
     # what a restart without the checkpoint costs: a fresh filter is less sure of the pack

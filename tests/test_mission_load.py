@@ -125,6 +125,12 @@ def test_cli_check_json() -> None:
     # 1.645 · 5 % · 74 Wh kept for the capacity; 30.7 min still fit after it
     assert s["capacity_margin_wh"] == pytest.approx(1.6449 * 0.05 * 74.0, rel=1e-3)
     assert s["planned_duration_s"] < s["endurance_min_qos_robust_s"] < s["endurance_min_qos_s"]
+    assert s["least_energy_wh"] < s["usable_energy_wh"] - s["capacity_margin_wh"]
+    # the least-energy plan holds each stage's own minimum (the search's frame rate >= 5)
+    r = _cli("check", "--json", str(REPO / "missions" / "search-and-relay.yaml"))
+    s = json.loads(r.stdout)["missions"][0]["summary"]
+    global_min_wh = s["planned_duration_s"] * (s["flight_power_w"] + s["compute_power_min_w"])
+    assert s["least_energy_wh"] > global_min_wh / 3600.0 + 1.0
 
 
 def test_cli_check_warns_when_the_robust_margin_does_not_fit() -> None:

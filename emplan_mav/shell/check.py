@@ -74,15 +74,15 @@ def run(args: argparse.Namespace) -> int:
                        f"endurance ~{_fmt_min(s['endurance_min_qos_s'])} at minimum QoS, "
                        f"~{_fmt_min(s['endurance_max_qos_s'])} at maximum QoS; "
                        f"mission needs ~{_fmt_min(s['planned_duration_s'])}")
-            if (d["mode"] == "finish_mission"
-                    and s["endurance_min_qos_robust_s"] < s["planned_duration_s"]):
+            left_wh = s["usable_energy_wh"] - s["capacity_margin_wh"]
+            if d["mode"] == "finish_mission" and s["least_energy_wh"] > left_wh:
                 out.append(f"  warning: at its confidence the planner keeps "
                            f"{s['capacity_margin_wh']:.1f} Wh on top of the reserve for the "
-                           f"capacity's uncertainty; at minimum QoS that leaves "
-                           f"~{_fmt_min(s['endurance_min_qos_robust_s'])} (by the flight power "
-                           "guess), less than the mission needs: expect a stage to be "
-                           "cut short to keep the reserve (a better-known pack, a lower "
-                           "confidence or a shorter mission)")
+                           f"capacity's uncertainty; that leaves {left_wh:.1f} Wh, and the "
+                           f"least-energy plan (every QoS at its stage's minimum) needs "
+                           f"~{s['least_energy_wh']:.1f} Wh by the flight power guess: "
+                           "expect a stage to be cut short to keep the reserve (a "
+                           "better-known pack, a lower confidence or a shorter mission)")
             limit = d["bank_limit_deg"]
             out.append(f"  tightest turn: {s['tightest_turn_bank_deg']:.0f}° bank in still air, "
                        f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half the "

@@ -13,10 +13,12 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   state, so it is not averaged away) and r the error of the declared resistance. The filter
   is an EKF on [s, g, b, r] (:class:`BatteryEstimator`). The first sample initialises s
   from the voltage (again within ``init_window_s`` if the load becomes lighter).
-* Usable energy: the loaded voltage N·OCV(s) − I·R hits ``cutoff_v`` at s_cut (R as
-  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − I·R/(N·OCV)),
-  i.e. minus the I²R
-  loss at the present current. The reserve is the caller's business.
+* Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
+  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV)),
+  i.e. minus the I²R loss, at the mean load Ī (current averaged over ``load_mean_tc_s``):
+  the rest of the mission draws the mean, and the present current swings with every climb,
+  turn and gust (by ±40 W on a survey, which moved the estimate by several kJ from one
+  plan to the next). The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
 * Spikes are gated. A current sample further than ``max(current_gate_a,
@@ -69,6 +71,7 @@ class BatteryParams:
     #                                     # the innovations on the real flight average χ² ≈ 1)
     resistance_std_frac: float = 0.5      # R known to ±50 % (at least ±0.01 Ω)
     resistance_walk_ohm_per_sqrt_s: float = 1e-4  # R drifts (temperature, state of charge)
+    load_mean_tc_s: float = 60.0          # the usable energy is at the load averaged this long
     init_window_s: float = 60.0           # s is re-initialised from a sample in this window …
     init_current_step_a: float = 2.0      # … whose current is this much below the first's
     reset_soc_std: float = 0.05           # added when the consumed counter jumps back
@@ -138,6 +141,7 @@ class BatteryState:
     capacity_factor_std: float = 0.0
     resistance_ohm: float = math.nan  # pack resistance, as learnt
     voltage_nis: float = math.nan     # last voltage innovation² / its variance (consistency)
+    mean_current_a: float = math.nan  # the load the usable energy is at (load_mean_tc_s)
 
 
 class _Persistence:
@@ -188,6 +192,7 @@ class BatteryEstimator:
         self._consumed_j = 0.0
         self._last_power_w: float | None = None
         self._current_a = 0.0
+        self._mean_current_a: float | None = None  # the load, averaged (load_mean_tc_s)
         self._resets = 0
         self._mah: float | None = None
         self._current_run = _Persistence(params)
@@ -212,6 +217,15 @@ class BatteryEstimator:
                 or self._current_run.real(t_s)):
             self._current_run.clear()
             self._current_a = i
+
+    def _average_load(self, t_s: float, i_now: float) -> None:
+        """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), from the first current on."""
+        if self._mean_current_a is None:
+            self._mean_current_a = i_now
+            return
+        dt = 0.0 if self._t is None else max(t_s - self._t, 0.0)
+        a = 1.0 - math.exp(-dt / self.params.load_mean_tc_s)
+        self._mean_current_a += a * (i_now - self._mean_current_a)
 
     def _init_from_voltage(self, v: float, i_now: float) -> None:
         """First voltage: s by inverting the OCV. Its error (b + w − I·r)/slope comes from
@@ -329,6 +343,7 @@ class BatteryEstimator:
         if i is not None and math.isfinite(i):
             self._accept_current(rec.t_s, i)
         i_now = self._current_a
+        self._average_load(rec.t_s, i_now)
         # ---- energy counting (delivered energy ∫V·I)
         d_e = self._count(rec)
         if rec.power_w is not None:
@@ -380,7 +395,8 @@ class BatteryEstimator:
             "P": [float(v) for v in self._p.reshape(-1)],
             "t_s": num(self._t), "last_counter_j": num(self._last_counter_j),
             "consumed_j": self._consumed_j, "last_power_w": num(self._last_power_w),
-            "current_a": self._current_a, "resets": self._resets, "mah": num(self._mah),
+            "current_a": self._current_a, "mean_current_a": num(self._mean_current_a),
+            "resets": self._resets, "mah": num(self._mah),
             "init": None if self._init is None else [float(v) for v in self._init],
             "current_gated": self._current_run.gated, "voltage_gated": self._voltage_run.gated,
         }
@@ -411,6 +427,7 @@ class BatteryEstimator:
         est._consumed_j = float(data["consumed_j"])
         est._last_power_w = opt("last_power_w")
         est._current_a = float(data["current_a"])
+        est._mean_current_a = opt("mean_current_a")
         est._resets = int(data["resets"])
         est._mah = opt("mah")
         init = data["init"]
@@ -431,8 +448,9 @@ class BatteryEstimator:
         g = float(self._x[1])
         ocv = p.ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
-        s_cut = self._cutoff_soc(current_a)
-        eff = max(0.0, 1.0 - max(current_a, 0.0) * self._r_ohm / ocv)
+        load_a = current_a if self._mean_current_a is None else self._mean_current_a
+        s_cut = self._cutoff_soc(load_a)
+        eff = max(0.0, 1.0 - max(load_a, 0.0) * self._r_ohm / ocv)
         span = max(soc - s_cut, 0.0)
         usable = span * g * p.capacity_j * eff
         # usable = (s − s_cut)·g·C·eff, linearised in (s, g)
@@ -446,7 +464,8 @@ class BatteryEstimator:
                             current_gated=self._current_run.gated,
                             voltage_gated=self._voltage_run.gated, capacity_factor=g,
                             capacity_factor_std=math.sqrt(max(self._p[1, 1], 0.0)),
-                            resistance_ohm=self._r_ohm, voltage_nis=self._nis)
+                            resistance_ohm=self._r_ohm, voltage_nis=self._nis,
+                            mean_current_a=load_a)
 
 
 class FrozenReadingGate:

@@ -131,6 +131,10 @@ class MissionSummary:
     #: it to landing), and the endurance at minimum QoS that is left after it
     capacity_margin_wh: float
     endurance_min_qos_robust_s: float
+    #: the least-energy plan: every stage at its guessed duration with every QoS at that
+    #: stage's minimum (by the flight power guess); the planner can keep the reserve and
+    #: the margin only if it fits ``usable_energy_wh - capacity_margin_wh``
+    least_energy_wh: float
     planned_duration_s: float
     stage_durations_s: tuple[float, ...]
     #: bank needed on the tightest turn of any path, at cruise airspeed in still air and at
@@ -167,6 +171,9 @@ def summarize(mission: Mission) -> MissionSummary:
         endurance_max_qos_s=usable_wh * 3600.0 / (flight + p_max),
         capacity_margin_wh=margin_wh,
         endurance_min_qos_robust_s=max(usable_wh - margin_wh, 0.0) * 3600.0 / (flight + p_min),
+        least_energy_wh=sum(
+            d * (flight + table.power_w(qos_vector(mission, qos_corner(mission, st, "min"))))
+            for st, d in zip(mission.stages, durations, strict=True)) / 3600.0,
         planned_duration_s=float(sum(durations)),
         stage_durations_s=tuple(durations),
         tightest_turn_bank_deg=turn_bank_deg(r_min, v),
