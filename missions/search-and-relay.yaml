@@ -2,6 +2,10 @@
 # and a video relay whose bitrate is set over UDP JSON. A circle survey, then an
 # endurance-first loiter. Compute power is a larger share of the total than in
 # agriculture.yaml (an AGX-class board).
+# The search is sized at the edge of the pack: `emplan-mav check` warns that the least-energy
+# plan does not fit beside the capacity margin kept at 95 %, and in the default scenario the
+# planner ends the search 1–2 minutes early and lands with the reserve plus that margin
+# (about 5 Wh): an example of a stage cut to keep the reserve.
 schema: 1
 name: search-and-relay
 origin: {lat_deg: 55.4720, lon_deg: 10.3250, alt_amsl_m: 20.0}

@@ -258,6 +258,23 @@ def test_real_flight_energy_counting_and_consistency() -> None:
     assert 0.03 < s.resistance_ohm < 0.2  # learnt from the 33 A take-off and the turns
 
 
+def test_a_take_off_current_is_not_the_mean_load() -> None:
+    """The SITL's first samples after launch: 140 A at 11.2 V, then 21 A, then cruise. The
+    mean load restarts with each initialisation; seeded with 140 A it would have put s_cut
+    near the top of the pack for minutes (search-and-relay cut its survey at 32 s on it)."""
+    b = BatteryEstimator(PACK)
+    first = [(0.0, 11.18, 140.6), (0.5, 15.94, 21.4), (0.5, 16.39, 10.4)]
+    for t, v, i in first:
+        b.update(rec(t, v, i, 0.0))
+    t, st = 0.5, None
+    for _ in range(20):
+        t += 1.0
+        st = b.update(rec(t, PACK.ocv_v(1.0) - 9.0 * PACK.r_internal_ohm, 9.0, 0.0))
+    assert st is not None
+    assert st.mean_current_a < 10.5
+    assert st.usable_energy_j > 0.9 * PACK.capacity_j
+
+
 def test_checkpoint_resumes_the_filter() -> None:
     """A daemon restarted mid-flight goes on from the checkpoint: exactly the filter that
     never stopped, and after 30 s down within a hair of it (the autopilot's counter kept

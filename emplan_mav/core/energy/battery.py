@@ -219,11 +219,11 @@ class BatteryEstimator:
             self._current_a = i
 
     def _average_load(self, t_s: float, i_now: float) -> None:
-        """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), from the first current on."""
-        if self._mean_current_a is None:
+        """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), from the (last) initialisation's current on."""
+        if self._mean_current_a is None or self._t is None:
             self._mean_current_a = i_now
             return
-        dt = 0.0 if self._t is None else max(t_s - self._t, 0.0)
+        dt = max(t_s - self._t, 0.0)
         a = 1.0 - math.exp(-dt / self.params.load_mean_tc_s)
         self._mean_current_a += a * (i_now - self._mean_current_a)
 
@@ -343,7 +343,6 @@ class BatteryEstimator:
         if i is not None and math.isfinite(i):
             self._accept_current(rec.t_s, i)
         i_now = self._current_a
-        self._average_load(rec.t_s, i_now)
         # ---- energy counting (delivered energy ∫V·I)
         d_e = self._count(rec)
         if rec.power_w is not None:
@@ -361,8 +360,10 @@ class BatteryEstimator:
             # the window runs from the first initialisation; the current is the latest's
             self._init = (rec.t_s if self._init is None else self._init[0], i_now)
             self._init_from_voltage(v, i_now)
+            self._mean_current_a = i_now  # nor is a take-off current the mean load
             used_v = True
         else:
+            self._average_load(rec.t_s, i_now)
             # ---- predict: delivered energy plus the I²R loss is what leaves the cells
             ocv = p.ocv_v(min(max(self._soc, 0.0), 1.0))
             loss = ocv / max(ocv - max(i_now, 0.0) * self._r_ohm, 0.5 * ocv)
