@@ -208,7 +208,8 @@ GREEDY_HORIZON_S = 6.0
 #: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
 GREEDY_NOTCH = 0.1
 
-#: climbs cost m·g·Δh / η ahead of time (descents are not credited: conservative)
+#: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
+#: they save)
 CLIMB_EFFICIENCY = 0.45
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
@@ -664,14 +665,28 @@ class MissionEngine:
                     else pos)
                 dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
                                           st.end.point.east_m - start[1])
-                          - st.end.radius_m) / max(v_ground - float(np.hypot(
-                              *self._wind_ne_mps)), 0.3 * v_ground)
+                          - st.end.radius_m) / self._reach_ground_speed_mps(path)
             if i == self.stage_index and st.end.kind is not EndKind.REACH:
                 dur -= t_s - self.stage_start_t_s
             out.append((st, max(dur, 0.0)))
             if st.end.point is not None:
                 pos = (st.end.point.north_m, st.end.point.east_m)
         return out
+
+    def _reach_ground_speed_mps(self, path: PathSpec) -> float:
+        """Ground speed towards a stage's end point. On a line the course is known, so
+        the wind's components along and across it give it: √(V² − w_⊥²) + w_∥. On a curved
+        path any course may be flown: the wind is taken as a headwind. Never below 0.3·V."""
+        v = self._airspeed()
+        w_ne = self._wind_ne_mps
+        if path.kind is PathKind.LINE:
+            c = math.radians(path.rotation_deg)
+            along = float(w_ne[0]) * math.cos(c) + float(w_ne[1]) * math.sin(c)
+            across = -float(w_ne[0]) * math.sin(c) + float(w_ne[1]) * math.cos(c)
+            gs = math.sqrt(v * v - across * across) + along if abs(across) < v else 0.0
+        else:
+            gs = v - float(np.hypot(*w_ne))
+        return max(gs, 0.3 * v)
 
     def make_problem(self, t_s: float) -> PlanningProblem:
         m = self.mission
@@ -783,7 +798,13 @@ class MissionEngine:
         return out
 
     def _climb_energy_j(self, stage_of: list[StageSpec]) -> np.ndarray:
-        """m·g·Δh/η charged to the first step of every stage that climbs (known ahead)."""
+        """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
+        m·g·Δh credited to the first step of every stage that descends.
+
+        The credit is the least a descent saves: the descent supplies m·g·Δh of the
+        propeller's work, which costs m·g·Δh/η of electrical energy in level flight (and
+        when the throttle idles, gliding at ~1/10 the sink rate, the whole flight power for
+        the time it takes). A step's energy never goes below zero."""
         out = np.zeros(len(stage_of))
         mass = self.mission.vehicle.mass_kg
         if mass is None:
@@ -795,6 +816,8 @@ class MissionEngine:
                 target = self._altitude_m(self.mission.paths[st.path])
                 if target > alt:
                     out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
+                else:
+                    out[k] -= mass * G_MPS2 * (alt - target)
                 alt = target
             previous = st
         return out
