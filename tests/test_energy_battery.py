@@ -275,6 +275,33 @@ def test_a_take_off_current_is_not_the_mean_load() -> None:
     assert st.usable_energy_j > 0.9 * PACK.capacity_j
 
 
+def test_a_full_pack_reading_above_the_table_stays_full_not_fuller() -> None:
+    """The first 90 s of BATTERY_STATUS from a SITL flight (tests/data: campaign
+    calm-cap090 seed 6, a 90 % pack of 4S 1600 mAh): 187 A at 8.4 V at launch, 44 A at
+    14.8 V, then a cruise whose sag is at first smaller than the declared resistance makes
+    (the pack's RC pair is not yet charged), so it reads above the full-pack OCV. The state
+    of charge stays at most 1 and follows the energy drawn. With s clipped alone, it ran
+    to 1.57 inside the filter, g to 1.21 and σ_s to 0.19 in these 90 s, and the planner cut
+    the survey at 151 s with 61 kJ still usable."""
+    declared = BatteryParams(capacity_j=BatteryParams.energy_of_charge_j(1600 * 3.6, 4),
+                             cell_count=4, cutoff_v=13.2, r_internal_ohm=0.06,
+                             capacity_std_frac=0.08)
+    est = BatteryEstimator(declared)
+    with (Path(__file__).parent / "data" / "sitl-launch-battery.csv").open() as f:
+        for row in csv.DictReader(f):
+            st = est.update(BatteryRecord(float(row["t_s"]), float(row["voltage_v"]),
+                                          float(row["current_a"]),
+                                          float(row["current_consumed_mah"]),
+                                          float(row["energy_consumed_j"])))
+    assert st.t_s > 89.0
+    assert st.soc == pytest.approx(0.894, abs=0.03)  # the SITL's truth at 90 s
+    assert st.soc_std < 0.05
+    assert abs(st.capacity_factor - 1.0) < 0.05  # not observable yet: near its prior
+    assert st.voltage_gated <= 5
+    # the truth's usable energy then is 67.5 kJ (a 90 % pack): within 2 σ
+    assert abs(st.usable_energy_j - 67_457.0) < 2.0 * st.usable_std_j
+
+
 def test_checkpoint_resumes_the_filter() -> None:
     """A daemon restarted mid-flight goes on from the checkpoint: exactly the filter that
     never stopped, and after 30 s down within a hair of it (the autopilot's counter kept

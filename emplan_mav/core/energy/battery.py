@@ -284,11 +284,27 @@ class BatteryEstimator:
             self._voltage_run.clear()
         k = self._p @ h / s_v
         self._x = self._x + k * nu_v
+        self._project_soc()
         self._x[1] = min(max(float(self._x[1]), 0.5), 1.5)
         ikh = np.eye(4) - np.outer(k, h)
         # Joseph form: stays symmetric positive semi-definite over thousands of samples
         self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * p.voltage_noise_v**2
         return True
+
+    def _project_soc(self) -> None:
+        """Keep s in [0, 1]: a pack is never more than full nor less than empty.
+
+        Beyond the table's ends the OCV is flat, so an s outside would no longer move the
+        predicted voltage, and the updates would push it further out (a launch transient
+        did: s = 1.57, g = 1.21 a minute later, σ_s 0.4). The estimate is projected onto the
+        bound along its covariance, x ← x − P[:, 0]·(s − bound)/P_ss, so the states
+        correlated with s (the resistance, the model error) move with it; clipping s alone
+        had left them where the out-of-range s had put them."""
+        s = float(self._x[0])
+        bound = min(max(s, 0.0), 1.0)
+        if s != bound and self._p[0, 0] > 0.0:
+            self._x = self._x - self._p[:, 0] * ((s - bound) / self._p[0, 0])
+        self._x[0] = bound
 
     def _cutoff_soc(self, current_a: float) -> float:
         p = self.params
