@@ -203,16 +203,15 @@ def test_climb_is_charged_ahead() -> None:
     assert prob.flight_energy_j[0] == pytest.approx(base + climb, rel=0.05)
 
 
-def test_landing_line_timed_by_the_wind_along_it_and_its_descent_credited() -> None:
-    """The landing (an eastbound line from 80 m down to 40 m) is planned with the ground
-    speed along its course and credited the m·g·Δh its descent supplies. (It was timed as
-    if the whole wind were a headwind and the descent cost cruise power: 5 to 7 kJ planned
-    for landings that took 0.3 to 2.4 kJ in the SITL.)"""
+def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
+    """The landing (a line from 80 m down to 40 m) is credited the m·g·Δh its descent
+    supplies, and timed at airspeed minus wind speed whatever the wind's direction: the
+    aircraft must first fly from the survey to the line, on any course. (Timing it with
+    the ground speed along the line under-predicted 5 of 40 SITL landings, by up to half.)"""
     m = _mission(survey_s=300.0, capacity_mah=5000.0)
     frame = LocalFrame(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_amsl_m)
     mass = m.vehicle.mass_kg
     assert mass is not None
-    line_m = 700.0 - 30.0  # from the line's start to the end point's radius
     v = m.vehicle.airspeed_mps
 
     def landing(wind_ne: tuple[float, float]) -> tuple[float, float, float]:
@@ -223,20 +222,15 @@ def test_landing_line_timed_by_the_wind_along_it_and_its_descent_credited() -> N
         e.on_wind(WindRecord(0.0, math.atan2(-wind_ne[1], -wind_ne[0]), math.hypot(*wind_ne)))
         times = e._remaining_stage_times_s(0.0)
         prob = e.make_problem(0.0)
-        steps = [k for k, st in enumerate(e._problem_stage_of) if st.name == "landing"]
+        k = next(k for k, st in enumerate(e._problem_stage_of) if st.name == "landing")
         base = e.estimator.estimate(0.0).predict_cumulative(np.cumsum(prob.step_s))[0]
-        k = steps[0]
-        first_base = base[k] - (base[k - 1] if k else 0.0)
-        return times[1][1], prob.flight_energy_j[k], first_base
+        return times[1][1], prob.flight_energy_j[k], base[k] - (base[k - 1] if k else 0.0)
 
+    line_m = 700.0 - 30.0  # from the line's start to the end point's radius
     calm, e_calm, base_calm = landing((0.0, 0.0))
     assert calm == pytest.approx(line_m / v)
-    tail, _, _ = landing((0.0, 6.0))  # blowing towards the east: along the course
-    assert tail == pytest.approx(line_m / (v + 6.0))
-    cross, _, _ = landing((6.0, 0.0))
-    assert cross == pytest.approx(line_m / math.sqrt(v * v - 36.0))
-    head, _, _ = landing((0.0, -6.0))
-    assert head == pytest.approx(line_m / (v - 6.0))
+    for wind in ((0.0, 6.0), (6.0, 0.0), (0.0, -6.0)):
+        assert landing(wind)[0] == pytest.approx(line_m / (v - 6.0))
     # the 40 m descent is credited to the landing's first step
     assert e_calm == pytest.approx(max(base_calm - mass * G_MPS2 * 40.0, 0.0), rel=0.02)
 

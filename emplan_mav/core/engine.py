@@ -665,28 +665,14 @@ class MissionEngine:
                     else pos)
                 dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
                                           st.end.point.east_m - start[1])
-                          - st.end.radius_m) / self._reach_ground_speed_mps(path)
+                          - st.end.radius_m) / max(v_ground - float(np.hypot(
+                              *self._wind_ne_mps)), 0.3 * v_ground)
             if i == self.stage_index and st.end.kind is not EndKind.REACH:
                 dur -= t_s - self.stage_start_t_s
             out.append((st, max(dur, 0.0)))
             if st.end.point is not None:
                 pos = (st.end.point.north_m, st.end.point.east_m)
         return out
-
-    def _reach_ground_speed_mps(self, path: PathSpec) -> float:
-        """Ground speed towards a stage's end point. On a line the course is known, so
-        the wind's components along and across it give it: √(V² − w_⊥²) + w_∥. On a curved
-        path any course may be flown: the wind is taken as a headwind. Never below 0.3·V."""
-        v = self._airspeed()
-        w_ne = self._wind_ne_mps
-        if path.kind is PathKind.LINE:
-            c = math.radians(path.rotation_deg)
-            along = float(w_ne[0]) * math.cos(c) + float(w_ne[1]) * math.sin(c)
-            across = -float(w_ne[0]) * math.sin(c) + float(w_ne[1]) * math.cos(c)
-            gs = math.sqrt(v * v - across * across) + along if abs(across) < v else 0.0
-        else:
-            gs = v - float(np.hypot(*w_ne))
-        return max(gs, 0.3 * v)
 
     def make_problem(self, t_s: float) -> PlanningProblem:
         m = self.mission
