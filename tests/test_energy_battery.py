@@ -112,7 +112,10 @@ def test_usable_energy_is_at_the_mean_load() -> None:
     assert mean_a == pytest.approx(8.0, abs=0.5)
     swing, swing_present = np.ptp(usable), np.ptp(at_present)
     assert swing_present > 2000.0  # the effect is real at this pack size …
-    assert swing < 0.15 * swing_present  # … and the mean load takes it out
+    # … the mean load takes out the upward half (the higher of the mean and the present
+    # current is used, so never more than the present load would leave)
+    assert swing < 0.65 * swing_present
+    assert np.all(np.array(usable) <= np.array(at_present) + 1.0)
 
 
 def test_voltage_spike_is_gated_and_a_persistent_shift_is_admitted() -> None:

@@ -15,10 +15,12 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   from the voltage (again within ``init_window_s`` if the load becomes lighter).
 * Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
   learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV)),
-  i.e. minus the I²R loss, at the mean load Ī (current averaged over ``load_mean_tc_s``):
-  the rest of the mission draws the mean, and the present current swings with every climb,
-  turn and gust (by ±40 W on a survey, which moved the estimate by several kJ from one
-  plan to the next). The reserve is the caller's business.
+  i.e. minus the I²R loss, at the mean load Ī (current averaged over ``load_mean_tc_s``),
+  or at the present current when it is higher: the rest of the mission draws the mean, and
+  the present current swings with every climb, turn and gust (by ±40 W on a survey, which
+  moved the estimate by several kJ from one plan to the next); taking the higher of the two
+  keeps the estimate never above what the present load would leave. The reserve is the
+  caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
 * Spikes are gated. A current sample further than ``max(current_gate_a,
@@ -465,7 +467,10 @@ class BatteryEstimator:
         g = float(self._x[1])
         ocv = p.ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
-        load_a = current_a if self._mean_current_a is None else self._mean_current_a
+        # the mean load, or the present one when it is higher (never above what the present
+        # load would leave: a faulted or stale sample must not look better than a fresh one)
+        load_a = current_a if self._mean_current_a is None else max(self._mean_current_a,
+                                                                    current_a)
         s_cut = self._cutoff_soc(load_a)
         eff = max(0.0, 1.0 - max(load_a, 0.0) * self._r_ohm / ocv)
         span = max(soc - s_cut, 0.0)
