@@ -350,6 +350,12 @@ def test_checkpoint_resumes_the_filter() -> None:
     assert worse[0] > 2.0  # 2.9 here: a planner would drop the QoS or cut the stage on it
     assert min(worse) > 1.0
     assert BatteryEstimator(PACK).state() is None
+    # a checkpoint from an earlier flight (the vehicle clock and its energy counter start
+    # again from 0, on a fresh pack) is not carried over: the filter starts afresh
+    new_flight = BatteryEstimator.from_checkpoint(PACK, data)
+    first = new_flight.update(rec(0.0, PACK.ocv_v(1.0), 0.0, 0.0))
+    assert first.consumed_j == 0.0
+    assert first.soc == pytest.approx(1.0, abs=1e-6)
     with pytest.raises(ValueError, match="size"):
         BatteryEstimator.from_checkpoint(PACK, dict(data, P=[0.0] * 9))
     with pytest.raises(ValueError, match="finite"):

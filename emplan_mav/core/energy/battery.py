@@ -201,6 +201,7 @@ class BatteryEstimator:
         self._voltage_run = _Persistence(params)
         self._init: tuple[float, float] | None = None  # (time, current) of the s init
         self._nis = math.nan
+        self._restored = False  # from a checkpoint, until its first record is checked
 
     @property
     def _soc(self) -> float:
@@ -355,6 +356,10 @@ class BatteryEstimator:
         return 0.0
 
     def update(self, rec: BatteryRecord) -> BatteryState:
+        if self._restored:
+            self._restored = False
+            if not self._same_flight(rec):
+                self.__init__(self.params)  # type: ignore[misc]  # a new flight: afresh
         p = self.params
         self._nis = math.nan
         v, i = rec.voltage_v, rec.current_a
@@ -455,7 +460,19 @@ class BatteryEstimator:
             est._init = (a, b)
         est._current_run.gated = int(data["current_gated"])
         est._voltage_run.gated = int(data["voltage_gated"])
+        est._restored = True
         return est
+
+    def _same_flight(self, rec: BatteryRecord) -> bool:
+        """Whether the first record after a restore continues the checkpoint's flight: the
+        vehicle clock and the energy counter have not gone back (else the autopilot
+        rebooted, most likely for a new flight on another pack)."""
+        if self._t is not None and rec.t_s < self._t:
+            return False
+        counter = rec.energy_consumed_j
+        last = self._last_counter_j
+        return not (counter is not None and math.isfinite(counter) and last is not None
+                    and counter < last - max(100.0, 0.01 * self.params.capacity_j))
 
     def _state(self, t_s: float, current_a: float, used_v: bool) -> BatteryState:
         p = self.params
