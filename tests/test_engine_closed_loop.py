@@ -188,13 +188,22 @@ def test_checkpoint_round_trip_resumes_state() -> None:
         MissionEngine(other).restore(data)
 
 
-def test_climb_is_charged_ahead() -> None:
-    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+def _engine_at(m: Mission, alt_m: float,
+               wind_ne: tuple[float, float] | None = None) -> MissionEngine:
+    """An engine activated at t = 0 over the origin at ``alt_m``, in ``wind_ne`` if given."""
     e = MissionEngine(m)
     e.activate(0.0)
     frame = LocalFrame(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_amsl_m)
-    lat, lon, alt = frame.to_geodetic(np.array([0.0, 0.0, -20.0]))
-    e.on_nav(NavRecord(0.0, lat, lon, alt, 20.0, 16.0, 0.0, 0.0))
+    lat, lon, alt = frame.to_geodetic(np.array([0.0, 0.0, -alt_m]))
+    e.on_nav(NavRecord(0.0, lat, lon, alt, alt_m, 16.0, 0.0, 0.0))
+    if wind_ne is not None:
+        e.on_wind(WindRecord(0.0, math.atan2(-wind_ne[1], -wind_ne[0]), math.hypot(*wind_ne)))
+    return e
+
+
+def test_climb_is_charged_ahead() -> None:
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    e = _engine_at(m, 20.0)
     prob = e.make_problem(0.0)
     mass = m.vehicle.mass_kg
     assert mass is not None
@@ -209,17 +218,12 @@ def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
     aircraft must first fly from the survey to the line, on any course. (Timing it with
     the ground speed along the line under-predicted 5 of 40 SITL landings, by up to half.)"""
     m = _mission(survey_s=300.0, capacity_mah=5000.0)
-    frame = LocalFrame(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_amsl_m)
     mass = m.vehicle.mass_kg
     assert mass is not None
     v = m.vehicle.airspeed_mps
 
     def landing(wind_ne: tuple[float, float]) -> tuple[float, float, float]:
-        e = MissionEngine(m)
-        e.activate(0.0)
-        lat, lon, alt = frame.to_geodetic(np.array([0.0, 0.0, -80.0]))
-        e.on_nav(NavRecord(0.0, lat, lon, alt, 80.0, 16.0, 0.0, 0.0))
-        e.on_wind(WindRecord(0.0, math.atan2(-wind_ne[1], -wind_ne[0]), math.hypot(*wind_ne)))
+        e = _engine_at(m, 80.0, wind_ne)
         times = e._remaining_stage_times_s(0.0)
         prob = e.make_problem(0.0)
         k = next(k for k, st in enumerate(e._problem_stage_of) if st.name == "landing")

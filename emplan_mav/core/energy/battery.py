@@ -187,6 +187,11 @@ class BatteryEstimator:
 
     def __init__(self, params: BatteryParams) -> None:
         self.params = params
+        self._reset()
+
+    def _reset(self) -> None:
+        """Every state as before the first record."""
+        params = self.params
         self._x = np.array([math.nan, 1.0, 0.0, 0.0])
         self._p = np.zeros((4, 4))
         self._t: float | None = None
@@ -359,7 +364,7 @@ class BatteryEstimator:
         if self._restored:
             self._restored = False
             if not self._same_flight(rec):
-                self.__init__(self.params)  # type: ignore[misc]  # a new flight: afresh
+                self._reset()  # a new flight: afresh
         p = self.params
         self._nis = math.nan
         v, i = rec.voltage_v, rec.current_a
