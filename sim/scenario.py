@@ -189,11 +189,15 @@ def load_scenario(path: str | Path) -> Scenario:
     if not p.is_file() and not p.suffix and (SCENARIO_DIR / f"{p}.yaml").is_file():
         p = SCENARIO_DIR / f"{p}.yaml"
     try:
-        raw = yaml.safe_load(p.read_text(encoding="utf-8"))
+        with p.open(encoding="utf-8") as f:
+            raw = yaml.safe_load(f)
     except OSError as exc:
         raise ScenarioError(f"{p}: {exc.strerror}") from exc
     except yaml.YAMLError as exc:
         raise ScenarioError(f"{p}: {exc}") from exc
     if isinstance(raw, dict) and "name" not in raw:
         raw = {"name": p.stem, **raw}
-    return from_dict(raw, p.stem)
+    try:
+        return from_dict(raw, "scenario")
+    except ScenarioError as exc:
+        raise ScenarioError(f"{p}: {exc}") from exc

@@ -133,3 +133,37 @@ def test_campaign_seeds_extend_without_repeating() -> None:
     assert {s.seed for s in more} == {5, 6, 7, 8}
     assert len(first) == len(more) == 4 * len({s.scenario for s in first}) > 4
     assert not {s.out_dir for s in first} & {s.out_dir for s in more}
+
+
+def test_a_run_whose_worker_died_is_a_crash_in_the_table(tmp_path: Path) -> None:
+    """A future that raises (a Dask worker killed under the run, a simulator that could not
+    start) becomes a crash record of that run; the campaign goes on and tabulates it."""
+    from concurrent.futures import Future
+
+    from emplan_mav.shell.campaign import RunSpec, _outcome, tabulate
+
+    spec = RunSpec("m.yaml", "s.yaml", 7, 10.0, "", str(tmp_path / "s-seed7"))
+    died: Future[dict[str, object]] = Future()
+    died.set_exception(RuntimeError("worker tcp://10.0.0.5:4711 died"))
+    res = _outcome(spec, died)
+    assert res["crashed"] is True
+    assert res["seed"] == 7
+    assert "worker tcp://10.0.0.5:4711 died" in res["error"]
+    assert tabulate([res])["crashes"] == [
+        {"scenario": "s.yaml", "seed": 7, "error": res["error"]}]
+
+
+def test_campaign_paths_are_absolute_for_workers_elsewhere(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    (tmp_path / "sc").mkdir()
+    (tmp_path / "sc" / "a.yaml").write_text("seed: 1\n")
+    monkeypatch.chdir(tmp_path)
+    specs = run_specs(parser.parse_args(["--mission", "m.yaml", "--scenarios", "sc/*.yaml",
+                                         "--out", "camp", "--seeds", "1"]))
+    assert [(s.mission, s.scenario, s.out_dir) for s in specs] == [
+        (str(tmp_path / "m.yaml"), str(tmp_path / "sc" / "a.yaml"),
+         str(tmp_path / "camp" / "a-seed1"))]
+    named = run_specs(parser.parse_args(["--scenarios", "default", "--seeds", "1"]))
+    assert named[0].scenario == "default"

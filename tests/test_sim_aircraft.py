@@ -152,6 +152,22 @@ def test_scenario_is_strict() -> None:
         from_dict({"initial_mode": "ACRO"})
 
 
+def test_a_malformed_scenario_file_is_refused_with_its_file_and_place(tmp_path: Path) -> None:
+    """``emplan-mav sim`` refuses it before starting anything: the SITL's loader names the
+    file, and the line (YAML) or the field (schema)."""
+    from emplan_mav.shell.simrun import flight_scenario
+
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("seed: 1\nwind: {speed_mps: [\n")
+    misspelt = tmp_path / "misspelt.yaml"
+    misspelt.write_text("wind:\n  speed_mps: 3.0\n  gust: 2.0\n")
+    with pytest.raises(ScenarioError, match=r"(?s)broken\.yaml: .*line 3, column 1"):
+        flight_scenario(broken, tmp_path)
+    with pytest.raises(ScenarioError, match=r"misspelt\.yaml: scenario\.wind\.gust: unknown key"):
+        flight_scenario(misspelt, tmp_path)
+    assert not (tmp_path / "scenario.yaml").exists()
+
+
 def test_battery_failsafe_switches_to_rtl() -> None:
     b = _calm(battery_soc0=0.02, initial_mode="GUIDED")
     b.run_for(9.0)

@@ -1,12 +1,16 @@
-"""Layer 3 regression subset: ``emplan-mav sim`` flies a 10-minute mission, the SITL bridge
-and the daemon as separate processes over loopback UDP, for two seeds."""
+"""Layer 3 regression subset: a 10-minute mission, the SITL bridge and the daemon as separate
+processes over loopback UDP, for two seeds: seed 1 by ``emplan-mav sim``, seed 2 by
+``emplan-mav campaign`` on a local Dask cluster, beside a run that crashes."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -23,11 +27,19 @@ def ten_minute_mission(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def _assert_regression_bounds(summary: dict[str, Any]) -> None:
+    assert summary["completed"] is True
+    assert summary["reserve_violated"] is False
+    assert summary["reserve_left_wh"] >= summary["reserve_required_wh"]
+    assert summary["crosstrack_rms_m"] < 2.0
+    assert 0.0 < summary["mission_value"] <= 1.0
+    assert summary["prediction_mape_60s"] < 25.0
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("seed", [1, 2])
-def test_ten_minute_mission_regression(ten_minute_mission: Path, tmp_path: Path,
-                                       seed: int) -> None:
+def test_ten_minute_mission_regression(ten_minute_mission: Path, tmp_path: Path) -> None:
+    seed = 1
     out = tmp_path / "run"
     r = subprocess.run(
         [sys.executable, "-m", "emplan_mav", "sim", str(ten_minute_mission), "--scenario",
@@ -37,12 +49,78 @@ def test_ten_minute_mission_regression(ten_minute_mission: Path, tmp_path: Path,
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout)
     assert summary == json.loads((out / "summary.json").read_text())
-    assert summary["completed"] is True
-    assert summary["reserve_violated"] is False
-    assert summary["reserve_left_wh"] >= summary["reserve_required_wh"]
-    assert summary["crosstrack_rms_m"] < 2.0
-    assert 0.0 < summary["mission_value"] <= 1.0
-    assert summary["prediction_mape_60s"] < 25.0
+    _assert_regression_bounds(summary)
     for name in ("flight.tlog", "run.csv", "truth.csv", "daemon.log"):
         assert (out / "mpc" / name).stat().st_size > 0
     assert (out / "report.md").read_text().startswith("# emplan-mav simulated flight")
+
+
+@pytest.fixture
+def dask_scheduler(tmp_path: Path) -> Iterator[str]:
+    """A Dask scheduler and one worker, as separate processes the way ``dask scheduler`` and
+    ``dask worker`` start them; the worker runs in a directory of its own."""
+    pytest.importorskip("distributed")
+    address_file = tmp_path / "scheduler.json"
+    worker_dir = tmp_path / "worker"
+    worker_dir.mkdir()
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+         "--port", "0", "--dashboard-address", ":0", "--scheduler-file", str(address_file)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs.append(subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file",
+         str(address_file), "--nworkers", "1", "--nthreads", "2", "--no-dashboard"],
+        cwd=worker_dir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    try:
+        deadline = time.monotonic() + 60.0
+        while not address_file.is_file() or not address_file.read_text().strip():
+            if time.monotonic() > deadline or procs[0].poll() is not None:
+                pytest.fail("the Dask scheduler did not start")
+            time.sleep(0.2)
+        yield str(json.loads(address_file.read_text())["address"])
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_campaign_on_a_dask_cluster_flies_and_reports_a_crashed_run(
+        ten_minute_mission: Path, tmp_path: Path, dask_scheduler: str) -> None:
+    """Seed 2 of the regression subset, flown by ``emplan-mav campaign --dask`` (the
+    campaign's paths are relative to its own directory, not the worker's). A second
+    scenario is malformed: its run fails and the campaign reports it (exit 1) instead of
+    dropping it or stopping."""
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    (scenarios / "a-default.yaml").write_text(
+        (REPO / "sim" / "scenarios" / "default.yaml").read_text())
+    (scenarios / "b-malformed.yaml").write_text("wind: {speed_mps: [\n")
+    (tmp_path / "mission.yaml").write_text(ten_minute_mission.read_text())
+    r = subprocess.run(
+        [sys.executable, "-m", "emplan_mav", "campaign", "--mission", "mission.yaml",
+         "--scenarios", "scenarios/*.yaml", "--seeds", "1", "--first-seed", "2",
+         "--baselines", "", "--out", "campaign", "--dask", dask_scheduler, "--json"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=560, check=False)
+    assert r.returncode == 1, r.stderr[-3000:]
+    table = json.loads(r.stdout)
+    assert (table["runs"], table["crashed"]) == (2, 1)
+    crash = table["crashes"][0]
+    assert crash["scenario"].endswith("b-malformed.yaml")
+    assert crash["seed"] == 2
+    assert "b-malformed.yaml" in crash["error"]
+    assert "line 2" in crash["error"]
+    assert table["reserve_violations"] == 0
+    assert table["completion_rate"] == 0.5
+    runs = json.loads((tmp_path / "campaign" / "campaign.json").read_text())["runs"]
+    flown = next(run for run in runs if not run["crashed"])
+    assert flown["seed"] == 2
+    assert Path(flown["out_dir"]) == tmp_path / "campaign" / "a-default-seed2"
+    summary = json.loads((Path(flown["out_dir"]) / "summary.json").read_text())
+    assert {k: flown[k] for k in summary} == summary
+    _assert_regression_bounds(summary)

@@ -4,7 +4,11 @@ Each run is one ``emplan-mav sim`` process (the SITL bridge and the daemon as se
 processes inside it), so a campaign exercises exactly what a single run does. Runs go to
 local worker processes by default, or to a Dask distributed cluster with ``--dask``
 (optional: ``pip install distributed``). A run that crashes is reported in the table, never
-dropped.
+dropped: whether the simulator failed, the run timed out, or the worker running it died.
+
+Paths in a run's spec are absolute, so a Dask worker started in another directory finds the
+mission and scenario files and writes the run folder where the campaign asked; on a
+cluster of several machines those paths must be on a shared file system.
 """
 
 from __future__ import annotations
@@ -37,18 +41,31 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "emplan_mav", "sim", spec.mission, "--scenario",
            spec.scenario, "--seed", str(spec.seed), "--speedup", f"{spec.speedup:g}",
            "--baselines", spec.baselines, "--out", spec.out_dir, "--json"]
-    base: dict[str, Any] = {"scenario": spec.scenario, "seed": spec.seed,
-                            "out_dir": spec.out_dir}
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
     except subprocess.TimeoutExpired:
-        return {**base, "crashed": True, "error": "timed out"}
+        return _crash(spec, "timed out")
     try:
         summary: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
-        return {**base, "crashed": True,
-                "error": f"exit {r.returncode}: {r.stderr.strip()[-500:]}"}
-    return {**base, "crashed": False, "exit": r.returncode, **summary}
+        return _crash(spec, f"exit {r.returncode}: {r.stderr.strip()[-500:]}")
+    return {"scenario": spec.scenario, "seed": spec.seed, "out_dir": spec.out_dir,
+            "crashed": False, "exit": r.returncode, **summary}
+
+
+def _crash(spec: RunSpec, error: str) -> dict[str, Any]:
+    return {"scenario": spec.scenario, "seed": spec.seed, "out_dir": spec.out_dir,
+            "crashed": True, "error": error}
+
+
+def _outcome(spec: RunSpec, future: Any) -> dict[str, Any]:
+    """A finished future's summary, or a crash record when the run raised instead of
+    returning one (a worker that died, a simulator that could not be started)."""
+    try:
+        res: dict[str, Any] = future.result()
+    except Exception as e:  # every failure of a run is reported, not raised
+        return _crash(spec, f"{type(e).__name__}: {e}")
+    return res
 
 
 def _median(xs: list[float]) -> float | None:
@@ -95,9 +112,10 @@ def _local(specs: list[RunSpec], workers: int,
     # threads are enough: each run is its own set of processes
     out: list[dict[str, Any]] = []
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures: list[Future[dict[str, Any]]] = [pool.submit(run_one, s) for s in specs]
+        futures: dict[Future[dict[str, Any]], RunSpec] = {
+            pool.submit(run_one, s): s for s in specs}
         for f in as_completed(futures):
-            res = f.result()
+            res = _outcome(futures[f], f)
             progress(res)
             out.append(res)
     return out
@@ -111,11 +129,16 @@ def _dask(specs: list[RunSpec], address: str,
     except ImportError:
         raise SystemExit("emplan-mav campaign --dask needs the 'distributed' package "
                          "(pip install distributed)") from None
-    client = Client(address)
     try:
+        client = Client(address, timeout=30)
+    except OSError as exc:  # no scheduler there within the timeout: fail, do not wait on
+        raise SystemExit(f"emplan-mav campaign: no Dask scheduler at {address}: {exc}") from None
+    try:
+        futures = client.map(run_one, specs, pure=False)
+        by_key = {f.key: s for f, s in zip(futures, specs, strict=True)}
         out = []
-        for f in dask_completed(client.map(run_one, specs, pure=False)):
-            res = f.result()
+        for f in dask_completed(futures):
+            res = _outcome(by_key[f.key], f)
             progress(res)
             out.append(res)
         return out
@@ -143,14 +166,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _scenarios(pattern: str) -> Iterable[str]:
+    """The scenario files the glob matches (absolute), or the pattern itself: a bundled
+    name such as ``default``, or a missing file that its runs will report."""
     matches = sorted(glob.glob(pattern))
-    return matches if matches else [pattern]
+    return [str(Path(m).resolve()) for m in matches] if matches else [pattern]
 
 
 def run_specs(args: argparse.Namespace) -> list[RunSpec]:
     """One run per scenario and seed, each in its own folder under ``--out``."""
-    return [RunSpec(args.mission, sc, seed, args.speedup, args.baselines,
-                    str(Path(args.out) / f"{Path(sc).stem}-seed{seed}"))
+    out = Path(args.out).resolve()
+    return [RunSpec(str(Path(args.mission).resolve()), sc, seed, args.speedup,
+                    args.baselines, str(out / f"{Path(sc).stem}-seed{seed}"))
             for sc in _scenarios(args.scenarios)
             for seed in range(args.first_seed, args.first_seed + args.seeds)]
 

@@ -70,11 +70,14 @@ def resolve_scenario(name_or_path: str) -> Path:
 def flight_scenario(source: Path, out_dir: Path) -> Path:
     """The scenario as flown: the operator has switched the vehicle to GUIDED at the start.
 
-    Written to the run folder, so the folder records exactly what was flown.
+    Written to the run folder, so the folder records exactly what was flown. The file is
+    validated first by the SITL's own loader, so a malformed scenario is refused here with
+    its file, line and field, before any process starts.
     """
+    from emplan_sim.scenario import load_scenario
+
+    load_scenario(source)
     raw = yaml.safe_load(source.read_text(encoding="utf-8"))
-    if not isinstance(raw, dict):
-        raise ValueError(f"{source}: a scenario is a mapping")
     raw.setdefault("name", source.stem)
     raw["initial_mode"] = "GUIDED"
     path = out_dir / "scenario.yaml"
