@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import importlib.util
+import contextlib
+import os
+import sys
+import tty
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
@@ -176,11 +179,48 @@ def test_connect_refused_is_a_link_error() -> None:
         run(main())
 
 
-@pytest.mark.skipif(importlib.util.find_spec("serial") is not None,
-                    reason="pyserial installed")
-def test_serial_without_pyserial_is_explained() -> None:
+def test_serial_without_pyserial_is_explained(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "serial", None)  # `import serial` raises ImportError
+
     async def main() -> None:
         await open_link("serial:/dev/ttyUSB0:57600")
 
     with pytest.raises(LinkError, match="pyserial"):
         run(main())
+
+
+def test_serial_round_trip_over_a_pseudo_terminal_then_unplug() -> None:
+    """The link a companion board has to its autopilot (a UART), through pyserial on a
+    pseudo-terminal: MAVLink both ways, then the far end goes away and the link says so."""
+    pytest.importorskip("serial")
+
+    async def main() -> tuple[list[str], list[str], str]:
+        master, slave = os.openpty()
+        tty.setraw(master)
+        os.set_blocking(master, False)
+        link = await open_link(f"serial:{os.ttyname(slave)}:57600")
+        os.close(slave)  # pyserial holds its own descriptor
+        vehicle, daemon = Codec(1, 1), Codec(1, 191)
+        os.write(master, b"".join(vehicle.heartbeat() for _ in range(10)))
+        at_daemon: list[str] = []
+        while len(at_daemon) < 10:
+            at_daemon += [m.name for m in daemon.feed(await link.recv())]
+        assert link.send(daemon.set_attitude_target_roll(1, 1, 0.3))
+        at_vehicle: list[str] = []
+        while not at_vehicle:
+            await asyncio.sleep(0.01)
+            with contextlib.suppress(BlockingIOError):
+                at_vehicle += [m.name for m in vehicle.feed(os.read(master, 4096))]
+        os.close(master)  # unplugged
+        try:
+            while True:
+                await link.recv()
+        except LinkError as exc:
+            reason = str(exc)
+        link.close()
+        return at_daemon, at_vehicle, reason
+
+    at_daemon, at_vehicle, reason = run(main())
+    assert at_daemon == ["HEARTBEAT"] * 10
+    assert at_vehicle == ["SET_ATTITUDE_TARGET"]
+    assert "serial read failed" in reason
