@@ -113,7 +113,8 @@ class Bridge:
         st = sc.start
         self.fdm.initialise(InitialCondition(
             st.lat_deg, st.lon_deg, st.ground_amsl_m + st.alt_agl_m, st.ground_amsl_m,
-            st.airspeed_mps, math.radians(st.heading_deg), 0.048))
+            st.airspeed_mps, math.radians(st.heading_deg), 0.048,
+            throttle_norm=self.params.throttle_trim))
         self.gusts = GustField(sc.wind, sc.seed)
         self.fdm.set_turbulence(sc.wind.turbulence, sc.wind.turbulence_windspeed_20ft_mps,
                                 sc.wind.turbulence_severity)

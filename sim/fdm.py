@@ -76,6 +76,13 @@ class InitialCondition:
     airspeed_mps: float
     heading_rad: float
     alpha_rad: float = 0.05
+    #: the aircraft is flying at the start, its propeller turning at this throttle: spun up
+    #: before the start (0: the propeller starts at rest)
+    throttle_norm: float = 0.0
+
+
+#: how long the propeller is run up before the start (it reaches its speed in about 1 s)
+SPIN_UP_S = 2.0
 
 
 class JsbsimFdm:
@@ -114,6 +121,15 @@ class JsbsimFdm:
         if not f.run_ic():
             raise FdmError("JSBSim rejected the initial conditions")
         f["propulsion/set-running"] = -1
+        if ic.throttle_norm > 0.0:
+            # JSBSim starts the propeller at rest, and at rest the motor model draws
+            # 140-190 A in the first ticks. Run it up, then put the airframe back where the
+            # initial conditions say: run_ic() keeps the propeller's speed.
+            f["fcs/throttle-cmd-norm"] = ic.throttle_norm
+            for _ in range(round(SPIN_UP_S / self.dt_s)):
+                f.run()
+            if not f.run_ic():
+                raise FdmError("JSBSim rejected the initial conditions")
         self._origin = (ic.lat_deg, ic.lon_deg)
         self._cos_lat0 = math.cos(math.radians(ic.lat_deg))
         self._ground_m = ic.ground_amsl_m

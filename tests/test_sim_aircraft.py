@@ -139,6 +139,23 @@ def test_stall_protection_raises_low_airspeed_demand() -> None:
     assert b.state.alt_agl_m > 90.0
 
 
+def test_the_aircraft_starts_flying_with_its_propeller_turning() -> None:
+    """The scenario starts in the air at cruise speed: the propeller has been run up before
+    t = 0, so the first ticks draw a cruise current, not a stalled motor's 140-190 A (which
+    sagged the pack to 8-11 V in the first telemetry)."""
+    b = _calm()
+    assert b.state.prop_rpm > 3000.0
+    assert b.state.alt_agl_m == pytest.approx(b.scenario.start.alt_agl_m, abs=0.01)
+    assert b.state.airspeed_mps == pytest.approx(b.scenario.start.airspeed_mps, abs=0.01)
+    currents, volts = [], []
+    for _ in range(int(2.0 / 0.02)):
+        b.step()
+        currents.append(b.battery.current_a)
+        volts.append(b.battery.voltage_v)
+    assert max(currents) < 30.0
+    assert min(volts) > 15.5
+
+
 def test_scenario_is_strict() -> None:
     for name in ("default", "calm", "windy"):
         assert load_scenario(name).start.lat_deg == pytest.approx(55.47)

@@ -431,28 +431,53 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
     if run and truth:
         t = floats(run, "t_s")
         fig, axs = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
-        axs[0].plot(floats(truth, "t_s"), floats(truth, "power_w"), lw=0.4, label="measured")
+        measured = floats(truth, "power_w")
+        axs[0].plot(floats(truth, "t_s"), measured, lw=0.4, label="measured")
         axs[0].plot(t, floats(run, "flight_power_w") + floats(run, "compute_power_w"),
                     label="estimator")
+        axs[0].set_ylim(0.0, _axis_top(measured, 1.4))
         axs[0].set_ylabel("power [W]")
         axs[0].legend()
+        reserve_wh = mission.battery.reserve_wh
         axs[1].plot(t, floats(run, "usable_energy_j") / 3600, label="usable (estimated)")
         axs[1].plot(floats(truth, "t_s"), floats(truth, "usable_wh"), lw=0.8,
                     label="usable (true)")
-        axs[1].plot(t, floats(run, "predicted_to_end_j") / 3600, label="predicted to end")
-        axs[1].axhline(mission.battery.reserve_wh, color="r", ls="--", label="reserve")
+        axs[1].plot(t, reserve_wh + floats(run, "predicted_to_end_j") / 3600,
+                    label="needed: reserve + predicted to end")
+        axs[1].axhline(reserve_wh, color="r", ls="--", label="reserve")
+        # before the estimator has learnt, its prediction can be far off: the axis is the
+        # pack's, so the plan can be read against it
+        axs[1].set_ylim(0.0, 1.15 * mission.battery.capacity_wh)
         axs[1].set_ylabel("energy [Wh]")
         axs[1].legend()
+        qos_ax, tee_ax = axs[2], axs[2].twinx()
         for k in run:
-            if k.startswith(("qos:", "tee:")):
-                axs[2].plot(t, floats(run, k), label=k[4:])
-        axs[2].set_ylabel("decisions")
-        axs[2].legend()
-        axs[3].plot(t, floats(run, "crosstrack_m"))
-        axs[3].set_ylabel("cross-track [m]")
+            if k.startswith("qos:"):
+                qos_ax.plot(t, floats(run, k), label=k[4:])
+            elif k.startswith("tee:"):
+                tee_ax.plot(t, floats(run, k), ls="--", label=k[4:])
+        qos_ax.set_ylabel("QoS (solid)")
+        tee_ax.set_ylabel("path parameters (dashed)")
+        handles = [h for ax in (qos_ax, tee_ax) for h in ax.get_legend_handles_labels()[0]]
+        if handles:
+            qos_ax.legend(handles=handles, loc="best")
+        xt = floats(run, "crosstrack_m")
+        axs[3].plot(t, xt)
+        # joining a new path starts far from it: the axis shows the tracking, not the joins
+        lim = _axis_top(np.abs(xt), 3.0, quantile=0.9, floor=5.0)
+        axs[3].set_ylim(-lim, lim)
+        axs[3].set_ylabel("cross-track [m] (joins clipped)")
         axs[3].set_xlabel("vehicle time [s]")
         out.append(_save(fig, out_dir / "flight.png"))
     return out
+
+
+def _axis_top(values: Any, factor: float, quantile: float = 0.995,
+              floor: float = 1.0) -> float:
+    """An axis limit that shows the bulk of a series, not its transients."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return max(floor, factor * float(np.quantile(v, quantile))) if v.size else floor
 
 
 def _save(fig: Any, path: Path) -> Path:
