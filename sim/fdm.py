@@ -130,6 +130,7 @@ class JsbsimFdm:
                 f.run()
             if not f.run_ic():
                 raise FdmError("JSBSim rejected the initial conditions")
+            f.set_sim_time(0.0)
         self._origin = (ic.lat_deg, ic.lon_deg)
         self._cos_lat0 = math.cos(math.radians(ic.lat_deg))
         self._ground_m = ic.ground_amsl_m

@@ -145,6 +145,7 @@ def test_the_aircraft_starts_flying_with_its_propeller_turning() -> None:
     sagged the pack to 8-11 V in the first telemetry)."""
     b = _calm()
     assert b.state.prop_rpm > 3000.0
+    assert b.state.t_s == 0.0
     assert b.state.alt_agl_m == pytest.approx(b.scenario.start.alt_agl_m, abs=0.01)
     assert b.state.airspeed_mps == pytest.approx(b.scenario.start.airspeed_mps, abs=0.01)
     currents, volts = [], []

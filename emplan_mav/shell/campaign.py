@@ -49,13 +49,15 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         summary: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
         return _crash(spec, f"exit {r.returncode}: {r.stderr.strip()[-500:]}")
-    return {"scenario": spec.scenario, "seed": spec.seed, "out_dir": spec.out_dir,
-            "crashed": False, "exit": r.returncode, **summary}
+    return {**_run_id(spec), "crashed": False, "exit": r.returncode, **summary}
+
+
+def _run_id(spec: RunSpec) -> dict[str, Any]:
+    return {"scenario": spec.scenario, "seed": spec.seed, "out_dir": spec.out_dir}
 
 
 def _crash(spec: RunSpec, error: str) -> dict[str, Any]:
-    return {"scenario": spec.scenario, "seed": spec.seed, "out_dir": spec.out_dir,
-            "crashed": True, "error": error}
+    return {**_run_id(spec), "crashed": True, "error": error}
 
 
 def _outcome(spec: RunSpec, future: Any) -> dict[str, Any]:
