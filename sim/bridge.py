@@ -75,6 +75,10 @@ def motor_constants(model: str = "emx8", root_dir: Path = AIRCRAFT_ROOT) -> Moto
                           num("noloadcurrent"), num("maxvolts"))
 
 
+#: a setpoint stamped further back than this was not stamped on this vehicle's clock
+SETPOINT_AGE_PLAUSIBLE_S = 60.0
+
+
 def motor_power_w(rpm: float, torque_nm: float, m: MotorConstants, esc_eff: float) -> float:
     """Battery-side electrical power of the propulsion (three-constant motor + ESC)."""
     if rpm <= 1.0 and torque_nm <= 1e-6:
@@ -155,6 +159,10 @@ class Bridge:
         self._low_since_s: float | None = None
         #: simulated time of the last (re)boot: ``time_boot_ms`` counts from here
         self._boot_t_s = 0.0
+        #: how old, on this clock, the state was that the last attitude setpoint was computed
+        #: from (its ``time_boot_ms``, when the sender stamps it with the vehicle's clock):
+        #: the whole loop's lag, link, queues and the sender's own processing
+        self.setpoint_age_s = math.nan
         self.faults: FaultInjector | None = None
         if not sc.faults.empty:
             self.faults = FaultInjector(sc.faults, sc.seed, lambda: self.t_s)
@@ -194,6 +202,17 @@ class Bridge:
         if throttle is not None:
             n = replace(n, forced_throttle=throttle, forced_throttle_t_s=self.t_s)
         self.nav = n
+
+    def note_setpoint_time(self, time_boot_ms: int) -> None:
+        """An attitude setpoint arrived stamped ``time_boot_ms``. A stamp on another clock
+        (ahead of this one, or more than a minute behind) says nothing and is ignored."""
+        age_s = ((self._boot_ms() - time_boot_ms) & 0xFFFFFFFF) / 1000.0
+        if age_s <= SETPOINT_AGE_PLAUSIBLE_S:
+            self.setpoint_age_s = age_s
+
+    def _boot_ms(self) -> int:
+        t_ms = round(self.t_s * 1000.0)
+        return t_ms if self._boot_t_s == 0.0 else round((self.t_s - self._boot_t_s) * 1000.0)
 
     def reposition(self, lat_deg: float, lon_deg: float, alt_amsl_m: float | None,
                    radius_m: float | None, ccw: bool) -> None:
@@ -259,7 +278,7 @@ class Bridge:
         wn, we, wd = s.wind_n_mps, s.wind_e_mps, s.wind_d_mps
         cap_mah = sc.battery.capacity_ah * 1000.0
         t_ms = round(self.t_s * 1000.0)
-        boot_ms = t_ms if self._boot_t_s == 0.0 else round((self.t_s - self._boot_t_s) * 1000.0)
+        boot_ms = self._boot_ms()
         reported = self.faults is None or self.faults.battery_reported(self.t_s)
         return Telemetry(
             time_boot_ms=boot_ms,
@@ -360,7 +379,8 @@ class Bridge:
     TRUTH_FIELDS = ("t_s", "mode", "lat_deg", "lon_deg", "alt_m", "rel_alt_m", "north_m",
                     "east_m", "airspeed_mps", "groundspeed_mps", "roll_deg", "power_w",
                     "motor_w", "payload_w", "voltage_v", "current_a", "energy_j", "soc",
-                    "remaining_wh", "usable_wh", "wind_n_mps", "wind_e_mps", "failsafe")
+                    "remaining_wh", "usable_wh", "wind_n_mps", "wind_e_mps", "failsafe",
+                    "setpoint_age_s")
 
     def truth_row(self) -> dict[str, float | str]:
         """Ground truth for logs: true power and energy, not what the sensors report.
@@ -383,7 +403,7 @@ class Bridge:
             "usable_wh": bat.deliverable_energy_j(self.scenario.battery, b, self.mean_power_w,
                                                   self.cutoff_v) / 3600.0,
             "wind_n_mps": s.wind_n_mps, "wind_e_mps": s.wind_e_mps,
-            "failsafe": int(self.failsafe)}
+            "failsafe": int(self.failsafe), "setpoint_age_s": self.setpoint_age_s}
         for p, v in zip(self.payload.params, self.payload.qos, strict=True):
             row[f"qos_{p.name}"] = float(v)
         return row

@@ -26,10 +26,11 @@ def _write(path: Path, rows: list[dict[str, float | str]]) -> None:
 
 
 def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float,
-          cut_at_s: float | None = None) -> FlightLogs:
+          cut_at_s: float | None = None, stall_at_s: float | None = None) -> FlightLogs:
     """A flight at a steady 95 W (+ 8 W payload) over the mission's planned time; the
     usable energy falls with the energy drawn. With ``cut_at_s`` the survey is cut there
-    and the landing glided at 10 W."""
+    and the landing glided at 10 W. The roll setpoints are 0.15 s old, except for 5 s
+    from ``stall_at_s``, when the daemon falls behind and they age to 2 s."""
     mission = load_mission(MISSION)
     end_s = summarize(mission).planned_duration_s + 30.0
     folder.mkdir(parents=True)
@@ -45,7 +46,9 @@ def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float,
                       "power_w": flight_w + 8.0, "payload_w": 8.0,
                       "energy_j": 3600.0 * drawn_wh,
                       "remaining_wh": remaining_start_wh - drawn_wh,
-                      "usable_wh": usable_start_wh - drawn_wh})
+                      "usable_wh": usable_start_wh - drawn_wh,
+                      "setpoint_age_s": (2.0 if stall_at_s is not None
+                                         and stall_at_s <= k < stall_at_s + 5 else 0.15)})
         run.append({"t_s": float(k), "stage": mission.stages[1 if cut else 0].name,
                     "active": 1.0 if k < end_s - 30.0 else 0.0, "complete": 1.0,
                     "stages_cut": 0.0, "crosstrack_m": 0.5, "predicted_60s_j": "nan"})
@@ -167,3 +170,24 @@ def test_campaign_paths_are_absolute_for_workers_elsewhere(
          str(tmp_path / "camp" / "a-seed1"))]
     named = run_specs(parser.parse_args(["--scenarios", "default", "--seeds", "1"]))
     assert named[0].scenario == "default"
+
+
+def test_a_run_whose_guidance_came_late_is_flagged(tmp_path: Path) -> None:
+    """The SITL logs how old the state was that each roll setpoint came from. A daemon that
+    fell behind (an overloaded machine at 10x) is flagged in the run and in the campaign
+    table, so its figures are not taken for the planner's."""
+    from emplan_mav.shell.campaign import tabulate
+
+    mission = load_mission(MISSION)
+    reserve = mission.battery.reserve_wh
+    quiet = flight_figures(mission, _logs(tmp_path / "quiet", reserve + 30.0, 100.0))
+    busy = flight_figures(mission, _logs(tmp_path / "busy", reserve + 30.0, 100.0,
+                                         stall_at_s=300.0))
+    assert quiet["guidance_late"] is False
+    assert quiet["setpoint_age_max_s"] == pytest.approx(0.15)
+    assert busy["guidance_late"] is True
+    assert busy["setpoint_age_max_s"] == pytest.approx(2.0)
+    runs = [{**quiet, "crashed": False, "scenario": "a.yaml", "seed": 1},
+            {**busy, "crashed": False, "scenario": "a.yaml", "seed": 2}]
+    assert tabulate(runs)["late_guidance"] == [
+        {"scenario": "a.yaml", "seed": 2, "setpoint_age_max_s": pytest.approx(2.0)}]

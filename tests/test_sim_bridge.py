@@ -386,3 +386,23 @@ def test_cli_streams_to_udp_with_mission_and_truth_log(tmp_path: Path) -> None:
         env=env, cwd=root, capture_output=True, timeout=60, check=False)
     assert bad.returncode == 2
     assert b"missing.yaml" in bad.stderr
+
+
+def test_setpoint_age_is_measured_on_the_vehicle_clock(client: Client) -> None:
+    """A roll setpoint stamped with the vehicle time of the state it came from: the SITL
+    logs its age (the whole loop's lag). Stamps on another clock are ignored."""
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    assert math.isnan(client.bridge.truth_row()["setpoint_age_s"])
+    state_ms = _last(client.msgs, "ATTITUDE").time_boot_ms
+    client.advance(0.3)
+    client.conn.mav.set_attitude_target_send(state_ms, 1, 1, ROLL_ONLY_MASK, _q_roll(0.2),
+                                             0, 0, 0, 0)
+    client.advance(0.1)
+    age = client.bridge.setpoint_age_s
+    assert 0.3 <= age <= 0.5
+    assert client.bridge.truth_row()["setpoint_age_s"] == age
+    ahead_ms = round(client.bridge.t_s * 1000.0) + 5000  # not this vehicle's clock
+    client.conn.mav.set_attitude_target_send(ahead_ms, 1, 1, ROLL_ONLY_MASK, _q_roll(0.2),
+                                             0, 0, 0, 0)
+    client.advance(0.1)
+    assert client.bridge.setpoint_age_s == age

@@ -106,6 +106,11 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "crosstrack_rms_m_worst": max(xt) if xt else None,
         "crashes": [{"scenario": r["scenario"], "seed": r["seed"], "error": r.get("error")}
                     for r in results if r.get("crashed")],
+        # runs whose guidance came late (an overloaded machine): their figures measured the
+        # machine; fly them again on a quieter one
+        "late_guidance": [{"scenario": r["scenario"], "seed": r["seed"],
+                           "setpoint_age_max_s": r.get("setpoint_age_max_s")}
+                          for r in ok if r.get("guidance_late")],
     }
 
 
@@ -202,8 +207,12 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(table) + "\n")
     else:
         for k, v in table.items():
-            if k != "crashes":
+            if k not in ("crashes", "late_guidance"):
                 sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
         for c in table["crashes"]:
             sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
+        for c in table["late_guidance"]:
+            sys.stdout.write(f"late guidance (machine overloaded?): {c['scenario']} seed "
+                             f"{c['seed']}: setpoints up to {c['setpoint_age_max_s']:.2f} s "
+                             "old\n")
     return 0 if table["crashed"] == 0 else 1

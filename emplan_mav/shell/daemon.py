@@ -906,8 +906,11 @@ class Daemon:
             return
         tgt = self._target()
         if self.cfg.guidance == "roll":
-            self._send(self.codec.set_attitude_target_roll(tgt, MAV_COMP_ID_AUTOPILOT1,
-                                                           cmd.roll_rad))
+            # stamped with the vehicle time of the position it was computed from (ArduPlane
+            # ignores the field): the SITL measures the loop's lag from it
+            self._send(self.codec.set_attitude_target_roll(
+                tgt, MAV_COMP_ID_AUTOPILOT1, cmd.roll_rad,
+                time_boot_ms=round(t_s * 1000.0) & 0xFFFFFFFF))
         else:
             last = self._sent_course
             if (last is None or abs(_wrap_pi(cmd.course_rad - last[0])) > math.radians(1.0)

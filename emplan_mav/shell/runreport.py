@@ -28,6 +28,9 @@ from emplan_mav.core.records import NavRecord
 CONVERGENCE_S = 120.0
 #: the estimator's predictions are scored after this much flight
 PREDICTION_WARMUP_S = 120.0
+#: a roll setpoint computed from a state older than this (vehicle time) came late: the
+#: daemon could not keep up (at 10 Hz guidance and telemetry a setpoint is 0.1-0.2 s old)
+LATE_SETPOINT_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -165,6 +168,14 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
         if actual > 0:
             errs.append(abs(p - actual) / actual)
     out["prediction_mape_60s"] = float(100.0 * np.mean(errs)) if errs else None
+    # the guidance loop's lag: how old the state was that the roll setpoint the SITL last
+    # received had been computed from. At 10x speed-up a 0.1 s stall of the daemon (a busy
+    # machine) is 1 s of flight; a run that shows it measured the machine, not the planner
+    ages = floats(truth, "setpoint_age_s") if "setpoint_age_s" in truth else np.array([])
+    ages = ages[np.isfinite(ages)]
+    out["setpoint_age_p99_s"] = float(np.quantile(ages, 0.99)) if ages.size else None
+    out["setpoint_age_max_s"] = float(ages.max()) if ages.size else None
+    out["guidance_late"] = bool(ages.size and ages.max() > LATE_SETPOINT_S)
     return out
 
 
@@ -358,7 +369,7 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     rows = [("planner (mpc)", summary)] + [(k, v) for k, v in summary["baselines"].items()]
     keys = ["completed", "flight_time_s", "energy_used_wh", "reserve_left_wh",
             "reserve_required_wh", "reserve_violated", "mission_value", "value_ratio",
-            "crosstrack_rms_m", "prediction_mape_60s"]
+            "crosstrack_rms_m", "prediction_mape_60s", "setpoint_age_max_s"]
     lines = [f"# emplan-mav simulated flight: {mission.name}", "",
              f"oracle value: {_fmt(summary.get('oracle_value'))}"
              + ("" if summary.get("oracle_completes", True)
@@ -368,6 +379,12 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    late = [name for name, fig in rows if fig.get("guidance_late")]
+    if late:
+        lines += ["", f"**Guidance came late** ({', '.join(late)}): roll setpoints were "
+                  f"computed from states more than {LATE_SETPOINT_S:g} s old. The daemon did "
+                  "not keep up with the SITL (a busy machine, or too high a speed-up); these "
+                  "figures measure the machine, not the planner. Fly again on a quieter one."]
     gains = summary.get("endurance")
     if gains is not None:
         power = ", ".join(f"{name} {_fmt(fig.get('first_stage_power_w'))} W"
