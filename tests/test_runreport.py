@@ -26,11 +26,12 @@ def _write(path: Path, rows: list[dict[str, float | str]]) -> None:
 
 
 def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float,
-          cut_at_s: float | None = None, stall_at_s: float | None = None) -> FlightLogs:
+          cut_at_s: float | None = None, stall_at_s: float | None = None,
+          stall_s: int = 5) -> FlightLogs:
     """A flight at a steady 95 W (+ 8 W payload) over the mission's planned time; the
     usable energy falls with the energy drawn. With ``cut_at_s`` the survey is cut there
-    and the landing glided at 10 W. The roll setpoints are 0.15 s old, except for 5 s
-    from ``stall_at_s``, when the daemon falls behind and they age to 2 s."""
+    and the landing glided at 10 W. The roll setpoints are 0.15 s old, except for
+    ``stall_s`` from ``stall_at_s``, when the daemon falls behind and they age to 2 s."""
     mission = load_mission(MISSION)
     end_s = summarize(mission).planned_duration_s + 30.0
     folder.mkdir(parents=True)
@@ -48,7 +49,8 @@ def _logs(folder: Path, usable_start_wh: float, remaining_start_wh: float,
                       "remaining_wh": remaining_start_wh - drawn_wh,
                       "usable_wh": usable_start_wh - drawn_wh,
                       "setpoint_age_s": (2.0 if stall_at_s is not None
-                                         and stall_at_s <= k < stall_at_s + 5 else 0.15)})
+                                         and stall_at_s <= k < stall_at_s + stall_s
+                                         else 0.15)})
         run.append({"t_s": float(k), "stage": mission.stages[1 if cut else 0].name,
                     "active": 1.0 if k < end_s - 30.0 else 0.0, "complete": 1.0,
                     "stages_cut": 0.0, "crosstrack_m": 0.5, "predicted_60s_j": "nan"})
@@ -183,11 +185,38 @@ def test_a_run_whose_guidance_came_late_is_flagged(tmp_path: Path) -> None:
     quiet = flight_figures(mission, _logs(tmp_path / "quiet", reserve + 30.0, 100.0))
     busy = flight_figures(mission, _logs(tmp_path / "busy", reserve + 30.0, 100.0,
                                          stall_at_s=300.0))
+    hitch = flight_figures(mission, _logs(tmp_path / "hitch", reserve + 30.0, 100.0,
+                                          stall_at_s=300.0, stall_s=2))
     assert quiet["guidance_late"] is False
     assert quiet["setpoint_age_max_s"] == pytest.approx(0.15)
     assert busy["guidance_late"] is True
+    assert busy["setpoint_late_s"] == 5
     assert busy["setpoint_age_max_s"] == pytest.approx(2.0)
+    assert hitch["guidance_late"] is False  # 2 s of late setpoints: a hitch, not a lag
+    assert hitch["setpoint_late_s"] == 2
     runs = [{**quiet, "crashed": False, "scenario": "a.yaml", "seed": 1},
             {**busy, "crashed": False, "scenario": "a.yaml", "seed": 2}]
     assert tabulate(runs)["late_guidance"] == [
         {"scenario": "a.yaml", "seed": 2, "setpoint_age_max_s": pytest.approx(2.0)}]
+
+
+def test_a_run_folder_takes_one_run(tmp_path: Path) -> None:
+    """Two ``emplan-mav sim`` in one folder interleaved their logs (a campaign started
+    twice); a folder with an earlier run in it would have its daemon checkpoint resumed."""
+    import os
+
+    from emplan_mav.shell.simrun import RunFolderError, claim_run_folder
+
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    with claim_run_folder(fresh):
+        assert (fresh / ".lock").read_text().strip() == str(os.getpid())
+        with pytest.raises(RunFolderError, match="in use by another run"):
+            claim_run_folder(fresh)
+    with claim_run_folder(fresh):  # released with its file
+        pass
+    used = tmp_path / "used"
+    (used / "mpc" / "state").mkdir(parents=True)
+    (used / "mpc" / "flight.tlog").write_bytes(b"")
+    with pytest.raises(RunFolderError, match=r"earlier run \(mpc/flight.tlog, mpc/state\)"):
+        claim_run_folder(used)

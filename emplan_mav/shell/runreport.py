@@ -28,9 +28,12 @@ from emplan_mav.core.records import NavRecord
 CONVERGENCE_S = 120.0
 #: the estimator's predictions are scored after this much flight
 PREDICTION_WARMUP_S = 120.0
-#: a roll setpoint computed from a state older than this (vehicle time) came late: the
-#: daemon could not keep up (at 10 Hz guidance and telemetry a setpoint is 0.1-0.2 s old)
+#: a roll setpoint computed from a state older than this (vehicle time) came late (on a
+#: quiet machine at 10x they are 0.02 s old, with a rare 0.4 s at the first plan) ...
 LATE_SETPOINT_S = 0.5
+#: ... and a flight with this many seconds of late setpoints (1 Hz truth samples) did not
+#: have the daemon it measures: a single hitch is not a lagging loop
+LATE_GUIDANCE_MIN_S = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,9 +176,11 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     # machine) is 1 s of flight; a run that shows it measured the machine, not the planner
     ages = floats(truth, "setpoint_age_s") if "setpoint_age_s" in truth else np.array([])
     ages = ages[np.isfinite(ages)]
+    late_s = int(np.count_nonzero(ages > LATE_SETPOINT_S))
     out["setpoint_age_p99_s"] = float(np.quantile(ages, 0.99)) if ages.size else None
     out["setpoint_age_max_s"] = float(ages.max()) if ages.size else None
-    out["guidance_late"] = bool(ages.size and ages.max() > LATE_SETPOINT_S)
+    out["setpoint_late_s"] = late_s
+    out["guidance_late"] = late_s >= LATE_GUIDANCE_MIN_S
     return out
 
 
@@ -381,8 +386,9 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
     late = [name for name, fig in rows if fig.get("guidance_late")]
     if late:
-        lines += ["", f"**Guidance came late** ({', '.join(late)}): roll setpoints were "
-                  f"computed from states more than {LATE_SETPOINT_S:g} s old. The daemon did "
+        lines += ["", f"**Guidance came late** ({', '.join(late)}): for "
+                  f"{LATE_GUIDANCE_MIN_S} s of flight or more, roll setpoints were computed "
+                  f"from states more than {LATE_SETPOINT_S:g} s old. The daemon did "
                   "not keep up with the SITL (a busy machine, or too high a speed-up); these "
                   "figures measure the machine, not the planner. Fly again on a quieter one."]
     gains = summary.get("endurance")

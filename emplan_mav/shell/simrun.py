@@ -13,6 +13,7 @@ plans, 1 Hz vehicle time), ``truth.csv`` (the simulator's ground truth), then
 from __future__ import annotations
 
 import argparse
+import fcntl
 import importlib.resources
 import json
 import logging
@@ -24,7 +25,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import yaml
 
@@ -203,6 +204,52 @@ def run(args: argparse.Namespace) -> int:
     max_sim = args.max_sim_s if args.max_sim_s is not None else 1.5 * planned_s + 300.0
     out_dir = args.out or Path("runs") / f"{mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = claim_run_folder(out_dir)
+    except RunFolderError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    with lock:
+        return _fly_all(args, mission, out_dir, max_sim)
+
+
+class RunFolderError(Exception):
+    """The run folder cannot be used: another run holds it, or an earlier run is in it."""
+
+
+#: what an earlier run leaves in a run folder (per policy: its logs and the daemon's state)
+_RUN_MARKERS = ("summary.json", "*/flight.tlog", "*/state")
+
+
+def claim_run_folder(out_dir: Path) -> IO[str]:
+    """Lock ``out_dir`` for this run (the returned open file holds the lock).
+
+    Refused when another ``emplan-mav sim`` holds it (two runs in one folder interleave
+    their logs) or when an earlier run is in it: its daemon checkpoint would be resumed by
+    the new flight's daemon, which would then start with the earlier flight's energy drawn.
+    """
+    lock = (out_dir / ".lock").open("a+", encoding="utf-8")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        raise RunFolderError(f"{out_dir}: in use by another run (pid {holder})") from None
+    earlier = sorted(str(p.relative_to(out_dir)) for m in _RUN_MARKERS for p in out_dir.glob(m))
+    if earlier:
+        lock.close()
+        raise RunFolderError(f"{out_dir}: holds an earlier run ({', '.join(earlier)}); "
+                             "choose a new --out (its daemon would resume that checkpoint)")
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    return lock
+
+
+def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
+             max_sim: float) -> int:
     try:
         scenario = flight_scenario(resolve_scenario(args.scenario), out_dir)
     except (OSError, ValueError, yaml.YAMLError) as exc:
