@@ -474,11 +474,10 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
         axs[1].set_ylabel("energy [Wh]")
         axs[1].legend()
         qos_ax, tee_ax = axs[2], axs[2].twinx()
-        for k in run:
-            if k.startswith("qos:"):
-                qos_ax.plot(t, floats(run, k), label=k[4:])
-            elif k.startswith("tee:"):
-                tee_ax.plot(t, floats(run, k), ls="--", label=k[4:])
+        decisions = [k for k in run if k.startswith(("qos:", "tee:"))]
+        for i, k in enumerate(decisions):  # one colour cycle over both axes
+            ax, ls = (qos_ax, "-") if k.startswith("qos:") else (tee_ax, "--")
+            ax.plot(t, floats(run, k), ls=ls, color=f"C{i % 10}", label=k[4:])
         qos_ax.set_ylabel("QoS (solid)")
         tee_ax.set_ylabel("path parameters (dashed)")
         handles = [h for ax in (qos_ax, tee_ax) for h in ax.get_legend_handles_labels()[0]]
