@@ -31,6 +31,15 @@ def run(coro: Coroutine[Any, Any, T]) -> T:
     return asyncio.run(asyncio.wait_for(coro, TIMEOUT_S))
 
 
+async def _until_lost(link: Link) -> str:
+    """Receive until the link reports its loss; the reason it gives."""
+    while True:
+        try:
+            await link.recv()
+        except LinkError as exc:
+            return str(exc)
+
+
 @pytest.mark.parametrize(("url", "want"), [
     ("udpin:0.0.0.0:14550", LinkUrl("udpin", host="0.0.0.0", port=14550)),
     ("udpout:127.0.0.1:14551", LinkUrl("udpout", host="127.0.0.1", port=14551)),
@@ -131,11 +140,7 @@ def test_tcp_round_trip_and_close() -> None:
         while len(names) < 20:
             names += [m.name for m in daemon.feed(await server.recv())]
         server.close()
-        try:
-            while True:
-                await client.recv()
-        except LinkError as exc:
-            reason = str(exc)
+        reason = await _until_lost(client)
         client.close()
         return names, reason
 
@@ -212,11 +217,7 @@ def test_serial_round_trip_over_a_pseudo_terminal_then_unplug() -> None:
             with contextlib.suppress(BlockingIOError):
                 at_vehicle += [m.name for m in vehicle.feed(os.read(master, 4096))]
         os.close(master)  # unplugged
-        try:
-            while True:
-                await link.recv()
-        except LinkError as exc:
-            reason = str(exc)
+        reason = await _until_lost(link)
         link.close()
         return at_daemon, at_vehicle, reason
 
