@@ -327,3 +327,31 @@ def test_noise_learned_on_the_ground_is_relearned_after_take_off() -> None:
     # in the last 300 s of cruise the gate almost never fires
     assert e.counters.rejected_gate - gated_at_600 < 0.01 * 1000
     assert e.q[0] == pytest.approx(70.0, abs=6.0)
+
+
+def test_a_step_late_in_the_learning_window_ends_it_instead_of_restarting_it() -> None:
+    """In 8 m/s turbulence (about 45 W, τ 0.5 s) the default noise (10 W, τ 3 s) gates out
+    most samples, and a step (here a 15 s climb at 80 s) re-admitted after enough of the
+    window restarted it: learning came a window later, and in a SITL flight never before the
+    survey was cut on the unlearned filter's swings. Now the window held before the step is
+    learned from at the step."""
+    rng = np.random.default_rng(3)
+    est = EnergyEstimator(EstimatorParams(order=3, period_s=95.0))
+    t, d, phi = 0.0, 0.0, math.exp(-0.1 / 0.5)
+    learned_at = None
+    gated_at_200 = 0
+    while t < 300.0:
+        d = phi * d + rng.normal(0, 45.0 * math.sqrt(1 - phi * phi))
+        climb = 150.0 if 80.0 <= t < 95.0 else 0.0
+        est.update(t, 100.0 + climb + d + rng.normal(0, 1.0), 0.0)
+        e = est.estimate(t)
+        if learned_at is None and e.learned:
+            learned_at = t
+        if t < 200.0:
+            gated_at_200 = e.counters.rejected_gate
+        t += 0.1
+    e = est.estimate(t)
+    assert learned_at is not None
+    assert 80.0 < learned_at < 100.0  # at the step (it was 211 s)
+    assert e.model.disturbance_std_w > 30.0
+    assert e.counters.rejected_gate - gated_at_200 < 10  # the gate now lets the flight in

@@ -67,6 +67,8 @@ _log = logging.getLogger(__name__)
 _CACHE_MAX = 512
 _SYMMETRISE_EVERY = 64
 _LEARN_RESTARTS = 2
+#: a step after this fraction of the learning window ends it early (learned from)
+_LEARN_EARLY_FRACTION = 0.5
 _MIN_DIST_STD_W = 0.5
 _TAU_BOUNDS_S = (0.05, 30.0)
 
@@ -264,6 +266,9 @@ class EnergyEstimator:
         self._reject_since = 0.0     # time of the first of the consecutive rejections
         self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._learn = _Learn(done=params.q0 is not None)
+        #: a window cut short by a step after enough steady flight: learned from at the end
+        #: of the update that found the step (and whether a new round starts after it)
+        self._early: tuple[_Learn, bool] | None = None
         self._learned = False
         if params.q0 is not None:
             self._q = np.array(params.q0, dtype=np.float64)
@@ -340,7 +345,15 @@ class EnergyEstimator:
             self._time_update(self._dt)
             self._t = float(t_s)
         outcome = self._measure(z)
-        if not self._learn.done:
+        if self._early is not None:
+            (window, new_round), self._early = self._early, None
+            window.t.append(float(t_s))
+            window.z.append(z)
+            self._learn = window
+            self._finish_learning()
+            if new_round:
+                self._learn = _Learn(t_start=float(t_s))
+        elif not self._learn.done:
             self._learn.t.append(float(t_s))
             self._learn.z.append(z)
             if t_s - self._learn.t_start >= pr.learn_window_s:
@@ -446,6 +459,16 @@ class EnergyEstimator:
         if self._t is None or self._replaying:
             return
         if not self._learn.done:
+            held = self._learn.t[-1] - self._learn.t_start if self._learn.t else 0.0
+            if self.params.learn_noise and held >= _LEARN_EARLY_FRACTION * (
+                    self.params.learn_window_s):
+                # Enough steady flight before the step: learn from it now. A filter on the
+                # default noise gates out what it should follow (70 % of the samples in
+                # 8 m/s turbulence), and the steps that makes would restart the window
+                # until the survey was cut on its swings (docs/algorithm.md §1).
+                self._early = (self._learn, regime_change)
+                self._learn = _Learn(done=True)
+                return
             # a round restarts at most ``_LEARN_RESTARTS`` times: steps that keep coming are
             # a symptom of noise settings that do not fit, which only learning can fix
             if self._learn.restarts_left > 0:
