@@ -23,6 +23,7 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from emplan_mav.core.energy.battery import BatteryEstimator
 from emplan_mav.core.energy.estimator import UpdateOutcome
@@ -47,8 +48,9 @@ def _mission() -> Mission:
 class Truth:
     """Pack at 95 % with the mission's OCV and resistance; a steady power draw."""
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, power_w: float = 110.0) -> None:
         self.bp = battery_params(_mission().battery)
+        self.power_w = power_w
         self.rng = np.random.default_rng(seed)
         self.soc = 0.95
         self.energy_j = 0.0
@@ -56,7 +58,7 @@ class Truth:
 
     def step(self, t_s: float) -> tuple[float, float]:
         del t_s
-        p = 110.0 + 1.0 * float(self.rng.standard_normal())
+        p = self.power_w + 1.0 * float(self.rng.standard_normal())
         ocv = self.bp.ocv_v(self.soc)
         r = self.bp.r_internal_ohm
         i = (ocv - math.sqrt(ocv * ocv - 4.0 * r * p)) / (2.0 * r)  # V·I = p, V = OCV − I·R
@@ -167,6 +169,32 @@ def test_dropout_end_of_mission_budget_is_tighter_during_the_dropout() -> None:
 
 def test_dropout_every_step_is_conservative() -> None:
     _assert_conservative(_fly("dropout", QUERIES_S[1]), sigma=True)
+
+
+def test_a_model_that_changes_during_a_dropout_never_gives_energy_back() -> None:
+    # The SITL's stuck-monitor flight: the flight-power model re-learnt its noise inside the
+    # gap, its power at the last sample fell, and the whole gap's draw was re-taken at the
+    # new rate, so the usable energy rose while nothing was measured. Now each
+    # slice of the gap is taken off at the model of its time.
+    def engine(power_w: float) -> MissionEngine:
+        truth, e = Truth(1, power_w), MissionEngine(_mission())
+        e.activate(0.0)
+        for k in range(round(T_FAULT_S / DT_S)):
+            t = round(k * DT_S, 6)
+            v, i = truth.step(t)
+            e.on_battery(_record(t, v, i, truth.energy_j, truth.mah))
+        return e
+
+    e, lighter = engine(110.0), engine(30.0)  # battery power, the payload's included
+    t0 = T_FAULT_S - DT_S  # the last sample
+    at_sample = e.make_problem(t0).usable_energy_j
+    mid = e.make_problem(t0 + 10.0).usable_energy_j
+    assert at_sample - mid == pytest.approx(10.0 * 110.0, rel=0.02)
+    e.estimator = lighter.estimator  # the model now says ~30 W at the last sample
+    after = e.make_problem(t0 + 20.0).usable_energy_j
+    assert mid - after == pytest.approx(10.0 * 30.0, rel=0.05)
+    # re-taking the whole gap at the new rate would have given ~0.5 kJ back
+    assert at_sample - 20.0 * 30.0 > mid + 400.0
 
 
 # ----------------------------------------------------------------------------- stuck

@@ -313,6 +313,16 @@ def build_tee(path: PathSpec) -> Tee:
                 path.length_m)
 
 
+@dataclass(slots=True)
+class _GapDraw:
+    """Energy taken off the last battery sample's usable energy, up to ``t_s``."""
+
+    battery_t_s: float
+    t_s: float
+    drawn_j: float = 0.0
+    std_j: float = 0.0
+
+
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
@@ -325,6 +335,7 @@ class MissionEngine:
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
         self._battery_state: BatteryState | None = None
+        self._gap: _GapDraw | None = None  # energy taken off since the last battery sample
         self.battery_records_empty = 0
         self.frozen_gate = FrozenReadingGate()
         self.stages_cut = 0
@@ -482,6 +493,7 @@ class MissionEngine:
                 self.mission).measurement_var_w2)
         self.battery = BatteryEstimator(battery_params(self.mission.battery))
         self._battery_state = None
+        self._gap = None
         self.stage_index = 0
         self.stage_start_t_s = t_s
         self.complete = False
@@ -814,19 +826,26 @@ class MissionEngine:
         The battery estimate is as of its last sample; the energy drawn since (a telemetry
         dropout, or simply the sample's age) is taken off at the estimated power, and its
         uncertainty added, so a silent sensor can only make the plan more conservative.
+        The draw is accumulated slice by slice, each slice at the model as it is when the
+        slice is taken off: a model that changes within the gap (its noise learned, a
+        regime change) changes the rate from then on, never the energy already taken off,
+        so the usable energy never rises while the monitor is silent.
         """
         b = self._battery_state
         if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
             bp = self.battery.params
             return bp.capacity_j, bp.capacity_std_frac * bp.capacity_j
-        gap = max(t_s - b.t_s, 0.0)
-        if gap == 0.0:
-            return b.usable_energy_j, b.usable_std_j
-        # the flight energy over [sample, t_s] as the model predicts it (harmonics integrate
-        # over the gap), plus the payload's
-        flight_j, flight_std_j = self.estimator.estimate(b.t_s).predict_energy_j(gap)
-        drawn = max(flight_j, 0.0) + self.compute_power_w() * gap
-        return (max(b.usable_energy_j - drawn, 0.0), math.hypot(b.usable_std_j, flight_std_j))
+        gap = self._gap
+        if gap is None or gap.battery_t_s != b.t_s:
+            gap = self._gap = _GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
+        if t_s > gap.t_s:
+            est = self.estimator.estimate(b.t_s)
+            (upto_j, upto_std_j), (before_j, _) = (est.predict_energy_j(t_s - b.t_s),
+                                                   est.predict_energy_j(gap.t_s - b.t_s))
+            gap.drawn_j += max(upto_j - before_j, 0.0) + self.compute_power_w() * (t_s - gap.t_s)
+            gap.std_j = max(gap.std_j, upto_std_j)
+            gap.t_s = t_s
+        return (max(b.usable_energy_j - gap.drawn_j, 0.0), math.hypot(b.usable_std_j, gap.std_j))
 
     def _usable_j(self, t_s: float) -> float:
         return self._usable(t_s)[0]
@@ -1050,6 +1069,7 @@ class MissionEngine:
         self.estimator = est
         self.battery = battery
         self._battery_state = battery.state()
+        self._gap = None
         self.active = bool(data["active"])
         self.complete = bool(data["complete"])
         self.stage_index = stage_index
