@@ -22,8 +22,8 @@ battery:
   cutoff_v: 13.2
   reserve_fraction: 0.20
   # the campaign's packs lie anywhere within ±10 % of the label, and the OCV table is the
-  # generic one: 8 % (1 σ) makes the 95 % plan cover a 90 % pack to landing
-  # (tests/test_energy_battery.py, docs/algorithm.md §1 "Battery")
+  # generic one (tests/test_energy_battery.py, docs/algorithm.md §1 "Battery"); the voltage
+  # hardly tells the capacity in one flight, so a 90 % pack reads 1.2-2.2 σ optimistic
   capacity_std_fraction: 0.08
   equivalent_circuit:
     r_internal_ohm: 0.045
@@ -90,6 +90,8 @@ objective:
 planner:
   period_s: 10
   horizon_step_s: 30
-  confidence: 0.95
+  # the reserve must hold in every flight of a campaign of a hundred: at 0.95 the 90 %
+  # packs touched it in 2-3 of 32 flights (0.1-0.3 Wh short; docs/campaigns.md)
+  confidence: 0.99
   time_limit_s: 0.5
   change_penalty: 0.01
