@@ -134,11 +134,12 @@ def test_cli_check_json() -> None:
 
 
 def test_cli_check_warns_when_the_robust_margin_does_not_fit() -> None:
-    """agriculture-short declares its packs to ±8 %: the 3.1 Wh the planner keeps for that
-    leaves less endurance at minimum QoS than the survey needs (the campaign cuts it)."""
+    """agriculture-short declares its packs to ±8 % and plans at 0.99: the 4.4 Wh the planner
+    keeps for that leaves less endurance at minimum QoS than the survey needs (the campaign
+    cuts it)."""
     tight = _cli("check", str(REPO / "missions" / "agriculture-short.yaml"))
     assert tight.returncode == 0, tight.stderr
-    assert "warning: at its confidence the planner keeps 3.1 Wh" in tight.stdout
+    assert "warning: at its confidence the planner keeps 4.4 Wh" in tight.stdout
     roomy = _cli("check", str(REPO / "missions" / "agriculture.yaml"))
     assert roomy.returncode == 0, roomy.stderr
     assert "warning: at its confidence" not in roomy.stdout
