@@ -91,7 +91,7 @@ planner:
   period_s: 10
   horizon_step_s: 30
   # the reserve must hold in every flight of a campaign of a hundred: at 0.95 the 90 %
-  # packs touched it in 2-3 of 32 flights (0.1-0.3 Wh short; docs/campaigns.md)
+  # packs touched it in 2 of 32 flights, by up to 0.3 Wh (docs/campaigns.md)
   confidence: 0.99
   time_limit_s: 0.5
   change_penalty: 0.01
