@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ from emplan_mav.core.mission.derived import summarize
 from emplan_mav.shell.campaign import configure, run_specs
 from emplan_mav.shell.missionfile import load_mission
 from emplan_mav.shell.runreport import FlightLogs, flight_figures, oracle_value
+from emplan_mav.shell.simrun import RunFolderError, claim_run_folder
 
 MISSION = Path(__file__).resolve().parents[1] / "missions" / "agriculture-short.yaml"
 FLIGHT_W = 95.0
@@ -203,10 +205,6 @@ def test_a_run_whose_guidance_came_late_is_flagged(tmp_path: Path) -> None:
 def test_a_run_folder_takes_one_run(tmp_path: Path) -> None:
     """Two ``emplan-mav sim`` in one folder interleaved their logs (a campaign started
     twice); a folder with an earlier run in it would have its daemon checkpoint resumed."""
-    import os
-
-    from emplan_mav.shell.simrun import RunFolderError, claim_run_folder
-
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     with claim_run_folder(fresh):

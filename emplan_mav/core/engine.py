@@ -839,11 +839,11 @@ class MissionEngine:
         if gap is None or gap.battery_t_s != b.t_s:
             gap = self._gap = _GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
         if t_s > gap.t_s:
-            est = self.estimator.estimate(b.t_s)
-            (upto_j, upto_std_j), (before_j, _) = (est.predict_energy_j(t_s - b.t_s),
-                                                   est.predict_energy_j(gap.t_s - b.t_s))
-            gap.drawn_j += max(upto_j - before_j, 0.0) + self.compute_power_w() * (t_s - gap.t_s)
-            gap.std_j = max(gap.std_j, upto_std_j)
+            cum_j, std_j = self.estimator.estimate(b.t_s).predict_cumulative(
+                np.array([gap.t_s - b.t_s, t_s - b.t_s]))
+            gap.drawn_j += (max(float(cum_j[1] - cum_j[0]), 0.0)
+                            + self.compute_power_w() * (t_s - gap.t_s))
+            gap.std_j = max(gap.std_j, float(std_j[1]))
             gap.t_s = t_s
         return (max(b.usable_energy_j - gap.drawn_j, 0.0), math.hypot(b.usable_std_j, gap.std_j))
 

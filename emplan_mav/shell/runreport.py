@@ -29,8 +29,8 @@ CONVERGENCE_S = 120.0
 #: the estimator's predictions are scored after this much flight
 PREDICTION_WARMUP_S = 120.0
 #: a roll setpoint computed from a state older than this (vehicle time) came late (on a
-#: quiet machine at 10x they are 0.02 s old, with one 0.4-0.52 s sample at the end of the
-#: estimator's learning window, when its noise fit and the first plan run) ...
+#: quiet machine at 10x they are 0.02 s old, with one sample of 0.4-0.78 s at the end of
+#: the estimator's learning window, when its noise fit and the first plan run) ...
 LATE_SETPOINT_S = 0.5
 #: ... and a flight with this many seconds of late setpoints (1 Hz truth samples) did not
 #: have the daemon it measures: a single hitch is not a lagging loop
