@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -355,3 +356,80 @@ def test_a_step_late_in_the_learning_window_ends_it_instead_of_restarting_it() -
     assert 80.0 < learned_at < 100.0  # at the step (it was 211 s)
     assert e.model.disturbance_std_w > 30.0
     assert e.counters.rejected_gate - gated_at_200 < 10  # the gate now lets the flight in
+
+
+def _slow_process(seed: int, slow_std_w: float, duration_s: float = 2400.0, dt: float = 0.2
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """80 W + a fast Gauss–Markov part (τ 0.5 s, 20 W) + a slow one (τ 60 s, the default
+    ``slow_tau_s``) + sensor noise."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s / dt)
+    t = dt * np.arange(n)
+    fast = np.zeros(n)
+    slow = np.zeros(n)
+    af, as_ = math.exp(-dt / 0.5), math.exp(-dt / 60.0)
+    for k in range(1, n):
+        fast[k] = af * fast[k - 1] + 20.0 * math.sqrt(1 - af * af) * rng.standard_normal()
+        slow[k] = as_ * slow[k - 1] + slow_std_w * math.sqrt(1 - as_ * as_) \
+            * rng.standard_normal()
+    return t, 80.0 + fast + slow + rng.normal(0.0, 1.0, n)
+
+
+def _z_scores(est: EnergyEstimator, t: np.ndarray, z: np.ndarray, horizon_s: float,
+              from_s: float) -> np.ndarray:
+    dt = float(t[1] - t[0])
+    e_cum = np.concatenate(([0.0], np.cumsum(0.5 * (z[1:] + z[:-1]) * dt)))
+    lag = int(round(horizon_s / dt))
+    out = []
+    for k in range(t.size):
+        est.update(float(t[k]), float(z[k]), 0.0)
+        if t[k] >= from_s and k % 50 == 0 and k + lag < t.size:
+            mean, std = est.estimate(float(t[k])).predict_energy_j(horizon_s)
+            out.append((e_cum[k + lag] - e_cum[k] - mean) / std)
+    return np.array(out)
+
+
+def test_a_slow_component_the_window_cannot_see_is_matched_on_the_predictions() -> None:
+    # the learning window's 1/e time is the fast part's (0.5 s): without the matching the
+    # 60 s prediction's errors are about twice its σ, as in 8 m/s of turbulence in the SITL
+    t, z = _slow_process(seed=21, slow_std_w=15.0)
+    base = EstimatorParams(order=1, period_s=80.0, learn_window_s=120.0)
+    off = _z_scores(EnergyEstimator(replace(base, slow_tau_s=0.0)), t, z, 60.0, 400.0)
+    est = EnergyEstimator(base)
+    on = _z_scores(est, t, z, 60.0, 400.0)
+    assert est.estimate(float(t[-1])).learned
+    assert float(np.mean(off**2)) > 2.0
+    assert 0.6 < float(np.mean(on**2)) < 1.6
+    assert 9.0 < est.model.slow_std_w < 22.0  # 15 W in truth
+    # the 300 s prediction inherits it through the Gauss–Markov shape. Not all of it: on
+    # this process the filter's level follows part of the slow component and carries it
+    # over the horizon, which the stationary form leaves out (docs/algorithm.md §1)
+    z300 = _z_scores(EnergyEstimator(base), t, z, 300.0, 400.0)
+    z300_off = _z_scores(EnergyEstimator(replace(base, slow_tau_s=0.0)), t, z, 300.0, 400.0)
+    assert float(np.mean(z300**2)) < 0.4 * float(np.mean(z300_off**2))
+
+
+def test_no_slow_component_is_invented_where_there_is_none() -> None:
+    t, z = _slow_process(seed=22, slow_std_w=0.0)
+    est = EnergyEstimator(EstimatorParams(order=1, period_s=80.0, learn_window_s=120.0))
+    zs = _z_scores(est, t, z, 60.0, 400.0)
+    assert est.model.slow_std_w < 4.0
+    assert float(np.mean(zs**2)) < 1.5
+
+
+def test_the_slow_component_survives_a_checkpoint() -> None:
+    t, z = _slow_process(seed=23, slow_std_w=15.0, duration_s=600.0)
+    params = EstimatorParams(order=1, period_s=80.0, learn_window_s=120.0)
+    a = EnergyEstimator(params)
+    for tk, zk in zip(t, z, strict=True):
+        a.update(float(tk), float(zk), 0.0)
+    assert a.model.slow_std_w > 0.0
+    data = json.loads(json.dumps(a.to_checkpoint()))
+    b = EnergyEstimator.from_checkpoint(params, data)
+    assert b.model.slow_std_w == a.model.slow_std_w
+    assert b.estimate(float(t[-1])).predict_energy_j(300.0) == pytest.approx(
+        a.estimate(float(t[-1])).predict_energy_j(300.0), rel=1e-9)
+    old = {k: v for k, v in data.items() if not k.startswith("slow_")}
+    assert EnergyEstimator.from_checkpoint(params, old).model.slow_std_w == 0.0
+    with pytest.raises(ValueError, match="slow_std_w"):
+        EnergyEstimator.from_checkpoint(params, {**data, "slow_std_w": -1.0})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -157,3 +158,21 @@ def test_params_validation() -> None:
         fm.FourierParams(order=1, period_s=0.0)
     with pytest.raises(ValueError, match="bias_psd"):
         fm.FourierParams(order=1, period_s=10.0, bias_psd=math.nan)
+
+
+@pytest.mark.parametrize("tau_s", [5.0, 20.0, 60.0])
+def test_slow_component_variance_is_the_double_integral_of_its_covariance(tau_s: float) -> None:
+    # Var ∫_0^H d = σ² ∫∫ e^{−|u−v|/τ} du dv, by quadrature on a grid
+    for horizon in (1.0, 30.0, 300.0):
+        u = np.linspace(0.0, horizon, 801)
+        cov = np.exp(-np.abs(u[:, None] - u[None, :]) / tau_s)
+        num = float(np.trapezoid(np.trapezoid(cov, u, axis=1), u))
+        gain = float(fm.slow_energy_var_gain(np.array(horizon), tau_s))
+        assert gain == pytest.approx(num, rel=2e-3)
+    # and it adds to the prediction's variance only through energy_noise_vars
+    base = fm.FourierParams(order=1, period_s=60.0, disturbance_std_w=3.0)
+    slow = dataclasses.replace(base, slow_std_w=10.0, slow_tau_s=tau_s)
+    h = np.array([60.0, 300.0])
+    np.testing.assert_allclose(fm.energy_noise_vars(h, slow) - fm.energy_noise_vars(h, base),
+                               100.0 * fm.slow_energy_var_gain(h, tau_s), rtol=1e-12)
+    np.testing.assert_array_equal(fm.discretize(1.0, slow)[1], fm.discretize(1.0, base)[1])

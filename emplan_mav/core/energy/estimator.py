@@ -43,12 +43,28 @@ correlation time. The filter is then re-run over the buffer from the prior with 
 settings; that run is the Bayesian, recursive form of the same least-squares fit, so the
 state is learned from the window once and its covariance is
 consistent with the learned noise.
+
+The slow component (covariance matching): the window is too short to see the
+long-wavelength part of turbulence, which the 120 s Fourier fit absorbs and the 1/e
+correlation time (the fast, throttle-loop part, τ ≈ 0.5 s) misses; in 8 m/s of wind the
+60 s and 300 s predictions' errors were twice their σ (NEES ≈ 3, docs/algorithm.md §1).
+Outside a learning window (the noise learned, or given), every ``slow_match_every_s`` the
+filter records its own prediction of the next ``slow_match_horizon_s`` (mean and variance
+without the slow part) and the flight energy measured so far (trapezoid over accepted samples). When a prediction matures, e² −
+var is averaged (running mean over the last ``slow_match_count``); its positive part,
+divided by the slow component's variance gain at that horizon, is ``slow_std_w``² of the
+model (``fourier_model``: a Gauss–Markov process of ``slow_tau_s``, prediction variance
+only). A gap or a re-admitted step discards the predictions in flight. A level change
+does not: in turbulence the level detector fires every 20–40 s on the slow component
+itself, and keeping only the predictions no level change crossed kept the small errors
+(the matched σ fell to 0 with the 60 s NEES at 2.5).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -71,6 +87,8 @@ _LEARN_RESTARTS = 2
 _LEARN_EARLY_FRACTION = 0.5
 _MIN_DIST_STD_W = 0.5
 _TAU_BOUNDS_S = (0.05, 30.0)
+#: the re-filtered learning window is matched for the slow component from this fraction on
+_SLOW_SETTLE_FRACTION = 0.25
 
 
 class UpdateOutcome(StrEnum):
@@ -114,6 +132,11 @@ class EstimatorParams:
     reset_gap_s: float = 30.0                    # gap assumed across a clock restart
     learn_window_s: float = 120.0
     learn_noise: bool = True
+    slow_tau_s: float = 60.0                     # slow component: correlation time (0: off)
+    slow_match_horizon_s: float = 60.0           # … matched on predictions this long
+    slow_match_every_s: float = 5.0              # … made this often
+    slow_match_count: int = 60                   # … averaged over the last this many
+    slow_match_min: int = 4                      # … used once this many have matured
     min_power_w: float = -20.0                   # small negative: current-sensor offset
     max_power_w: float = 20_000.0
 
@@ -133,13 +156,17 @@ class EstimatorParams:
             raise ValueError("readmit_min_samples must be >= 1 and readmit_after_s >= 0")
         if self.gap_psd_factor < 1:
             raise ValueError("gap_psd_factor must be >= 1")
+        if not (self.slow_match_horizon_s > 0 and self.slow_match_every_s > 0
+                and self.slow_match_count >= 1 and self.slow_match_min >= 1):
+            raise ValueError("slow_match_* settings must be positive")
 
     def fourier(self) -> fm.FourierParams:
         return fm.FourierParams(order=self.order, period_s=self.period_s,
                                 bias_psd=self.bias_psd_w2ps,
                                 harmonic_psd=self.harmonic_psd_w2ps,
                                 disturbance_tau_s=self.disturbance_tau_s,
-                                disturbance_std_w=self.disturbance_std_w)
+                                disturbance_std_w=self.disturbance_std_w,
+                                slow_tau_s=self.slow_tau_s)
 
     def initial_covariance(self) -> np.ndarray:
         fp = self.fourier()
@@ -237,6 +264,24 @@ def _joseph_update(x: np.ndarray, p: np.ndarray, ph: np.ndarray, h: np.ndarray, 
 
 
 @dataclass(slots=True)
+class _SlowMatch:
+    """The slow component's covariance matching (module docstring): predictions in
+    flight, the measured flight energy, and the running mean of e² − var."""
+
+    pending: deque[tuple[float, float, float, float]] = field(default_factory=deque)
+    energy_j: float = 0.0                  # measured since the matcher started
+    last: tuple[float, float, float] | None = None  # (t, z, energy_j) of the last sample
+    next_t_s: float = -math.inf
+    excess_j2: float = 0.0                 # running mean of e² − var (J²)
+    n: int = 0                             # matured predictions averaged
+
+    def discard(self) -> None:
+        """A gap or a step: the predictions in flight no longer compare like with like."""
+        self.pending.clear()
+        self.last = None
+
+
+@dataclass(slots=True)
 class _Learn:
     t: list[float] = field(default_factory=list)
     z: list[float] = field(default_factory=list)
@@ -270,6 +315,7 @@ class EnergyEstimator:
         #: of the update that found the step (and whether a new round starts after it)
         self._early: tuple[_Learn, bool] | None = None
         self._learned = False
+        self._slow = _SlowMatch()
         if params.q0 is not None:
             self._q = np.array(params.q0, dtype=np.float64)
 
@@ -345,6 +391,8 @@ class EnergyEstimator:
             self._time_update(self._dt)
             self._t = float(t_s)
         outcome = self._measure(z)
+        if self._learn.done and not self._early and self.params.slow_tau_s > 0.0:
+            self._match_slow(float(t_s), z, outcome)
         if self._early is not None:
             (window, new_round), self._early = self._early, None
             window.t.append(float(t_s))
@@ -412,6 +460,40 @@ class EnergyEstimator:
             s += inflate
         self._q, self._p = _joseph_update(self._q, p, ph, h, nu, s=s, r=r)
         return outcome
+
+    def _match_slow(self, t_s: float, z: float, outcome: UpdateOutcome) -> None:
+        """Advance the slow component's matching by one sample (module docstring)."""
+        pr, m = self.params, self._slow
+        if outcome is UpdateOutcome.READMITTED:
+            m.discard()
+        if not outcome.accepted:
+            return
+        if m.last is not None and 0.0 < t_s - m.last[0] <= pr.max_gap_s:
+            m.energy_j += 0.5 * (z + m.last[1]) * (t_s - m.last[0])
+        else:
+            m.discard()
+        prev = m.last
+        m.last = (t_s, z, m.energy_j)
+        h = pr.slow_match_horizon_s
+        while m.pending and m.pending[0][0] + h <= t_s and prev is not None:
+            t0, e0, mean, var = m.pending.popleft()
+            t1 = t0 + h
+            # the measured energy at t0 + H, between the previous sample and this one
+            frac = 0.0 if t_s <= prev[0] else (t1 - prev[0]) / (t_s - prev[0])
+            e1 = prev[2] + min(max(frac, 0.0), 1.0) * (m.energy_j - prev[2])
+            err = (e1 - e0) - mean
+            m.n += 1
+            m.excess_j2 += (err * err - var - m.excess_j2) / min(m.n, pr.slow_match_count)
+            if m.n >= pr.slow_match_min:
+                gain = float(fm.slow_energy_var_gain(np.array(h), pr.slow_tau_s))
+                std = math.sqrt(max(m.excess_j2, 0.0) / gain)
+                self._model = replace(self._model, slow_std_w=std)
+        if t_s >= m.next_t_s:
+            m.next_t_s = t_s + pr.slow_match_every_s
+            g = fm.energy_gain(h, self._model)
+            var = float(g @ self._p @ g) + fm.energy_noise_var(
+                h, replace(self._model, slow_std_w=0.0))
+            m.pending.append((t_s, m.energy_j, float(g @ self._q), var))
 
     def set_period(self, t_s: float, period_s: float) -> None:
         """Switch to a new pattern period at ``t_s`` (state carried over, see fourier_model)."""
@@ -515,10 +597,16 @@ class EnergyEstimator:
         self._m_var = 0.0
         self._consecutive = 0
         self._replaying = True
+        # the slow component is matched on the re-filtered window too, from when the filter
+        # has settled, so that the first plan already has it
+        self._slow = _SlowMatch()
+        settled = t[0] + _SLOW_SETTLE_FRACTION * (t[-1] - t[0])
         for k in range(t.size):
             self._dt = float(t[k] - t[k - 1]) if k > 0 else 0.0
             self._time_update(self._dt)
-            self._measure(float(z[k]))
+            outcome = self._measure(float(z[k]))
+            if t[k] >= settled and pr.slow_tau_s > 0.0:
+                self._match_slow(float(t[k]), float(z[k]), outcome)
         self._replaying = False
         self._counts = counts
         self._learned = True
@@ -539,6 +627,9 @@ class EnergyEstimator:
             "consecutive_rejects": float(self._consecutive),
             "reject_since_s": self._reject_since,
             "learned": 1.0 if self._learned else 0.0,
+            "slow_std_w": self._model.slow_std_w,
+            "slow_excess_j2": self._slow.excess_j2,
+            "slow_n": float(self._slow.n),
         }
         for k, v in self._counts.items():
             out[f"count_{k}"] = float(v)
@@ -582,6 +673,13 @@ class EnergyEstimator:
         est._reject_since = num("reject_since_s")
         est._learned = num("learned") > 0.5
         est._learn = _Learn(done=True)
+        if "slow_std_w" in data:  # absent in checkpoints written before the slow component
+            slow_std = num("slow_std_w")
+            if not (math.isfinite(slow_std) and slow_std >= 0.0):
+                raise ValueError("checkpoint field 'slow_std_w' must be finite and >= 0")
+            est._model = replace(est._model, slow_std_w=slow_std)
+            est._slow.excess_j2 = num("slow_excess_j2")
+            est._slow.n = int(num("slow_n"))
         for k in _COUNTER_NAMES:
             key = f"count_{k}"
             if key in data:

@@ -17,6 +17,12 @@ Continuous time (draft eq. 7–9, corrected)::
   short-term correlated part of the measured power (throttle activity, gusts), which is
   neither level nor harmonic. Without it a Kalman filter treats correlated samples as
   independent and becomes over-confident. ``disturbance_tau_s = 0`` removes the state.
+* an optional slow, unmodelled component (``slow_std_w``, ``slow_tau_s``): a second
+  Gauss–Markov process that is *not* a filter state. It only adds its integral's variance
+  to the energy predictions. It stands for what the filter cannot see in its learning
+  window but that moves the energy over a minute: the long-wavelength gusts of turbulence
+  (Dryden length scales of 200–500 m at these heights, 15–30 s at cruise). The estimator
+  sets ``slow_std_w`` by matching its own matured predictions (``EnergyEstimator``).
 
 The draft's block ``[[0, n/ξ], [−n²/ξ², 0]]`` is not a rotation (its eigenvalues are
 ±i·n^{3/2}/ξ^{3/2}, not ±i·n/ξ: wrong frequency for n > 1, elliptical orbit) and its ``1``
@@ -37,7 +43,8 @@ Integrated output (energy) over [t, t+H] with the state q = q(t):
     Γ(H) = [H, …, sin(ω_n H)/ω_n, (1 − cos ω_n H)/ω_n, …, τ(1 − e^{−H/τ})]
     Var E = Γ P Γᵀ + V(H),
     V(H) = q_b H³/3 + Σ_n q_h (2H − 2 sin(ω_n H)/ω_n)/ω_n²
-           + q_d τ² (H − 2τ(1 − e^{−H/τ}) + τ(1 − e^{−2H/τ})/2),   q_d = 2σ_d²/τ.
+           + q_d τ² (H − 2τ(1 − e^{−H/τ}) + τ(1 − e^{−2H/τ})/2),   q_d = 2σ_d²/τ
+           + 2σ_s² τ_s (H − τ_s(1 − e^{−H/τ_s}))     (the slow component, stationary).
 
 Both terms are exact for this model (no bound needed). White measurement noise is a sensor
 error, not energy, and does not enter E.
@@ -63,6 +70,7 @@ __all__ = [
     "output_matrix",
     "power_w",
     "predict_energy_j",
+    "slow_energy_var_gain",
     "state_dim",
     "state_from_coefficients",
 ]
@@ -78,13 +86,16 @@ class FourierParams:
     harmonic_psd: float = 0.002
     disturbance_tau_s: float = 3.0
     disturbance_std_w: float = 0.0
+    slow_std_w: float = 0.0   # the slow, unmodelled component (prediction variance only)
+    slow_tau_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.order < 0:
             raise ValueError(f"order must be >= 0, got {self.order}")
         if not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ValueError(f"period_s must be finite and > 0, got {self.period_s}")
-        for name in ("bias_psd", "harmonic_psd", "disturbance_tau_s", "disturbance_std_w"):
+        for name in ("bias_psd", "harmonic_psd", "disturbance_tau_s", "disturbance_std_w",
+                     "slow_std_w", "slow_tau_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -198,7 +209,25 @@ def energy_noise_vars(horizons_s: np.ndarray, params: FourierParams) -> np.ndarr
         qd = _disturbance_psd(params)
         v = v + qd * tau**2 * (h + 2.0 * tau * np.expm1(-h / tau)
                                - 0.5 * tau * np.expm1(-2.0 * h / tau))
+    if params.slow_std_w > 0.0 and params.slow_tau_s > 0.0:
+        v = v + params.slow_std_w**2 * slow_energy_var_gain(h, params.slow_tau_s)
     out: np.ndarray = np.maximum(v, 0.0)
+    return out
+
+
+def slow_energy_var_gain(horizons_s: np.ndarray, tau_s: float) -> np.ndarray:
+    """Var ∫_0^H d / σ² for a stationary Gauss–Markov d of correlation time τ:
+    2τ(H − τ(1 − e^{−H/τ})) (≈ H² for H ≪ τ, ≈ 2τH for H ≫ τ).
+
+    The slow component is independent of the filter's state here. The filter's level in
+    fact follows part of it (the level detector fires on it), and a prediction carries
+    that part over the whole horizon. A persistence forecast's error, (H − τa)² + 2τ(H −
+    τa) − τ²a² with a = 1 − e^{−H/τ}, bounds that, but on the SITL's turbulence it gave
+    300 s σ 1.6–1.8 times the errors, where this form gives them within 5 %
+    (docs/algorithm.md §1, "The slow component").
+    """
+    h = np.asarray(horizons_s, dtype=np.float64)
+    out: np.ndarray = 2.0 * tau_s * (h + tau_s * np.expm1(-h / tau_s))
     return out
 
 
