@@ -379,7 +379,7 @@ def _z_scores(est: EnergyEstimator, t: np.ndarray, z: np.ndarray, horizon_s: flo
               from_s: float) -> np.ndarray:
     dt = float(t[1] - t[0])
     e_cum = np.concatenate(([0.0], np.cumsum(0.5 * (z[1:] + z[:-1]) * dt)))
-    lag = int(round(horizon_s / dt))
+    lag = round(horizon_s / dt)
     out = []
     for k in range(t.size):
         est.update(float(t[k]), float(z[k]), 0.0)

@@ -48,16 +48,17 @@ The slow component (covariance matching): the window is too short to see the
 long-wavelength part of turbulence, which the 120 s Fourier fit absorbs and the 1/e
 correlation time (the fast, throttle-loop part, τ ≈ 0.5 s) misses; in 8 m/s of wind the
 60 s and 300 s predictions' errors were twice their σ (NEES ≈ 3, docs/algorithm.md §1).
-Outside a learning window (the noise learned, or given), every ``slow_match_every_s`` the
-filter records its own prediction of the next ``slow_match_horizon_s`` (mean and variance
-without the slow part) and the flight energy measured so far (trapezoid over accepted samples). When a prediction matures, e² −
-var is averaged (running mean over the last ``slow_match_count``); its positive part,
-divided by the slow component's variance gain at that horizon, is ``slow_std_w``² of the
-model (``fourier_model``: a Gauss–Markov process of ``slow_tau_s``, prediction variance
-only). A gap or a re-admitted step discards the predictions in flight. A level change
-does not: in turbulence the level detector fires every 20–40 s on the slow component
-itself, and keeping only the predictions no level change crossed kept the small errors
-(the matched σ fell to 0 with the 60 s NEES at 2.5).
+Outside a learning window (the noise learned, or given), and over the re-filtered window
+from a quarter in, every ``slow_match_every_s`` the filter records its own prediction of
+the next ``slow_match_horizon_s`` (mean, and variance without the slow part) and the
+flight energy measured so far (trapezoid over accepted samples). When a prediction
+matures, e² − var is averaged (running mean over the last ``slow_match_count``). Its
+positive part, over the slow component's variance gain at that horizon, is the model's
+``slow_std_w``² (``fourier_model``: a Gauss–Markov process of ``slow_tau_s``, prediction
+variance only). A gap or a re-admitted step discards the predictions in flight. A level
+change does not: in turbulence the level detector fires every 20–40 s on the slow
+component itself, and keeping only the predictions no level change crossed kept the small
+errors (the matched σ fell to 0 with the 60 s NEES at 2.5).
 """
 
 from __future__ import annotations
