@@ -317,6 +317,8 @@ class EnergyEstimator:
         self._early: tuple[_Learn, bool] | None = None
         self._learned = False
         self._slow = _SlowMatch()
+        self._slow_key: fm.FourierParams | None = None
+        self._slow_cached: tuple[np.ndarray, float] = (np.zeros(self._n), 0.0)
         if params.q0 is not None:
             self._q = np.array(params.q0, dtype=np.float64)
 
@@ -491,10 +493,19 @@ class EnergyEstimator:
                 self._model = replace(self._model, slow_std_w=std)
         if t_s >= m.next_t_s:
             m.next_t_s = t_s + pr.slow_match_every_s
-            g = fm.energy_gain(h, self._model)
-            var = float(g @ self._p @ g) + fm.energy_noise_var(
-                h, replace(self._model, slow_std_w=0.0))
+            g, noise_var = self._slow_gain()
+            var = float(g @ self._p @ g) + noise_var
             m.pending.append((t_s, m.energy_j, float(g @ self._q), var))
+
+    def _slow_gain(self) -> tuple[np.ndarray, float]:
+        """Γ(H) and V(H) without the slow part at the matching horizon, for the present
+        model (cached: they change with the period and the learnt noise only)."""
+        key = replace(self._model, slow_std_w=0.0)
+        if self._slow_key != key:
+            h = self.params.slow_match_horizon_s
+            self._slow_key = key
+            self._slow_cached = (fm.energy_gain(h, key), fm.energy_noise_var(h, key))
+        return self._slow_cached
 
     def set_period(self, t_s: float, period_s: float) -> None:
         """Switch to a new pattern period at ``t_s`` (state carried over, see fourier_model)."""
@@ -675,12 +686,13 @@ class EnergyEstimator:
         est._learned = num("learned") > 0.5
         est._learn = _Learn(done=True)
         if "slow_std_w" in data:  # absent in checkpoints written before the slow component
-            slow_std = num("slow_std_w")
-            if not (math.isfinite(slow_std) and slow_std >= 0.0):
-                raise ValueError("checkpoint field 'slow_std_w' must be finite and >= 0")
-            est._model = replace(est._model, slow_std_w=slow_std)
-            est._slow.excess_j2 = num("slow_excess_j2")
-            est._slow.n = int(num("slow_n"))
+            slow = (num("slow_std_w"), num("slow_excess_j2"), num("slow_n"))
+            if not (all(math.isfinite(v) for v in slow) and slow[0] >= 0.0 and slow[2] >= 0):
+                raise ValueError("checkpoint fields 'slow_std_w', 'slow_excess_j2' and "
+                                 "'slow_n' must be finite, the first and last >= 0")
+            est._model = replace(est._model, slow_std_w=slow[0])
+            est._slow.excess_j2 = slow[1]
+            est._slow.n = int(slow[2])
         for k in _COUNTER_NAMES:
             key = f"count_{k}"
             if key in data:

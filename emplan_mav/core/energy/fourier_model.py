@@ -20,9 +20,10 @@ Continuous time (draft eq. 7–9, corrected)::
 * an optional slow, unmodelled component (``slow_std_w``, ``slow_tau_s``): a second
   Gauss–Markov process that is *not* a filter state. It only adds its integral's variance
   to the energy predictions. It stands for what the filter cannot see in its learning
-  window but that moves the energy over a minute: the long-wavelength gusts of turbulence
-  (Dryden length scales of 200–500 m at these heights, 15–30 s at cruise). The estimator
-  sets ``slow_std_w`` by matching its own matured predictions (``EnergyEstimator``).
+  window but that moves the energy over minutes: the long-wavelength part of turbulence
+  (in the SITL's MIL-spec turbulence the power's 30 s means wander by ±30 W for one to
+  two minutes). The estimator sets ``slow_std_w`` by matching its own matured
+  predictions (``EnergyEstimator``).
 
 The draft's block ``[[0, n/ξ], [−n²/ξ², 0]]`` is not a rotation (its eigenvalues are
 ±i·n^{3/2}/ξ^{3/2}, not ±i·n/ξ: wrong frequency for n > 1, elliptical orbit) and its ``1``
@@ -87,7 +88,7 @@ class FourierParams:
     disturbance_tau_s: float = 3.0
     disturbance_std_w: float = 0.0
     slow_std_w: float = 0.0   # the slow, unmodelled component (prediction variance only)
-    slow_tau_s: float = 20.0
+    slow_tau_s: float = 60.0
 
     def __post_init__(self) -> None:
         if self.order < 0:
