@@ -4,6 +4,7 @@ processes over loopback UDP, for two seeds: seed 1 by ``emplan-mav sim``, seed 2
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -55,6 +56,15 @@ def test_ten_minute_mission_regression(ten_minute_mission: Path, tmp_path: Path)
     for name in ("flight.tlog", "run.csv", "truth.csv", "daemon.log"):
         assert (out / "mpc" / name).stat().st_size > 0
     assert (out / "report.md").read_text().startswith("# emplan-mav simulated flight")
+    # the log carries the predictions' σ and the slow component, for a NEES from the log
+    with (out / "mpc" / "run.csv").open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["stage"] == "survey"
+                and float(r["t_s"]) > 150.0]
+    assert rows
+    for r in rows:
+        s60, s300 = float(r["predicted_60s_std_j"]), float(r["predicted_300s_std_j"])
+        assert 0.0 < s60 < s300
+        assert 0.0 <= float(r["flight_slow_std_w"]) < 100.0
 
 
 @pytest.fixture

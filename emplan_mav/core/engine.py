@@ -184,6 +184,7 @@ class EngineStatus:
     capacity_factor: float = 1.0  # pack capacity / declared, as learnt in flight
     capacity_factor_std: float = 0.0
     battery_consumed_j: float = 0.0  # energy drawn from the pack, as counted
+    flight_slow_std_w: float = 0.0  # the estimator's slow component, as matched
 
 
 @dataclass(slots=True)
@@ -1026,7 +1027,8 @@ class MissionEngine:
             capacity_factor=1.0 if b is None else b.capacity_factor,
             capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
                                  else b.capacity_factor_std),
-            battery_consumed_j=0.0 if b is None else b.consumed_j)
+            battery_consumed_j=0.0 if b is None else b.consumed_j,
+            flight_slow_std_w=est.model.slow_std_w)
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

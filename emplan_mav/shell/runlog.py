@@ -1,5 +1,9 @@
 """The daemon's run log: a CSV of its estimates, predictions and decisions (1 Hz vehicle time).
 
+The predictions' σ (``predicted_60s_std_j``, ``predicted_300s_std_j``) and the estimator's
+slow component (``flight_slow_std_w``, docs/algorithm.md §1) are logged so that a flight's
+prediction NEES can be read from the log and the SITL's truth.
+
 Read by ``emplan-mav sim`` (``shell/runreport.py``) and ``emplan-mav replay``; columns
 ``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions.
 """
@@ -17,7 +21,8 @@ FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flig
                  "compute_power_w", "predicted_60s_j", "predicted_300s_j", "usable_energy_j",
                  "usable_std_j", "predicted_to_end_j", "margin_j", "plan_status",
                  "crosstrack_m", "roll_cmd_rad", "stages_cut", "capacity_factor",
-                 "capacity_factor_std")
+                 "capacity_factor_std", "predicted_60s_std_j", "predicted_300s_std_j",
+                 "flight_slow_std_w")
 
 
 class RunLog:
@@ -35,8 +40,8 @@ class RunLog:
     def write(self, t_s: float, engine: MissionEngine, measured_power_w: float | None,
               cmd: GuidanceCommand | None) -> None:
         s = engine.status(t_s)
-        p60, _ = engine.predict_energy_j(t_s, 60.0)
-        p300, _ = engine.predict_energy_j(t_s, 300.0)
+        p60, p60_std = engine.predict_energy_j(t_s, 60.0)
+        p300, p300_std = engine.predict_energy_j(t_s, 300.0)
         row: list[object] = [
             f"{t_s:.3f}", s.stage, int(s.active), int(s.complete),
             _num(measured_power_w), _num(s.flight_power_w), _num(engine.compute_power_w()),
@@ -44,7 +49,8 @@ class RunLog:
             _num(s.predicted_to_end_j), _num(s.margin_j), s.plan_status,
             _num(None if cmd is None else cmd.crosstrack_m),
             _num(None if cmd is None else cmd.roll_rad), s.stages_cut,
-            _num(s.capacity_factor), _num(s.capacity_factor_std)]
+            _num(s.capacity_factor), _num(s.capacity_factor_std), _num(p60_std),
+            _num(p300_std), _num(s.flight_slow_std_w)]
         row += [_num(s.qos.get(n)) for n in self._qos]
         row += [_num(s.tee.get(n)) for n in self._tee]
         self._writer.writerow(row)
