@@ -317,8 +317,8 @@ class EnergyEstimator:
         self._early: tuple[_Learn, bool] | None = None
         self._learned = False
         self._slow = _SlowMatch()
-        self._slow_key: fm.FourierParams | None = None
-        self._slow_cached: tuple[np.ndarray, float] = (np.zeros(self._n), 0.0)
+        self._slow_key: fm.FourierParams | None = None  # the model _slow_cached is for
+        self._slow_cached: tuple[np.ndarray, float, float] = (np.zeros(self._n), 0.0, 1.0)
         if params.q0 is not None:
             self._q = np.array(params.q0, dtype=np.float64)
 
@@ -394,7 +394,7 @@ class EnergyEstimator:
             self._time_update(self._dt)
             self._t = float(t_s)
         outcome = self._measure(z)
-        if self._learn.done and not self._early and self.params.slow_tau_s > 0.0:
+        if self._learn.done and not self._early:
             self._match_slow(float(t_s), z, outcome)
         if self._early is not None:
             (window, new_round), self._early = self._early, None
@@ -467,6 +467,8 @@ class EnergyEstimator:
     def _match_slow(self, t_s: float, z: float, outcome: UpdateOutcome) -> None:
         """Advance the slow component's matching by one sample (module docstring)."""
         pr, m = self.params, self._slow
+        if pr.slow_tau_s <= 0.0:
+            return
         if outcome is UpdateOutcome.READMITTED:
             m.discard()
         if not outcome.accepted:
@@ -488,23 +490,24 @@ class EnergyEstimator:
             m.n += 1
             m.excess_j2 += (err * err - var - m.excess_j2) / min(m.n, pr.slow_match_count)
             if m.n >= pr.slow_match_min:
-                gain = float(fm.slow_energy_var_gain(np.array(h), pr.slow_tau_s))
-                std = math.sqrt(max(m.excess_j2, 0.0) / gain)
+                std = math.sqrt(max(m.excess_j2, 0.0) / self._slow_gain()[2])
                 self._model = replace(self._model, slow_std_w=std)
         if t_s >= m.next_t_s:
             m.next_t_s = t_s + pr.slow_match_every_s
-            g, noise_var = self._slow_gain()
+            g, noise_var, _ = self._slow_gain()
             var = float(g @ self._p @ g) + noise_var
             m.pending.append((t_s, m.energy_j, float(g @ self._q), var))
 
-    def _slow_gain(self) -> tuple[np.ndarray, float]:
-        """Γ(H) and V(H) without the slow part at the matching horizon, for the present
-        model (cached: they change with the period and the learnt noise only)."""
+    def _slow_gain(self) -> tuple[np.ndarray, float, float]:
+        """At the matching horizon: Γ(H), V(H) without the slow part, and the slow part's
+        variance gain, for the present model (cached: they change with the period and the
+        learnt noise only)."""
         key = replace(self._model, slow_std_w=0.0)
         if self._slow_key != key:
             h = self.params.slow_match_horizon_s
             self._slow_key = key
-            self._slow_cached = (fm.energy_gain(h, key), fm.energy_noise_var(h, key))
+            self._slow_cached = (fm.energy_gain(h, key), fm.energy_noise_var(h, key),
+                                 float(fm.slow_energy_var_gain(np.array(h), key.slow_tau_s)))
         return self._slow_cached
 
     def set_period(self, t_s: float, period_s: float) -> None:
@@ -617,7 +620,7 @@ class EnergyEstimator:
             self._dt = float(t[k] - t[k - 1]) if k > 0 else 0.0
             self._time_update(self._dt)
             outcome = self._measure(float(z[k]))
-            if t[k] >= settled and pr.slow_tau_s > 0.0:
+            if t[k] >= settled:
                 self._match_slow(float(t[k]), float(z[k]), outcome)
         self._replaying = False
         self._counts = counts

@@ -224,7 +224,7 @@ def slow_energy_var_gain(horizons_s: np.ndarray, tau_s: float) -> np.ndarray:
     fact follows part of it (the level detector fires on it), and a prediction carries
     that part over the whole horizon. A persistence forecast's error, (H − τa)² + 2τ(H −
     τa) − τ²a² with a = 1 − e^{−H/τ}, bounds that, but on the SITL's turbulence it gave
-    300 s σ 1.6–1.8 times the errors, where this form gives them within 5 %
+    300 s σ 1.7–2.2 times the rms errors, where this form gives 1.0–1.2 times
     (docs/algorithm.md §1, "The slow component").
     """
     h = np.asarray(horizons_s, dtype=np.float64)
