@@ -10,7 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from emplan_mav.core.energy.battery import BatteryEstimator, BatteryParams, FrozenReadingGate
+from emplan_mav.core.energy.battery import (
+    BatteryEstimator,
+    BatteryParams,
+    BatteryState,
+    FrozenReadingGate,
+)
 from emplan_mav.core.records import BatteryRecord
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -366,16 +371,27 @@ def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, f
     """A survey's discharge of the SITL's Thevenin pack (its own OCV table, RC pairs) at
     `health` × the declared capacity, reported at 1 Hz like BATTERY_STATUS; every 20 s
     (estimated usable, its σ, the true energy still deliverable above the cutoff)."""
+    return [(s.usable_energy_j, s.usable_std_j, truth)
+            for s, truth in _fly_sitl_pack_states(health, seconds)]
+
+
+def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
+                          capacity_min_frac: float | None = None,
+                          capacity_std_frac: float = 0.05
+                          ) -> list[tuple[BatteryState, float]]:
+    """:func:`_fly_sitl_pack`'s flight: every 20 s the estimator's state and the truth."""
     from emplan_sim import battery as sim_bat
 
     declared = BatteryParams(capacity_j=BatteryParams.energy_of_charge_j(1600 * 3.6, 4),
-                             cell_count=4, cutoff_v=13.2, r_internal_ohm=0.06)
+                             cell_count=4, cutoff_v=13.2, r_internal_ohm=0.06,
+                             capacity_min_frac=capacity_min_frac,
+                             capacity_std_frac=capacity_std_frac)
     pack = sim_bat.BatteryParams(cells=4, capacity_ah=1.6, capacity_factor=health,
                                  r0_ohm=0.045, r1_ohm=0.015, tau1_s=30.0, r2_ohm=0.0)
     est = BatteryEstimator(declared)
     rng = np.random.default_rng(7)
     x, t, sensed_j, mean_w = sim_bat.initial_state(pack), 0.0, 0.0, 95.0
-    out = []
+    out: list[tuple[BatteryState, float]] = []
     for k in range(round(seconds / 0.1)):
         power_w = 95.0 + 12.0 * math.sin(2 * math.pi * t / 75.0)  # turns of an ellipse
         x = sim_bat.step(t, 0.1, x, power_w, pack)
@@ -387,7 +403,7 @@ def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, f
             s = est.update(BatteryRecord(t, v, i, None, float(int(sensed_j / 100) * 100)))
             if (k + 1) % 200 == 0:
                 truth = sim_bat.deliverable_energy_j(pack, x, mean_w, declared.cutoff_v)
-                out.append((s.usable_energy_j, s.usable_std_j, truth))
+                out.append((s, truth))
     return out
 
 
@@ -405,3 +421,40 @@ def test_capacity_error_is_covered_to_landing(health: float, max_z: float) -> No
         assert np.sign(np.median(errs)) == np.sign(1.0 - health)
     # σ keeps most of the capacity term σ_g·C·(1 − s_cut) to landing (old filter: 0.27 of it)
     assert rows[-1][1] > 0.6 * 0.05 * BatteryParams.energy_of_charge_j(1600 * 3.6, 4) * 0.98
+
+
+@pytest.mark.parametrize("health", [0.9, 1.0, 1.1])
+def test_a_capacity_floor_bounds_the_usable_energy_and_tightens_the_quantile(
+        health: float) -> None:
+    """Packs are never below 90 % of the label (the fleet's rule): the usable energy at the
+    floor, the rest of the state conditioned on g = 0.9, is a lower bound of the truth at
+    the planner's 0.99 quantile on every pack within the rule, and, with the campaign's prior
+    (8 %), mostly the tighter of the two bounds: the Gaussian quantile, at 2.33 σ, plans
+    for an 81 % pack."""
+    z = 2.326
+    gaussian = _fly_sitl_pack_states(health, capacity_std_frac=0.08)
+    floored = _fly_sitl_pack_states(health, capacity_min_frac=0.9, capacity_std_frac=0.08)
+    assert all(math.isnan(s.usable_floor_j) for s, _ in gaussian)
+    for (s0, _), (s, truth) in zip(gaussian, floored, strict=True):
+        assert s.usable_energy_j == s0.usable_energy_j  # the floor changes no estimate
+        floor_q = s.usable_floor_j - z * s.usable_floor_std_j
+        gauss_q = s.usable_energy_j - z * s.usable_std_j
+        assert max(floor_q, gauss_q) <= truth, (floor_q, gauss_q, truth)
+        assert s.usable_floor_j < s.usable_energy_j
+    # the floor is the tighter bound on the pack at the floor, and on every pack until the
+    # voltage has taught the filter a capacity well above it (at the end, 1.05 ± 0.06)
+    tighter = [s.usable_floor_j - z * s.usable_floor_std_j > s.usable_energy_j
+               - z * s.usable_std_j for s, _ in floored]
+    assert all(tighter if health == 0.9 else tighter[: len(tighter) // 2])
+    # on a pack at the floor, the conditioned estimate is the truth within its own σ
+    if health == 0.9:
+        errs = [abs(s.usable_floor_j - truth) / s.usable_floor_std_j for s, truth in floored]
+        assert max(errs) < 1.0, errs
+
+
+def test_a_capacity_floor_the_filter_contradicts_is_not_used() -> None:
+    """A floor above what the filter believes (the rule does not hold for this pack) gives
+    no bound: the Gaussian quantile alone is used."""
+    rows = _fly_sitl_pack_states(1.0, seconds=100.0, capacity_min_frac=1.05)
+    assert all(math.isnan(s.usable_floor_j) and math.isnan(s.usable_floor_std_j)
+               for s, _ in rows)

@@ -278,6 +278,34 @@ def test_sigma_combines_root_sum_square() -> None:
     np.testing.assert_allclose(p.sigma_j, 5.0)
 
 
+def test_a_capacity_floor_gives_the_larger_of_the_two_budgets() -> None:
+    """The usable energy at the capacity floor is a second bound at the same confidence:
+    the budget is the larger, step by step, and the plan spends exactly that one. A floor
+    whose bound is the lower one changes nothing; the oracle, which knows the pack, has none.
+    """
+    n, z = 10, z_for_confidence(0.99)
+    # flight 1000 J, the QoS 200 J (minimum) to 700 J (maximum) over the horizon
+    usable = 100.0 + n * 100.0 + 10.0 * n * 4.5 + 800.0
+    cum_std = np.linspace(5.0, 50.0, n)
+    base = dataclasses.replace(one_qos_problem(n, usable, z=z), cumulative_std_j=cum_std,
+                               battery_std_j=400.0)
+    gaussian = usable - 100.0 - z * np.hypot(cum_std, 400.0)
+    np.testing.assert_allclose(base.budget_j, gaussian)
+    floored = dataclasses.replace(base, usable_floor_j=usable - 600.0, battery_floor_std_j=60.0)
+    at_floor = usable - 600.0 - 100.0 - z * np.hypot(cum_std, 60.0)
+    assert np.all(at_floor > gaussian)  # 600 J below the mean, with a tenth of its σ
+    np.testing.assert_allclose(floored.budget_j, at_floor)
+    a, b = plan(base, PlanCache()), plan(floored, PlanCache())
+    assert a.status is b.status is PlanStatus.OPTIMAL
+    assert b.objective > a.objective + 0.2
+    assert b.cumulative_j[-1] == pytest.approx(at_floor[-1], abs=1e-3)
+    low = dataclasses.replace(base, usable_floor_j=usable - 2000.0, battery_floor_std_j=60.0)
+    np.testing.assert_allclose(low.budget_j, gaussian)
+    o = oracle_problem(floored, floored.flight_energy_j)
+    assert o.usable_floor_j is None
+    np.testing.assert_allclose(o.budget_j, usable - 100.0)
+
+
 # --- failure paths --------------------------------------------------------------------------
 
 def test_infeasible_returns_min_energy_plan_with_shortfall() -> None:

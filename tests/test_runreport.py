@@ -8,6 +8,7 @@ import csv
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from emplan_mav.core.mission.derived import summarize
@@ -218,3 +219,63 @@ def test_a_run_folder_takes_one_run(tmp_path: Path) -> None:
     (used / "mpc" / "flight.tlog").write_bytes(b"")
     with pytest.raises(RunFolderError, match=r"earlier run \(mpc/flight.tlog, mpc/state\)"):
         claim_run_folder(used)
+
+
+def test_a_measured_pack_is_declared_to_the_daemon_only(tmp_path: Path) -> None:
+    """``--pack-measured``: the daemon's copy of the mission states the scenario's true
+    capacity, off by the seed's draw and known to ±STD, and keeps the label's reserve in Wh;
+    the draw is the seed's, so every policy and every rerun declares the same pack."""
+    from emplan_mav.shell.simrun import declared_mission
+
+    source = MISSION
+    mission = load_mission(source)
+    scenario = MISSION.parents[1] / "sim" / "scenarios" / "campaign-w8-cap090.yaml"
+    got = {}
+    for seed, folder in ((3, "a"), (3, "b"), (4, "c")):
+        (tmp_path / folder).mkdir()
+        path, declared = declared_mission(source, mission, scenario, seed,
+                                          std_fraction=0.03, out_dir=tmp_path / folder)
+        got[folder] = (load_mission(path).battery, declared)
+    bat, declared = got["a"]
+    assert got["b"] == got["a"]
+    assert got["c"][1] != declared
+    assert bat.capacity_mah == pytest.approx(1600 * 0.9 * (1 + declared["error_fraction"]),
+                                             abs=0.01)
+    assert declared["capacity_mah"] == pytest.approx(bat.capacity_mah, abs=0.1)
+    assert 0.0 < abs(declared["error_fraction"]) < 0.15
+    assert bat.capacity_std_fraction == 0.03
+    assert bat.reserve_wh == pytest.approx(mission.battery.reserve_wh, abs=1e-4)
+    assert bat.capacity_wh < mission.battery.capacity_wh * 0.95
+    assert load_mission(source).battery == mission.battery  # the SITL's mission as written
+
+
+def test_the_oracle_lands_at_what_the_landing_cost_and_surveys_at_the_survey_power() -> None:
+    """Truth sample by sample: the planned survey steps cost the truth where the survey was
+    flown and the survey's mean power where it was not (cut at 580 s, the glide down
+    after it must not make the survey look cheap), and the landing, a stage that ends at a
+    point, costs what it cost when flown (20 s at 15 W), not its planned duration at any
+    mean power."""
+    from emplan_mav.shell.runreport import _true_flight_energy_j
+
+    mission = load_mission(MISSION)
+    survey_s, landing_s = summarize(mission).stage_durations_s
+    assert survey_s == 600.0
+    assert landing_s > 30.0
+    tt = np.arange(0.0, 700.0, 0.5)
+    flight_w = np.where(tt < 580.0, 90.0 + 10.0 * np.sin(tt / 9.0), 15.0)
+    t_run = np.arange(0.0, 640.0, 1.0)
+    run = {"t_s": [str(t) for t in t_run],
+           "stage": ["survey" if t < 580.0 else "landing" for t in t_run],
+           "active": ["1" if t < 600.0 else "0" for t in t_run],
+           "complete": ["1" if t >= 600.0 else "0" for t in t_run]}
+    edges = np.concatenate((np.arange(0.0, 601.0, 30.0), [600.0 + landing_s]))
+    out = _true_flight_energy_j(mission, run, tt, flight_w, edges)
+    assert out.size == 21
+    survey_mean_w = float(np.mean(flight_w[tt < 580.0]))
+    for k in range(19):  # flown: the truth's energy of the step
+        sel = (tt >= edges[k]) & (tt < edges[k + 1])
+        assert out[k] == pytest.approx(float(np.sum(flight_w[sel])) * 0.5, rel=0.02)
+    # 570-580 s flown, 580-600 s not: at the survey's mean, not the glide's 15 W
+    assert out[19] == pytest.approx(float(np.sum(flight_w[(tt >= 570) & (tt < 580)])) * 0.5
+                                    + 20.0 * survey_mean_w, rel=0.02)
+    assert out[20] == pytest.approx(20.0 * 15.0, rel=0.05)

@@ -185,6 +185,10 @@ class EngineStatus:
     capacity_factor_std: float = 0.0
     battery_consumed_j: float = 0.0  # energy drawn from the pack, as counted
     flight_slow_std_w: float = 0.0  # the estimator's slow component, as matched
+    #: the usable energy if the pack is at the mission's capacity floor, and its std
+    #: (None: no floor, or the learnt capacity is below it)
+    usable_floor_j: float | None = None
+    usable_floor_std_j: float | None = None
 
 
 @dataclass(slots=True)
@@ -298,7 +302,7 @@ def battery_params(spec: BatterySpec) -> BatteryParams:
                                                   **table)
     base = BatteryParams(capacity_j=capacity_j, cell_count=spec.cell_count,
                          cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction,
-                         **table)
+                         capacity_min_frac=spec.capacity_min_fraction, **table)
     return base if r is None else dataclasses.replace(base, r_internal_ohm=r)
 
 
@@ -755,6 +759,7 @@ class MissionEngine:
         energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
         energy = energy + self._climb_energy_j(stage_of)
         usable_j, battery_std = self._usable(t_s)
+        floor = self._usable_floor(t_s)
         self._problem_t_s = t_s
         self._problem_edges_s = np.cumsum(step_s)
         self._problem_stage_of = stage_of
@@ -765,6 +770,8 @@ class MissionEngine:
             z_alpha=self._z_alpha, power_tables=(self.table,),
             mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
             battery_std_j=battery_std,
+            usable_floor_j=None if floor is None else floor[0],
+            battery_floor_std_j=0.0 if floor is None else floor[1],
             qos_now=np.array([self._qos[nm] for nm in self.qos_names]),
             tee_now=np.array([self._tee_now[nm] for nm in tee_names]) if nt else None,
             previous_plan=self._plan_if_compatible(nq, nt),
@@ -850,6 +857,17 @@ class MissionEngine:
 
     def _usable_j(self, t_s: float) -> float:
         return self._usable(t_s)[0]
+
+    def _usable_floor(self, t_s: float) -> tuple[float, float] | None:
+        """(mean, std) of the usable energy if the pack is at the mission's capacity floor,
+        the energy drawn since the last battery sample taken off as in :meth:`_usable`;
+        None without a floor (or while the learnt capacity is below it)."""
+        self._usable(t_s)
+        b, gap = self._battery_state, self._gap
+        if b is None or gap is None or not math.isfinite(b.usable_floor_j):
+            return None
+        return (max(b.usable_floor_j - gap.drawn_j, 0.0),
+                math.hypot(b.usable_floor_std_j, gap.std_j))
 
     def solve(self, problem: PlanningProblem) -> Plan:
         """Pure; safe to run in a worker thread (one solve at a time per engine)."""
@@ -1010,6 +1028,7 @@ class MissionEngine:
         flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
         predicted = flight_j + self.compute_power_w() * remaining
         usable, std = self._usable(t_s)
+        floor = self._usable_floor(t_s)
         b = self._battery_state
         return EngineStatus(
             t_s=t_s, mission=self.mission.name, active=self.active, complete=self.complete,
@@ -1028,7 +1047,9 @@ class MissionEngine:
             capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
                                  else b.capacity_factor_std),
             battery_consumed_j=0.0 if b is None else b.consumed_j,
-            flight_slow_std_w=est.model.slow_std_w)
+            flight_slow_std_w=est.model.slow_std_w,
+            usable_floor_j=None if floor is None else floor[0],
+            usable_floor_std_j=None if floor is None else floor[1])
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

@@ -34,6 +34,8 @@ class RunSpec:
     speedup: float
     baselines: str
     out_dir: str
+    #: ``emplan-mav sim --pack-measured``: the pack declared as measured to ±this fraction
+    pack_measured: float | None = None
 
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
@@ -41,6 +43,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "emplan_mav", "sim", spec.mission, "--scenario",
            spec.scenario, "--seed", str(spec.seed), "--speedup", f"{spec.speedup:g}",
            "--baselines", spec.baselines, "--out", spec.out_dir, "--json"]
+    if spec.pack_measured is not None:
+        cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
     except subprocess.TimeoutExpired:
@@ -169,6 +173,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speedup", type=float, default=10.0)
     parser.add_argument("--baselines", default="static")
     parser.add_argument("--out", default="runs/campaign", metavar="DIR")
+    parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",
+                        help="every run's pack declared as measured to ±STD (see "
+                             "emplan-mav sim --pack-measured)")
     parser.add_argument("--json", action="store_true")
 
 
@@ -183,7 +190,8 @@ def run_specs(args: argparse.Namespace) -> list[RunSpec]:
     """One run per scenario and seed, each in its own folder under ``--out``."""
     out = Path(args.out).resolve()
     return [RunSpec(str(Path(args.mission).resolve()), sc, seed, args.speedup,
-                    args.baselines, str(out / f"{Path(sc).stem}-seed{seed}"))
+                    args.baselines, str(out / f"{Path(sc).stem}-seed{seed}"),
+                    args.pack_measured)
             for sc in _scenarios(args.scenarios)
             for seed in range(args.first_seed, args.first_seed + args.seeds)]
 

@@ -22,7 +22,7 @@ FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flig
                  "usable_std_j", "predicted_to_end_j", "margin_j", "plan_status",
                  "crosstrack_m", "roll_cmd_rad", "stages_cut", "capacity_factor",
                  "capacity_factor_std", "predicted_60s_std_j", "predicted_300s_std_j",
-                 "flight_slow_std_w")
+                 "flight_slow_std_w", "usable_floor_j", "usable_floor_std_j")
 
 
 class RunLog:
@@ -50,7 +50,8 @@ class RunLog:
             _num(None if cmd is None else cmd.crosstrack_m),
             _num(None if cmd is None else cmd.roll_rad), s.stages_cut,
             _num(s.capacity_factor), _num(s.capacity_factor_std), _num(p60_std),
-            _num(p300_std), _num(s.flight_slow_std_w)]
+            _num(p300_std), _num(s.flight_slow_std_w), _num(s.usable_floor_j),
+            _num(s.usable_floor_std_j)]
         row += [_num(s.qos.get(n)) for n in self._qos]
         row += [_num(s.tee.get(n)) for n in self._tee]
         self._writer.writerow(row)

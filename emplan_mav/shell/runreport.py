@@ -274,41 +274,49 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
                           flight_w: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """The flight's true energy over each planned step [edges[k], edges[k+1]).
 
-    Where the flight was flying the step's planned stage, the truth log's energy. Where it
-    was not (a stage cut short to keep the reserve and the landing flown instead, or the
-    flight over), the step's length times the true mean flight power while that stage was
+    Each step belongs to a stage of the planned timeline. Within the step, the truth log's
+    energy wherever the flight was flying that stage at that moment (truth sample by
+    sample); the rest of the step at the true mean flight power of that stage while it was
     flown (the first stage's if it never was): a landing's glide must not make the rest of
-    a survey look cheap to the oracle.
+    a survey look cheap to the oracle. A stage that ends at a point (a landing approach)
+    and was flown to it costs what the flight's own flight of it cost, whenever that was,
+    spread over its planned steps: its length is the path's, not the planned guess of its
+    duration, and its descent at idle is no mean power to fly on at after the flight ended.
     """
     t_run = floats(run, "t_s")
-    active = floats(run, "active") > 0.5
-    stage_run = np.array(run["stage"])
-    cum = np.concatenate(([0.0], np.cumsum(0.5 * (flight_w[1:] + flight_w[:-1]) * np.diff(tt))))
+    row = np.clip(np.searchsorted(t_run, tt, side="right") - 1, 0, t_run.size - 1)
+    active = (floats(run, "active") > 0.5)[row] & (tt <= t_run[-1])
+    stage_tt = np.array(run["stage"])[row]
+    complete = floats(run, "complete")
+    # energy and length of each truth interval, charged to the stage flown at its start
+    dt = np.diff(tt)
+    e = 0.5 * (flight_w[1:] + flight_w[:-1]) * dt
     ends = np.cumsum(summarize(mission).stage_durations_s)
     names = [st.name for st in mission.stages]
-
-    def mean_w(stage: str) -> float:
-        sel = active & (stage_run == stage)
-        if not sel.any():
-            return math.nan
-        inside = (tt >= t_run[sel].min()) & (tt <= t_run[sel].max())
-        return float(np.nanmean(flight_w[inside])) if inside.any() else math.nan
-
-    stage_w = {name: mean_w(name) for name in names}
-    fallback = stage_w[names[0]]
-    if not math.isfinite(fallback):
-        fallback = float(np.nanmean(flight_w))
-    out = np.empty(edges.size - 1)
-    for k in range(out.size):
-        a, b = float(edges[k]), float(edges[k + 1])
-        planned = names[min(int(np.searchsorted(ends, 0.5 * (a + b) - edges[0])),
-                            len(names) - 1)]
-        j = min(max(int(np.searchsorted(t_run, 0.5 * (a + b))) - 1, 0), t_run.size - 1)
-        if b <= tt[-1] and active[j] and stage_run[j] == planned:
-            out[k] = float(np.interp(b, tt, cum) - np.interp(a, tt, cum))
-        else:
-            w = stage_w[planned]
-            out[k] = (w if math.isfinite(w) else fallback) * (b - a)
+    mids = 0.5 * (edges[:-1] + edges[1:]) - edges[0]
+    planned = [names[min(int(np.searchsorted(ends, x)), len(names) - 1)] for x in mids]
+    lengths = np.diff(edges)
+    out = np.empty(lengths.size)
+    fallback = math.nan
+    for i, st in enumerate(mission.stages):
+        flown = active[:-1] & (stage_tt[:-1] == st.name) & np.isfinite(e)
+        rate = float(e[flown].sum() / dt[flown].sum()) if dt[flown].sum() > 0 else math.nan
+        if i == 0:
+            fallback = rate if math.isfinite(rate) else float(np.nanmean(flight_w))
+        mine = np.array([p == st.name for p in planned])
+        if not mine.any():
+            continue
+        later_rows = np.isin(np.array(run["stage"]), names[i + 1:]) | (complete > 0.5)
+        last = np.flatnonzero(np.array(run["stage"]) == st.name)
+        reached = (st.end.point is not None and last.size > 0
+                   and bool(later_rows[last[-1]:].any()))
+        if reached:
+            out[mine] = float(e[flown].sum()) * lengths[mine] / lengths[mine].sum()
+            continue
+        rate = rate if math.isfinite(rate) else fallback
+        for k in np.flatnonzero(mine):
+            inside = flown & (tt[:-1] >= edges[k]) & (tt[:-1] < edges[k + 1])
+            out[k] = float(e[inside].sum()) + max(lengths[k] - float(dt[inside].sum()), 0.0) * rate
     return out
 
 

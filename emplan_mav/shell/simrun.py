@@ -8,6 +8,12 @@ is the planner's problem solved once with the true flight power of the ``mpc`` f
 The run folder holds, per policy, ``flight.tlog``, ``run.csv`` (the daemon's estimates and
 plans, 1 Hz vehicle time), ``truth.csv`` (the simulator's ground truth), then
 ``summary.json`` and ``report.md`` (with PNG figures when matplotlib is installed).
+
+``--pack-measured STD`` flies the pack as an operator who measured it (a charger's
+discharge test, or a logbook) would declare it: the daemon's copy of the mission
+(``mission-declared.yaml``) states the scenario's true capacity off by a seeded draw from
+N(0, STD), known to ±STD, with the reserve kept in Wh; the SITL and the evaluation keep
+the mission as written.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import importlib.resources
 import json
 import logging
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -54,6 +61,8 @@ class FlightSpec:
     speedup: float
     max_sim_s: float
     out_dir: Path
+    #: the daemon's mission, when it differs from the SITL's (``--pack-measured``)
+    daemon_mission_path: Path | None = None
 
 
 def resolve_scenario(name_or_path: str) -> Path:
@@ -84,6 +93,38 @@ def flight_scenario(source: Path, out_dir: Path) -> Path:
     path = out_dir / "scenario.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
     return path
+
+
+def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int | None, *,
+                     std_fraction: float, out_dir: Path) -> tuple[Path, dict[str, float]]:
+    """The mission as the daemon is given it when the pack was measured to ±``std_fraction``.
+
+    The declared capacity is the scenario's true one (label × ``capacity_factor``) times
+    1 + ε, ε ~ N(0, ``std_fraction``) drawn from the flight's seed, so every policy and
+    every rerun of a seed declares the same pack. The reserve is written in Wh, the label's,
+    so that a smaller pack does not shrink the energy the landing keeps.
+    """
+    from emplan_sim.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    flight_seed = sc.seed if seed is None else seed
+    eps = random.Random(f"pack-measured:{flight_seed}").gauss(0.0, std_fraction)
+    factor = sc.battery.capacity_factor * (1.0 + eps)
+    raw = yaml.safe_load(source.read_text(encoding="utf-8"))
+    bat = raw["battery"]
+    for key in ("capacity_mah", "capacity_wh"):
+        if key in bat:
+            bat[key] = round(float(bat[key]) * factor, 3)
+    bat.pop("reserve_fraction", None)
+    bat["reserve_wh"] = round(mission.battery.reserve_wh, 4)
+    bat["capacity_std_fraction"] = std_fraction
+    path = out_dir / "mission-declared.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
+    load_mission(path)  # what the daemon will load must load
+    declared = {"capacity_mah": round(mission.battery.capacity_mah * factor, 1),
+                "capacity_std_fraction": std_fraction, "error_fraction": round(
+                    factor / sc.battery.capacity_factor - 1.0, 6)}
+    return path.resolve(), declared
 
 
 def free_udp_port() -> int:
@@ -140,7 +181,8 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
     if spec.seed is not None:
         sitl_cmd += ["--seed", str(spec.seed)]
     daemon_cmd = [py, "-m", "emplan_mav", "run", "--connection", f"udpin:127.0.0.1:{port}",
-                  "--mission", str(spec.mission_path), "--state-dir", str(out / "state"),
+                  "--mission", str(spec.daemon_mission_path or spec.mission_path),
+                  "--state-dir", str(out / "state"),
                   "--socket", str(out / "control.sock"), "--tlog", str(out / "flight.tlog"),
                   "--policy", spec.policy, "--run-log", str(out / "run.csv"),
                   "--exit-on-complete"]
@@ -189,6 +231,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-sim-s", type=float, default=None, metavar="S",
                         help="stop a flight after S simulated seconds (default: mission time "
                              "+ 50 %%)")
+    parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",
+                        help="declare the pack to the daemon as measured to ±STD (a fraction, "
+                             "e.g. 0.03 for a charger's discharge test): its true capacity "
+                             "off by a seeded N(0, STD) draw (default: the mission's label)")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
 
 
@@ -255,6 +301,19 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
     except (OSError, ValueError, yaml.YAMLError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
+    declared: dict[str, float] | None = None
+    daemon_mission = None
+    if args.pack_measured is not None:
+        if not 0.0 <= args.pack_measured <= 0.5:
+            sys.stderr.write("error: --pack-measured expects a fraction in [0, 0.5]\n")
+            return 2
+        try:
+            daemon_mission, declared = declared_mission(
+                args.mission, mission, scenario, args.seed, std_fraction=args.pack_measured,
+                out_dir=out_dir)
+        except (OSError, MissionError) as exc:
+            sys.stderr.write(f"error: {exc}\n")
+            return 2
     baselines = [b for b in args.baselines.split(",") if b]
     for b in baselines:
         if b not in POLICIES[1:]:
@@ -266,9 +325,11 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         sys.stderr.write(f"emplan-mav sim: flying {mission.name} with policy {policy} "
                          f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated)\n")
         flights.append(fly(FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
-                                      args.speedup, max_sim, out_dir),
+                                      args.speedup, max_sim, out_dir, daemon_mission),
                            show_progress=not args.json))
     summary: dict[str, Any] = summarize_runs(mission, flights)
+    if declared is not None:
+        summary["declared_pack"] = declared
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     report = write_report(mission, flights, summary, out_dir)
     if args.json:

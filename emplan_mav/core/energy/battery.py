@@ -66,6 +66,7 @@ class BatteryParams:
     ocv_soc: tuple[float, ...] = LIPO_OCV_SOC
     ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL
     capacity_std_frac: float = 0.05       # capacity known to ±5 %
+    capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
     counting_error_frac: float = 0.03     # current-sensor scale error
     voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
     voltage_error_tc_s: float = 120.0     # … and its correlation time
@@ -97,6 +98,8 @@ class BatteryParams:
             raise ValueError("OCV table must be strictly increasing in both SoC and voltage")
         if self.r_internal_ohm < 0:
             raise ValueError("r_internal_ohm must be >= 0")
+        if self.capacity_min_frac is not None and not 0 < self.capacity_min_frac <= 1.5:
+            raise ValueError("capacity_min_frac must be in (0, 1.5]")
 
     @staticmethod
     def energy_of_charge_j(charge_c: float, cell_count: int,
@@ -144,6 +147,11 @@ class BatteryState:
     resistance_ohm: float = math.nan  # pack resistance, as learnt
     voltage_nis: float = math.nan     # last voltage innovation² / its variance (consistency)
     mean_current_a: float = math.nan  # the load the usable energy is at (load_mean_tc_s)
+    #: the usable energy if the pack is at its floor (``capacity_min_frac``), given the rest
+    #: of the filter's state, and its std; NaN without a floor or when the learnt capacity is
+    #: below it (the evidence contradicts the rule, which is then not used)
+    usable_floor_j: float = math.nan
+    usable_floor_std_j: float = math.nan
 
 
 class _Persistence:
@@ -500,6 +508,7 @@ class BatteryEstimator:
         # usable = (s − s_cut)·g·C·eff, linearised in (s, g)
         grad = np.array([g, span, 0.0, 0.0]) * p.capacity_j * eff
         std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
+        floor_j, floor_std = self._usable_at_floor(soc, g, s_cut, eff)
         return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
                             ocv_v=ocv, loaded_voltage_v=loaded, cutoff_soc=s_cut,
                             usable_energy_j=usable, usable_std_j=std,
@@ -509,7 +518,28 @@ class BatteryEstimator:
                             voltage_gated=self._voltage_run.gated, capacity_factor=g,
                             capacity_factor_std=math.sqrt(max(self._p[1, 1], 0.0)),
                             resistance_ohm=self._r_ohm, voltage_nis=self._nis,
-                            mean_current_a=load_a)
+                            mean_current_a=load_a, usable_floor_j=floor_j,
+                            usable_floor_std_j=floor_std)
+
+    def _usable_at_floor(self, soc: float, g: float, s_cut: float,
+                         eff: float) -> tuple[float, float]:
+        """(usable, std) at g = g_min, the rest of the state conditioned on it.
+
+        With x ~ N(x̂, P), s given g is N(ŝ + P_sg/P_gg·(g_min − ĝ), P_ss − P_sg²/P_gg), and
+        the usable energy (s − s_cut)·g_min·C·eff. It grows with g, so if no pack is below
+        the floor, the usable energy's quantile is at least this one's (docs/algorithm.md
+        §1, "Battery", the capacity floor).
+        """
+        p = self.params
+        g_min = p.capacity_min_frac
+        if g_min is None or g < g_min:
+            return math.nan, math.nan
+        p_ss, p_sg, p_gg = float(self._p[0, 0]), float(self._p[0, 1]), float(self._p[1, 1])
+        gain = p_sg / p_gg if p_gg > 0 else 0.0
+        s_floor = min(max(soc + gain * (g_min - g), 0.0), 1.0)
+        var_s = max(p_ss - gain * p_sg, 0.0)
+        scale = g_min * p.capacity_j * eff
+        return max(s_floor - s_cut, 0.0) * scale, math.sqrt(var_s) * scale
 
 
 class FrozenReadingGate:

@@ -128,7 +128,8 @@ class MissionSummary:
     endurance_max_qos_s: float
     #: what the planner keeps on top of the reserve for the capacity's uncertainty at the
     #: mission's confidence, z·capacity_std_fraction·capacity (the battery filter carries
-    #: it to landing), and the endurance at minimum QoS that is left after it
+    #: it to landing), at most (1 − capacity_min_fraction)·capacity when the mission
+    #: declares a floor, and the endurance at minimum QoS that is left after it
     capacity_margin_wh: float
     endurance_min_qos_robust_s: float
     #: the least-energy plan: every stage at its guessed duration with every QoS at that
@@ -162,7 +163,10 @@ def summarize(mission: Mission) -> MissionSummary:
     v = mission.vehicle.airspeed_mps
     b = mission.battery
     z = z_for_confidence(mission.planner.confidence)
-    margin_wh = z * b.capacity_std_fraction * b.capacity_wh
+    margin_frac = z * b.capacity_std_fraction
+    if b.capacity_min_fraction is not None:  # no pack is below the floor
+        margin_frac = min(margin_frac, 1.0 - b.capacity_min_fraction)
+    margin_wh = margin_frac * b.capacity_wh
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
         compute_power_min_w=p_min, compute_power_max_w=p_max,

@@ -78,6 +78,9 @@ class BatterySpec:
     circuit: EquivalentCircuit | None = None
     #: how well the pack's capacity is known (1 sigma, fraction of capacity)
     capacity_std_fraction: float = 0.05
+    #: the least capacity any pack flown can have, as a fraction of the label (the fleet's
+    #: rule: packs are measured on the charger and retired below it); None: no such rule
+    capacity_min_fraction: float | None = None
 
     @property
     def capacity_j(self) -> float:

@@ -418,10 +418,12 @@ def _battery(n: _Node) -> BatterySpec:
                                     rc_pairs=tuple(pairs), ocv_soc=soc, ocv_cell_v=ocv)
         c.done()
     std_frac = _opt_float(n, "capacity_std_fraction", 0.05, min=0.0, max=0.5)
+    floor_node = n.get("capacity_min_fraction")
+    floor = None if floor_node is None else floor_node.float_(min=0.5, max=1.0)
     n.done()
     return BatterySpec(capacity_wh=wh, cell_count=cells, cutoff_v=cutoff, reserve_wh=reserve_wh,
                        nominal_voltage_v=nominal, capacity_mah=mah, circuit=circuit,
-                       capacity_std_fraction=std_frac)
+                       capacity_std_fraction=std_frac, capacity_min_fraction=floor)
 
 
 def _energy_model(n: _Node) -> EnergyModelSpec:

@@ -703,10 +703,12 @@ def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
 
 def oracle_problem(problem: PlanningProblem, true_flight_energy_j: FloatArray, *,
                    true_usable_energy_j: float | None = None) -> PlanningProblem:
-    """The same problem with the true future flight energy (simulation) and no uncertainty."""
+    """The same problem with the true future flight energy (simulation) and no uncertainty
+    (so no capacity floor either: the usable energy is known)."""
     return dataclasses.replace(
         problem, flight_energy_j=np.asarray(true_flight_energy_j, dtype=np.float64),
         cumulative_std_j=np.zeros(problem.n_steps), battery_std_j=0.0,
+        usable_floor_j=None, battery_floor_std_j=0.0,
         usable_energy_j=(problem.usable_energy_j if true_usable_energy_j is None
                          else float(true_usable_energy_j)),
         previous_plan=None)

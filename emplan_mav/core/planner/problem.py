@@ -27,6 +27,11 @@ Uncertainty: ``cumulative_std_j[k]`` is the standard deviation of the predicted 
 energy ``sum_{i<=k} E_i`` from the estimator's covariance and ``battery_std_j`` that of the
 usable energy. They are assumed independent and combined root-sum-square in
 :attr:`PlanningProblem.sigma_j` (pass ``battery_std_j=0`` if the caller already combined).
+
+A capacity floor (no pack below a declared fraction of its label) gives a second bound:
+``usable_floor_j``, the usable energy if the pack is at the floor, with its own std
+``battery_floor_std_j``. Both bounds hold at the confidence z_alpha, so the budget is the
+larger of the two (:attr:`PlanningProblem.budget_j`).
 """
 
 from __future__ import annotations
@@ -167,11 +172,16 @@ class PlanningProblem:
     mode: PlanMode = PlanMode.FINISH_MISSION
     change_penalty: float = 1e-3
     battery_std_j: float = 0.0
+    usable_floor_j: float | None = None  # the usable energy at the capacity floor
+    battery_floor_std_j: float = 0.0
     qos_now: FloatArray | None = None  # values in use now (rate limit / penalty of step 0)
     tee_now: FloatArray | None = None
     previous_plan: Plan | None = None
     time_limit_s: float = 0.05
     sigma_j: FloatArray = field(init=False)
+    #: the tightened cumulative budget (J), (N,): ``usable - reserve - z_alpha * sigma_k``,
+    #: or the same at the capacity floor when that is larger
+    budget_j: FloatArray = field(init=False)
 
     def __post_init__(self) -> None:
         step = np.array(self.step_s, dtype=np.float64)
@@ -190,13 +200,19 @@ class PlanningProblem:
             raise ValueError("cumulative_std_j must be >= 0")
         object.__setattr__(self, "cumulative_std_j", std)
         for name in ("usable_energy_j", "reserve_j", "z_alpha", "change_penalty",
-                     "battery_std_j", "time_limit_s"):
+                     "battery_std_j", "battery_floor_std_j", "time_limit_s"):
             v = float(getattr(self, name))
             if not math.isfinite(v):
                 raise ValueError(f"{name} must be finite")
             object.__setattr__(self, name, v)
-        if self.reserve_j < 0 or self.battery_std_j < 0 or self.change_penalty < 0:
-            raise ValueError("reserve_j, battery_std_j and change_penalty must be >= 0")
+        if (self.reserve_j < 0 or self.battery_std_j < 0 or self.battery_floor_std_j < 0
+                or self.change_penalty < 0):
+            raise ValueError("reserve_j, the battery stds and change_penalty must be >= 0")
+        if self.usable_floor_j is not None:
+            floor = float(self.usable_floor_j)
+            if not math.isfinite(floor):
+                raise ValueError("usable_floor_j must be finite (or None)")
+            object.__setattr__(self, "usable_floor_j", floor)
         if self.time_limit_s <= 0:
             raise ValueError("time_limit_s must be > 0")
         if not isinstance(self.mode, PlanMode):
@@ -212,16 +228,17 @@ class PlanningProblem:
         sigma = np.sqrt(std**2 + self.battery_std_j**2)
         sigma.setflags(write=False)
         object.__setattr__(self, "sigma_j", sigma)
+        budget = self.usable_energy_j - self.reserve_j - self.z_alpha * sigma
+        if self.usable_floor_j is not None:
+            at_floor = (self.usable_floor_j - self.reserve_j
+                        - self.z_alpha * np.sqrt(std**2 + self.battery_floor_std_j**2))
+            budget = np.maximum(budget, at_floor)
+        budget.setflags(write=False)
+        object.__setattr__(self, "budget_j", budget)
 
     @property
     def n_steps(self) -> int:
         return int(self.step_s.size)
-
-    @property
-    def budget_j(self) -> FloatArray:
-        """Tightened cumulative budget ``usable - reserve - z_alpha * sigma_k`` (J), (N,)."""
-        out: FloatArray = self.usable_energy_j - self.reserve_j - self.z_alpha * self.sigma_j
-        return out
 
     def table_columns(self) -> list[list[int]]:
         """For each power table, the QoS column index of each of its axes."""
