@@ -758,8 +758,7 @@ class MissionEngine:
         energy = np.diff(np.concatenate(([0.0], cum)))
         energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
         energy = energy + self._climb_energy_j(stage_of)
-        usable_j, battery_std = self._usable(t_s)
-        floor = self._usable_floor(t_s)
+        (usable_j, battery_std), floor = self._usable_bounds(t_s)
         self._problem_t_s = t_s
         self._problem_edges_s = np.cumsum(step_s)
         self._problem_stage_of = stage_of
@@ -829,7 +828,14 @@ class MissionEngine:
         return out
 
     def _usable(self, t_s: float) -> tuple[float, float]:
-        """(mean, std) of the usable energy at ``t_s``.
+        """(mean, std) of the usable energy at ``t_s`` (see :meth:`_usable_bounds`)."""
+        return self._usable_bounds(t_s)[0]
+
+    def _usable_bounds(self, t_s: float
+                       ) -> tuple[tuple[float, float], tuple[float, float] | None]:
+        """(mean, std) of the usable energy at ``t_s``, and the same if the pack is at the
+        mission's capacity floor (None without a floor, or while the learnt capacity is
+        below it).
 
         The battery estimate is as of its last sample; the energy drawn since (a telemetry
         dropout, or simply the sample's age) is taken off at the estimated power, and its
@@ -842,7 +848,7 @@ class MissionEngine:
         b = self._battery_state
         if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
             bp = self.battery.params
-            return bp.capacity_j, bp.capacity_std_frac * bp.capacity_j
+            return (bp.capacity_j, bp.capacity_std_frac * bp.capacity_j), None
         gap = self._gap
         if gap is None or gap.battery_t_s != b.t_s:
             gap = self._gap = _GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
@@ -853,21 +859,15 @@ class MissionEngine:
                             + self.compute_power_w() * (t_s - gap.t_s))
             gap.std_j = max(gap.std_j, float(std_j[1]))
             gap.t_s = t_s
-        return (max(b.usable_energy_j - gap.drawn_j, 0.0), math.hypot(b.usable_std_j, gap.std_j))
+        usable = (max(b.usable_energy_j - gap.drawn_j, 0.0),
+                  math.hypot(b.usable_std_j, gap.std_j))
+        if not math.isfinite(b.usable_floor_j):
+            return usable, None
+        return usable, (max(b.usable_floor_j - gap.drawn_j, 0.0),
+                        math.hypot(b.usable_floor_std_j, gap.std_j))
 
     def _usable_j(self, t_s: float) -> float:
         return self._usable(t_s)[0]
-
-    def _usable_floor(self, t_s: float) -> tuple[float, float] | None:
-        """(mean, std) of the usable energy if the pack is at the mission's capacity floor,
-        the energy drawn since the last battery sample taken off as in :meth:`_usable`;
-        None without a floor (or while the learnt capacity is below it)."""
-        self._usable(t_s)
-        b, gap = self._battery_state, self._gap
-        if b is None or gap is None or not math.isfinite(b.usable_floor_j):
-            return None
-        return (max(b.usable_floor_j - gap.drawn_j, 0.0),
-                math.hypot(b.usable_floor_std_j, gap.std_j))
 
     def solve(self, problem: PlanningProblem) -> Plan:
         """Pure; safe to run in a worker thread (one solve at a time per engine)."""
@@ -1010,12 +1010,14 @@ class MissionEngine:
         lat, lon, _ = self.frame.to_geodetic(np.array([n, e, -alt]))
         return GuidedPoint(lat, lon, alt, radius, path.direction == "cw")
 
-    def predict_energy_j(self, t_s: float, horizon_s: float) -> tuple[float, float]:
-        """(mean, std) of the battery energy over [t_s, t_s + horizon_s] at the QoS in use:
-        the estimator's flight-energy prediction plus g(QoS)·H."""
-        mean, std = self.estimator.estimate(max(t_s, self._last_t_s)).predict_energy_j(
-            horizon_s)
-        return mean + self.compute_power_w() * horizon_s, std
+    def predict_energy_j(self, t_s: float, horizons_s: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, std) of the battery energy over [t_s, t_s + h] at the QoS in use, for each
+        h of ``horizons_s`` (1-D, increasing): the estimator's flight-energy prediction plus
+        g(QoS)·h, from one estimate."""
+        h = np.asarray(horizons_s, dtype=np.float64)
+        mean, std = self.estimator.estimate(max(t_s, self._last_t_s)).predict_cumulative(h)
+        return mean + self.compute_power_w() * h, std
 
     def qos_now(self) -> dict[str, float]:
         """The QoS each node should run now, by dotted name (``node.qos``)."""
@@ -1027,8 +1029,7 @@ class MissionEngine:
         remaining = sum(d for _, d in self._remaining_stage_times_s(t_s)) if self.active else 0.0
         flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
         predicted = flight_j + self.compute_power_w() * remaining
-        usable, std = self._usable(t_s)
-        floor = self._usable_floor(t_s)
+        (usable, std), floor = self._usable_bounds(t_s)
         b = self._battery_state
         return EngineStatus(
             t_s=t_s, mission=self.mission.name, active=self.active, complete=self.complete,

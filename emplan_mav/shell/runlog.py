@@ -15,6 +15,8 @@ import math
 from pathlib import Path
 from typing import IO
 
+import numpy as np
+
 from emplan_mav.core.engine import GuidanceCommand, MissionEngine
 
 FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flight_power_w",
@@ -23,6 +25,10 @@ FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flig
                  "crosstrack_m", "roll_cmd_rad", "stages_cut", "capacity_factor",
                  "capacity_factor_std", "predicted_60s_std_j", "predicted_300s_std_j",
                  "flight_slow_std_w", "usable_floor_j", "usable_floor_std_j")
+
+
+#: the horizons of ``predicted_60s_j`` and ``predicted_300s_j``
+_HORIZONS_S = np.array([60.0, 300.0])
 
 
 class RunLog:
@@ -40,8 +46,7 @@ class RunLog:
     def write(self, t_s: float, engine: MissionEngine, measured_power_w: float | None,
               cmd: GuidanceCommand | None) -> None:
         s = engine.status(t_s)
-        p60, p60_std = engine.predict_energy_j(t_s, 60.0)
-        p300, p300_std = engine.predict_energy_j(t_s, 300.0)
+        (p60, p300), (p60_std, p300_std) = engine.predict_energy_j(t_s, _HORIZONS_S)
         row: list[object] = [
             f"{t_s:.3f}", s.stage, int(s.active), int(s.complete),
             _num(measured_power_w), _num(s.flight_power_w), _num(engine.compute_power_w()),

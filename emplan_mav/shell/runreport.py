@@ -284,9 +284,10 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
     duration, and its descent at idle is no mean power to fly on at after the flight ended.
     """
     t_run = floats(run, "t_s")
+    stage_run = np.array(run["stage"])
     row = np.clip(np.searchsorted(t_run, tt, side="right") - 1, 0, t_run.size - 1)
     active = (floats(run, "active") > 0.5)[row] & (tt <= t_run[-1])
-    stage_tt = np.array(run["stage"])[row]
+    stage_tt = stage_run[row]
     complete = floats(run, "complete")
     # energy and length of each truth interval, charged to the stage flown at its start
     dt = np.diff(tt)
@@ -306,8 +307,8 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
         mine = np.array([p == st.name for p in planned])
         if not mine.any():
             continue
-        later_rows = np.isin(np.array(run["stage"]), names[i + 1:]) | (complete > 0.5)
-        last = np.flatnonzero(np.array(run["stage"]) == st.name)
+        later_rows = np.isin(stage_run, names[i + 1:]) | (complete > 0.5)
+        last = np.flatnonzero(stage_run == st.name)
         reached = (st.end.point is not None and last.size > 0
                    and bool(later_rows[last[-1]:].any()))
         if reached:
