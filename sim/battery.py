@@ -37,6 +37,17 @@ class BatteryParams:
     resistance_factor: float = 1.0
     ocv_soc: tuple[float, ...] = DEFAULT_OCV_SOC
     ocv_cell_v: tuple[float, ...] = DEFAULT_OCV_CELL_V
+    #: a smart battery: its fuel gauge answers a request for SMART_BATTERY_INFO with the
+    #: full-charge capacity it has learnt, off the truth by ``gauge_capacity_error``
+    #: (a fraction; the gauge's own error)
+    smart: bool = False
+    gauge_capacity_error: float = 0.0
+
+    @property
+    def gauge_capacity_full_mah(self) -> float:
+        """What the fuel gauge reports as the full-charge capacity, mAh."""
+        return self.capacity_ah * self.capacity_factor * (1.0 + self.gauge_capacity_error) \
+            * 1000.0
 
     @property
     def capacity_c(self) -> float:

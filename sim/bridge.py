@@ -34,7 +34,7 @@ from emplan_sim import autopilot as ap
 from emplan_sim import battery as bat
 from emplan_sim.faults import FaultInjector, FaultyTransport
 from emplan_sim.fdm import AIRCRAFT_ROOT, EARTH_RADIUS_M, FdmState, InitialCondition, JsbsimFdm
-from emplan_sim.mavlink_endpoint import Telemetry, Transport, VehicleEndpoint
+from emplan_sim.mavlink_endpoint import SmartBatteryInfo, Telemetry, Transport, VehicleEndpoint
 from emplan_sim.payload import PayloadComputer, PowerTable, QosParam, linear_power
 from emplan_sim.scenario import Scenario
 from emplan_sim.wind import GustField
@@ -168,9 +168,12 @@ class Bridge:
             self.faults = FaultInjector(sc.faults, sc.seed, lambda: self.t_s)
             if transport is not None and (sc.faults.needs_transport or sc.faults.reboots):
                 transport = FaultyTransport(transport, self.faults)
+        b = sc.battery
+        smart = SmartBatteryInfo(b.gauge_capacity_full_mah, b.capacity_ah * 1000.0, b.cells,
+                                 f"SITL{sc.seed}") if b.smart else None
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
-                                        signing_key=signing_key)
+                                        signing_key=signing_key, smart_battery=smart)
 
     # ---------------------------------------------------------------- Vehicle protocol
     @property

@@ -12,6 +12,8 @@ What it emulates, with ArduPlane's units and sentinels:
   (Wh·36; -1), ``battery_remaining`` % (-1), ``time_remaining`` 0 (unknown).
 * Stream intervals: defaults below; MAV_CMD_SET_MESSAGE_INTERVAL (0 = default, -1 = off),
   MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE; each answered by COMMAND_ACK.
+  With a smart battery (``smart_battery``), MAV_CMD_REQUEST_MESSAGE for SMART_BATTERY_INFO
+  is answered as ArduPilot's ``send_mavlink_smart_battery_info`` does (FAILED without one).
 * Modes: SET_MODE (ACKed as ArduPilot does, with ``command`` = 11, the SET_MODE message id) and
   MAV_CMD_DO_SET_MODE.
 * GUIDED: SET_ATTITUDE_TARGET with ArduPlane's type_mask semantics.  ArduPlane inverts the
@@ -79,6 +81,16 @@ DEFAULT_INTERVALS_MS: dict[int, int] = {
 }
 
 SPEED_TYPE_AIRSPEED = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SmartBatteryInfo:
+    """What a smart battery's gauge says of itself (SMART_BATTERY_INFO, on request)."""
+
+    capacity_full_mah: float
+    capacity_design_mah: float
+    cells_in_series: int
+    serial_number: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,8 +289,10 @@ class VehicleEndpoint:
     def __init__(self, transport: Transport | None, vehicle: Vehicle, payload: Payload | None,
                  *, system_id: int = 1, component_id: int = 1, payload_component_id: int = 100,
                  tap: Callable[[bytes], None] | None = None,
-                 signing_key: bytes | None = None) -> None:
+                 signing_key: bytes | None = None,
+                 smart_battery: SmartBatteryInfo | None = None) -> None:
         self._transport = transport
+        self._smart = smart_battery
         self._vehicle = vehicle
         self._payload = payload
         self._sink = _Sink()
@@ -396,6 +410,9 @@ class VehicleEndpoint:
                 mid, 0 if iv is None else (-1 if iv < 0 else iv * 1000)))
             return acc
         if command == mav.MAV_CMD_REQUEST_MESSAGE:
+            if int(p[0]) == mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO and self._smart is not None:
+                self._once.append(int(p[0]))
+                return acc
             if int(p[0]) not in DEFAULT_INTERVALS_MS:
                 return fail
             self._once.append(int(p[0]))
@@ -602,6 +619,16 @@ class VehicleEndpoint:
                 base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
             ap.send(ap.heartbeat_encode(mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                         base, t.custom_mode, mav.MAV_STATE_ACTIVE))
+        elif mid == mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO:
+            sb = self._smart
+            assert sb is not None
+            # as AP_BattMonitor_Backend::send_mavlink_smart_battery_info: what the gauge does
+            # not know is -1, UINT16_MAX or 0
+            ap.send(ap.smart_battery_info_encode(
+                0, mav.MAV_BATTERY_FUNCTION_UNKNOWN, mav.MAV_BATTERY_TYPE_UNKNOWN,
+                round(sb.capacity_design_mah), round(sb.capacity_full_mah), UINT16_MAX,
+                sb.serial_number.encode(), b"emplan-sim_gauge", 0, UINT16_MAX, UINT16_MAX,
+                UINT16_MAX, 4200, sb.cells_in_series, 0, 0, b""))
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                        | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE

@@ -153,6 +153,8 @@ def _check(s: Scenario) -> None:
     b = s.battery
     if b.cells < 1 or b.capacity_ah <= 0 or not 0 < b.capacity_factor <= 1.5:
         raise ScenarioError("battery: cells >= 1, capacity_ah > 0, 0 < capacity_factor <= 1.5")
+    if not -0.5 < b.gauge_capacity_error < 0.5:
+        raise ScenarioError("battery: -0.5 < gauge_capacity_error < 0.5")
     if min(b.r0_ohm, b.r1_ohm, b.r2_ohm) < 0 or b.r0_ohm == 0 or min(b.tau1_s, b.tau2_s) <= 0:
         raise ScenarioError("battery: r0_ohm > 0, r1/r2 >= 0, tau1_s/tau2_s > 0")
     if len(b.ocv_soc) != len(b.ocv_cell_v) or len(b.ocv_soc) < 2 or any(

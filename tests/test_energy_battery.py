@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -377,9 +378,11 @@ def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, f
 
 def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
                           capacity_min_frac: float | None = None,
-                          capacity_std_frac: float = 0.05
+                          capacity_std_frac: float = 0.05,
+                          report: tuple[float, float, float] | None = None
                           ) -> list[tuple[BatteryState, float]]:
-    """:func:`_fly_sitl_pack`'s flight: every 20 s the estimator's state and the truth."""
+    """:func:`_fly_sitl_pack`'s flight: every 20 s the estimator's state and the truth;
+    ``report`` (t_s, capacity factor, std): a smart battery's report of the pack then."""
     from emplan_sim import battery as sim_bat
 
     declared = BatteryParams(capacity_j=BatteryParams.energy_of_charge_j(1600 * 3.6, 4),
@@ -399,6 +402,8 @@ def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
         v, i = x.voltage_v + rng.normal(0, 0.01), x.current_a + rng.normal(0, 0.05)
         sensed_j += v * i * 0.1
         mean_w += (power_w - mean_w) * 0.1 / 60.0
+        if report is not None and k == round(report[0] / 0.1):
+            assert est.measure_capacity(report[1], report[2])
         if (k + 1) % 10 == 0:
             s = est.update(BatteryRecord(t, v, i, None, float(int(sensed_j / 100) * 100)))
             if (k + 1) % 200 == 0:
@@ -458,3 +463,64 @@ def test_a_capacity_floor_the_filter_contradicts_is_not_used() -> None:
     rows = _fly_sitl_pack_states(1.0, seconds=100.0, capacity_min_frac=1.05)
     assert all(math.isnan(s.usable_floor_j) and math.isnan(s.usable_floor_std_j)
                for s, _ in rows)
+
+
+def test_a_smart_battery_report_is_one_measurement_of_the_capacity() -> None:
+    """The gauge's full-charge capacity is a measurement of g: before the first voltage it
+    waits, then g's posterior is the product of the prior N(1, 0.08²) and the report
+    N(0.91, 0.02²), exactly (g is uncorrelated with the rest at initialisation). A second
+    report is not fused (the gauge repeats one figure); a re-initialisation of s keeps the
+    report; the checkpoint carries it, and nothing is fused twice after a restore."""
+    params = dataclasses.replace(PACK, capacity_std_frac=0.08)
+    b = BatteryEstimator(params)
+    for bad in ((math.nan, 0.02), (0.3, 0.02), (1.7, 0.02), (0.9, 0.0), (0.9, math.inf)):
+        assert not b.measure_capacity(*bad)
+    assert b.measure_capacity(0.91, 0.02)
+    assert b.state() is None  # nothing to fuse into yet
+    w_prior, w_meas = 1 / 0.08**2, 1 / 0.02**2
+    mean = (w_prior * 1.0 + w_meas * 0.91) / (w_prior + w_meas)
+    std = (w_prior + w_meas) ** -0.5
+    s = b.update(rec(0.0, PACK.ocv_v(0.8) - 30.0 * PACK.r_internal_ohm, 30.0))  # take-off
+    assert (s.capacity_factor, s.capacity_factor_std) == (pytest.approx(mean, abs=1e-12),
+                                                           pytest.approx(std, rel=1e-9))
+    assert not b.measure_capacity(0.95, 0.01)  # a second report of the same flight
+    s = b.update(rec(5.0, PACK.ocv_v(0.8) - 8.0 * PACK.r_internal_ohm, 8.0))  # re-init
+    assert (s.capacity_factor, s.capacity_factor_std) == (pytest.approx(mean, abs=1e-12),
+                                                           pytest.approx(std, rel=1e-9))
+    _cruise(b, 6.0, 50)
+    data = json.loads(json.dumps(b.to_checkpoint()))
+    restored = BatteryEstimator.from_checkpoint(params, data)
+    assert not restored.measure_capacity(0.91, 0.02)
+    state, again = b.state(), restored.state()
+    assert state is not None
+    assert again is not None
+    assert again.capacity_factor_std == state.capacity_factor_std
+    # a restore into a new flight (the clock went back) forgets the old flight's report but
+    # keeps one that came after the restore: it is the pack now flying
+    fresh = BatteryEstimator.from_checkpoint(params, dict(data, capacity_report=None,
+                                                          capacity_fused=False))
+    assert fresh.measure_capacity(0.97, 0.02)
+    s = fresh.update(rec(0.0, PACK.ocv_v(1.0), 0.0, 0.0))
+    assert s.capacity_factor == pytest.approx(
+        (w_prior * 1.0 + w_meas * 0.97) / (w_prior + w_meas), abs=1e-12)
+
+
+@pytest.mark.parametrize(("health", "gauge_error"), [(0.9, 0.015), (1.1, -0.02)])
+def test_a_smart_battery_report_tightens_the_usable_energy_it_still_covers(
+        health: float, gauge_error: float) -> None:
+    """With the campaign's prior (8 %) and a gauge good to 2 % reporting 30 s into the
+    flight (s and g already correlated by the counting), the usable energy's σ falls to
+    0.35-0.55 of the label-only σ, and its 0.99 bound still lies below the truth all the way
+    to landing (what is left of the error, about 1 σ, is the OCV table's, not the pack's)."""
+    z = 2.326
+    plain = _fly_sitl_pack_states(health, capacity_std_frac=0.08)
+    told = _fly_sitl_pack_states(health, capacity_std_frac=0.08,
+                                 report=(30.0, health * (1 + gauge_error), 0.02))
+    for (s0, _), (s, truth) in zip(plain[2:], told[2:], strict=True):
+        assert s.usable_energy_j - z * s.usable_std_j <= truth
+        assert s.usable_std_j < 0.55 * s0.usable_std_j
+        assert abs(s.usable_energy_j - truth) < 3.0 * s.usable_std_j
+    # the bound moves towards the truth: less margin kept than without the report
+    end0, (end, truth) = plain[-1][0], told[-1]
+    assert truth - (end.usable_energy_j - z * end.usable_std_j) < \
+        truth - (end0.usable_energy_j - z * end0.usable_std_j)

@@ -346,3 +346,46 @@ def test_max_endurance_loiters_until_the_reserve_then_lands() -> None:
     above_j = left_j - m.battery.reserve_j
     assert margin_j < above_j < margin_j + 2 * 30.0 * power_w, (above_j, margin_j)
     assert f.t_end_s > 0.8 * allowed_s, (f.t_end_s, allowed_s)
+
+
+def test_a_smart_battery_report_is_used_once_if_it_fits_the_pack() -> None:
+    """The engine fuses a smart battery's full-charge capacity only when the mission trusts
+    the gauge and the report fits the mission's pack (its cells, within 4 σ of the label,
+    the first battery); each outcome is one event, not one per repeat."""
+    from emplan_mav.core.engine import PackReported
+    from emplan_mav.core.records import SmartBatteryRecord
+
+    def report(t: float, mah: float | None = 4550.0, **kw: int) -> SmartBatteryRecord:
+        return SmartBatteryRecord(t, kw.get("battery_id", 0), mah, 5000.0, 12,
+                                  kw.get("cells", 4), "PK-7")
+
+    plain = MissionEngine(_mission(600.0, 5000.0, capacity_std=0.08))
+    [ev] = plain.on_smart_battery(report(1.0))
+    assert (ev.used, ev.reason) == (False, "the mission declares no smart battery")
+    assert plain.on_smart_battery(report(2.0)) == []  # the same outcome again: no news
+
+    text = (REPO / "missions" / "agriculture.yaml").read_text().replace(
+        "  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n  capacity_std_fraction: 0.08"
+        "\n  smart_battery: {capacity_std_fraction: 0.02}\n")
+    e = MissionEngine(parse_mission(text, source="test"))
+    refused = [e.on_smart_battery(report(1.0, cells=6)), e.on_smart_battery(report(
+        1.5, battery_id=1)), e.on_smart_battery(report(2.0, 3000.0)),
+        e.on_smart_battery(report(2.5, None))]
+    reasons = [evs[0].reason for evs in refused if isinstance(evs[0], PackReported)]
+    assert reasons == ["6 cells in series, the mission's pack has 4", "battery 1, not the first",
+                       "3000 mAh is beyond 4 σ of the label's 5000 mAh",
+                       "no full-charge capacity"]
+    e.on_battery(BatteryRecord(3.0, 16.4, 10.0, energy_consumed_j=0.0))
+    assert e.status(3.0).capacity_factor == pytest.approx(1.0)
+    [ev] = e.on_smart_battery(report(4.0))
+    assert ev.used
+    assert ev.capacity_factor == pytest.approx(0.91)
+    w_prior, w_meas = 1 / 0.08**2, 1 / 0.02**2
+    st = e.status(4.0)
+    assert st.capacity_factor == pytest.approx((w_prior + w_meas * 0.91) / (w_prior + w_meas))
+    assert st.capacity_factor_std == pytest.approx((w_prior + w_meas) ** -0.5)
+    assert e.on_smart_battery(report(5.0)) == []  # the gauge repeats itself
+    [again] = e.on_smart_battery(report(6.0, 4600.0))
+    assert (again.used, again.reason) == (False, "a report of this pack was already used "
+                                                 "this flight")
+    assert e.status(6.0).capacity_factor == st.capacity_factor

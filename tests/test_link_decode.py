@@ -15,6 +15,7 @@ from emplan_mav.core.records import (
     HeartbeatRecord,
     LocalPositionRecord,
     NavRecord,
+    SmartBatteryRecord,
     WindRecord,
 )
 from emplan_mav.shell.link.codec import Codec, Message
@@ -131,6 +132,32 @@ def test_battery_status_sentinels(dec: Decoder, field: str, value: Any, attr: st
     others = {"voltage_v", "current_a", "current_consumed_mah", "energy_consumed_j",
               "remaining_frac"} - {attr}
     assert all(getattr(r, o) is not None for o in others)
+
+
+def smart_battery(**over: Any) -> Message:
+    f: dict[str, Any] = dict(
+        id=0, battery_function=0, type=0, capacity_full_specification=1600,
+        capacity_full=1452, cycle_count=37, serial_number=b"PK-0042", device_name=b"x",
+        weight=0, discharge_minimum_voltage=U16, charging_minimum_voltage=U16,
+        resting_minimum_voltage=U16, charging_maximum_voltage=4200, cells_in_series=4,
+        discharge_maximum_current=0, discharge_maximum_burst_current=0, manufacture_date=b"")
+    f.update(over)
+    return msg("SMART_BATTERY_INFO", **f)
+
+
+def test_smart_battery_info_and_its_sentinels(dec: Decoder) -> None:
+    """As ArduPilot's send_mavlink_smart_battery_info fills it: -1 for a capacity the gauge
+    does not know, UINT16_MAX for the cycle count, 0 cells, an empty serial number."""
+    r = decode1(dec, smart_battery())
+    assert r == SmartBatteryRecord(t_s=10.0, battery_id=0, capacity_full_mah=1452.0,
+                                   capacity_design_mah=1600.0, cycle_count=37,
+                                   cells_in_series=4, serial_number="PK-0042")
+    r = decode1(dec, smart_battery(capacity_full=-1, capacity_full_specification=-1,
+                                   cycle_count=U16, cells_in_series=0, serial_number=b""))
+    assert (r.capacity_full_mah, r.capacity_design_mah, r.cycle_count, r.cells_in_series,
+            r.serial_number) == (None, None, None, None, None)
+    assert decode1(dec, smart_battery(capacity_full=0)).capacity_full_mah is None
+    assert dec.decode(smart_battery(src=_PAYLOAD)) == []  # not the autopilot's
 
 
 def test_zero_volts_means_no_sensor(dec: Decoder) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import os
 from pathlib import Path
 
@@ -247,6 +248,34 @@ def test_a_measured_pack_is_declared_to_the_daemon_only(tmp_path: Path) -> None:
     assert bat.reserve_wh == pytest.approx(mission.battery.reserve_wh, abs=1e-4)
     assert bat.capacity_wh < mission.battery.capacity_wh * 0.95
     assert load_mission(source).battery == mission.battery  # the SITL's mission as written
+
+
+def test_a_smart_battery_reports_the_same_measured_pack_and_the_mission_keeps_its_label(
+        tmp_path: Path) -> None:
+    """``--smart-battery``: the same seeded measurement as ``--pack-measured``, but the
+    flight's scenario gets the gauge that reports it, and the daemon's mission keeps its
+    label and reserve and only trusts the gauge to ±STD."""
+    from emplan_mav.shell.simrun import declared_mission
+    from emplan_sim.scenario import load_scenario
+
+    mission = load_mission(MISSION)
+    source = MISSION.parents[1] / "sim" / "scenarios" / "campaign-w8-cap090.yaml"
+    flown = tmp_path / "scenario.yaml"
+    flown.write_text(source.read_text())
+    (tmp_path / "m").mkdir()
+    _, measured = declared_mission(MISSION, mission, source, 3, std_fraction=0.03,
+                                   out_dir=tmp_path / "m")
+    path, reported = declared_mission(MISSION, mission, flown, 3, std_fraction=0.03,
+                                      out_dir=tmp_path, smart=True)
+    assert reported == {**measured, "source": "smart_battery"}
+    bat = load_mission(path).battery
+    assert bat == dataclasses.replace(mission.battery, smart_capacity_std_fraction=0.03)
+    sc = load_scenario(flown)
+    assert sc.battery.smart
+    # (the SITL flies the mission's pack, 1.6 Ah, at the scenario's capacity factor)
+    assert 1600 * sc.battery.capacity_factor * (1 + sc.battery.gauge_capacity_error) == \
+        pytest.approx(reported["capacity_mah"], abs=0.1)
+    assert not load_scenario(source).battery.smart  # the scenario as written
 
 
 def test_the_oracle_lands_at_what_the_landing_cost_and_surveys_at_the_survey_power() -> None:

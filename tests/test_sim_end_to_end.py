@@ -136,3 +136,60 @@ def test_campaign_on_a_dask_cluster_flies_and_reports_a_crashed_run(
     summary = json.loads((Path(flown["out_dir"]) / "summary.json").read_text())
     assert {k: flown[k] for k in summary} == summary
     _assert_regression_bounds(summary)
+
+
+def _short_flight(out: Path, mission: Path, *extra: str) -> dict[str, Any]:
+    """A minute of ``mission`` in calm on a 90 % pack, by ``emplan-mav sim``."""
+    r = subprocess.run(
+        [sys.executable, "-m", "emplan_mav", "sim", str(mission), "--scenario",
+         str(REPO / "sim" / "scenarios" / "campaign-calm-cap090.yaml"),
+         "--seed", "3", "--speedup", "10", "--baselines", "", "--max-sim-s", "60",
+         "--out", str(out), "--json", *extra],
+        capture_output=True, text=True, timeout=280, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary: dict[str, Any] = json.loads(r.stdout)
+    return summary
+
+
+def _capacity_rows(out: Path) -> list[tuple[float, float]]:
+    with (out / "mpc" / "run.csv").open(newline="") as fh:
+        return [(float(r["capacity_factor"]), float(r["capacity_factor_std"]))
+                for r in csv.DictReader(fh) if float(r["t_s"]) > 15.0]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
+    """``--smart-battery 0.02``: the daemon asks for SMART_BATTERY_INFO, the SITL's gauge
+    answers (real bytes, in the tlog), and the battery filter's capacity is the gauge's,
+    ±2 %, from then on. Without a gauge the vehicle refuses the request and the flight
+    goes on with the label's 8 %."""
+    from emplan_mav.shell.link.codec import Codec
+    from emplan_mav.shell.link.tlog import iter_frames
+
+    short = REPO / "missions" / "agriculture-short.yaml"
+    summary = _short_flight(tmp_path / "smart", short, "--smart-battery", "0.02")
+    pack = summary["declared_pack"]
+    assert pack["source"] == "smart_battery"
+    gauge = 0.9 * (1.0 + pack["error_fraction"])
+    codec = Codec(datagram=True)
+    infos = [m for _, f in iter_frames(tmp_path / "smart" / "mpc" / "flight.tlog")
+             for m in codec.feed(f) if m.name == "SMART_BATTERY_INFO"]
+    assert infos
+    assert {int(m.get("capacity_full")) for m in infos} == {round(1600 * gauge)}
+    assert "smart battery capacity used" in (tmp_path / "smart" / "mpc" /
+                                             "daemon.log").read_text()
+    rows = _capacity_rows(tmp_path / "smart")
+    assert rows
+    assert all(std < 0.021 and abs(g - gauge) < 0.01 for g, std in rows), rows[:3]
+
+    trusting = tmp_path / "trusting.yaml"  # the mission trusts a gauge the pack lacks
+    text = short.read_text()
+    assert "  reserve_fraction: 0.20\n" in text
+    trusting.write_text(text.replace("  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n"
+                                     "  smart_battery: {capacity_std_fraction: 0.02}\n"))
+    _short_flight(tmp_path / "plain", trusting)
+    log = (tmp_path / "plain" / "mpc" / "daemon.log").read_text()
+    assert "command refused by the vehicle" in log
+    assert "SMART_BATTERY_INFO" in log
+    assert all(std > 0.07 for _, std in _capacity_rows(tmp_path / "plain"))

@@ -58,6 +58,7 @@ from emplan_mav.core.records import (
     AttitudeRecord,
     BatteryRecord,
     NavRecord,
+    SmartBatteryRecord,
     WindRecord,
 )
 
@@ -125,8 +126,21 @@ class BatteryMonitorStuck:
     dropped: int
 
 
+@dataclass(frozen=True, slots=True)
+class PackReported:
+    """A smart battery reported its full-charge capacity: fused into the battery filter
+    (``used``), or not, and ``reason`` says why not. Emitted when the outcome changes, not
+    for every repeat of the same report."""
+
+    t_s: float
+    capacity_full_mah: float | None
+    capacity_factor: float | None  # over the mission's label
+    used: bool
+    reason: str
+
+
 Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
-         | StageCut | MissionSwapped | BatteryMonitorStuck)
+         | StageCut | MissionSwapped | BatteryMonitorStuck | PackReported)
 
 
 # ----------------------------------------------------------------------------------------
@@ -216,6 +230,10 @@ GREEDY_NOTCH = 0.1
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
 #: they save)
 CLIMB_EFFICIENCY = 0.45
+#: a smart battery's full-charge capacity further than this many of the label's σ
+#: (``capacity_std_fraction``) from the label is not believed: another pack's gauge, or a
+#: figure the gauge has not learnt
+SMART_CAPACITY_SIGMAS = 4.0
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
 #: horizon cap (steps) so one solve stays within the companion board's budget
@@ -369,6 +387,7 @@ class MissionEngine:
         self._pending_now = False
         self._guidance_t_s: float | None = None
         self._laps_done = 0.0
+        self._pack_outcome: tuple[float | None, bool, str] | None = None
 
     # -- mission and its derived pieces ---------------------------------------------------
     def _set_mission(self, mission: Mission) -> None:
@@ -430,6 +449,44 @@ class MissionEngine:
             self.battery_records_empty += 1
             return
         self._battery_state = self.battery.update(rec)
+
+    def on_smart_battery(self, rec: SmartBatteryRecord) -> list[Event]:
+        """A smart battery's report of itself: its full-charge capacity, if the mission
+        trusts the gauge (``battery.smart_battery``) and the figure fits the mission's pack,
+        is fused once into the battery filter as a measurement of the capacity factor."""
+        self._tick(rec.t_s)
+        spec = self.mission.battery
+        std = spec.smart_capacity_std_fraction
+        full = rec.capacity_full_mah
+        factor = None if full is None else full / spec.capacity_mah
+        reason = ""
+        if std is None:
+            reason = "the mission declares no smart battery"
+        elif rec.battery_id != 0:
+            reason = f"battery {rec.battery_id}, not the first"
+        elif rec.cells_in_series is not None and rec.cells_in_series != spec.cell_count:
+            reason = (f"{rec.cells_in_series} cells in series, the mission's pack has "
+                      f"{spec.cell_count}")
+        elif factor is None:
+            reason = "no full-charge capacity"
+        elif (abs(factor - 1.0) > SMART_CAPACITY_SIGMAS * spec.capacity_std_fraction
+              or not 0.5 <= factor <= 1.5):
+            reason = (f"{full:.0f} mAh is beyond {SMART_CAPACITY_SIGMAS:g} σ of the "
+                      f"label's {spec.capacity_mah:.0f} mAh")
+        elif not self.battery.measure_capacity(factor, std):
+            reason = "a report of this pack was already used this flight"
+        else:
+            state = self.battery.state()
+            if state is not None:
+                self._battery_state = state
+        used = not reason
+        outcome = (full, used, reason)
+        if outcome == self._pack_outcome or (self._pack_outcome is not None
+                                             and self._pack_outcome[1] and not used
+                                             and full == self._pack_outcome[0]):
+            return []  # the same report again (a repeat after use is no news either)
+        self._pack_outcome = outcome
+        return [PackReported(rec.t_s, full, factor, used, reason)]
 
     def on_nav(self, rec: NavRecord) -> list[Event]:
         self._tick(rec.t_s)

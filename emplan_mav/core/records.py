@@ -35,6 +35,24 @@ class BatteryRecord:
 
 
 @dataclass(frozen=True, slots=True)
+class SmartBatteryRecord:
+    """SMART_BATTERY_INFO: what a smart battery's fuel gauge says of the pack itself.
+
+    ``capacity_full_mah`` is the full-charge capacity the gauge has learnt (the pack as it
+    is now, worn), ``capacity_design_mah`` the manufacturer's; every field the gauge does
+    not provide (-1, UINT16_MAX, 0, an empty string) is None.
+    """
+
+    t_s: float
+    battery_id: int
+    capacity_full_mah: float | None
+    capacity_design_mah: float | None = None
+    cycle_count: int | None = None
+    cells_in_series: int | None = None
+    serial_number: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class NavRecord:
     """GLOBAL_POSITION_INT: position and ground velocity (NED)."""
 

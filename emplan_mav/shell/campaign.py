@@ -36,6 +36,8 @@ class RunSpec:
     out_dir: str
     #: ``emplan-mav sim --pack-measured``: the pack declared as measured to ±this fraction
     pack_measured: float | None = None
+    #: ``emplan-mav sim --smart-battery``: the pack reported by its gauge to ±this fraction
+    smart_battery: float | None = None
 
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
@@ -45,6 +47,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
            "--baselines", spec.baselines, "--out", spec.out_dir, "--json"]
     if spec.pack_measured is not None:
         cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
+    if spec.smart_battery is not None:
+        cmd += ["--smart-battery", f"{spec.smart_battery:g}"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
     except subprocess.TimeoutExpired:
@@ -176,6 +180,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",
                         help="every run's pack declared as measured to ±STD (see "
                              "emplan-mav sim --pack-measured)")
+    parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
+                        help="every run's pack a smart battery reporting it to ±STD (see "
+                             "emplan-mav sim --smart-battery)")
     parser.add_argument("--json", action="store_true")
 
 
@@ -191,7 +198,7 @@ def run_specs(args: argparse.Namespace) -> list[RunSpec]:
     out = Path(args.out).resolve()
     return [RunSpec(str(Path(args.mission).resolve()), sc, seed, args.speedup,
                     args.baselines, str(out / f"{Path(sc).stem}-seed{seed}"),
-                    args.pack_measured)
+                    args.pack_measured, args.smart_battery)
             for sc in _scenarios(args.scenarios)
             for seed in range(args.first_seed, args.first_seed + args.seeds)]
 

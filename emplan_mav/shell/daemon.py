@@ -61,6 +61,7 @@ from emplan_mav.core.engine import (
     MissionEngine,
     MissionStarted,
     MissionSwapped,
+    PackReported,
     PlanFallback,
     PlanInfeasible,
     StageChanged,
@@ -74,6 +75,7 @@ from emplan_mav.core.records import (
     BatteryRecord,
     HeartbeatRecord,
     NavRecord,
+    SmartBatteryRecord,
     WindRecord,
 )
 from emplan_mav.shell.config import (
@@ -127,6 +129,11 @@ RATE_TOLERANCE = 0.7
 RATE_WINDOW_S = 5.0
 
 CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+#: a mission that trusts a smart battery asks for SMART_BATTERY_INFO this many times at
+#: most, this far apart (wall clock), until a report comes; then it plans on the label
+PACK_INFO_REQUESTS = 5
+PACK_INFO_RETRY_S = 5.0
 CMD_DO_REPOSITION = 192
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
@@ -411,6 +418,9 @@ class Daemon:
         ids = {message_id(n): n for n in STREAM_RATES_HZ}
         self.rates = RateMonitor({message_id(n): hz for n, hz in STREAM_RATES_HZ.items()}, ids)
         self._rate_requests = 0
+        self._pack_info_requests = 0
+        self._pack_info_wall_s = -math.inf
+        self._pack_info_seen = False
         self.mode: int | None = None
         self.armed = False
         self.link_up = False
@@ -691,6 +701,9 @@ class Daemon:
         elif isinstance(item, BatteryRecord):
             self.measured_power_w = item.power_w
             self._events(e.on_battery(item))
+        elif isinstance(item, SmartBatteryRecord):
+            self._pack_info_seen = True
+            self._events(e.on_smart_battery(item))
         elif isinstance(item, AirDataRecord):
             e.on_air(item)
         elif isinstance(item, WindRecord):
@@ -719,6 +732,7 @@ class Daemon:
             # a rebooted autopilot is back at its default stream intervals: ask again, with
             # a fresh budget of re-requests for the new boot
             self._rate_requests = 0
+            self._pack_info_requests, self._pack_info_seen = 0, False
             if self.link is not None:
                 self.request_streams()
         return False
@@ -733,6 +747,7 @@ class Daemon:
         if first or restored is not None:
             self.link_up = True
             self.request_streams()
+        self._request_pack_info()
         if first:
             log.info("vehicle heartbeat", extra={"mode": plane_mode_name(hb.custom_mode),
                                                  "armed": hb.armed})
@@ -760,6 +775,27 @@ class Daemon:
                                functools.partial(self._interval_frame, mid, hz),
                                f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz", replace=False)
         self.rates.restart(self.clock.t_s)
+
+    def _request_pack_info(self) -> None:
+        """Ask for SMART_BATTERY_INFO, when the mission trusts a smart battery, until a
+        report comes: at most PACK_INFO_REQUESTS times, PACK_INFO_RETRY_S apart."""
+        if (self.engine.mission.battery.smart_capacity_std_fraction is None
+                or self._pack_info_seen or not self.link_up
+                or self._pack_info_requests >= PACK_INFO_REQUESTS):
+            return
+        now = time.monotonic()
+        if now - self._pack_info_wall_s < PACK_INFO_RETRY_S:
+            return
+        self._pack_info_requests += 1
+        self._pack_info_wall_s = now
+        mid = message_id("SMART_BATTERY_INFO")
+        self.commands.send(CMD_REQUEST_MESSAGE, functools.partial(
+            self.codec.request_message, self._target(), MAV_COMP_ID_AUTOPILOT1, mid),
+            "REQUEST_MESSAGE SMART_BATTERY_INFO")
+        if self._pack_info_requests == PACK_INFO_REQUESTS:
+            log.warning("no smart battery report yet: last request, the plan keeps the "
+                        "label's capacity until one comes",
+                        extra={"requests": self._pack_info_requests})
 
     def _interval_frame(self, msg_id: int, rate_hz: float) -> bytes:
         return self.codec.set_message_interval(self._target(), MAV_COMP_ID_AUTOPILOT1, msg_id,
@@ -814,6 +850,18 @@ class Daemon:
                                 f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
             elif isinstance(ev, MissionSwapped):
                 self._swapped(ev)
+            elif isinstance(ev, PackReported):
+                extra = {"capacity_full_mah": ev.capacity_full_mah, "used": ev.used,
+                         "capacity_factor": (None if ev.capacity_factor is None
+                                             else round(ev.capacity_factor, 4))}
+                if ev.used:
+                    log.info("smart battery capacity used", extra=extra)
+                    self.statustext(f"pack {ev.capacity_full_mah:.0f} mAh (smart battery)")
+                else:
+                    log.warning("smart battery report not used",
+                                extra={**extra, "reason": ev.reason})
+                    self.statustext(f"smart battery report not used: {ev.reason}",
+                                    SEV_WARNING)
             elif isinstance(ev, BatteryMonitorStuck):
                 if ev.stuck:
                     log.warning("battery monitor stuck: its samples are dropped",

@@ -13,7 +13,9 @@ plans, 1 Hz vehicle time), ``truth.csv`` (the simulator's ground truth), then
 discharge test, or a logbook) would declare it: the daemon's copy of the mission
 (``mission-declared.yaml``) states the scenario's true capacity off by a seeded draw from
 N(0, STD), known to ±STD, with the reserve kept in Wh; the SITL and the evaluation keep
-the mission as written.
+the mission as written. ``--smart-battery STD`` measures the pack the same way, but the
+SITL's smart battery reports it over MAVLink (SMART_BATTERY_INFO) and the daemon's mission
+keeps its label and trusts the gauge to ±STD (``battery.smart_battery``).
 """
 
 from __future__ import annotations
@@ -61,7 +63,8 @@ class FlightSpec:
     speedup: float
     max_sim_s: float
     out_dir: Path
-    #: the daemon's mission, when it differs from the SITL's (``--pack-measured``)
+    #: the daemon's mission, when it differs from the SITL's (``--pack-measured``,
+    #: ``--smart-battery``)
     daemon_mission_path: Path | None = None
 
 
@@ -96,13 +99,18 @@ def flight_scenario(source: Path, out_dir: Path) -> Path:
 
 
 def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int | None, *,
-                     std_fraction: float, out_dir: Path) -> tuple[Path, dict[str, float]]:
+                     std_fraction: float, out_dir: Path, smart: bool = False
+                     ) -> tuple[Path, dict[str, Any]]:
     """The mission as the daemon is given it when the pack was measured to ±``std_fraction``.
 
-    The declared capacity is the scenario's true one (label × ``capacity_factor``) times
+    The measured capacity is the scenario's true one (label × ``capacity_factor``) times
     1 + ε, ε ~ N(0, ``std_fraction``) drawn from the flight's seed, so every policy and
-    every rerun of a seed declares the same pack. The reserve is written in Wh, the label's,
-    so that a smaller pack does not shrink the energy the landing keeps.
+    every rerun of a seed measures the same pack. Declared (``smart`` False): the mission's
+    capacity is the measured one, known to ±``std_fraction``, and the reserve is written in
+    Wh, the label's, so that a smaller pack does not shrink the energy the landing keeps.
+    Reported (``smart``): the mission keeps its label and trusts a smart battery to
+    ±``std_fraction`` (``battery.smart_battery``), and the flight's ``scenario`` file gets
+    the gauge, which reports the measured capacity over MAVLink (SMART_BATTERY_INFO).
     """
     from emplan_sim.scenario import load_scenario
 
@@ -112,18 +120,26 @@ def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int |
     factor = sc.battery.capacity_factor * (1.0 + eps)
     raw = yaml.safe_load(source.read_text(encoding="utf-8"))
     bat = raw["battery"]
-    for key in ("capacity_mah", "capacity_wh"):
-        if key in bat:
-            bat[key] = round(float(bat[key]) * factor, 3)
-    bat.pop("reserve_fraction", None)
-    bat["reserve_wh"] = round(mission.battery.reserve_wh, 4)
-    bat["capacity_std_fraction"] = std_fraction
+    if smart:
+        bat["smart_battery"] = {"capacity_std_fraction": std_fraction}
+        flown = yaml.safe_load(scenario.read_text(encoding="utf-8"))
+        flown.setdefault("battery", {}).update(smart=True, gauge_capacity_error=eps)
+        scenario.write_text(yaml.safe_dump(flown, sort_keys=False), encoding="utf-8")
+        load_scenario(scenario)
+    else:
+        for key in ("capacity_mah", "capacity_wh"):
+            if key in bat:
+                bat[key] = round(float(bat[key]) * factor, 3)
+        bat.pop("reserve_fraction", None)
+        bat["reserve_wh"] = round(mission.battery.reserve_wh, 4)
+        bat["capacity_std_fraction"] = std_fraction
     path = out_dir / "mission-declared.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
     load_mission(path)  # what the daemon will load must load
     declared = {"capacity_mah": round(mission.battery.capacity_mah * factor, 1),
                 "capacity_std_fraction": std_fraction, "error_fraction": round(
-                    factor / sc.battery.capacity_factor - 1.0, 6)}
+                    factor / sc.battery.capacity_factor - 1.0, 6),
+                "source": "smart_battery" if smart else "mission"}
     return path.resolve(), declared
 
 
@@ -235,6 +251,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="declare the pack to the daemon as measured to ±STD (a fraction, "
                              "e.g. 0.03 for a charger's discharge test): its true capacity "
                              "off by a seeded N(0, STD) draw (default: the mission's label)")
+    parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
+                        help="fly a smart battery whose gauge reports the pack measured the "
+                             "same way over MAVLink, and a mission that trusts it to ±STD")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
 
 
@@ -301,17 +320,24 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
     except (OSError, ValueError, yaml.YAMLError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    declared: dict[str, float] | None = None
+    declared: dict[str, Any] | None = None
     daemon_mission = None
-    if args.pack_measured is not None:
-        if not 0.0 <= args.pack_measured <= 0.5:
-            sys.stderr.write("error: --pack-measured expects a fraction in [0, 0.5]\n")
+    if args.pack_measured is not None and args.smart_battery is not None:
+        sys.stderr.write("error: --pack-measured and --smart-battery are two ways to know "
+                         "the pack; choose one\n")
+        return 2
+    measured = args.pack_measured if args.smart_battery is None else args.smart_battery
+    if measured is not None:
+        lo, hi = (0.0, 0.5) if args.smart_battery is None else (0.001, 0.2)
+        if not lo <= measured <= hi:
+            flag = "--pack-measured" if args.smart_battery is None else "--smart-battery"
+            sys.stderr.write(f"error: {flag} expects a fraction in [{lo:g}, {hi:g}]\n")
             return 2
         try:
             daemon_mission, declared = declared_mission(
-                args.mission, mission, scenario, args.seed, std_fraction=args.pack_measured,
-                out_dir=out_dir)
-        except (OSError, MissionError) as exc:
+                args.mission, mission, scenario, args.seed, std_fraction=measured,
+                out_dir=out_dir, smart=args.smart_battery is not None)
+        except (OSError, ValueError, MissionError) as exc:
             sys.stderr.write(f"error: {exc}\n")
             return 2
     baselines = [b for b in args.baselines.split(",") if b]

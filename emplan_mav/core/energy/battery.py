@@ -215,6 +215,10 @@ class BatteryEstimator:
         self._init: tuple[float, float] | None = None  # (time, current) of the s init
         self._nis = math.nan
         self._restored = False  # from a checkpoint, until its first record is checked
+        #: a measurement of the capacity factor (mean, std), fused once per flight: at the
+        #: filter's initialisation if it came before, else when it came
+        self._capacity_report: tuple[float, float] | None = None
+        self._capacity_fused = False
 
     @property
     def _soc(self) -> float:
@@ -258,6 +262,43 @@ class BatteryEstimator:
             [0.0, p.capacity_std_frac**2, 0.0, 0.0],
             [-vb / slope, 0.0, vb, 0.0],
             [i_now * vr / slope, 0.0, 0.0, vr]])
+        # g is back at its prior: a report of the pack is fused into it (again, if this is
+        # a re-initialisation, which forgets what the earlier fusion did)
+        self._capacity_fused = False
+        self._fuse_capacity()
+
+    def measure_capacity(self, capacity_factor: float, std_frac: float) -> bool:
+        """Take an independent measurement of g, the pack's capacity over the label (a
+        smart battery's full-charge capacity, ±``std_frac``): a scalar Kalman update with
+        H = [0, 1, 0, 0] (docs/algorithm.md §1, "Battery", a smart battery's capacity).
+
+        Once per flight: the gauge repeats the same learnt figure, and fusing it again would
+        count one measurement as many. False (nothing done) for a second report, or for a
+        value that is not a capacity factor (not finite, outside [0.5, 1.5], std ≤ 0). A
+        report before the first voltage waits for the filter's initialisation, and one just
+        after a restore for the next record, which tells whether the flight is the same.
+        """
+        if (self._capacity_report is not None or not math.isfinite(capacity_factor)
+                or not 0.5 <= capacity_factor <= 1.5 or not std_frac > 0
+                or not math.isfinite(std_frac)):
+            return False
+        self._capacity_report = (capacity_factor, std_frac)
+        if not math.isnan(self._soc) and not self._restored:
+            self._fuse_capacity()  # (after a restore: once the next record tells the flight)
+        return True
+
+    def _fuse_capacity(self) -> None:
+        if self._capacity_report is None or self._capacity_fused:
+            return
+        g_meas, std = self._capacity_report
+        h = np.array([0.0, 1.0, 0.0, 0.0])
+        s = float(self._p[1, 1]) + std * std
+        k = self._p[:, 1] / s
+        self._x = self._x + k * (g_meas - float(self._x[1]))
+        self._project_soc()
+        ikh = np.eye(4) - np.outer(k, h)
+        self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * std * std
+        self._capacity_fused = True
 
     def _r_std_ohm(self) -> float:
         p = self.params
@@ -372,7 +413,13 @@ class BatteryEstimator:
         if self._restored:
             self._restored = False
             if not self._same_flight(rec):
-                self._reset()  # a new flight: afresh
+                # a new flight: afresh, but a report of the pack received since the restore
+                # is of the pack now flying
+                report = self._capacity_report if not self._capacity_fused else None
+                self._reset()
+                self._capacity_report = report
+            else:
+                self._fuse_capacity()
         p = self.params
         self._nis = math.nan
         v, i = rec.voltage_v, rec.current_a
@@ -436,6 +483,9 @@ class BatteryEstimator:
             "resets": self._resets, "mah": num(self._mah),
             "init": None if self._init is None else [float(v) for v in self._init],
             "current_gated": self._current_run.gated, "voltage_gated": self._voltage_run.gated,
+            "capacity_report": (None if self._capacity_report is None
+                                else [float(v) for v in self._capacity_report]),
+            "capacity_fused": self._capacity_fused,
         }
 
     @classmethod
@@ -473,6 +523,13 @@ class BatteryEstimator:
             est._init = (a, b)
         est._current_run.gated = int(data["current_gated"])
         est._voltage_run.gated = int(data["voltage_gated"])
+        report = data.get("capacity_report")  # absent in checkpoints before session 9
+        if report is not None:
+            g_meas, std = (float(v) for v in report)
+            if not (math.isfinite(g_meas) and math.isfinite(std)):
+                raise ValueError("battery checkpoint capacity report is not finite")
+            est._capacity_report = (g_meas, std)
+            est._capacity_fused = bool(data.get("capacity_fused", False))
         est._restored = True
         return est
 

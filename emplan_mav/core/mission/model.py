@@ -81,6 +81,9 @@ class BatterySpec:
     #: the least capacity any pack flown can have, as a fraction of the label (the fleet's
     #: rule: packs are measured on the charger and retired below it); None: no such rule
     capacity_min_fraction: float | None = None
+    #: the pack is a smart battery whose fuel gauge reports its full-charge capacity
+    #: (SMART_BATTERY_INFO) to this 1-sigma fraction; None: no gauge report is used
+    smart_capacity_std_fraction: float | None = None
 
     @property
     def capacity_j(self) -> float:

@@ -420,10 +420,16 @@ def _battery(n: _Node) -> BatterySpec:
     std_frac = _opt_float(n, "capacity_std_fraction", 0.05, min=0.0, max=0.5)
     floor_node = n.get("capacity_min_fraction")
     floor = None if floor_node is None else floor_node.float_(min=0.5, max=1.0)
+    smart = n.get("smart_battery")
+    smart_std: float | None = None
+    if smart is not None:
+        smart_std = smart.req("capacity_std_fraction").float_(min=0.001, max=0.2)
+        smart.done()
     n.done()
     return BatterySpec(capacity_wh=wh, cell_count=cells, cutoff_v=cutoff, reserve_wh=reserve_wh,
                        nominal_voltage_v=nominal, capacity_mah=mah, circuit=circuit,
-                       capacity_std_fraction=std_frac, capacity_min_fraction=floor)
+                       capacity_std_fraction=std_frac, capacity_min_fraction=floor,
+                       smart_capacity_std_fraction=smart_std)
 
 
 def _energy_model(n: _Node) -> EnergyModelSpec:

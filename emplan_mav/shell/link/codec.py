@@ -432,6 +432,12 @@ class Codec:
         return self._command_long(target_system, target_component,
                                   _mav.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us)
 
+    def request_message(self, target_system: int, target_component: int,
+                        msg_id: int) -> bytes:
+        """COMMAND_LONG MAV_CMD_REQUEST_MESSAGE: send message ``msg_id`` once."""
+        return self._command_long(target_system, target_component,
+                                  _mav.MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+
     def set_mode(self, target_system: int, target_component: int, custom_mode: int) -> bytes:
         """COMMAND_LONG MAV_CMD_DO_SET_MODE with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED."""
         return self._command_long(target_system, target_component, _mav.MAV_CMD_DO_SET_MODE,

@@ -9,12 +9,12 @@ send 0 (ArduPilot's SYS_STATUS), and no flying aircraft has a 0 V battery.
 
 Time: records carry the vehicle clock. Messages with ``time_boot_ms`` (ATTITUDE,
 GLOBAL_POSITION_INT, LOCAL_POSITION_NED, SYSTEM_TIME, ...) advance a :class:`VehicleClock`;
-messages without one (BATTERY_STATUS, SYS_STATUS, VFR_HUD, WIND, HEARTBEAT) are stamped
-with the latest vehicle time, and dropped (counted ``no_clock``) until the first one is
-seen — except HEARTBEAT, which is stamped 0.0 then, so the vehicle can be found before it
-streams anything. Time running backwards by more than ``reboot_threshold_s`` is a vehicle
-reboot (:class:`VehicleRebooted`); smaller steps back are reordered datagrams and never move
-the clock back.
+messages without one (BATTERY_STATUS, SYS_STATUS, SMART_BATTERY_INFO, VFR_HUD, WIND,
+HEARTBEAT) are stamped with the latest vehicle time, and dropped (counted ``no_clock``)
+until the first one is seen — except HEARTBEAT, which is stamped 0.0 then, so the vehicle
+can be found before it streams anything. Time running backwards by more than
+``reboot_threshold_s`` is a vehicle reboot (:class:`VehicleRebooted`); smaller steps back
+are reordered datagrams and never move the clock back.
 """
 
 from __future__ import annotations
@@ -30,15 +30,16 @@ from emplan_mav.core.records import (
     HeartbeatRecord,
     LocalPositionRecord,
     NavRecord,
+    SmartBatteryRecord,
     WindRecord,
 )
 from emplan_mav.shell.link.codec import Message
 
 Record = (BatteryRecord | NavRecord | LocalPositionRecord | AttitudeRecord | AirDataRecord
-          | WindRecord | HeartbeatRecord)
+          | WindRecord | HeartbeatRecord | SmartBatteryRecord)
 
 _RECORD_TYPES = frozenset({BatteryRecord, NavRecord, LocalPositionRecord, AttitudeRecord,
-                           AirDataRecord, WindRecord, HeartbeatRecord})
+                           AirDataRecord, WindRecord, HeartbeatRecord, SmartBatteryRecord})
 _U16_MAX = 0xFFFF
 _TWO_PI = 2.0 * math.pi
 
@@ -187,6 +188,7 @@ class Decoder:
         self._handlers: dict[str, Callable[[Message, float], Item | None]] = {
             "BATTERY_STATUS": self._battery_status,
             "SYS_STATUS": self._sys_status,
+            "SMART_BATTERY_INFO": self._smart_battery_info,
             "GLOBAL_POSITION_INT": self._global_position_int,
             "LOCAL_POSITION_NED": self._local_position_ned,
             "ATTITUDE": self._attitude,
@@ -291,6 +293,19 @@ class Decoder:
             remaining_frac=_remaining(int(m.get("battery_remaining"))),
             battery_id=0, source="SYS_STATUS")
 
+    def _smart_battery_info(self, m: Message, t_s: float) -> SmartBatteryRecord:
+        def mah(key: str) -> float | None:
+            v = int(m.get(key))
+            return float(v) if v > 0 else None  # -1: not provided (0 is no capacity either)
+
+        cycles, cells = int(m.get("cycle_count")), int(m.get("cells_in_series"))
+        serial = _text(m.get("serial_number"))
+        return SmartBatteryRecord(
+            t_s=t_s, battery_id=int(m.get("id")), capacity_full_mah=mah("capacity_full"),
+            capacity_design_mah=mah("capacity_full_specification"),
+            cycle_count=None if cycles == _U16_MAX else cycles,
+            cells_in_series=cells if cells > 0 else None, serial_number=serial)
+
     def _global_position_int(self, m: Message, t_s: float) -> NavRecord | None:
         lat, lon = int(m.get("lat")), int(m.get("lon"))
         if (lat == 0 and lon == 0) or abs(lat) > 900_000_000 or abs(lon) > 1_800_000_000:
@@ -344,6 +359,13 @@ class Decoder:
     def _message_interval(self, m: Message, t_s: float) -> MessageInterval:
         us = int(m.get("interval_us"))
         return MessageInterval(t_s, int(m.get("message_id")), None if us <= 0 else 1e6 / us)
+
+
+def _text(v: object) -> str | None:
+    """A MAVLink char[] field: None when empty (first char NUL: not provided)."""
+    raw = v.decode("ascii", errors="replace") if isinstance(v, bytes) else str(v)
+    text = raw.split("\x00", 1)[0].strip()
+    return text or None
 
 
 def _remaining(pct: int) -> float | None:
