@@ -143,6 +143,25 @@ def test_cli_check_warns_when_the_robust_margin_does_not_fit() -> None:
     roomy = _cli("check", str(REPO / "missions" / "agriculture.yaml"))
     assert roomy.returncode == 0, roomy.stderr
     assert "warning: at its confidence" not in roomy.stdout
+    assert "smart battery" not in tight.stdout
+
+
+def test_cli_check_shows_the_margin_a_smart_battery_leaves(tmp_path: Path) -> None:
+    """The same mission on a smart battery trusted to ±2 %: until it reports, the label's
+    8 % stands (the warning), and once it has, the capacity's σ is the two combined,
+    (0.08⁻² + 0.02⁻²)^(-1/2) = 1.94 %: 2.326 · 1.94 % · 23.7 Wh = 1.1 Wh, and the plan fits."""
+    text = (REPO / "missions" / "agriculture-short.yaml").read_text()
+    assert "  reserve_fraction: 0.20\n" in text
+    path = tmp_path / "smart.yaml"
+    path.write_text(text.replace("  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n"
+                                 "  smart_battery: {capacity_std_fraction: 0.02}\n"))
+    r = _cli("check", str(path))
+    assert r.returncode == 0, r.stderr
+    assert "warning: at its confidence the planner keeps 4.4 Wh" in r.stdout
+    assert "(once the smart battery reports, the margin is 1.1 Wh: the plan fits)" in r.stdout
+    s = json.loads(_cli("check", "--json", str(path)).stdout)["missions"][0]["summary"]
+    assert s["capacity_margin_smart_wh"] == pytest.approx(
+        2.3263 * (0.08**-2 + 0.02**-2) ** -0.5 * s["usable_energy_wh"] / 0.8, rel=1e-3)
 
 
 @pytest.mark.parametrize("path", BAD, ids=lambda p: p.name)

@@ -83,6 +83,13 @@ def run(args: argparse.Namespace) -> int:
                            f"~{s['least_energy_wh']:.1f} Wh by the flight power guess: "
                            "expect a stage to be cut short to keep the reserve (a "
                            "better-known pack, a lower confidence or a shorter mission)")
+                smart_wh = s["capacity_margin_smart_wh"]
+                if smart_wh is not None:
+                    out.append(f"  (once the smart battery reports, the margin is "
+                               f"{smart_wh:.1f} Wh: "
+                               + ("the plan fits" if s["least_energy_wh"]
+                                  <= s["usable_energy_wh"] - smart_wh else "still short")
+                               + ")")
             limit = d["bank_limit_deg"]
             out.append(f"  tightest turn: {s['tightest_turn_bank_deg']:.0f}° bank in still air, "
                        f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half the "

@@ -132,6 +132,9 @@ class MissionSummary:
     #: declares a floor, and the endurance at minimum QoS that is left after it
     capacity_margin_wh: float
     endurance_min_qos_robust_s: float
+    #: the same margin once a smart battery has reported (``battery.smart_battery``): the
+    #: capacity's σ is then the label's and the gauge's combined; None without a gauge
+    capacity_margin_smart_wh: float | None
     #: the least-energy plan: every stage at its guessed duration with every QoS at that
     #: stage's minimum (by the flight power guess); the planner can keep the reserve and
     #: the margin only if it fits ``usable_energy_wh - capacity_margin_wh``
@@ -163,18 +166,25 @@ def summarize(mission: Mission) -> MissionSummary:
     v = mission.vehicle.airspeed_mps
     b = mission.battery
     z = z_for_confidence(mission.planner.confidence)
-    margin_frac = z * b.capacity_std_fraction
-    if b.capacity_min_fraction is not None:  # no pack is below the floor
-        margin_frac = min(margin_frac, 1.0 - b.capacity_min_fraction)
-    margin_wh = margin_frac * b.capacity_wh
+    def margin_wh(std_frac: float) -> float:
+        frac = z * std_frac
+        if b.capacity_min_fraction is not None:  # no pack is below the floor
+            frac = min(frac, 1.0 - b.capacity_min_fraction)
+        return frac * b.capacity_wh
+
+    smart = b.smart_capacity_std_fraction
+    label_margin_wh = margin_wh(b.capacity_std_fraction)
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
         compute_power_min_w=p_min, compute_power_max_w=p_max,
         usable_energy_wh=usable_wh,
         endurance_min_qos_s=usable_wh * 3600.0 / (flight + p_min),
         endurance_max_qos_s=usable_wh * 3600.0 / (flight + p_max),
-        capacity_margin_wh=margin_wh,
-        endurance_min_qos_robust_s=max(usable_wh - margin_wh, 0.0) * 3600.0 / (flight + p_min),
+        capacity_margin_wh=label_margin_wh,
+        endurance_min_qos_robust_s=max(usable_wh - label_margin_wh, 0.0) * 3600.0
+        / (flight + p_min),
+        capacity_margin_smart_wh=None if smart is None else margin_wh(
+            (b.capacity_std_fraction**-2 + smart**-2) ** -0.5),
         least_energy_wh=sum(
             d * (flight + table.power_w(qos_vector(mission, qos_corner(mission, st, "min"))))
             for st, d in zip(mission.stages, durations, strict=True)) / 3600.0,
