@@ -191,5 +191,6 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     _short_flight(tmp_path / "plain", trusting)
     log = (tmp_path / "plain" / "mpc" / "daemon.log").read_text()
     assert "command refused by the vehicle" in log
-    assert "SMART_BATTERY_INFO" in log
+    assert log.count("REQUEST_MESSAGE SMART_BATTERY_INFO") == 1  # refused: not asked again
+    assert "the vehicle has no smart battery report" in log
     assert all(std > 0.07 for _, std in _capacity_rows(tmp_path / "plain"))

@@ -130,13 +130,14 @@ RATE_WINDOW_S = 5.0
 
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
-#: a mission that trusts a smart battery asks for SMART_BATTERY_INFO this many times at
-#: most, this far apart (wall clock), until a report comes; then it plans on the label
-PACK_INFO_REQUESTS = 5
-PACK_INFO_RETRY_S = 5.0
 CMD_DO_REPOSITION = 192
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
+#: a mission that trusts a smart battery asks for SMART_BATTERY_INFO this many times at
+#: most, this far apart (wall clock), until a report comes or the vehicle refuses; then it
+#: plans on the label
+PACK_INFO_REQUESTS = 5
+PACK_INFO_RETRY_S = 5.0
 
 CHECKPOINT_FORMAT = "emplan-mav-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -714,6 +715,13 @@ class Daemon:
                 self._vehicle_heartbeat(item)
         elif isinstance(item, CommandAck):
             self.commands.on_ack(item)
+            if (item.command == CMD_REQUEST_MESSAGE and not item.accepted
+                    and self._pack_info_requests < PACK_INFO_REQUESTS):
+                self._pack_info_requests = PACK_INFO_REQUESTS  # it has no gauge to ask
+                log.warning("the vehicle has no smart battery report: the plan keeps the "
+                            "label's capacity", extra={"result": item.result})
+                self.statustext("no smart battery report: planning on the label",
+                                SEV_WARNING)
         elif isinstance(item, ParamValue):
             for r in self.publisher.on_param_value(item):
                 self._sink_report(r)
