@@ -455,9 +455,12 @@ class MissionEngine:
         trusts the gauge (``battery.smart_battery``) and the figure fits the mission's pack,
         is fused once into the battery filter as a measurement of the capacity factor."""
         self._tick(rec.t_s)
+        last = self._pack_outcome
+        full = rec.capacity_full_mah
+        if last is not None and last[1] and full == last[0]:
+            return []  # the gauge repeats the report already used: no news
         spec = self.mission.battery
         std = spec.smart_capacity_std_fraction
-        full = rec.capacity_full_mah
         factor = None if full is None else full / spec.capacity_mah
         reason = ""
         if std is None:
@@ -479,14 +482,11 @@ class MissionEngine:
             state = self.battery.state()
             if state is not None:
                 self._battery_state = state
-        used = not reason
-        outcome = (full, used, reason)
-        if outcome == self._pack_outcome or (self._pack_outcome is not None
-                                             and self._pack_outcome[1] and not used
-                                             and full == self._pack_outcome[0]):
-            return []  # the same report again (a repeat after use is no news either)
+        outcome = (full, not reason, reason)
+        if outcome == last:
+            return []  # the same outcome again
         self._pack_outcome = outcome
-        return [PackReported(rec.t_s, full, factor, used, reason)]
+        return [PackReported(rec.t_s, full, factor, not reason, reason)]
 
     def on_nav(self, rec: NavRecord) -> list[Event]:
         self._tick(rec.t_s)
@@ -884,10 +884,6 @@ class MissionEngine:
             previous = st
         return out
 
-    def _usable(self, t_s: float) -> tuple[float, float]:
-        """(mean, std) of the usable energy at ``t_s`` (see :meth:`_usable_bounds`)."""
-        return self._usable_bounds(t_s)[0]
-
     def _usable_bounds(self, t_s: float
                        ) -> tuple[tuple[float, float], tuple[float, float] | None]:
         """(mean, std) of the usable energy at ``t_s``, and the same if the pack is at the
@@ -924,7 +920,7 @@ class MissionEngine:
                         math.hypot(b.usable_floor_std_j, gap.std_j))
 
     def _usable_j(self, t_s: float) -> float:
-        return self._usable(t_s)[0]
+        return self._usable_bounds(t_s)[0][0]
 
     def solve(self, problem: PlanningProblem) -> Plan:
         """Pure; safe to run in a worker thread (one solve at a time per engine)."""

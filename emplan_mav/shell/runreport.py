@@ -477,9 +477,9 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
         axs[1].plot(t, usable_wh, label="usable (estimated)")
         axs[1].fill_between(t, usable_wh - usable_std_wh, usable_wh + usable_std_wh,
                             alpha=0.2, label="usable ± 1 σ")
-        if "usable_floor_j" in run and np.isfinite(floats(run, "usable_floor_j")).any():
-            axs[1].plot(t, floats(run, "usable_floor_j") / 3600, ls=":",
-                        label="usable at the capacity floor")
+        floor_j = floats(run, "usable_floor_j") if "usable_floor_j" in run else None
+        if floor_j is not None and np.isfinite(floor_j).any():
+            axs[1].plot(t, floor_j / 3600, ls=":", label="usable at the capacity floor")
         axs[1].plot(floats(truth, "t_s"), floats(truth, "usable_wh"), lw=0.8,
                     label="usable (true)")
         axs[1].plot(t, reserve_wh + floats(run, "predicted_to_end_j") / 3600,

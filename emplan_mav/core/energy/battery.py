@@ -291,13 +291,8 @@ class BatteryEstimator:
         if self._capacity_report is None or self._capacity_fused:
             return
         g_meas, std = self._capacity_report
-        h = np.array([0.0, 1.0, 0.0, 0.0])
-        s = float(self._p[1, 1]) + std * std
-        k = self._p[:, 1] / s
-        self._x = self._x + k * (g_meas - float(self._x[1]))
-        self._project_soc()
-        ikh = np.eye(4) - np.outer(k, h)
-        self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * std * std
+        self._scalar_update(np.array([0.0, 1.0, 0.0, 0.0]), g_meas - float(self._x[1]),
+                            float(self._p[1, 1]) + std * std, std * std)
         self._capacity_fused = True
 
     def _r_std_ohm(self) -> float:
@@ -339,14 +334,20 @@ class BatteryEstimator:
             s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
         else:
             self._voltage_run.clear()
-        k = self._p @ h / s_v
-        self._x = self._x + k * nu_v
+        self._scalar_update(h, nu_v, s_v, p.voltage_noise_v**2)
+        return True
+
+    def _scalar_update(self, h: np.ndarray, nu: float, s: float, noise_var: float) -> None:
+        """One scalar measurement (row ``h``, innovation ``nu`` of variance ``s``, noise
+        variance ``noise_var``): x ← x + k·ν kept in bounds (s in [0, 1] by projection, g in
+        [0.5, 1.5]), P by the Joseph form, which stays symmetric positive semi-definite over
+        thousands of samples."""
+        k = self._p @ h / s
+        self._x = self._x + k * nu
         self._project_soc()
         self._x[1] = min(max(float(self._x[1]), 0.5), 1.5)
         ikh = np.eye(4) - np.outer(k, h)
-        # Joseph form: stays symmetric positive semi-definite over thousands of samples
-        self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * p.voltage_noise_v**2
-        return True
+        self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * noise_var
 
     def _project_soc(self) -> None:
         """Keep s in [0, 1]: a pack is never more than full nor less than empty.
