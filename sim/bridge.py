@@ -283,6 +283,17 @@ class Bridge:
         t_ms = round(self.t_s * 1000.0)
         boot_ms = self._boot_ms()
         reported = self.faults is None or self.faults.battery_reported(self.t_s)
+        consumed_mah: float | None = self.sensed_mah
+        consumed_wh: float | None = self.sensed_wh
+        remaining_pct = max(0.0, 100.0 * (1.0 - self.sensed_mah / cap_mah))
+        if sc.battery.smart:
+            # as ArduPilot's SMBus monitor: no energy counter (-1), the consumed charge is
+            # the gauge's full-charge capacity less its remaining capacity (whole mAh), and
+            # the percentage is of the gauge's capacity
+            full_mah = sc.battery.gauge_capacity_full_mah
+            left_mah = max(0, int(full_mah * sc.battery_soc0 - self.sensed_mah))
+            consumed_mah, consumed_wh = max(0.0, full_mah - left_mah), None
+            remaining_pct = 100.0 * left_mah / full_mah
         return Telemetry(
             time_boot_ms=boot_ms,
             time_unix_usec=round(sc.start_unix_s * 1e6) + t_ms * 1000,
@@ -295,10 +306,9 @@ class Bridge:
             wind_from_rad=math.atan2(-we, -wn), wind_speed_mps=math.hypot(wn, we),
             wind_down_mps=wd, battery_voltage_v=self.sensed_voltage_v if reported else None,
             battery_current_a=self.sensed_current_a if reported else None,
-            consumed_mah=self.sensed_mah if reported else None,
-            consumed_wh=self.sensed_wh if reported else None,
-            remaining_pct=max(0.0, 100.0 * (1.0 - self.sensed_mah / cap_mah))
-            if reported else None,
+            consumed_mah=consumed_mah if reported else None,
+            consumed_wh=consumed_wh if reported else None,
+            remaining_pct=remaining_pct if reported else None,
             custom_mode=int(self.nav.mode), battery_reported=reported)
 
     def step(self) -> None:

@@ -13,7 +13,9 @@ What it emulates, with ArduPlane's units and sentinels:
 * Stream intervals: defaults below; MAV_CMD_SET_MESSAGE_INTERVAL (0 = default, -1 = off),
   MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE; each answered by COMMAND_ACK.
   With a smart battery (``smart_battery``), MAV_CMD_REQUEST_MESSAGE for SMART_BATTERY_INFO
-  is answered as ArduPilot's ``send_mavlink_smart_battery_info`` does (FAILED without one).
+  is answered as ArduPilot's ``send_mavlink_smart_battery_info`` does (FAILED without one),
+  and BATTERY_STATUS is an SMBus monitor's (the bridge fills it): no energy counter, the
+  consumed charge the gauge's full-charge less its remaining capacity.
 * Modes: SET_MODE (ACKed as ArduPilot does, with ``command`` = 11, the SET_MODE message id) and
   MAV_CMD_DO_SET_MODE.
 * GUIDED: SET_ATTITUDE_TARGET with ArduPlane's type_mask semantics.  ArduPlane inverts the

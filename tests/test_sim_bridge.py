@@ -278,6 +278,39 @@ def _battery_status_checks(client: Client, noisy: bool) -> None:
     assert not [m for m in client.advance(3.0) if m.get_type() == "BATTERY_STATUS"]
 
 
+def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
+    """A smart pack's BATTERY_STATUS is an SMBus monitor's: no energy counter, the consumed
+    charge the gauge's full-charge less its remaining capacity, the percentage of the
+    gauge's capacity; SMART_BATTERY_INFO on request carries that full-charge capacity."""
+    sc = load_scenario("calm")
+    client = Client("calm", battery=replace(sc.battery, smart=True, gauge_capacity_error=0.03),
+                    battery_soc0=0.9)
+    try:
+        c = client.conn.mav
+        full_mah = client.bridge.scenario.battery.gauge_capacity_full_mah
+        bs = [m for m in client.advance(30.0) if m.get_type() == "BATTERY_STATUS"]
+        assert len(bs) > 20
+        assert {m.energy_consumed for m in bs} == {-1}
+        sensed = client.bridge.sensed_mah
+        assert 30 < sensed < 150  # the aircraft is really flying on it (about 6 A)
+        left_mah = int(full_mah * 0.9 - sensed)
+        assert bs[-1].current_consumed == pytest.approx(full_mah - left_mah, abs=2.0)
+        assert bs[-1].battery_remaining == pytest.approx(100 * left_mah / full_mah, abs=1.0)
+        c.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                            mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO, 0, 0, 0, 0, 0, 0)
+        infos = []
+        for m in client.advance(0.5, 0.02):
+            if m.get_type() == "COMMAND_ACK" and m.command == mav.MAV_CMD_REQUEST_MESSAGE:
+                assert m.result == mav.MAV_RESULT_ACCEPTED
+            if m.get_type() == "SMART_BATTERY_INFO":
+                infos.append(m)
+        assert [m.capacity_full for m in infos] == [round(full_mah)]
+        b = sc.battery  # the gauge's error is on the pack's true capacity
+        assert full_mah == pytest.approx(b.capacity_ah * b.capacity_factor * 1030.0)
+    finally:
+        client.close()
+
+
 def test_payload_component_params_and_power(client: Client) -> None:
     c = client.conn.mav
     b = client.bridge

@@ -173,9 +173,12 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     assert pack["source"] == "smart_battery"
     gauge = 0.9 * (1.0 + pack["error_fraction"])
     codec = Codec(datagram=True)
-    infos = [m for _, f in iter_frames(tmp_path / "smart" / "mpc" / "flight.tlog")
-             for m in codec.feed(f) if m.name == "SMART_BATTERY_INFO"]
+    msgs = [m for _, f in iter_frames(tmp_path / "smart" / "mpc" / "flight.tlog")
+            for m in codec.feed(f)]
+    infos = [m for m in msgs if m.name == "SMART_BATTERY_INFO"]
     assert infos
+    # an SMBus monitor has no energy counter: the daemon counted on the gauge's mAh
+    assert {int(m.get("energy_consumed")) for m in msgs if m.name == "BATTERY_STATUS"} == {-1}
     assert {int(m.get("capacity_full")) for m in infos} == {round(1600 * gauge)}
     assert "smart battery capacity used" in (tmp_path / "smart" / "mpc" /
                                              "daemon.log").read_text()

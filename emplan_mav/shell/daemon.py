@@ -326,7 +326,7 @@ class CommandTracker:
         for p in self._pending:
             if p.command == ack.command:
                 self._pending.remove(p)
-                if ack.result == 5:  # MAV_RESULT_IN_PROGRESS: final ack will follow
+                if ack.in_progress:
                     self._pending.appendleft(p)
                 elif not ack.accepted:
                     self.denied += 1
@@ -422,6 +422,7 @@ class Daemon:
         self._pack_info_requests = 0
         self._pack_info_wall_s = -math.inf
         self._pack_info_seen = False
+        self._pack_info_refused = False
         self.mode: int | None = None
         self.armed = False
         self.link_up = False
@@ -715,9 +716,10 @@ class Daemon:
                 self._vehicle_heartbeat(item)
         elif isinstance(item, CommandAck):
             self.commands.on_ack(item)
-            if (item.command == CMD_REQUEST_MESSAGE and not item.accepted
-                    and self._pack_info_requests < PACK_INFO_REQUESTS):
-                self._pack_info_requests = PACK_INFO_REQUESTS  # it has no gauge to ask
+            if (item.command == CMD_REQUEST_MESSAGE and item.refused
+                    and not self._pack_info_refused):
+                # it has no gauge to ask ("not now" and "in progress" are asked again)
+                self._pack_info_refused = True
                 log.warning("the vehicle has no smart battery report: the plan keeps the "
                             "label's capacity", extra={"result": item.result})
                 self.statustext("no smart battery report: planning on the label",
@@ -740,7 +742,8 @@ class Daemon:
             # a rebooted autopilot is back at its default stream intervals: ask again, with
             # a fresh budget of re-requests for the new boot
             self._rate_requests = 0
-            self._pack_info_requests, self._pack_info_seen = 0, False
+            self._pack_info_requests = 0
+            self._pack_info_seen = self._pack_info_refused = False
             if self.link is not None:
                 self.request_streams()
         return False
@@ -786,9 +789,10 @@ class Daemon:
 
     def _request_pack_info(self) -> None:
         """Ask for SMART_BATTERY_INFO, when the mission trusts a smart battery, until a
-        report comes: at most PACK_INFO_REQUESTS times, PACK_INFO_RETRY_S apart."""
+        report comes or the vehicle refuses: at most PACK_INFO_REQUESTS times,
+        PACK_INFO_RETRY_S apart."""
         if (self.engine.mission.battery.smart_capacity_std_fraction is None
-                or self._pack_info_seen or not self.link_up
+                or self._pack_info_seen or self._pack_info_refused or not self.link_up
                 or self._pack_info_requests >= PACK_INFO_REQUESTS):
             return
         now = time.monotonic()

@@ -381,10 +381,11 @@ class BatteryEstimator:
             if mah is not None and math.isfinite(mah):
                 self._mah = mah
             last = self._last_counter_j
+            went_back = self._energy_counter_back(counter)
             self._last_counter_j = counter
             if last is None:
                 return 0.0
-            if counter < last - max(100.0, 0.01 * p.capacity_j):
+            if went_back:
                 # reboot: the counter restarted; continue from where we were
                 self._resets += 1
                 self._p[0, 0] += p.reset_soc_std**2
@@ -392,11 +393,11 @@ class BatteryEstimator:
             return max(counter - last, 0.0)
         if mah is not None and math.isfinite(mah) and rec.voltage_v is not None:
             last_mah = self._mah
+            went_back = self._mah_counter_back(mah)
             self._mah = mah
             if last_mah is None:
                 return 0.0
-            nominal_mah = p.capacity_j / (3.6 * p.ocv_v(0.5))
-            if mah < last_mah - max(10.0, 0.01 * nominal_mah):
+            if went_back:
                 self._resets += 1
                 self._p[0, 0] += p.reset_soc_std**2
                 return 0.0
@@ -534,16 +535,30 @@ class BatteryEstimator:
         est._restored = True
         return est
 
+    def _energy_counter_back(self, counter_j: float) -> bool:
+        """The energy counter fell below its last value by more than its jitter (a reboot)."""
+        last = self._last_counter_j
+        return last is not None and counter_j < last - max(100.0, 0.01 * self.params.capacity_j)
+
+    def _mah_counter_back(self, mah: float) -> bool:
+        """The same for the mAh counter (a reboot, or a fuel gauge that re-learnt the pack:
+        either way the counting goes on from where it was, with the state of charge less
+        sure)."""
+        p = self.params
+        nominal_mah = p.capacity_j / (3.6 * p.ocv_v(0.5))
+        return self._mah is not None and mah < self._mah - max(10.0, 0.01 * nominal_mah)
+
     def _same_flight(self, rec: BatteryRecord) -> bool:
         """Whether the first record after a restore continues the checkpoint's flight: the
         vehicle clock and the energy counter have not gone back (else the autopilot
-        rebooted, most likely for a new flight on another pack)."""
+        rebooted, most likely for a new flight on another pack). The mAh counter is no
+        sign of it: a fuel gauge's (full-charge less remaining) goes back when the gauge
+        re-learns the pack."""
         if self._t is not None and rec.t_s < self._t:
             return False
         counter = rec.energy_consumed_j
-        last = self._last_counter_j
-        return not (counter is not None and math.isfinite(counter) and last is not None
-                    and counter < last - max(100.0, 0.01 * self.params.capacity_j))
+        return not (counter is not None and math.isfinite(counter)
+                    and self._energy_counter_back(counter))
 
     def _state(self, t_s: float, current_a: float, used_v: bool) -> BatteryState:
         p = self.params

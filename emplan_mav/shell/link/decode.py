@@ -67,6 +67,17 @@ class CommandAck:
     def accepted(self) -> bool:
         return self.result == 0  # MAV_RESULT_ACCEPTED
 
+    @property
+    def in_progress(self) -> bool:
+        """MAV_RESULT_IN_PROGRESS: the final acknowledgement follows."""
+        return self.result == 5
+
+    @property
+    def refused(self) -> bool:
+        """DENIED, UNSUPPORTED or FAILED: asking again will not help, where
+        TEMPORARILY_REJECTED and CANCELLED say "not now" and may."""
+        return self.result in (2, 3, 4)
+
 
 @dataclass(frozen=True, slots=True)
 class ParamValue:
