@@ -155,6 +155,8 @@ class Bridge:
         self.sensed_current_a = 0.0
         self.sensed_mah = 0.0
         self.sensed_wh = 0.0
+        #: a smart battery's gauge counts in the pack: an autopilot reboot does not reset it
+        self.gauge_mah = 0.0
         self.failsafe = False
         self._low_since_s: float | None = None
         #: simulated time of the last (re)boot: ``time_boot_ms`` counts from here
@@ -273,6 +275,7 @@ class Bridge:
             v, i = self.faults.battery_reading(self.t_s, v, i)
         self.sensed_voltage_v, self.sensed_current_a = v, i
         self.sensed_mah += i * TICK_S / 3.6
+        self.gauge_mah += i * TICK_S / 3.6
         self.sensed_wh += v * i * TICK_S / 3600.0
 
     def telemetry(self) -> Telemetry:
@@ -291,7 +294,7 @@ class Bridge:
             # the gauge's full-charge capacity less its remaining capacity (whole mAh), and
             # the percentage is of the gauge's capacity
             full_mah = sc.battery.gauge_capacity_full_mah
-            left_mah = max(0, int(full_mah * sc.battery_soc0 - self.sensed_mah))
+            left_mah = max(0, int(full_mah * sc.battery_soc0 - self.gauge_mah))
             consumed_mah, consumed_wh = max(0.0, full_mah - left_mah), None
             remaining_pct = 100.0 * left_mah / full_mah
         return Telemetry(

@@ -312,6 +312,21 @@ def test_reboot_restarts_the_clock_counters_and_streams() -> None:
     assert b.faults.stats.reboots == 1
 
 
+def test_a_smart_batterys_gauge_counts_on_through_a_reboot() -> None:
+    """The autopilot's counters restart, the pack's fuel gauge does not: after a reboot a
+    smart battery's consumed charge (full-charge less remaining) goes on from where it was."""
+    sc = load_scenario("default")
+    b, cap = _bridge({"reboots": [{"at_s": 20.0, "down_s": 3.0}]},
+                     battery=replace(sc.battery, smart=True))
+    b.run_for(30.0)
+    bat = [(t, m) for t, m in _messages(cap) if m.name == "BATTERY_STATUS"]
+    before = [m for t, m in bat if t < 20][-1].get("current_consumed")
+    after = next(m for t, m in bat if t > 23).get("current_consumed")
+    assert before > 20
+    assert 0 <= after - before <= 10  # 3 s down at about 7 A: 6 mAh more, not 0 again
+    assert {m.get("energy_consumed") for _, m in bat} == {-1}
+
+
 def test_reboot_can_come_back_in_another_mode() -> None:
     b, cap = _bridge({"reboots": [{"at_s": 2.0, "down_s": 1.0, "mode": "MANUAL"}]},
                      initial_mode="GUIDED")

@@ -291,7 +291,7 @@ def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
         bs = [m for m in client.advance(30.0) if m.get_type() == "BATTERY_STATUS"]
         assert len(bs) > 20
         assert {m.energy_consumed for m in bs} == {-1}
-        sensed = client.bridge.sensed_mah
+        sensed = client.bridge.gauge_mah
         assert 30 < sensed < 150  # the aircraft is really flying on it (about 6 A)
         left_mah = int(full_mah * 0.9 - sensed)
         assert bs[-1].current_consumed == pytest.approx(full_mah - left_mah, abs=2.0)
