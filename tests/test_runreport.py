@@ -8,6 +8,7 @@ import csv
 import dataclasses
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -129,6 +130,32 @@ def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
     assert t["value_ratio_median_where_oracle_completes"] == pytest.approx(0.7)
     assert t["value_ratio_worst_where_oracle_completes"] == pytest.approx(0.5)
     assert t["crashes"] == [{"scenario": "x.yaml", "seed": 3, "error": "exit 1"}]
+    assert t["baselines"] == {}
+
+
+def test_campaign_table_gives_each_baseline_its_own_figures() -> None:
+    from emplan_mav.shell.campaign import tabulate
+
+    def run(static: dict[str, Any], greedy: dict[str, Any] | None = None) -> dict[str, Any]:
+        b = {"static": static} | ({} if greedy is None else {"greedy": greedy})
+        return {"crashed": False, "completed": False, "value_ratio": 0.5,
+                "reserve_violated": False, "flight_time_s": 540.0, "baselines": b}
+
+    t = tabulate([
+        run({"completed": True, "reserve_violated": True, "value_ratio": 0.9,
+             "flight_time_s": 600.0},
+            {"completed": True, "reserve_violated": False, "value_ratio": 0.7}),
+        run({"completed": True, "reserve_violated": False, "value_ratio": 0.8,
+             "flight_time_s": 660.0}),
+        {"crashed": True, "scenario": "x.yaml", "seed": 3, "error": "exit 1"},
+    ])
+    assert t["reserve_violations"] == 0
+    assert t["baselines"]["static"] == pytest.approx({
+        "runs": 2, "completion_rate": 1.0, "reserve_violations": 1, "value_ratio_median": 0.85,
+        "value_ratio_worst": 0.8})
+    assert t["baselines"]["greedy"]["runs"] == 1
+    assert t["baselines"]["greedy"]["reserve_violations"] == 0
+    assert t["extension_vs_static_min_median"] == pytest.approx(-1.5)
 
 
 def test_campaign_seeds_extend_without_repeating() -> None:

@@ -82,6 +82,23 @@ def _median(xs: list[float]) -> float | None:
     return statistics.median(xs) if xs else None
 
 
+def _baselines(ok: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per baseline policy: its flights, completion, reserve violations and value ratio."""
+    out: dict[str, dict[str, Any]] = {}
+    names = sorted({name for r in ok for name in r.get("baselines", {})})
+    for name in names:
+        flown = [r["baselines"][name] for r in ok if name in r.get("baselines", {})]
+        ratios = [b["value_ratio"] for b in flown if b.get("value_ratio") is not None]
+        out[name] = {
+            "runs": len(flown),
+            "completion_rate": sum(1 for b in flown if b.get("completed")) / len(flown),
+            "reserve_violations": sum(1 for b in flown if b.get("reserve_violated")),
+            "value_ratio_median": _median(ratios),
+            "value_ratio_worst": min(ratios) if ratios else None,
+        }
+    return out
+
+
 def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
     """The campaign's figures over all runs (crashed runs count as failures)."""
     n = len(results)
@@ -102,8 +119,6 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "crashed": n - len(ok),
         "completion_rate": sum(1 for r in ok if r.get("completed")) / n if n else None,
         "reserve_violations": sum(1 for r in ok if r.get("reserve_violated")),
-        "static_reserve_violations": sum(
-            1 for r in ok if r.get("baselines", {}).get("static", {}).get("reserve_violated")),
         "value_ratio_median": _median(ratios),
         "value_ratio_worst": min(ratios) if ratios else None,
         "oracle_completes": len(feasible),
@@ -112,6 +127,8 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "extension_vs_static_min_median": _median(ext),
         "crosstrack_rms_m_median": _median(xt),
         "crosstrack_rms_m_worst": max(xt) if xt else None,
+        # the baselines flown beside the planner, on the same scenarios and seeds
+        "baselines": _baselines(ok),
         "crashes": [{"scenario": r["scenario"], "seed": r["seed"], "error": r.get("error")}
                     for r in results if r.get("crashed")],
         # runs whose guidance came late (an overloaded machine): their figures measured the
@@ -222,8 +239,11 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(table) + "\n")
     else:
         for k, v in table.items():
-            if k not in ("crashes", "late_guidance"):
+            if k not in ("crashes", "late_guidance", "baselines"):
                 sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
+        for name, b in table["baselines"].items():
+            sys.stdout.write(f"baseline {name}: " + ", ".join(
+                f"{k} {v if v is not None else '–'}" for k, v in b.items()) + "\n")
         for c in table["crashes"]:
             sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
         for c in table["late_guidance"]:
