@@ -8,23 +8,18 @@ import math
 from pathlib import Path
 
 import pytest
+from mission_helpers import trusting_a_smart_battery
 
 from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.daemon import CMD_REQUEST_MESSAGE, PACK_INFO_REQUESTS, Daemon
 from emplan_mav.shell.link.decode import CommandAck, VehicleRebooted
 from emplan_mav.shell.missionfile import load_mission, read_mission_text
 
-REPO = Path(__file__).resolve().parents[1]
-SHORT = REPO / "missions" / "agriculture-short.yaml"
 NO_GAUGE = "the vehicle has no smart battery report"
 
 
 def _daemon(tmp_path: Path) -> Daemon:
-    text = SHORT.read_text()
-    assert "  reserve_fraction: 0.20\n" in text
-    path = tmp_path / "smart.yaml"
-    path.write_text(text.replace("  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n"
-                                 "  smart_battery: {capacity_std_fraction: 0.02}\n"))
+    path = trusting_a_smart_battery(tmp_path / "smart.yaml")
     cfg = DaemonConfig(connection="udpin:127.0.0.1:0", mission=path, state_dir=tmp_path,
                        control_socket=tmp_path / "c.sock")
     d = Daemon(cfg, load_mission(path), read_mission_text(path))

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from mission_helpers import trusting_a_smart_battery
 
 from emplan_mav.core.mission import MissionError, parse_mission
 from emplan_mav.core.mission.model import EndKind, PathKind, PlannerMode, PublishKind
@@ -150,11 +151,7 @@ def test_cli_check_shows_the_margin_a_smart_battery_leaves(tmp_path: Path) -> No
     """The same mission on a smart battery trusted to ±2 %: until it reports, the label's
     8 % stands (the warning), and once it has, the capacity's σ is the two combined,
     (0.08⁻² + 0.02⁻²)^(-1/2) = 1.94 %: 2.326 · 1.94 % · 23.7 Wh = 1.1 Wh, and the plan fits."""
-    text = (REPO / "missions" / "agriculture-short.yaml").read_text()
-    assert "  reserve_fraction: 0.20\n" in text
-    path = tmp_path / "smart.yaml"
-    path.write_text(text.replace("  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n"
-                                 "  smart_battery: {capacity_std_fraction: 0.02}\n"))
+    path = trusting_a_smart_battery(tmp_path / "smart.yaml")
     r = _cli("check", str(path))
     assert r.returncode == 0, r.stderr
     assert "warning: at its confidence the planner keeps 4.4 Wh" in r.stdout

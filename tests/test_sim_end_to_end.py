@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mission_helpers import trusting_a_smart_battery
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -186,11 +187,8 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     assert rows
     assert all(std < 0.021 and abs(g - gauge) < 0.01 for g, std in rows), rows[:3]
 
-    trusting = tmp_path / "trusting.yaml"  # the mission trusts a gauge the pack lacks
-    text = short.read_text()
-    assert "  reserve_fraction: 0.20\n" in text
-    trusting.write_text(text.replace("  reserve_fraction: 0.20\n", "  reserve_fraction: 0.20\n"
-                                     "  smart_battery: {capacity_std_fraction: 0.02}\n"))
+    # the mission trusts a gauge the pack lacks
+    trusting = trusting_a_smart_battery(tmp_path / "trusting.yaml")
     _short_flight(tmp_path / "plain", trusting)
     log = (tmp_path / "plain" / "mpc" / "daemon.log").read_text()
     assert "command refused by the vehicle" in log

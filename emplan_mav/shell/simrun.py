@@ -39,6 +39,10 @@ from typing import IO, Any
 import yaml
 
 from emplan_mav.core.mission import Mission, MissionError
+from emplan_mav.core.mission.model import (
+    CAPACITY_STD_FRACTION_RANGE,
+    SMART_CAPACITY_STD_FRACTION_RANGE,
+)
 from emplan_mav.shell.missionfile import load_mission
 from emplan_mav.shell.runreport import FlightLogs, summarize_runs, write_report
 
@@ -328,7 +332,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         return 2
     measured = args.pack_measured if args.smart_battery is None else args.smart_battery
     if measured is not None:
-        lo, hi = (0.0, 0.5) if args.smart_battery is None else (0.001, 0.2)
+        lo, hi = (CAPACITY_STD_FRACTION_RANGE if args.smart_battery is None
+                  else SMART_CAPACITY_STD_FRACTION_RANGE)
         if not lo <= measured <= hi:
             flag = "--pack-measured" if args.smart_battery is None else "--smart-battery"
             sys.stderr.write(f"error: {flag} expects a fraction in [{lo:g}, {hi:g}]\n")

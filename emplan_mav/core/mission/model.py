@@ -67,6 +67,12 @@ class EquivalentCircuit:
     ocv_cell_v: tuple[float, ...] = ()
 
 
+#: the accepted range of ``battery.capacity_std_fraction`` (the label's 1-sigma doubt) and
+#: of ``battery.smart_battery.capacity_std_fraction`` (a fuel gauge's)
+CAPACITY_STD_FRACTION_RANGE = (0.0, 0.5)
+SMART_CAPACITY_STD_FRACTION_RANGE = (0.001, 0.2)
+
+
 @dataclass(frozen=True, slots=True)
 class BatterySpec:
     capacity_wh: float

@@ -23,6 +23,8 @@ import yaml
 
 from emplan_mav.core.mission.errors import MissionError
 from emplan_mav.core.mission.model import (
+    CAPACITY_STD_FRACTION_RANGE,
+    SMART_CAPACITY_STD_FRACTION_RANGE,
     BatterySpec,
     Bound,
     EndKind,
@@ -417,13 +419,15 @@ def _battery(n: _Node) -> BatterySpec:
         circuit = EquivalentCircuit(r_internal_ohm=c.req("r_internal_ohm").float_(min=0.0, max=5.0),
                                     rc_pairs=tuple(pairs), ocv_soc=soc, ocv_cell_v=ocv)
         c.done()
-    std_frac = _opt_float(n, "capacity_std_fraction", 0.05, min=0.0, max=0.5)
+    lo, hi = CAPACITY_STD_FRACTION_RANGE
+    std_frac = _opt_float(n, "capacity_std_fraction", 0.05, min=lo, max=hi)
     floor_node = n.get("capacity_min_fraction")
     floor = None if floor_node is None else floor_node.float_(min=0.5, max=1.0)
     smart = n.get("smart_battery")
     smart_std: float | None = None
     if smart is not None:
-        smart_std = smart.req("capacity_std_fraction").float_(min=0.001, max=0.2)
+        lo, hi = SMART_CAPACITY_STD_FRACTION_RANGE
+        smart_std = smart.req("capacity_std_fraction").float_(min=lo, max=hi)
         smart.done()
     n.done()
     return BatterySpec(capacity_wh=wh, cell_count=cells, cutoff_v=cutoff, reserve_wh=reserve_wh,
