@@ -113,12 +113,15 @@ def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
     from emplan_mav.shell.campaign import tabulate
 
     runs = [
-        {"crashed": False, "completed": True, "value_ratio": 0.9, "oracle_completes": True,
-         "reserve_violated": False, "crosstrack_rms_m": 0.5},
-        {"crashed": False, "completed": False, "value_ratio": 1.2, "oracle_completes": False,
-         "reserve_violated": False, "crosstrack_rms_m": 1.5},
-        {"crashed": False, "completed": True, "value_ratio": 0.5, "oracle_completes": True,
-         "reserve_violated": True, "crosstrack_rms_m": 0.7},
+        {"scenario": "x.yaml", "seed": 1, "crashed": False, "completed": True,
+         "value_ratio": 0.9, "oracle_completes": True, "reserve_violated": False,
+         "crosstrack_rms_m": 0.5},
+        {"scenario": "x.yaml", "seed": 2, "crashed": False, "completed": False,
+         "value_ratio": 1.2, "oracle_completes": False, "reserve_violated": False,
+         "crosstrack_rms_m": 1.5},
+        {"scenario": "x.yaml", "seed": 4, "crashed": False, "completed": True,
+         "value_ratio": 0.5, "oracle_completes": True, "reserve_violated": True,
+         "crosstrack_rms_m": 0.7},
         {"crashed": True, "scenario": "x.yaml", "seed": 3, "error": "exit 1"},
     ]
     t = tabulate(runs)
@@ -138,8 +141,9 @@ def test_campaign_table_gives_each_baseline_its_own_figures() -> None:
 
     def run(static: dict[str, Any], greedy: dict[str, Any] | None = None) -> dict[str, Any]:
         b = {"static": static} | ({} if greedy is None else {"greedy": greedy})
-        return {"crashed": False, "completed": False, "value_ratio": 0.5,
-                "reserve_violated": False, "flight_time_s": 540.0, "baselines": b}
+        return {"scenario": "x.yaml", "seed": 1 if greedy else 2, "crashed": False,
+                "completed": False, "value_ratio": 0.5, "reserve_violated": False,
+                "flight_time_s": 540.0, "baselines": b}
 
     t = tabulate([
         run({"completed": True, "reserve_violated": True, "value_ratio": 0.9,
@@ -156,6 +160,86 @@ def test_campaign_table_gives_each_baseline_its_own_figures() -> None:
     assert t["baselines"]["greedy"]["runs"] == 1
     assert t["baselines"]["greedy"]["reserve_violations"] == 0
     assert t["extension_vs_static_min_median"] == pytest.approx(-1.5)
+
+
+def _flown(scenario: str, seed: int, *, left_wh: float, ratio: float | None,
+           completed: bool = True, mission: str = "agriculture-short") -> dict[str, Any]:
+    """A run record as ``run_one`` returns it (the summary's figures that the table reads)."""
+    return {"scenario": f"/abs/sim/scenarios/{scenario}.yaml", "seed": seed,
+            "out_dir": f"/abs/runs/{scenario}-seed{seed}", "crashed": False, "exit": 0,
+            "mission": mission, "completed": completed, "reserve_left_wh": left_wh,
+            "reserve_required_wh": 4.74, "reserve_violated": left_wh < 4.74,
+            "value_ratio": ratio, "oracle_completes": True, "crosstrack_rms_m": 0.5}
+
+
+def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
+    """What every campaign's closing note needs: the planner's figures scenario by scenario,
+    with how close each came to the reserve (negative: into it)."""
+    from emplan_mav.shell.campaign import tabulate
+
+    t = tabulate([
+        _flown("calm", 1, left_wh=6.4, ratio=0.46, completed=False),
+        _flown("calm", 2, left_wh=6.0, ratio=0.50),
+        _flown("w8", 1, left_wh=4.5, ratio=1.1),
+        {"crashed": True, "scenario": "/abs/sim/scenarios/w8.yaml", "seed": 2,
+         "error": "timed out"},
+    ])
+    calm, w8 = t["scenarios"]["calm"], t["scenarios"]["w8"]
+    assert list(t["scenarios"]) == ["calm", "w8"]
+    assert calm == pytest.approx({
+        "runs": 2, "crashed": 0, "completion_rate": 0.5, "reserve_violations": 0,
+        "value_ratio_median": 0.48, "value_ratio_worst": 0.46,
+        "reserve_margin_min_wh": 6.0 - 4.74, "crosstrack_rms_m_median": 0.5})
+    assert (w8["runs"], w8["crashed"], w8["completion_rate"]) == (2, 1, 0.5)
+    assert w8["reserve_violations"] == 1
+    assert w8["reserve_margin_min_wh"] == pytest.approx(4.5 - 4.74)
+    assert t["completion_rate"] == pytest.approx(0.5)  # the crash counts as not completed
+
+
+def _part(folder: Path, runs: list[dict[str, Any]]) -> str:
+    """A campaign folder as ``emplan-mav campaign`` leaves it."""
+    import json
+
+    from emplan_mav.shell.campaign import tabulate
+
+    folder.mkdir()
+    (folder / "campaign.json").write_text(json.dumps({"table": tabulate(runs), "runs": runs}))
+    return str(folder)
+
+
+def test_a_campaign_flown_in_parts_tabulates_as_one(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--first-seed`` splits a campaign between machines or sessions; ``--tabulate`` gives
+    the one table over its parts, flying nothing, and refuses parts that do not add up."""
+    import json
+
+    from emplan_mav.shell.campaign import run, tabulate
+
+    first = [_flown("calm", 1, left_wh=6.4, ratio=0.46), _flown("w8", 1, left_wh=4.5,
+                                                                 ratio=1.1)]
+    more = [_flown("calm", 2, left_wh=6.0, ratio=0.50), _flown("w8", 2, left_wh=5.0,
+                                                                ratio=0.9)]
+    a, b = _part(tmp_path / "a", first), _part(tmp_path / "b", more)
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    monkeypatch.chdir(tmp_path)
+    assert run(parser.parse_args(["--tabulate", a, b, "--json"])) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert table == json.loads(json.dumps(tabulate(first + more)))
+    assert (table["runs"], table["reserve_violations"]) == (4, 1)
+    assert table["scenarios"]["w8"]["value_ratio_median"] == pytest.approx(1.0)
+    assert not (tmp_path / "runs").exists()  # nothing flown into the default --out
+
+    again = _part(tmp_path / "again", [_flown("w8", 2, left_wh=5.1, ratio=0.8)])
+    with pytest.raises(SystemExit, match=r"again/campaign.json: w8 seed 2 was flown in .*b/"):
+        run(parser.parse_args(["--tabulate", a, b, again]))
+    other = _part(tmp_path / "other", [_flown("w8", 3, left_wh=5.1, ratio=0.8,
+                                               mission="agriculture-survey")])
+    with pytest.raises(SystemExit, match="different missions: agriculture-short"):
+        run(parser.parse_args(["--tabulate", a, other]))
+    with pytest.raises(SystemExit, match=r"unfinished/campaign.json: not a finished campaign"):
+        run(parser.parse_args(["--tabulate", a, str(tmp_path / "unfinished")]))
 
 
 def test_campaign_seeds_extend_without_repeating() -> None:

@@ -82,20 +82,43 @@ def _median(xs: list[float]) -> float | None:
     return statistics.median(xs) if xs else None
 
 
+def _figures(flown: list[dict[str, Any]]) -> dict[str, Any]:
+    """Completion, reserve violations and value ratio of some flights of one policy (a
+    crash record counts as a flight that did not complete)."""
+    ratios = [r["value_ratio"] for r in flown if r.get("value_ratio") is not None]
+    return {
+        "runs": len(flown),
+        "completion_rate": sum(1 for r in flown if r.get("completed")) / len(flown)
+        if flown else None,
+        "reserve_violations": sum(1 for r in flown if r.get("reserve_violated")),
+        "value_ratio_median": _median(ratios),
+        "value_ratio_worst": min(ratios) if ratios else None,
+    }
+
+
 def _baselines(ok: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per baseline policy: its flights, completion, reserve violations and value ratio."""
-    out: dict[str, dict[str, Any]] = {}
     names = sorted({name for r in ok for name in r.get("baselines", {})})
-    for name in names:
-        flown = [r["baselines"][name] for r in ok if name in r.get("baselines", {})]
-        ratios = [b["value_ratio"] for b in flown if b.get("value_ratio") is not None]
-        out[name] = {
-            "runs": len(flown),
-            "completion_rate": sum(1 for b in flown if b.get("completed")) / len(flown),
-            "reserve_violations": sum(1 for b in flown if b.get("reserve_violated")),
-            "value_ratio_median": _median(ratios),
-            "value_ratio_worst": min(ratios) if ratios else None,
-        }
+    return {name: _figures([r["baselines"][name] for r in ok
+                            if name in r.get("baselines", {})])
+            for name in names}
+
+
+def _by_scenario(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per scenario (its file's stem): the planner's figures, its closest approach to the
+    reserve (true energy left less the reserve, Wh; negative is a violation) and its
+    cross-track error. Crashed runs count in ``runs`` and ``crashed``."""
+    out: dict[str, dict[str, Any]] = {}
+    for name in sorted({Path(r["scenario"]).stem for r in results}):
+        mine = [r for r in results if Path(r["scenario"]).stem == name]
+        ok = [r for r in mine if not r.get("crashed")]
+        margins = [r["reserve_left_wh"] - r["reserve_required_wh"] for r in ok
+                   if r.get("reserve_left_wh") is not None
+                   and r.get("reserve_required_wh") is not None]
+        xt = [r["crosstrack_rms_m"] for r in ok if r.get("crosstrack_rms_m") is not None]
+        out[name] = {**_figures(mine), "crashed": len(mine) - len(ok),
+                     "reserve_margin_min_wh": min(margins) if margins else None,
+                     "crosstrack_rms_m_median": _median(xt)}
     return out
 
 
@@ -103,7 +126,7 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
     """The campaign's figures over all runs (crashed runs count as failures)."""
     n = len(results)
     ok = [r for r in results if not r.get("crashed")]
-    ratios = [r["value_ratio"] for r in ok if r.get("value_ratio") is not None]
+    mine = _figures(results)
     # where even the clairvoyant plan cannot fly the whole mission with the reserve kept,
     # its value is no upper bound: those runs are counted apart
     feasible = [r["value_ratio"] for r in ok
@@ -117,10 +140,10 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "runs": n,
         "crashed": n - len(ok),
-        "completion_rate": sum(1 for r in ok if r.get("completed")) / n if n else None,
-        "reserve_violations": sum(1 for r in ok if r.get("reserve_violated")),
-        "value_ratio_median": _median(ratios),
-        "value_ratio_worst": min(ratios) if ratios else None,
+        "completion_rate": mine["completion_rate"],
+        "reserve_violations": mine["reserve_violations"],
+        "value_ratio_median": mine["value_ratio_median"],
+        "value_ratio_worst": mine["value_ratio_worst"],
         "oracle_completes": len(feasible),
         "value_ratio_median_where_oracle_completes": _median(feasible),
         "value_ratio_worst_where_oracle_completes": min(feasible) if feasible else None,
@@ -129,6 +152,7 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "crosstrack_rms_m_worst": max(xt) if xt else None,
         # the baselines flown beside the planner, on the same scenarios and seeds
         "baselines": _baselines(ok),
+        "scenarios": _by_scenario(results),
         "crashes": [{"scenario": r["scenario"], "seed": r["seed"], "error": r.get("error")}
                     for r in results if r.get("crashed")],
         # runs whose guidance came late (an overloaded machine): their figures measured the
@@ -200,6 +224,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="every run's pack a smart battery reporting it to ±STD (see "
                              "emplan-mav sim --smart-battery)")
+    parser.add_argument("--tabulate", nargs="+", metavar="DIR",
+                        help="fly nothing: one table over campaigns already flown (their "
+                             "DIR/campaign.json), e.g. the parts of one split by --first-seed")
     parser.add_argument("--json", action="store_true")
 
 
@@ -220,7 +247,60 @@ def run_specs(args: argparse.Namespace) -> list[RunSpec]:
             for seed in range(args.first_seed, args.first_seed + args.seeds)]
 
 
+def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
+    """The runs of campaigns already flown, from each folder's ``campaign.json``, as one
+    list. Refuses (SystemExit, naming the file) a folder without one, a scenario and seed
+    flown twice (it would count twice) and runs of different missions."""
+    runs: list[dict[str, Any]] = []
+    seen: dict[tuple[str, int], str] = {}
+    missions: dict[str, str] = {}
+    for d in dirs:
+        path = Path(d) / "campaign.json"
+        try:
+            part = json.loads(path.read_text())["runs"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
+                             f"campaign ({type(exc).__name__}: {exc})") from None
+        for r in part:
+            key = (Path(r["scenario"]).stem, int(r["seed"]))
+            if key in seen:
+                raise SystemExit(f"emplan-mav campaign --tabulate: {path}: {key[0]} seed "
+                                 f"{key[1]} was flown in {seen[key]} too")
+            seen[key] = str(path)
+            if r.get("mission") is not None:
+                missions.setdefault(r["mission"], str(path))
+            runs.append(r)
+    if len(missions) > 1:
+        raise SystemExit("emplan-mav campaign --tabulate: the campaigns flew different "
+                         "missions: " + ", ".join(f"{m} ({p})" for m, p in missions.items()))
+    return runs
+
+
+def _write_table(table: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(table) + "\n")
+        return
+    for k, v in table.items():
+        if k not in ("crashes", "late_guidance", "baselines", "scenarios"):
+            sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
+    for name, b in table["baselines"].items():
+        sys.stdout.write(f"baseline {name}: " + ", ".join(
+            f"{k} {v if v is not None else '–'}" for k, v in b.items()) + "\n")
+    for name, f in table["scenarios"].items():
+        sys.stdout.write(f"scenario {name}: " + ", ".join(
+            f"{k} {v if v is not None else '–'}" for k, v in f.items()) + "\n")
+    for c in table["crashes"]:
+        sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
+    for c in table["late_guidance"]:
+        sys.stdout.write(f"late guidance (machine overloaded?): {c['scenario']} seed "
+                         f"{c['seed']}: setpoints up to {c['setpoint_age_max_s']:.2f} s old\n")
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.tabulate:
+        table = tabulate(flown_runs(args.tabulate))
+        _write_table(table, args.json)
+        return 0 if table["crashed"] == 0 else 1
     specs = run_specs(args)
 
     def progress(r: dict[str, Any]) -> None:
@@ -235,19 +315,5 @@ def run(args: argparse.Namespace) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "campaign.json").write_text(
         json.dumps({"table": table, "runs": results}, indent=2) + "\n")
-    if args.json:
-        sys.stdout.write(json.dumps(table) + "\n")
-    else:
-        for k, v in table.items():
-            if k not in ("crashes", "late_guidance", "baselines"):
-                sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
-        for name, b in table["baselines"].items():
-            sys.stdout.write(f"baseline {name}: " + ", ".join(
-                f"{k} {v if v is not None else '–'}" for k, v in b.items()) + "\n")
-        for c in table["crashes"]:
-            sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
-        for c in table["late_guidance"]:
-            sys.stdout.write(f"late guidance (machine overloaded?): {c['scenario']} seed "
-                             f"{c['seed']}: setpoints up to {c['setpoint_age_max_s']:.2f} s "
-                             "old\n")
+    _write_table(table, args.json)
     return 0 if table["crashed"] == 0 else 1
