@@ -240,6 +240,10 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
         run(parser.parse_args(["--tabulate", a, other]))
     with pytest.raises(SystemExit, match=r"unfinished/campaign.json: not a finished campaign"):
         run(parser.parse_args(["--tabulate", a, str(tmp_path / "unfinished")]))
+    (tmp_path / "garbled").mkdir()
+    (tmp_path / "garbled" / "campaign.json").write_text('{"runs": [{"seed": 1}]}')
+    with pytest.raises(SystemExit, match=r"garbled/campaign.json: not a finished campaign"):
+        run(parser.parse_args(["--tabulate", str(tmp_path / "garbled")]))
 
 
 def test_campaign_seeds_extend_without_repeating() -> None:

@@ -258,11 +258,11 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
         path = Path(d) / "campaign.json"
         try:
             part = json.loads(path.read_text())["runs"]
-        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            keys = [(Path(r["scenario"]).stem, int(r["seed"])) for r in part]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
                              f"campaign ({type(exc).__name__}: {exc})") from None
-        for r in part:
-            key = (Path(r["scenario"]).stem, int(r["seed"]))
+        for key, r in zip(keys, part, strict=True):
             if key in seen:
                 raise SystemExit(f"emplan-mav campaign --tabulate: {path}: {key[0]} seed "
                                  f"{key[1]} was flown in {seen[key]} too")
