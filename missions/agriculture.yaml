@@ -21,6 +21,11 @@ battery:
   cell_count: 4
   cutoff_v: 13.2
   reserve_fraction: 0.20
+  # no capacity_std_fraction: the label is trusted to ±5 % (the default), and the planner
+  # keeps the reserve at 0.95 against that. A fleet whose packs spread ±10 % around their
+  # label should declare capacity_std_fraction: 0.08 and plan at confidence 0.99, as
+  # agriculture-short does: flown as written on 90 % packs in 8 m/s of wind, this mission
+  # ended inside the reserve on 3 of 8 flights (docs/campaigns.md, "The full mission")
   equivalent_circuit:
     r_internal_ohm: 0.045
     rc_pairs: [{r_ohm: 0.015, c_f: 2000.0}]
