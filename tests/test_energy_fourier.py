@@ -23,14 +23,24 @@ MODELS = [
 
 
 def _van_loan(a: np.ndarray, qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q by Van Loan's block exponential over a step h = dt/2^k with ‖a‖h ≤ 1, then
+    doubled k times (F(2h) = F(h)², Q(2h) = F(h) Q(h) F(h)ᵀ + Q(h), exact). Over the whole
+    dt at once the block exponential holds e^(+dt/τ) beside e^(−dt/τ): at dt = 250 s and
+    τ = 3 s that is 1e36, and its cancellation gave a reference Q of −1.6e57 on one machine."""
     n = a.shape[0]
+    k = max(0, math.ceil(math.log2(max(dt * np.linalg.norm(a, np.inf), 1.0))))
+    h = dt / 2**k
     m = np.zeros((2 * n, 2 * n))
     m[:n, :n] = -a
     m[:n, n:] = qc
     m[n:, n:] = a.T
-    e = expm(m * dt)
+    e = expm(m * h)
     f = e[n:, n:].T
-    return f, f @ e[:n, n:]
+    q = f @ e[:n, n:]
+    for _ in range(k):
+        q = f @ q @ f.T + q
+        f = f @ f
+    return f, q
 
 
 @pytest.mark.parametrize("params", MODELS)
