@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -198,8 +199,6 @@ def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
 
 def _part(folder: Path, runs: list[dict[str, Any]]) -> str:
     """A campaign folder as ``emplan-mav campaign`` leaves it."""
-    import json
-
     from emplan_mav.shell.campaign import tabulate
 
     folder.mkdir()
@@ -212,8 +211,6 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """``--first-seed`` splits a campaign between machines or sessions; ``--tabulate`` gives
     the one table over its parts, flying nothing, and refuses parts that do not add up."""
-    import json
-
     from emplan_mav.shell.campaign import run, tabulate
 
     first = [_flown("calm", 1, left_wh=6.4, ratio=0.46), _flown("w8", 1, left_wh=4.5,

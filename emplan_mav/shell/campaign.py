@@ -276,19 +276,22 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
     return runs
 
 
+def _shown(v: Any) -> Any:
+    return v if v is not None else "–"
+
+
 def _write_table(table: dict[str, Any], as_json: bool) -> None:
     if as_json:
         sys.stdout.write(json.dumps(table) + "\n")
         return
+    groups = {"baselines": "baseline", "scenarios": "scenario"}
     for k, v in table.items():
-        if k not in ("crashes", "late_guidance", "baselines", "scenarios"):
-            sys.stdout.write(f"{k:34s} {v if v is not None else '–'}\n")
-    for name, b in table["baselines"].items():
-        sys.stdout.write(f"baseline {name}: " + ", ".join(
-            f"{k} {v if v is not None else '–'}" for k, v in b.items()) + "\n")
-    for name, f in table["scenarios"].items():
-        sys.stdout.write(f"scenario {name}: " + ", ".join(
-            f"{k} {v if v is not None else '–'}" for k, v in f.items()) + "\n")
+        if k not in ("crashes", "late_guidance", *groups):
+            sys.stdout.write(f"{k:34s} {_shown(v)}\n")
+    for key, label in groups.items():
+        for name, figures in table[key].items():
+            sys.stdout.write(f"{label} {name}: " + ", ".join(
+                f"{k} {_shown(v)}" for k, v in figures.items()) + "\n")
     for c in table["crashes"]:
         sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
     for c in table["late_guidance"]:
