@@ -243,6 +243,75 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
         run(parser.parse_args(["--tabulate", str(tmp_path / "garbled")]))
 
 
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
+        sig: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) -> None:
+    """Ctrl-C (SIGINT) or ``kill`` (SIGTERM) while the third of four runs flies: the fourth
+    is not flown, campaign.json keeps the two finished runs and the interrupted one's
+    record (no table yet, so ``--tabulate`` refuses it), and ``--resume`` flies only what
+    is missing, the interrupted run again in a fresh folder (its old one set aside), to
+    the table of one campaign. The simulator is replaced by a stand-in that returns
+    records: this is the campaign's bookkeeping, not a flight (the SIGINT that SIGTERM
+    passes to real runs in flight is checked on flown campaigns, docs/campaigns.md)."""
+    import signal
+    import time
+
+    from emplan_mav.shell import campaign
+
+    # as in a terminal (a shell starts background jobs, perhaps CI, with SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
+
+    flown: list[tuple[str, int]] = []
+
+    def fly(spec: campaign.RunSpec) -> dict[str, Any]:
+        flown.append((Path(spec.scenario).stem, spec.seed))
+        Path(spec.out_dir).mkdir(parents=True)
+        if len(flown) == 3:  # the signal reaches the campaign while this run flies
+            os.kill(os.getpid(), getattr(signal, sig))
+            time.sleep(1.0)  # the campaign cancels what has not started meanwhile
+            return campaign._crash(spec, "exit 1: KeyboardInterrupt")
+        stem = Path(spec.scenario).stem
+        return {**_flown(stem, spec.seed, left_wh=6.0, ratio=0.5),
+                "scenario": spec.scenario, "out_dir": spec.out_dir}
+
+    monkeypatch.setattr(campaign, "run_one", fly)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sc").mkdir()
+    for name in ("a", "b"):
+        (tmp_path / "sc" / f"{name}.yaml").write_text("seed: 1\n")
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    argv = ["--mission", "m.yaml", "--scenarios", "sc/*.yaml", "--seeds", "2",
+            "--baselines", "", "--out", "camp", "--json"]
+
+    assert campaign.run(parser.parse_args(argv)) == 130
+    assert flown == [("a", 1), ("a", 2), ("b", 1)]
+    doc = json.loads((tmp_path / "camp" / "campaign.json").read_text())
+    assert "table" not in doc
+    assert [(Path(r["scenario"]).stem, r["seed"], r["crashed"]) for r in doc["runs"]] == [
+        ("a", 1, False), ("a", 2, False), ("b", 1, True)]
+    assert "the same command with --resume flies the rest" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match=r"camp/campaign.json: not a finished campaign "
+                                         r"\(interrupted after 3 runs"):
+        campaign.run(parser.parse_args(["--tabulate", "camp"]))
+    with pytest.raises(SystemExit, match="holds a campaign already"):
+        campaign.run(parser.parse_args(argv))
+    with pytest.raises(SystemExit, match=r"other settings \(speedup\)"):
+        campaign.run(parser.parse_args([*argv, "--resume", "--speedup", "20"]))
+
+    assert campaign.run(parser.parse_args([*argv, "--resume"])) == 0
+    assert flown[3:] == [("b", 1), ("b", 2)]
+    assert (tmp_path / "camp" / "b-seed1.interrupted-1").is_dir()
+    doc = json.loads((tmp_path / "camp" / "campaign.json").read_text())
+    assert [(Path(r["scenario"]).stem, r["seed"], r["crashed"]) for r in doc["runs"]] == [
+        ("a", 1, False), ("a", 2, False), ("b", 1, False), ("b", 2, False)]
+    table = json.loads(capsys.readouterr().out)
+    assert table == doc["table"] == json.loads(json.dumps(campaign.tabulate(doc["runs"])))
+    assert (table["runs"], table["crashed"]) == (4, 0)
+
+
 def test_campaign_seeds_extend_without_repeating() -> None:
     parser = argparse.ArgumentParser()
     configure(parser)
@@ -254,6 +323,26 @@ def test_campaign_seeds_extend_without_repeating() -> None:
     assert {s.seed for s in more} == {5, 6, 7, 8}
     assert len(first) == len(more) == 4 * len({s.scenario for s in first}) > 4
     assert not {s.out_dir for s in first} & {s.out_dir for s in more}
+
+
+def test_campaign_without_arguments_is_the_default_campaign(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``emplan-mav campaign`` run from the repository with no arguments flies what
+    docs/campaigns.md calls the default campaign: agriculture-short on the five campaign
+    scenarios (winds 0-8 m/s, packs at 90-110 % of label), seeds 1-20."""
+    monkeypatch.chdir(MISSION.parents[1])
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    specs = run_specs(parser.parse_args([]))
+    assert {s.mission for s in specs} == {str(MISSION)}
+    assert sorted(Path(s.scenario).stem for s in specs[::20]) == [
+        "campaign-calm-cap090", "campaign-w3-cap110", "campaign-w5-cap100",
+        "campaign-w8-cap090", "campaign-w8-cap095"]
+    assert all(Path(s.scenario).is_file() for s in specs)
+    assert len(specs) == 100
+    assert {s.seed for s in specs} == set(range(1, 21))
+    doc = (MISSION.parents[1] / "docs" / "campaigns.md").read_text()
+    assert "emplan-mav campaign --baselines '' --workers 2" in doc
 
 
 def test_a_run_whose_worker_died_is_a_crash_in_the_table(tmp_path: Path) -> None:

@@ -16,14 +16,21 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import signal
 import statistics
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+#: The default campaign (docs/campaigns.md), the evidence behind issue #8's targets: the
+#: 10-minute survey on five scenarios with winds of 0-8 m/s and packs of 90-110 % of label.
+DEFAULT_MISSION = "missions/agriculture-short.yaml"
+DEFAULT_SCENARIOS = "sim/scenarios/campaign-*.yaml"
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,15 +56,47 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
     if spec.smart_battery is not None:
         cmd += ["--smart-battery", f"{spec.smart_battery:g}"]
+    if _STOPPING.is_set():  # a worker took this run as the campaign was interrupted
+        return _crash(spec, "not flown: the campaign was interrupted")
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True) as proc:
+        with _RUNNING_LOCK:
+            _RUNNING.add(proc)
+            if _STOPPING.is_set():
+                proc.send_signal(signal.SIGINT)
+        try:
+            stdout, stderr = proc.communicate(timeout=7200)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            return _crash(spec, "timed out")
+        finally:
+            with _RUNNING_LOCK:
+                _RUNNING.discard(proc)
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
-    except subprocess.TimeoutExpired:
-        return _crash(spec, "timed out")
-    try:
-        summary: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+        summary: dict[str, Any] = json.loads(stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
-        return _crash(spec, f"exit {r.returncode}: {r.stderr.strip()[-500:]}")
-    return {**_run_id(spec), "crashed": False, "exit": r.returncode, **summary}
+        return _crash(spec, f"exit {proc.returncode}: {stderr.strip()[-500:]}")
+    return {**_run_id(spec), "crashed": False, "exit": proc.returncode, **summary}
+
+
+#: the ``emplan-mav sim`` processes this process has in flight (for SIGTERM, below), and
+#: whether the campaign is stopping (no run starts any more)
+_RUNNING: set[subprocess.Popen[str]] = set()
+_RUNNING_LOCK = threading.Lock()
+_STOPPING = threading.Event()
+
+
+def _stop_on_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM (``kill``, or a campaign in the background, where SIGINT is ignored) stops
+    a campaign as Ctrl-C does: a terminal's Ctrl-C reaches the runs in flight (they share
+    its process group), so SIGTERM passes them a SIGINT, and each stops its own SITL and
+    daemon."""
+    with _RUNNING_LOCK:
+        _STOPPING.set()
+        for proc in _RUNNING:
+            proc.send_signal(signal.SIGINT)
+    raise KeyboardInterrupt
 
 
 def _run_id(spec: RunSpec) -> dict[str, Any]:
@@ -164,21 +203,31 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _local(specs: list[RunSpec], workers: int,
-           progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+           progress: Callable[[dict[str, Any]], None]) -> None:
     # threads are enough: each run is its own set of processes
-    out: list[dict[str, Any]] = []
     with ThreadPoolExecutor(max_workers=workers) as pool:
         futures: dict[Future[dict[str, Any]], RunSpec] = {
             pool.submit(run_one, s): s for s in specs}
-        for f in as_completed(futures):
-            res = _outcome(futures[f], f)
-            progress(res)
-            out.append(res)
-    return out
+        reported: set[Future[dict[str, Any]]] = set()
+        try:
+            for f in as_completed(futures):
+                reported.add(f)
+                progress(_outcome(futures[f], f))
+        except KeyboardInterrupt:
+            # Ctrl-C reached the runs in flight too (one process group; SIGTERM passes it
+            # on): the runs not yet started are not flown, those in flight are recorded as
+            # they end
+            _STOPPING.set()
+            for f in futures:
+                f.cancel()
+            for f in as_completed([f for f in futures if not f.cancelled()]):
+                if f not in reported:
+                    progress(_outcome(futures[f], f))
+            raise
 
 
 def _dask(specs: list[RunSpec], address: str,
-          progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+          progress: Callable[[dict[str, Any]], None]) -> None:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -192,22 +241,25 @@ def _dask(specs: list[RunSpec], address: str,
     try:
         futures = client.map(run_one, specs, pure=False)
         by_key = {f.key: s for f, s in zip(futures, specs, strict=True)}
-        out = []
-        for f in dask_completed(futures):
-            res = _outcome(by_key[f.key], f)
-            progress(res)
-            out.append(res)
-        return out
+        try:
+            for f in dask_completed(futures):
+                progress(_outcome(by_key[f.key], f))
+        except KeyboardInterrupt:
+            client.cancel(futures)  # the cluster's runs stop with the campaign
+            raise
     finally:
         client.close()
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--mission", default="missions/agriculture.yaml")
-    parser.add_argument("--scenarios", default="default",
-                        help="glob of scenario files, or a bundled name (default)")
-    parser.add_argument("--seeds", type=int, default=3, metavar="N",
-                        help="seeds FIRST..FIRST+N-1 per scenario")
+    parser.add_argument("--mission", default=DEFAULT_MISSION,
+                        help=f"the mission flown (default {DEFAULT_MISSION}: with the other "
+                             "defaults, the default campaign of docs/campaigns.md)")
+    parser.add_argument("--scenarios", default=DEFAULT_SCENARIOS,
+                        help="glob of scenario files, or a bundled name such as default "
+                             f"(default {DEFAULT_SCENARIOS})")
+    parser.add_argument("--seeds", type=int, default=20, metavar="N",
+                        help="seeds FIRST..FIRST+N-1 per scenario (default 20)")
     parser.add_argument("--first-seed", type=int, default=1, metavar="FIRST",
                         help="the first seed (default 1): to extend a campaign, or split it "
                              "between machines, without flying a seed twice")
@@ -224,6 +276,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="every run's pack a smart battery reporting it to ±STD (see "
                              "emplan-mav sim --smart-battery)")
+    parser.add_argument("--resume", action="store_true",
+                        help="fly what the campaign in --out lacks (an interrupted one, or "
+                             "more seeds) and tabulate it with the runs it holds")
     parser.add_argument("--tabulate", nargs="+", metavar="DIR",
                         help="fly nothing: one table over campaigns already flown (their "
                              "DIR/campaign.json), e.g. the parts of one split by --first-seed")
@@ -257,11 +312,16 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
     for d in dirs:
         path = Path(d) / "campaign.json"
         try:
-            part = json.loads(path.read_text())["runs"]
+            doc = json.loads(path.read_text())
+            part = doc["runs"]
             keys = [(Path(r["scenario"]).stem, int(r["seed"])) for r in part]
         except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
                              f"campaign ({type(exc).__name__}: {exc})") from None
+        if "table" not in doc:
+            raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
+                             f"campaign (interrupted after {len(part)} runs: the command "
+                             f"that flew it, with --resume, flies the rest)")
         for key, r in zip(keys, part, strict=True):
             if key in seen:
                 raise SystemExit(f"emplan-mav campaign --tabulate: {path}: {key[0]} seed "
@@ -304,19 +364,95 @@ def run(args: argparse.Namespace) -> int:
         table = tabulate(flown_runs(args.tabulate))
         _write_table(table, args.json)
         return 0 if table["crashed"] == 0 else 1
-    specs = run_specs(args)
+    out = Path(args.out)
+    settings = _settings(args)
+    results = _resumed(out, settings) if args.resume else _fresh(out)
+    done = {r["out_dir"] for r in results}
+    specs = [s for s in run_specs(args) if s.out_dir not in done]
+    for s in specs:
+        _set_aside(Path(s.out_dir))
+    out.mkdir(parents=True, exist_ok=True)
+    _save(out, settings, results)
 
     def progress(r: dict[str, Any]) -> None:
+        results.append(r)
+        _save(out, settings, results)  # an interrupted campaign keeps what it flew
         if not args.json:
             state = "CRASHED" if r.get("crashed") else (
                 "completed" if r.get("completed") else "not completed")
             sys.stderr.write(f"  {r['scenario']} seed {r['seed']}: {state}\n")
 
-    results = (_dask(specs, args.dask, progress) if args.dask
-               else _local(specs, max(1, args.workers), progress))
+    _STOPPING.clear()
+    default_sigterm = signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    try:
+        if args.dask:
+            _dask(specs, args.dask, progress)
+        else:
+            _local(specs, max(1, args.workers), progress)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"emplan-mav campaign: interrupted with {len(results)} runs in "
+                         f"{out / 'campaign.json'}; the same command with --resume flies "
+                         "the rest\n")
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, default_sigterm)
     table = tabulate(results)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "campaign.json").write_text(
-        json.dumps({"table": table, "runs": results}, indent=2) + "\n")
+    _save(out, settings, results, table)
     _write_table(table, args.json)
     return 0 if table["crashed"] == 0 else 1
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """What every run of one campaign shares (its seeds and scenarios may grow)."""
+    return {"mission": str(Path(args.mission).resolve()), "speedup": args.speedup,
+            "baselines": args.baselines, "pack_measured": args.pack_measured,
+            "smart_battery": args.smart_battery}
+
+
+def _save(out: Path, settings: dict[str, Any], runs: list[dict[str, Any]],
+          table: dict[str, Any] | None = None) -> None:
+    """``campaign.json``, replaced whole: with its table once finished, without it (an
+    interrupted campaign) until then."""
+    doc = {"settings": settings, **({"table": table} if table is not None else {}),
+           "runs": runs}
+    tmp = out / "campaign.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(out / "campaign.json")
+
+
+def _fresh(out: Path) -> list[dict[str, Any]]:
+    if (out / "campaign.json").exists():
+        raise SystemExit(f"emplan-mav campaign: {out} holds a campaign already: choose "
+                         "a new --out, or add --resume to fly only what it lacks")
+    return []
+
+
+def _resumed(out: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """The runs of the campaign in ``out`` worth keeping: every one that did not crash, if
+    it was flown with the same settings (a crashed run is flown again)."""
+    path = out / "campaign.json"
+    try:
+        doc = json.loads(path.read_text())
+        runs: list[dict[str, Any]] = doc["runs"]
+        flown_with = doc.get("settings")
+    except FileNotFoundError:
+        return []  # nothing flown yet: the whole campaign
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise SystemExit(f"emplan-mav campaign --resume: {path}: unreadable "
+                         f"({type(exc).__name__}: {exc}); choose a new --out") from None
+    if flown_with != settings:
+        differ = sorted(k for k in settings if (flown_with or {}).get(k) != settings[k])
+        raise SystemExit(f"emplan-mav campaign --resume: {path} was flown with other "
+                         f"settings ({', '.join(differ)}); resume it with the same ones")
+    return [r for r in runs if not r.get("crashed")]
+
+
+def _set_aside(run_dir: Path) -> None:
+    """A run about to be flown into a folder that an interrupted or crashed run left: that
+    folder is renamed, not deleted, and the run gets a fresh one."""
+    if not run_dir.exists():
+        return
+    n = 1
+    while run_dir.with_name(f"{run_dir.name}.interrupted-{n}").exists():
+        n += 1
+    run_dir.rename(run_dir.with_name(f"{run_dir.name}.interrupted-{n}"))
