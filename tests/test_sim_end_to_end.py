@@ -139,6 +139,61 @@ def test_campaign_on_a_dask_cluster_flies_and_reports_a_crashed_run(
     _assert_regression_bounds(summary)
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_sim_stops_its_daemon_and_sitl(
+        ten_minute_mission: Path, tmp_path: Path, sig: str) -> None:
+    """A campaign stops its runs in flight with SIGINT, and ``kill`` sends SIGTERM. The
+    sim here starts with SIGINT ignored, as a shell starts a background job (and so
+    everything a campaign in the background starts): it still stops, flight and all."""
+    import os
+    import signal
+
+    # SIG_IGN is kept across exec, as a shell's is for its background jobs
+    background = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                  "os.execv(sys.executable, [sys.executable, '-m', 'emplan_mav', *sys.argv[1:]])")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", background, "sim", str(ten_minute_mission), "--seed", "1",
+         "--speedup", "10", "--baselines", "", "--out", str(tmp_path / "run"), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    flight: list[int] = []
+    try:
+        run_csv = tmp_path / "run" / "mpc" / "run.csv"
+        deadline = time.monotonic() + 60.0
+        while not (run_csv.is_file() and len(run_csv.read_text().splitlines()) > 5):
+            assert proc.poll() is None, "the sim ended before it flew"
+            assert time.monotonic() < deadline, "the sim never flew"
+            time.sleep(0.5)
+        flight = _children(proc.pid)
+        assert len(flight) == 2  # the daemon and the SITL
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=40)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        left = [pid for pid in flight if Path(f"/proc/{pid}").exists()]
+        for pid in left:  # a failed stop leaves no flight behind either
+            os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == 130, err[-2000:]
+    assert "emplan-mav sim: interrupted" in err
+    assert not left
+    assert os.path.getsize(tmp_path / "run" / "mpc" / "flight.tlog") > 0
+
+
 def _short_flight(out: Path, mission: Path, *extra: str) -> dict[str, Any]:
     """A minute of ``mission`` in calm on a 90 % pack, by ``emplan-mav sim``."""
     r = subprocess.run(

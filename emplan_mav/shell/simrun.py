@@ -278,8 +278,23 @@ def run(args: argparse.Namespace) -> int:
     except RunFolderError as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    with lock:
-        return _fly_all(args, mission, out_dir, max_sim)
+    # SIGINT and SIGTERM stop the run as Ctrl-C would, also where this process was started
+    # with SIGINT ignored (a shell's background job, a campaign in one): the flight's
+    # daemon and SITL are stopped on the way out (``fly``)
+    handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with lock:
+            return _fly_all(args, mission, out_dir, max_sim)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"emplan-mav sim: interrupted; {out_dir} holds the flight so far\n")
+        return 130
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 class RunFolderError(Exception):
