@@ -163,7 +163,7 @@ def test_tight_budget_lowers_qos_and_keeps_reserve() -> None:
 def test_checkpoint_round_trip_resumes_state() -> None:
     m = _mission(survey_s=300.0, capacity_mah=5000.0)
     f = _fly(m, wind_ne=(0.0, 0.0), max_t_s=120.0)
-    data = json.loads(json.dumps(f.engine.checkpoint()))  # as the daemon stores it
+    data = json.loads(json.dumps(f.engine.checkpoint(), allow_nan=False))  # as the daemon
     fresh = MissionEngine(m)
     fresh.restore(data)
     a = f.engine.status(f.t_end_s)
@@ -186,6 +186,26 @@ def test_checkpoint_round_trip_resumes_state() -> None:
                           source="x")
     with pytest.raises(ValueError, match="mission"):
         MissionEngine(other).restore(data)
+
+
+def test_a_checkpoint_before_the_first_sample_is_strict_json_and_restores() -> None:
+    """After a mission swap the battery filter starts afresh, with no state of charge until
+    the next voltage, and the daemon writes its checkpoint at once, as strict JSON (no NaN).
+    Until session 12 the unknown state of charge (and the estimator's missing time) went in
+    as NaN, that write failed, and a daemon killed just after a swap restarted from the
+    previous mission's checkpoint (``test_daemon_sitl``'s SIGKILL test, on CI)."""
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    e = MissionEngine(m)
+    e.activate(0.0)
+    data = json.loads(json.dumps(e.checkpoint(), allow_nan=False))
+    assert data["battery"]["x"][0] is None
+    assert data["estimator"]["t_s"] is None
+    fresh = MissionEngine(m)
+    fresh.restore(data)
+    assert fresh.battery.state() is None  # still waiting for its first voltage
+    assert fresh.checkpoint() == data
+    older = {**data, "estimator": {**data["estimator"], "t_s": math.nan}}
+    MissionEngine(m).restore(older)  # the estimator's time as checkpoints had it until now
 
 
 def _engine_at(m: Mission, alt_m: float,

@@ -476,8 +476,8 @@ class BatteryEstimator:
         def num(v: float | None) -> float | None:
             return None if v is None else float(v)
 
-        return {
-            "x": [float(v) for v in self._x],
+        return {  # no NaN: before the first voltage the state of charge is None
+            "x": [None if math.isnan(v) else float(v) for v in self._x],
             "P": [float(v) for v in self._p.reshape(-1)],
             "t_s": num(self._t), "last_counter_j": num(self._last_counter_j),
             "consumed_j": self._consumed_j, "last_power_w": num(self._last_power_w),
@@ -503,7 +503,7 @@ class BatteryEstimator:
             return f
 
         est = cls(params)
-        x = np.array(data["x"], dtype=np.float64)
+        x = np.array([math.nan if v is None else v for v in data["x"]], dtype=np.float64)
         p = np.array(data["P"], dtype=np.float64)
         if x.shape != (4,) or p.shape != (16,) or not np.all(np.isfinite(p)):
             raise ValueError("battery checkpoint state has the wrong size or is not finite")

@@ -627,10 +627,11 @@ class EnergyEstimator:
         self._learned = True
 
     # ----------------------------------------------------------------- checkpoint
-    def to_checkpoint(self) -> dict[str, list[float] | float]:
-        """Plain-number snapshot (JSON-safe); the learn buffer is not kept."""
-        out: dict[str, list[float] | float] = {
-            "t_s": math.nan if self._t is None else self._t,
+    def to_checkpoint(self) -> dict[str, list[float] | float | None]:
+        """Plain-number snapshot (JSON-safe: no NaN, ``t_s`` None before the first sample);
+        the learn buffer is not kept."""
+        out: dict[str, list[float] | float | None] = {
+            "t_s": self._t,
             "period_s": self._model.period_s,
             "order": float(self._model.order),
             "q": [float(v) for v in self._q],
@@ -652,10 +653,10 @@ class EnergyEstimator:
 
     @classmethod
     def from_checkpoint(cls, params: EstimatorParams,
-                        data: dict[str, list[float] | float]) -> EnergyEstimator:
+                        data: dict[str, list[float] | float | None]) -> EnergyEstimator:
         def num(key: str) -> float:
             v = data[key]
-            if isinstance(v, list):
+            if isinstance(v, list) or v is None:
                 raise ValueError(f"checkpoint field {key!r} must be a number")
             return float(v)
 
@@ -680,8 +681,8 @@ class EnergyEstimator:
         est._q = q
         pm = p.reshape(n, n)
         est._p = 0.5 * (pm + pm.T)
-        t = num("t_s")
-        est._t = None if math.isnan(t) else t
+        t = None if data["t_s"] is None else num("t_s")  # NaN: an older checkpoint's None
+        est._t = None if t is None or math.isnan(t) else t
         est._m = num("level_mean_w")
         est._m_var = num("level_mean_var_w2")
         est._consecutive = int(num("consecutive_rejects"))
