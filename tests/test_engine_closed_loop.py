@@ -188,6 +188,27 @@ def test_checkpoint_round_trip_resumes_state() -> None:
         MissionEngine(other).restore(data)
 
 
+def test_a_mission_swapped_in_flight_keeps_the_pack_it_flies_on() -> None:
+    """A mission uploaded in flight that declares the same pack keeps the battery filter:
+    the pack is the one flying, and re-reading its state of charge from a loaded voltage
+    would forget what was counted and learnt (the capacity, the resistance). One that
+    declares another pack starts its filter afresh."""
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    f = _fly(m, wind_ne=(0.0, 0.0), max_t_s=120.0)
+    e = f.engine
+    before = e.status(f.t_end_s)
+    assert before.capacity_factor_std < m.battery.capacity_std_fraction  # it has learnt
+    e.request_swap(_mission(survey_s=600.0, capacity_mah=5000.0), now=True)
+    e._swap(f.t_end_s)
+    after = e.status(f.t_end_s)
+    assert after.usable_energy_j == pytest.approx(before.usable_energy_j, rel=1e-12)
+    assert after.usable_std_j == pytest.approx(before.usable_std_j, rel=1e-12)
+    assert after.capacity_factor_std == pytest.approx(before.capacity_factor_std, rel=1e-12)
+    e.request_swap(_mission(survey_s=600.0, capacity_mah=4000.0), now=True)
+    e._swap(f.t_end_s)
+    assert e.battery.state() is None  # another pack: waiting for its first voltage
+
+
 def test_a_checkpoint_before_the_first_sample_is_strict_json_and_restores() -> None:
     """After a mission swap the battery filter starts afresh, with no state of charge until
     the next voltage, and the daemon writes its checkpoint at once, as strict JSON (no NaN).

@@ -548,14 +548,18 @@ class MissionEngine:
     def _swap(self, t_s: float) -> list[Event]:
         assert self._pending is not None
         previous = self.mission.name
+        same_pack = battery_params(self._pending.battery) == self.battery.params
         self._set_mission(self._pending)
         self._pending = None
         self.estimator.params = dataclasses.replace(
             self.estimator.params, measurement_var_w2=estimator_params(
                 self.mission).measurement_var_w2)
-        self.battery = BatteryEstimator(battery_params(self.mission.battery))
-        self._battery_state = None
-        self._gap = None
+        if not same_pack:
+            # another pack declared: its filter starts afresh. The same declaration is the
+            # same pack in flight: what was counted and learnt of it is kept
+            self.battery = BatteryEstimator(battery_params(self.mission.battery))
+            self._battery_state = None
+            self._gap = None
         self.stage_index = 0
         self.stage_start_t_s = t_s
         self.complete = False
