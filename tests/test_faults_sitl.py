@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -33,7 +32,7 @@ import pytest
 import yaml
 from sitl_helpers import ENV, SITL, DaemonRun, stop
 
-from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
+from emplan_mav.bench.daemon import free_udp_port, process_cpu_s, sitl_mission_text
 from emplan_mav.shell.link.codec import Codec, Message
 
 pytestmark = pytest.mark.slow
@@ -317,11 +316,6 @@ def test_planning_goes_on_after_a_reboot(battery_flight: BatteryFlight) -> None:
 # ---------------------------------------------------------------------------- flood
 
 
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 FLOOD_HZ = 5000.0
 FLOOD_AT_S = 8.0
 FLOOD_S = 30.0
@@ -333,14 +327,14 @@ def test_flood_keeps_guidance_at_25_hz_and_memory_flat(rig: Rig) -> None:
     assert rig.daemon is not None
     rig.wait(lambda s: s["guiding"] and s["t_s"] > FLOOD_AT_S + 3.0, 40, "the flood")
     rss = [rss_kb(rig.daemon.pid)]
-    cpu0, wall0 = _cpu_s(rig.daemon.pid), time.monotonic()
+    cpu0, wall0 = process_cpu_s(rig.daemon.pid), time.monotonic()
     for t in (FLOOD_AT_S + 14.0, FLOOD_AT_S + FLOOD_S - 1.0):
         def past(s: dict[str, Any], t: float = t) -> bool:
             return bool(s["t_s"] > t)
 
         rig.wait(past, 30, f"t = {t} s", poll_s=0.5)
         rss.append(rss_kb(rig.daemon.pid))
-    cpu_pct = 100.0 * (_cpu_s(rig.daemon.pid) - cpu0) / (time.monotonic() - wall0)
+    cpu_pct = 100.0 * (process_cpu_s(rig.daemon.pid) - cpu0) / (time.monotonic() - wall0)
     st = rig.status()
     injected = rig.stop_sitl()["faults"]
     frames = rig.frames()

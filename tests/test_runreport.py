@@ -247,13 +247,15 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
 def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
         sig: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
         monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) -> None:
-    """Ctrl-C (SIGINT) or ``kill`` (SIGTERM) while the third of four runs flies: the fourth
-    is not flown, campaign.json keeps the two finished runs and the interrupted one's
-    record (no table yet, so ``--tabulate`` refuses it), and ``--resume`` flies only what
-    is missing, the interrupted run again in a fresh folder (its old one set aside), to
-    the table of one campaign. The simulator is replaced by a stand-in that returns
-    records: this is the campaign's bookkeeping, not a flight (the SIGINT that SIGTERM
-    passes to real runs in flight is checked on flown campaigns, docs/campaigns.md)."""
+    """Ctrl-C (SIGINT) or ``kill`` (SIGTERM), twice, while the third of four runs flies:
+    the fourth is not flown, the journal keeps the two finished runs and the interrupted
+    one's record (the second signal does not cut the wait for it short), campaign.json
+    has no table yet (so ``--tabulate`` refuses it), and ``--resume`` flies only what is
+    missing, the interrupted run again in a fresh folder (its old one set aside), to the
+    table of one campaign. While runs fly, each finished one is a line of the journal and
+    campaign.json is not rewritten. The simulator is replaced by a stand-in that returns
+    records: this is the campaign's bookkeeping, not a flight (the signals reaching real
+    runs: ``test_sim_end_to_end.py::test_a_campaign_stops_its_runs_in_flight``)."""
     import signal
     import time
 
@@ -265,12 +267,19 @@ def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
 
     flown: list[tuple[str, int]] = []
 
+    camp = tmp_path / "camp"
+    seen: list[tuple[dict[str, Any], list[str]]] = []
+
     def fly(spec: campaign.RunSpec) -> dict[str, Any]:
         flown.append((Path(spec.scenario).stem, spec.seed))
+        seen.append((json.loads((camp / "campaign.json").read_text()),
+                     (camp / "runs.jsonl").read_text().splitlines()))
         Path(spec.out_dir).mkdir(parents=True)
         if len(flown) == 3:  # the signal reaches the campaign while this run flies
             os.kill(os.getpid(), getattr(signal, sig))
-            time.sleep(1.0)  # the campaign cancels what has not started meanwhile
+            time.sleep(0.2)
+            os.kill(os.getpid(), getattr(signal, sig))  # impatient: a second Ctrl-C
+            time.sleep(0.8)  # the campaign cancels what has not started meanwhile
             return campaign._crash(spec, "exit 1: KeyboardInterrupt")
         stem = Path(spec.scenario).stem
         return {**_flown(stem, spec.seed, left_wh=6.0, ratio=0.5),
@@ -288,11 +297,20 @@ def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
 
     assert campaign.run(parser.parse_args(argv)) == 130
     assert flown == [("a", 1), ("a", 2), ("b", 1)]
-    doc = json.loads((tmp_path / "camp" / "campaign.json").read_text())
-    assert "table" not in doc
-    assert [(Path(r["scenario"]).stem, r["seed"], r["crashed"]) for r in doc["runs"]] == [
+    settings = seen[0][0]["settings"]
+    assert [doc for doc, _ in seen] == [{"settings": settings}] * 3
+    doc = json.loads((camp / "campaign.json").read_text())
+    assert doc == {"settings": settings}
+    lines = (camp / "runs.jsonl").read_text().splitlines()
+    # appended to, never rewritten (how far it was when a run started is the threads' race)
+    assert all(seen_lines == lines[:len(seen_lines)] and len(seen_lines) <= i
+               for i, (_, seen_lines) in enumerate(seen))
+    journal = [json.loads(line) for line in lines]
+    assert [(Path(r["scenario"]).stem, r["seed"], r["crashed"]) for r in journal] == [
         ("a", 1, False), ("a", 2, False), ("b", 1, True)]
-    assert "the same command with --resume flies the rest" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "runs.jsonl; the same command with --resume flies the rest" in err
+    assert "stopping already" in err
     with pytest.raises(SystemExit, match=r"camp/campaign.json: not a finished campaign "
                                          r"\(interrupted after 3 runs"):
         campaign.run(parser.parse_args(["--tabulate", "camp"]))
@@ -303,13 +321,82 @@ def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
 
     assert campaign.run(parser.parse_args([*argv, "--resume"])) == 0
     assert flown[3:] == [("b", 1), ("b", 2)]
-    assert (tmp_path / "camp" / "b-seed1.interrupted-1").is_dir()
-    doc = json.loads((tmp_path / "camp" / "campaign.json").read_text())
+    assert seen[3][1] == lines[:2]  # resumed: the crash is not kept
+    assert (camp / "b-seed1.interrupted-1").is_dir()
+    doc = json.loads((camp / "campaign.json").read_text())
     assert [(Path(r["scenario"]).stem, r["seed"], r["crashed"]) for r in doc["runs"]] == [
         ("a", 1, False), ("a", 2, False), ("b", 1, False), ("b", 2, False)]
     table = json.loads(capsys.readouterr().out)
     assert table == doc["table"] == json.loads(json.dumps(campaign.tabulate(doc["runs"])))
     assert (table["runs"], table["crashed"]) == (4, 0)
+
+
+def test_a_resumed_campaign_reads_a_damaged_journal_or_an_old_folder(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The journal's last line cut short (the machine went down as it was written): the
+    line is dropped with a warning and its run flown again. A damaged line before it: the
+    resume is refused with the file and line, and the journal is left as it was. A
+    campaign folder from before the journal (its runs in campaign.json, no table): resumed
+    from those runs."""
+    from emplan_mav.shell import campaign
+
+    flown: list[tuple[str, int]] = []
+
+    def fly(spec: campaign.RunSpec) -> dict[str, Any]:
+        flown.append((Path(spec.scenario).stem, spec.seed))
+        return {**_flown(Path(spec.scenario).stem, spec.seed, left_wh=6.0, ratio=0.5),
+                "scenario": spec.scenario, "out_dir": spec.out_dir}
+
+    monkeypatch.setattr(campaign, "run_one", fly)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sc").mkdir()
+    (tmp_path / "sc" / "a.yaml").write_text("seed: 1\n")
+    parser = argparse.ArgumentParser()
+    configure(parser)
+
+    def argv(out: str) -> list[str]:
+        return ["--mission", "m.yaml", "--scenarios", "sc/*.yaml", "--seeds", "3",
+                "--baselines", "", "--out", out, "--json", "--resume"]
+
+    settings = campaign._settings(parser.parse_args(argv("x")))
+    records = [{**_flown("a", seed, left_wh=6.0, ratio=0.5),
+                "scenario": str(tmp_path / "sc" / "a.yaml"),
+                "out_dir": str(tmp_path / f"{name}" / f"a-seed{seed}")}
+               for name in ("torn", "damaged", "old") for seed in (1, 2)]
+    for name, runs in (("torn", records[0:2]), ("damaged", records[2:4])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "campaign.json").write_text(json.dumps({"settings": settings}))
+        lines = [json.dumps(r) for r in runs]
+        if name == "torn":
+            text = lines[0] + "\n" + lines[1][:40]
+        else:
+            text = lines[0][:40] + "\n" + lines[1] + "\n"
+        (tmp_path / name / "runs.jsonl").write_text(text)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "campaign.json").write_text(
+        json.dumps({"settings": settings, "runs": records[4:6]}))
+
+    assert campaign.run(parser.parse_args(argv("torn"))) == 0
+    assert flown == [("a", 2), ("a", 3)]
+    assert "torn/runs.jsonl:2: the last record was cut short" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "torn" / "campaign.json").read_text())
+    assert [r["seed"] for r in doc["runs"]] == [1, 2, 3]
+    assert doc["table"]["runs"] == 3
+
+    before = (tmp_path / "damaged" / "runs.jsonl").read_text()
+    with pytest.raises(SystemExit, match=r"damaged/runs.jsonl:1: .*choose a new --out"):
+        campaign.run(parser.parse_args(argv("damaged")))
+    assert (tmp_path / "damaged" / "runs.jsonl").read_text() == before
+    with pytest.raises(SystemExit, match=r"damaged/campaign.json: not a finished campaign "
+                                         r"\(.*damaged/runs.jsonl:1: "):
+        campaign.run(parser.parse_args(["--tabulate", "damaged"]))
+
+    flown.clear()
+    assert campaign.run(parser.parse_args(argv("old"))) == 0
+    assert flown == [("a", 3)]
+    doc = json.loads((tmp_path / "old" / "campaign.json").read_text())
+    assert [r["seed"] for r in doc["runs"]] == [1, 2, 3]
 
 
 def test_campaign_seeds_extend_without_repeating() -> None:

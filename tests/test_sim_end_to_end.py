@@ -139,6 +139,43 @@ def test_campaign_on_a_dask_cluster_flies_and_reports_a_crashed_run(
     _assert_regression_bounds(summary)
 
 
+#: ``emplan-mav ARGS`` started as a shell starts a background job: SIGINT ignored (SIG_IGN
+#: is kept across exec)
+_BACKGROUND = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+               "os.execv(sys.executable, [sys.executable, '-m', 'emplan_mav', *sys.argv[1:]])")
+
+
+def _wait_until_flying(proc: subprocess.Popen[str], run_csv: Path) -> None:
+    """Until the daemon that ``proc`` started has logged a few seconds of flight."""
+    deadline = time.monotonic() + 60.0
+    while not (run_csv.is_file() and len(run_csv.read_text().splitlines()) > 5):
+        assert proc.poll() is None, "it ended before it flew"
+        assert time.monotonic() < deadline, "it never flew"
+        time.sleep(0.5)
+
+
+def _cleared(proc: subprocess.Popen[str], flight: list[int]) -> list[int]:
+    """The pids of ``flight`` still running, each then killed, as ``proc`` is if it still
+    runs: a failed stop leaves no flight behind."""
+    import os
+    import signal
+
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+    left = [pid for pid in flight if Path(f"/proc/{pid}").exists()]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    return left
+
+
+def _descendants(pid: int) -> list[int]:
+    out = []
+    for child in _children(pid):
+        out += [child, *_descendants(child)]
+    return out
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
@@ -153,45 +190,82 @@ def _children(pid: int) -> list[int]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGINT twice"])
 def test_an_interrupted_sim_stops_its_daemon_and_sitl(
         ten_minute_mission: Path, tmp_path: Path, sig: str) -> None:
     """A campaign stops its runs in flight with SIGINT, and ``kill`` sends SIGTERM. The
     sim here starts with SIGINT ignored, as a shell starts a background job (and so
-    everything a campaign in the background starts): it still stops, flight and all."""
+    everything a campaign in the background starts): it still stops, flight and all. A
+    second Ctrl-C while it stops them does not cut that short."""
     import os
     import signal
 
-    # SIG_IGN is kept across exec, as a shell's is for its background jobs
-    background = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-                  "os.execv(sys.executable, [sys.executable, '-m', 'emplan_mav', *sys.argv[1:]])")
     proc = subprocess.Popen(
-        [sys.executable, "-c", background, "sim", str(ten_minute_mission), "--seed", "1",
+        [sys.executable, "-c", _BACKGROUND, "sim", str(ten_minute_mission), "--seed", "1",
          "--speedup", "10", "--baselines", "", "--out", str(tmp_path / "run"), "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     flight: list[int] = []
     try:
-        run_csv = tmp_path / "run" / "mpc" / "run.csv"
-        deadline = time.monotonic() + 60.0
-        while not (run_csv.is_file() and len(run_csv.read_text().splitlines()) > 5):
-            assert proc.poll() is None, "the sim ended before it flew"
-            assert time.monotonic() < deadline, "the sim never flew"
-            time.sleep(0.5)
+        _wait_until_flying(proc, tmp_path / "run" / "mpc" / "run.csv")
         flight = _children(proc.pid)
         assert len(flight) == 2  # the daemon and the SITL
-        proc.send_signal(getattr(signal, sig))
+        name, _, twice = sig.partition(" ")
+        proc.send_signal(getattr(signal, name))
+        if twice:
+            time.sleep(0.1)  # the sim is stopping its daemon
+            proc.send_signal(getattr(signal, name))
         _, err = proc.communicate(timeout=40)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        left = [pid for pid in flight if Path(f"/proc/{pid}").exists()]
-        for pid in left:  # a failed stop leaves no flight behind either
-            os.kill(pid, signal.SIGKILL)
+        left = _cleared(proc, flight)
     assert proc.returncode == 130, err[-2000:]
     assert "emplan-mav sim: interrupted" in err
     assert not left
     assert os.path.getsize(tmp_path / "run" / "mpc" / "flight.tlog") > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_a_campaign_stops_its_runs_in_flight(
+        ten_minute_mission: Path, tmp_path: Path, sig: str) -> None:
+    """A campaign in the background (SIGINT ignored), its run in flight. ``kill -INT`` on
+    the campaign's pid alone stops the run, its daemon and its SITL, and the campaign
+    records it and exits 130. ``kill -9`` on the campaign leaves no run flying either: the
+    run notices that its parent is gone and stops its daemon and SITL."""
+    import os
+    import signal
+
+    out = tmp_path / "camp"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _BACKGROUND, "campaign", "--mission", str(ten_minute_mission),
+         "--scenarios", "default", "--seeds", "1", "--speedup", "10", "--baselines", "",
+         "--out", str(out), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    flight: list[int] = []
+    try:
+        _wait_until_flying(proc, out / "default-seed1" / "mpc" / "run.csv")
+        flight = _descendants(proc.pid)
+        assert len(flight) == 3  # the run, its daemon and its SITL
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=40)
+        deadline = time.monotonic() + 40.0
+        while (left := [pid for pid in flight if Path(f"/proc/{pid}").exists()]
+               ) and time.monotonic() < deadline:
+            time.sleep(0.5)
+    finally:
+        left = _cleared(proc, flight)
+    assert not left
+    assert os.path.getsize(out / "default-seed1" / "mpc" / "flight.tlog") > 0
+    journal = (out / "runs.jsonl").read_text().splitlines()
+    if sig == "SIGKILL":
+        assert proc.returncode == -signal.SIGKILL
+        assert journal == []
+        return
+    assert proc.returncode == 130, err[-2000:]
+    assert "the same command with --resume flies the rest" in err
+    [record] = [json.loads(line) for line in journal]
+    assert record["crashed"] is True
+    assert "emplan-mav sim: interrupted" in record["error"]
 
 
 def _short_flight(out: Path, mission: Path, *extra: str) -> dict[str, Any]:

@@ -67,7 +67,8 @@ def child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
-def _cpu_s(pid: int) -> float:
+def process_cpu_s(pid: int) -> float:
+    """The CPU time process ``pid`` has used so far, user and system, in s (Linux)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     ticks = int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15)
     return ticks / os.sysconf("SC_CLK_TCK")
@@ -117,9 +118,9 @@ def _fly(mode: str, windows: int, window_sim_s: float) -> tuple[np.ndarray, dict
                 raise RuntimeError("the daemon never saw 10 s of flight")
             out = []
             for _ in range(windows):
-                c0, t0 = _cpu_s(daemon.pid), _status(sock)["t_s"]
+                c0, t0 = process_cpu_s(daemon.pid), _status(sock)["t_s"]
                 time.sleep(window_sim_s / SPEEDUP)
-                c1, st = _cpu_s(daemon.pid), _status(sock)
+                c1, st = process_cpu_s(daemon.pid), _status(sock)
                 out.append(100.0 * (c1 - c0) / max(st["t_s"] - t0, 1e-9))
             return np.array(out), st
         finally:

@@ -9,6 +9,17 @@ dropped: whether the simulator failed, the run timed out, or the worker running 
 Paths in a run's spec are absolute, so a Dask worker started in another directory finds the
 mission and scenario files and writes the run folder where the campaign asked; on a
 cluster of several machines those paths must be on a shared file system.
+
+The campaign folder holds ``campaign.json`` (the settings; once finished, the table and
+every run too) and ``runs.jsonl``, the journal: one line per run, appended as it ends, so
+an interrupted campaign keeps what it flew and ``--resume`` flies the rest. Each run costs
+one line, whatever the campaign's size; ``campaign.json`` is written twice, at the start
+and at the end.
+
+Each run's ``emplan-mav sim`` is in a session of its own: a terminal's Ctrl-C reaches the
+campaign alone, which stops its runs in flight (SIGINT to each; ``kill -INT`` and SIGTERM
+do the same), and a campaign that dies without stopping them (SIGKILL) is noticed by its
+runs, which then stop their SITL and daemon (``emplan-mav sim --parent-pid``).
 """
 
 from __future__ import annotations
@@ -16,6 +27,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -25,7 +37,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 #: The default campaign (docs/campaigns.md), the evidence behind issue #8's targets: the
 #: 10-minute survey on five scenarios with winds of 0-8 m/s and packs of 90-110 % of label.
@@ -51,15 +63,17 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     """One simulated mission; returns its summary or a record of the crash."""
     cmd = [sys.executable, "-m", "emplan_mav", "sim", spec.mission, "--scenario",
            spec.scenario, "--seed", str(spec.seed), "--speedup", f"{spec.speedup:g}",
-           "--baselines", spec.baselines, "--out", spec.out_dir, "--json"]
+           "--baselines", spec.baselines, "--out", spec.out_dir, "--json",
+           "--parent-pid", str(os.getpid())]
     if spec.pack_measured is not None:
         cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
     if spec.smart_battery is not None:
         cmd += ["--smart-battery", f"{spec.smart_battery:g}"]
     if _STOPPING.is_set():  # a worker took this run as the campaign was interrupted
         return _crash(spec, "not flown: the campaign was interrupted")
+    # a session of its own: the campaign alone decides when its runs stop (below)
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True) as proc:
+                          text=True, start_new_session=True) as proc:
         with _RUNNING_LOCK:
             _RUNNING.add(proc)
             if _STOPPING.is_set():
@@ -80,19 +94,24 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     return {**_run_id(spec), "crashed": False, "exit": proc.returncode, **summary}
 
 
-#: the ``emplan-mav sim`` processes this process has in flight (for SIGTERM, below), and
-#: whether the campaign is stopping (no run starts any more)
+#: the ``emplan-mav sim`` processes this process has in flight (for the signals, below),
+#: and whether the campaign is stopping (no run starts any more)
 _RUNNING: set[subprocess.Popen[str]] = set()
 _RUNNING_LOCK = threading.Lock()
 _STOPPING = threading.Event()
 
 
-def _stop_on_sigterm(signum: int, frame: object) -> None:
-    """SIGTERM (``kill``, or a campaign in the background, where SIGINT is ignored) stops
-    a campaign as Ctrl-C does: a terminal's Ctrl-C reaches the runs in flight (they share
-    its process group), so SIGTERM passes them a SIGINT, and each stops its own SITL and
-    daemon."""
+def _stop_on_signal(signum: int, frame: object) -> None:
+    """SIGINT (a terminal's Ctrl-C, ``kill -INT``) or SIGTERM (``kill``) stops the campaign:
+    its runs in flight, each in a session of its own that no terminal signal reaches, get
+    a SIGINT, and each stops its own SITL and daemon and ends. Once: a second signal while
+    the campaign waits for them neither repeats it nor cuts the wait short (their records
+    are still to come); SIGKILL does, and the runs notice (``emplan-mav sim --parent-pid``)."""
     with _RUNNING_LOCK:
+        if _STOPPING.is_set():
+            sys.stderr.write("emplan-mav campaign: stopping already; waiting for the "
+                             f"{len(_RUNNING)} runs in flight to end\n")
+            return
         _STOPPING.set()
         for proc in _RUNNING:
             proc.send_signal(signal.SIGINT)
@@ -214,9 +233,8 @@ def _local(specs: list[RunSpec], workers: int,
                 reported.add(f)
                 progress(_outcome(futures[f], f))
         except KeyboardInterrupt:
-            # Ctrl-C reached the runs in flight too (one process group; SIGTERM passes it
-            # on): the runs not yet started are not flown, those in flight are recorded as
-            # they end
+            # the runs in flight were told to stop (``_stop_on_signal``): the runs not yet
+            # started are not flown, those in flight are recorded as they end
             _STOPPING.set()
             for f in futures:
                 f.cancel()
@@ -245,7 +263,9 @@ def _dask(specs: list[RunSpec], address: str,
             for f in dask_completed(futures):
                 progress(_outcome(by_key[f.key], f))
         except KeyboardInterrupt:
-            client.cancel(futures)  # the cluster's runs stop with the campaign
+            # the runs not started are not flown; Dask does not interrupt a running task,
+            # so those in flight on the workers fly to their end
+            client.cancel(futures)
             raise
     finally:
         client.close()
@@ -313,15 +333,20 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
         path = Path(d) / "campaign.json"
         try:
             doc = json.loads(path.read_text())
-            part = doc["runs"]
+            finished = "table" in doc
+            part = doc["runs"] if finished else []
             keys = [(Path(r["scenario"]).stem, int(r["seed"])) for r in part]
         except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
                              f"campaign ({type(exc).__name__}: {exc})") from None
-        if "table" not in doc:
+        if not finished:
+            try:
+                why = (f"interrupted after {len(_journal(Path(d)))} runs: the command that "
+                       "flew it, with --resume, flies the rest")
+            except CampaignFolderError as exc:
+                why = str(exc)
             raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
-                             f"campaign (interrupted after {len(part)} runs: the command "
-                             f"that flew it, with --resume, flies the rest)")
+                             f"campaign ({why})")
         for key, r in zip(keys, part, strict=True):
             if key in seen:
                 raise SystemExit(f"emplan-mav campaign --tabulate: {path}: {key[0]} seed "
@@ -372,32 +397,38 @@ def run(args: argparse.Namespace) -> int:
     for s in specs:
         _set_aside(Path(s.out_dir))
     out.mkdir(parents=True, exist_ok=True)
-    _save(out, settings, results)
+    # the journal first: until campaign.json is rewritten, it holds a finished campaign's
+    # runs as well (``_journal`` counts each once)
+    _write_journal(out / JOURNAL_FILE, results)
+    _write_json(out / CAMPAIGN_FILE, {"settings": settings})
 
-    def progress(r: dict[str, Any]) -> None:
-        results.append(r)
-        _save(out, settings, results)  # an interrupted campaign keeps what it flew
-        if not args.json:
-            state = "CRASHED" if r.get("crashed") else (
-                "completed" if r.get("completed") else "not completed")
-            sys.stderr.write(f"  {r['scenario']} seed {r['seed']}: {state}\n")
+    with (out / JOURNAL_FILE).open("a", encoding="utf-8") as journal:
+        def progress(r: dict[str, Any]) -> None:
+            results.append(r)
+            _append(journal, r)  # an interrupted campaign keeps what it flew
+            if not args.json:
+                state = "CRASHED" if r.get("crashed") else (
+                    "completed" if r.get("completed") else "not completed")
+                sys.stderr.write(f"  {r['scenario']} seed {r['seed']}: {state}\n")
 
-    _STOPPING.clear()
-    default_sigterm = signal.signal(signal.SIGTERM, _stop_on_sigterm)
-    try:
-        if args.dask:
-            _dask(specs, args.dask, progress)
-        else:
-            _local(specs, max(1, args.workers), progress)
-    except KeyboardInterrupt:
-        sys.stderr.write(f"emplan-mav campaign: interrupted with {len(results)} runs in "
-                         f"{out / 'campaign.json'}; the same command with --resume flies "
-                         "the rest\n")
-        return 130
-    finally:
-        signal.signal(signal.SIGTERM, default_sigterm)
+        _STOPPING.clear()
+        handlers = {sig: signal.signal(sig, _stop_on_signal)
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if args.dask:
+                _dask(specs, args.dask, progress)
+            else:
+                _local(specs, max(1, args.workers), progress)
+        except KeyboardInterrupt:
+            sys.stderr.write(f"emplan-mav campaign: interrupted with {len(results)} runs in "
+                             f"{out / JOURNAL_FILE}; the same command with --resume flies "
+                             "the rest\n")
+            return 130
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
     table = tabulate(results)
-    _save(out, settings, results, table)
+    _write_json(out / CAMPAIGN_FILE, {"settings": settings, "table": table, "runs": results})
     _write_table(table, args.json)
     return 0 if table["crashed"] == 0 else 1
 
@@ -409,19 +440,87 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
             "smart_battery": args.smart_battery}
 
 
-def _save(out: Path, settings: dict[str, Any], runs: list[dict[str, Any]],
-          table: dict[str, Any] | None = None) -> None:
-    """``campaign.json``, replaced whole: with its table once finished, without it (an
-    interrupted campaign) until then."""
-    doc = {"settings": settings, **({"table": table} if table is not None else {}),
-           "runs": runs}
-    tmp = out / "campaign.json.tmp"
+#: a campaign folder's summary (settings; once finished, the table and the runs) and its
+#: journal (a run per line, appended as each ends)
+CAMPAIGN_FILE = "campaign.json"
+JOURNAL_FILE = "runs.jsonl"
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    """``path`` replaced whole (a reader sees the old file or the new one, never a part)."""
+    tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(out / "campaign.json")
+    tmp.replace(path)
+
+
+def _write_journal(path: Path, runs: list[dict[str, Any]]) -> None:
+    """The journal replaced by ``runs`` (at the start: the runs a resumed campaign keeps)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", encoding="utf-8") as fh:
+        for r in runs:
+            _append(fh, r)
+    tmp.replace(path)
+
+
+def _append(journal: IO[str], run: dict[str, Any]) -> None:
+    """One run, one line, on disk before the next run is recorded."""
+    journal.write(json.dumps(run) + "\n")
+    journal.flush()
+    os.fsync(journal.fileno())
+
+
+class CampaignFolderError(Exception):
+    """A campaign folder's records cannot be read (a file edited or damaged by hand)."""
+
+
+def _journal(out: Path) -> list[dict[str, Any]]:
+    """Every run the campaign in ``out`` recorded, in order, the last record of a run
+    folder standing for it (a resumed campaign records a crashed run again): those of its
+    ``campaign.json`` (a finished campaign; an interrupted one from before the journal),
+    then the journal's. A last line cut short (the machine went down as it was written) is
+    dropped with a warning, and its run is flown again; any other line that is not a run's
+    record is refused with its line number (CampaignFolderError)."""
+    summary, path = out / CAMPAIGN_FILE, out / JOURNAL_FILE
+    try:
+        doc = json.loads(summary.read_text())
+        records = [_record(r) for r in doc.get("runs", [])]
+    except FileNotFoundError:
+        records = []
+    except (OSError, ValueError, AttributeError, TypeError) as exc:
+        raise CampaignFolderError(f"{summary}: unreadable ({type(exc).__name__}: "
+                                  f"{exc})") from None
+    try:
+        lines = path.read_text(encoding="utf-8").split("\n")
+    except FileNotFoundError:
+        lines = []
+    for n, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            records.append(_record(json.loads(line)))
+        except ValueError as exc:
+            if n == len(lines):  # no newline after it: cut short as it was written
+                sys.stderr.write(f"emplan-mav campaign: {path}:{n}: the last record was cut "
+                                 "short and is dropped; its run is flown again\n")
+                continue
+            raise CampaignFolderError(f"{path}:{n}: {exc}") from None
+    by_dir: dict[str, dict[str, Any]] = {}
+    for r in records:
+        by_dir.pop(r["out_dir"], None)  # the latest record last, in the order flown
+        by_dir[r["out_dir"]] = r
+    return list(by_dir.values())
+
+
+def _record(r: Any) -> dict[str, Any]:
+    """``r`` if it is a run's record (ValueError if not)."""
+    if not isinstance(r, dict) or not all(isinstance(r.get(k), str)
+                                          for k in ("out_dir", "scenario")):
+        raise ValueError("not a run's record (out_dir, scenario)")
+    return r
 
 
 def _fresh(out: Path) -> list[dict[str, Any]]:
-    if (out / "campaign.json").exists():
+    if (out / CAMPAIGN_FILE).exists() or (out / JOURNAL_FILE).exists():
         raise SystemExit(f"emplan-mav campaign: {out} holds a campaign already: choose "
                          "a new --out, or add --resume to fly only what it lacks")
     return []
@@ -430,21 +529,23 @@ def _fresh(out: Path) -> list[dict[str, Any]]:
 def _resumed(out: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
     """The runs of the campaign in ``out`` worth keeping: every one that did not crash, if
     it was flown with the same settings (a crashed run is flown again)."""
-    path = out / "campaign.json"
-    try:
-        doc = json.loads(path.read_text())
-        runs: list[dict[str, Any]] = doc["runs"]
-        flown_with = doc.get("settings")
-    except FileNotFoundError:
+    path = out / CAMPAIGN_FILE
+    if not path.exists() and not (out / JOURNAL_FILE).exists():
         return []  # nothing flown yet: the whole campaign
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+    try:
+        flown_with = json.loads(path.read_text()).get("settings")
+    except (OSError, json.JSONDecodeError, AttributeError) as exc:
         raise SystemExit(f"emplan-mav campaign --resume: {path}: unreadable "
                          f"({type(exc).__name__}: {exc}); choose a new --out") from None
     if flown_with != settings:
         differ = sorted(k for k in settings if (flown_with or {}).get(k) != settings[k])
         raise SystemExit(f"emplan-mav campaign --resume: {path} was flown with other "
                          f"settings ({', '.join(differ)}); resume it with the same ones")
-    return [r for r in runs if not r.get("crashed")]
+    try:
+        return [r for r in _journal(out) if not r.get("crashed")]
+    except CampaignFolderError as exc:
+        raise SystemExit(f"emplan-mav campaign --resume: {exc}; choose a new "
+                         "--out") from None
 
 
 def _set_aside(run_dir: Path) -> None:

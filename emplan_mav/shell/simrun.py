@@ -21,6 +21,7 @@ keeps its label and trusts the gauge to ±STD (``battery.smart_battery``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import importlib.resources
 import json
@@ -70,6 +71,12 @@ class FlightSpec:
     #: the daemon's mission, when it differs from the SITL's (``--pack-measured``,
     #: ``--smart-battery``)
     daemon_mission_path: Path | None = None
+    #: ``--parent-pid``: the flight stops when this process is no longer the parent
+    parent_pid: int | None = None
+
+
+class ParentGoneError(Exception):
+    """The process that started this run (``--parent-pid``, a campaign) has ended."""
 
 
 def resolve_scenario(name_or_path: str) -> Path:
@@ -216,6 +223,9 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
         last_progress = 0.0
         try:
             while daemon.poll() is None and sitl.poll() is None:
+                if spec.parent_pid is not None and os.getppid() != spec.parent_pid:
+                    raise ParentGoneError(f"the process that started it (pid {spec.parent_pid}) "
+                                     "has ended")
                 if time.monotonic() - start > wall_limit:
                     log.error("flight timed out", extra={"policy": spec.policy})
                     break
@@ -259,6 +269,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="fly a smart battery whose gauge reports the pack measured the "
                              "same way over MAVLink, and a mission that trusts it to ±STD")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
+    parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                        help="stop the flight, as on SIGTERM, once process PID is no longer "
+                             "this one's parent: a campaign that dies (SIGKILL) leaves no "
+                             "run flying (emplan-mav campaign passes its own pid)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -288,12 +302,22 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"emplan-mav sim: interrupted; {out_dir} holds the flight so far\n")
         return 130
+    except ParentGoneError as exc:
+        with contextlib.suppress(OSError):  # its stderr was most likely the parent's pipe
+            sys.stderr.write(f"emplan-mav sim: stopped: {exc}; {out_dir} holds the flight "
+                             "so far\n")
+        return 1
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
 
 
 def _interrupt(signum: int, frame: object) -> None:
+    """The first SIGINT or SIGTERM stops the run; those after it are ignored, so that a
+    second Ctrl-C cannot cut the stop of the flight's daemon and SITL short (``fly``
+    bounds that stop: SIGKILL after 15 s)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
@@ -371,7 +395,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         sys.stderr.write(f"emplan-mav sim: flying {mission.name} with policy {policy} "
                          f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated)\n")
         flights.append(fly(FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
-                                      args.speedup, max_sim, out_dir, daemon_mission),
+                                      args.speedup, max_sim, out_dir, daemon_mission,
+                                      args.parent_pid),
                            show_progress=not args.json))
     summary: dict[str, Any] = summarize_runs(mission, flights)
     if declared is not None:
