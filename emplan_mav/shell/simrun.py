@@ -224,8 +224,8 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
         try:
             while daemon.poll() is None and sitl.poll() is None:
                 if spec.parent_pid is not None and os.getppid() != spec.parent_pid:
-                    raise ParentGoneError(f"the process that started it (pid {spec.parent_pid}) "
-                                     "has ended")
+                    raise ParentGoneError(f"the process that started it (pid "
+                                          f"{spec.parent_pid}) has ended")
                 if time.monotonic() - start > wall_limit:
                     log.error("flight timed out", extra={"policy": spec.policy})
                     break
@@ -314,8 +314,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _interrupt(signum: int, frame: object) -> None:
     """The first SIGINT or SIGTERM stops the run; those after it are ignored, so that a
-    second Ctrl-C cannot cut the stop of the flight's daemon and SITL short (``fly``
-    bounds that stop: SIGKILL after 15 s)."""
+    second Ctrl-C cannot cut the stop of the flight's daemon and SITL short (``_stop``
+    bounds it: each is SIGKILLed after 15 s at most)."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     raise KeyboardInterrupt
