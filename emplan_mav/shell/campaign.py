@@ -330,7 +330,7 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
     seen: dict[tuple[str, int], str] = {}
     missions: dict[str, str] = {}
     for d in dirs:
-        path = Path(d) / "campaign.json"
+        path = Path(d) / CAMPAIGN_FILE
         try:
             doc = json.loads(path.read_text())
             finished = "table" in doc
@@ -341,8 +341,8 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
                              f"campaign ({type(exc).__name__}: {exc})") from None
         if not finished:
             try:
-                why = (f"interrupted after {len(_journal(Path(d)))} runs: the command that "
-                       "flew it, with --resume, flies the rest")
+                why = (f"interrupted after {len(_journal(Path(d), doc))} runs: the command "
+                       "that flew it, with --resume, flies the rest")
             except CampaignFolderError as exc:
                 why = str(exc)
             raise SystemExit(f"emplan-mav campaign --tabulate: {path}: not a finished "
@@ -473,21 +473,19 @@ class CampaignFolderError(Exception):
     """A campaign folder's records cannot be read (a file edited or damaged by hand)."""
 
 
-def _journal(out: Path) -> list[dict[str, Any]]:
+def _journal(out: Path, summary: dict[str, Any]) -> list[dict[str, Any]]:
     """Every run the campaign in ``out`` recorded, in order, the last record of a run
     folder standing for it (a resumed campaign records a crashed run again): those of its
-    ``campaign.json`` (a finished campaign; an interrupted one from before the journal),
-    then the journal's. A last line cut short (the machine went down as it was written) is
-    dropped with a warning, and its run is flown again; any other line that is not a run's
-    record is refused with its line number (CampaignFolderError)."""
-    summary, path = out / CAMPAIGN_FILE, out / JOURNAL_FILE
+    ``campaign.json``, read by the caller as ``summary`` (a finished campaign; an
+    interrupted one from before the journal), then the journal's. A last line cut short
+    (the machine went down as it was written) is dropped with a warning, and its run is
+    flown again; any other line that is not a run's record is refused with its line
+    number (CampaignFolderError)."""
+    path = out / JOURNAL_FILE
     try:
-        doc = json.loads(summary.read_text())
-        records = [_record(r) for r in doc.get("runs", [])]
-    except FileNotFoundError:
-        records = []
-    except (OSError, ValueError, AttributeError, TypeError) as exc:
-        raise CampaignFolderError(f"{summary}: unreadable ({type(exc).__name__}: "
+        records = [_record(r) for r in summary.get("runs", [])]
+    except (ValueError, AttributeError, TypeError) as exc:
+        raise CampaignFolderError(f"{out / CAMPAIGN_FILE}: unreadable ({type(exc).__name__}: "
                                   f"{exc})") from None
     try:
         lines = path.read_text(encoding="utf-8").split("\n")
@@ -519,8 +517,12 @@ def _record(r: Any) -> dict[str, Any]:
     return r
 
 
+def _holds_campaign(out: Path) -> bool:
+    return (out / CAMPAIGN_FILE).exists() or (out / JOURNAL_FILE).exists()
+
+
 def _fresh(out: Path) -> list[dict[str, Any]]:
-    if (out / CAMPAIGN_FILE).exists() or (out / JOURNAL_FILE).exists():
+    if _holds_campaign(out):
         raise SystemExit(f"emplan-mav campaign: {out} holds a campaign already: choose "
                          "a new --out, or add --resume to fly only what it lacks")
     return []
@@ -530,10 +532,11 @@ def _resumed(out: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
     """The runs of the campaign in ``out`` worth keeping: every one that did not crash, if
     it was flown with the same settings (a crashed run is flown again)."""
     path = out / CAMPAIGN_FILE
-    if not path.exists() and not (out / JOURNAL_FILE).exists():
+    if not _holds_campaign(out):
         return []  # nothing flown yet: the whole campaign
     try:
-        flown_with = json.loads(path.read_text()).get("settings")
+        doc = json.loads(path.read_text())
+        flown_with = doc.get("settings")
     except (OSError, json.JSONDecodeError, AttributeError) as exc:
         raise SystemExit(f"emplan-mav campaign --resume: {path}: unreadable "
                          f"({type(exc).__name__}: {exc}); choose a new --out") from None
@@ -542,7 +545,7 @@ def _resumed(out: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
         raise SystemExit(f"emplan-mav campaign --resume: {path} was flown with other "
                          f"settings ({', '.join(differ)}); resume it with the same ones")
     try:
-        return [r for r in _journal(out) if not r.get("crashed")]
+        return [r for r in _journal(out, doc) if not r.get("crashed")]
     except CampaignFolderError as exc:
         raise SystemExit(f"emplan-mav campaign --resume: {exc}; choose a new "
                          "--out") from None
