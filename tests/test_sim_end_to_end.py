@@ -163,10 +163,14 @@ def _cleared(proc: subprocess.Popen[str], flight: list[int]) -> list[int]:
     if proc.poll() is None:
         proc.kill()
         proc.communicate()
-    left = [pid for pid in flight if Path(f"/proc/{pid}").exists()]
+    left = _running(flight)
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     return left
+
+
+def _running(pids: list[int]) -> list[int]:
+    return [pid for pid in pids if Path(f"/proc/{pid}").exists()]
 
 
 def _descendants(pid: int) -> list[int]:
@@ -249,8 +253,7 @@ def test_a_campaign_stops_its_runs_in_flight(
         proc.send_signal(getattr(signal, sig))
         _, err = proc.communicate(timeout=40)
         deadline = time.monotonic() + 40.0
-        while (left := [pid for pid in flight if Path(f"/proc/{pid}").exists()]
-               ) and time.monotonic() < deadline:
+        while _running(flight) and time.monotonic() < deadline:
             time.sleep(0.5)
     finally:
         left = _cleared(proc, flight)
