@@ -20,7 +20,8 @@ from emplan_mav.shell.missionfile import load_mission
 from emplan_mav.shell.runreport import FlightLogs, flight_figures, oracle_value
 from emplan_mav.shell.simrun import RunFolderError, claim_run_folder
 
-MISSION = Path(__file__).resolve().parents[1] / "missions" / "agriculture-short.yaml"
+REPO = Path(__file__).resolve().parents[1]
+MISSION = REPO / "missions" / "agriculture-short.yaml"
 FLIGHT_W = 95.0
 
 
@@ -241,6 +242,67 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
     (tmp_path / "garbled" / "campaign.json").write_text('{"runs": [{"seed": 1}]}')
     with pytest.raises(SystemExit, match=r"garbled/campaign.json: not a finished campaign"):
         run(parser.parse_args(["--tabulate", str(tmp_path / "garbled")]))
+
+
+def test_a_flown_campaign_is_rescored_against_the_pack_blind_oracle(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--tabulate --oracle-pack F``: the oracle on the same flight power, planning on F of
+    the label, is the oracle of the same flight on a pack with F / (true fraction) of its
+    usable energy; at the true fraction it is the oracle itself."""
+    from emplan_mav.shell.campaign import run
+    from emplan_mav.shell.runreport import oracle
+
+    mission = load_mission(MISSION)
+    need_wh = summarize(mission).planned_duration_s * (FLIGHT_W + 8.0) / 3600.0
+    usable = mission.battery.reserve_wh + 0.95 * need_wh  # tight: value falls with energy
+    scenario = REPO / "sim" / "scenarios" / "campaign-w3-cap110.yaml"  # a 110 % pack
+    folder = tmp_path / "camp" / "campaign-w3-cap110-seed1"
+    logs = _logs(folder / "mpc", usable, 100.0)
+    (folder / "scenario.yaml").write_text(scenario.read_text())
+    best = oracle_value(mission, logs)
+    assert best is not None
+    record = {**_flown("campaign-w3-cap110", 1, left_wh=6.0, ratio=0.5), "mission_value":
+              0.5 * best, "oracle_value": best, "out_dir": str(folder)}
+    camp = _part(tmp_path / "camp2", [record])
+    parser = argparse.ArgumentParser()
+    configure(parser)
+
+    def blind(fraction: str) -> dict[str, Any]:
+        args = ["--tabulate", camp, "--mission", str(MISSION), "--oracle-pack", fraction]
+        assert run(parser.parse_args([*args, "--json"])) == 0
+        table: dict[str, Any] = json.loads(capsys.readouterr().out)["pack_blind"]
+        assert table["scenarios"]["campaign-w3-cap110"] == {
+            k: v for k, v in table.items() if k not in ("label_fraction", "scenarios")}
+        return table
+
+    same = blind("1.1")
+    assert same["oracle_ratio_median"] == pytest.approx(1.0)
+    assert same["value_ratio_median"] == pytest.approx(0.5)
+    lower = blind("0.9")
+    # the same flight on a pack of 0.9/1.1 of its usable energy (first sample after
+    # activation onwards, as the oracle reads it)
+    drawn_wh = (FLIGHT_W + 8.0) / 3600.0
+    smaller = _logs(tmp_path / "smaller", 0.9 / 1.1 * (usable - drawn_wh) + drawn_wh, 100.0)
+    expected = oracle(mission, smaller)
+    assert expected is not None
+    assert 0.0 < expected.value < best
+    assert lower["oracle_ratio_median"] == pytest.approx(expected.value / best, rel=1e-6)
+    assert lower["value_ratio_median"] == pytest.approx(0.5 * best / expected.value, rel=1e-6)
+    assert run(parser.parse_args(["--tabulate", camp, "--mission", str(MISSION),
+                                  "--oracle-pack", "0.9"])) == 0
+    assert "against the pack-blind oracle (0.9 of the label), all:" in capsys.readouterr().out
+
+    with pytest.raises(SystemExit, match=r"flew mission agriculture-short, not .*agriculture"):
+        run(parser.parse_args(["--tabulate", camp, "--mission", str(
+            REPO / "missions" / "agriculture.yaml"), "--oracle-pack", "0.9"]))
+    with pytest.raises(SystemExit, match=r"in \[0.5, 1.5\], not 0"):
+        run(parser.parse_args(["--tabulate", camp, "--oracle-pack", "0"]))
+    with pytest.raises(SystemExit, match="give them with --tabulate"):
+        run(parser.parse_args(["--oracle-pack", "0.9"]))
+    (folder / "scenario.yaml").unlink()
+    with pytest.raises(SystemExit, match=r"campaign-w3-cap110-seed1: cannot re-score"):
+        run(parser.parse_args(["--tabulate", camp, "--mission", str(MISSION),
+                               "--oracle-pack", "0.9"]))
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])

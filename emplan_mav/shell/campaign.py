@@ -302,6 +302,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tabulate", nargs="+", metavar="DIR",
                         help="fly nothing: one table over campaigns already flown (their "
                              "DIR/campaign.json), e.g. the parts of one split by --first-seed")
+    parser.add_argument("--oracle-pack", type=float, default=None, metavar="FRACTION",
+                        help="with --tabulate: also score each run against an oracle that "
+                             "knows the flight's power but not the pack, planning on FRACTION "
+                             "of the label's capacity (e.g. 0.9); --mission is the mission "
+                             "they flew")
     parser.add_argument("--json", action="store_true")
 
 
@@ -361,6 +366,65 @@ def flown_runs(dirs: Iterable[str]) -> list[dict[str, Any]]:
     return runs
 
 
+def pack_blind(runs: list[dict[str, Any]], mission_path: str,
+               label_fraction: float) -> list[dict[str, Any]]:
+    """Each run re-scored against the pack-blind oracle: clairvoyant on the flight's power,
+    as the oracle is, but knowing of the pack only that it holds ``label_fraction`` of its
+    label (e.g. 0.9, the default campaign's lowest pack), so it plans on that pack's usable
+    energy (:func:`~emplan_mav.shell.runreport.oracle`, ``usable_scale``). Adds
+    ``pack_blind_oracle_value``, ``value_ratio_pack_blind`` (the flown value over it) and
+    ``pack_blind_oracle_ratio`` (it over the oracle: what knowing the pack is worth to the
+    oracle). Reads each run's folder (its ``scenario.yaml`` for the true capacity, and the
+    planner's logs); refuses, naming it, a run of another mission or a folder it cannot read.
+    """
+    from emplan_mav.shell.missionfile import load_mission
+    from emplan_mav.shell.runreport import FlightLogs, oracle
+    from emplan_sim.scenario import ScenarioError, load_scenario
+
+    mission = load_mission(mission_path)
+    out = []
+    for r in runs:
+        if r.get("crashed") or r.get("mission_value") is None:
+            out.append(r)
+            continue
+        folder = Path(r["out_dir"])
+        if r.get("mission") not in (None, mission.name):
+            raise SystemExit(f"emplan-mav campaign --oracle-pack: {folder} flew mission "
+                             f"{r['mission']}, not {mission_path} ({mission.name}): give "
+                             "the mission it flew with --mission")
+        try:
+            true_fraction = load_scenario(folder / "scenario.yaml").battery.capacity_factor
+            o = oracle(mission, FlightLogs("mpc", folder / "mpc", 0, 0),
+                       usable_scale=label_fraction / true_fraction)
+        except (OSError, ScenarioError, KeyError, ValueError) as exc:
+            raise SystemExit(f"emplan-mav campaign --oracle-pack: {folder}: cannot re-score "
+                             f"({type(exc).__name__}: {exc})") from None
+        blind = None if o is None else o.value
+        best = r.get("oracle_value")
+        out.append({**r, "pack_blind_oracle_value": blind,
+                    "value_ratio_pack_blind": r["mission_value"] / blind if blind else None,
+                    "pack_blind_oracle_ratio": blind / best if blind is not None and best
+                    else None})
+    return out
+
+
+def _pack_blind_table(runs: list[dict[str, Any]], label_fraction: float) -> dict[str, Any]:
+    """The figures of :func:`pack_blind` over all runs and per scenario."""
+    def figures(flown: list[dict[str, Any]]) -> dict[str, Any]:
+        ratios = [r["value_ratio_pack_blind"] for r in flown
+                  if r.get("value_ratio_pack_blind") is not None]
+        worth = [r["pack_blind_oracle_ratio"] for r in flown
+                 if r.get("pack_blind_oracle_ratio") is not None]
+        return {"value_ratio_median": _median(ratios),
+                "value_ratio_worst": min(ratios) if ratios else None,
+                "oracle_ratio_median": _median(worth)}
+
+    names = sorted({Path(r["scenario"]).stem for r in runs})
+    return {"label_fraction": label_fraction, **figures(runs),
+            "scenarios": {n: figures([r for r in runs if Path(r["scenario"]).stem == n])
+                          for n in names}}
+
+
 def _shown(v: Any) -> Any:
     return v if v is not None else "–"
 
@@ -371,11 +435,17 @@ def _write_table(table: dict[str, Any], as_json: bool) -> None:
         return
     groups = {"baselines": "baseline", "scenarios": "scenario"}
     for k, v in table.items():
-        if k not in ("crashes", "late_guidance", *groups):
+        if k not in ("crashes", "late_guidance", "pack_blind", *groups):
             sys.stdout.write(f"{k:34s} {_shown(v)}\n")
     for key, label in groups.items():
         for name, figures in table[key].items():
             sys.stdout.write(f"{label} {name}: " + ", ".join(
+                f"{k} {_shown(v)}" for k, v in figures.items()) + "\n")
+    if "pack_blind" in table:
+        blind = dict(table["pack_blind"])
+        label = f"against the pack-blind oracle ({blind.pop('label_fraction'):g} of the label)"
+        for name, figures in {"all": blind, **blind.pop("scenarios")}.items():
+            sys.stdout.write(f"{label}, {name}: " + ", ".join(
                 f"{k} {_shown(v)}" for k, v in figures.items()) + "\n")
     for c in table["crashes"]:
         sys.stdout.write(f"crashed: {c['scenario']} seed {c['seed']}: {c['error']}\n")
@@ -386,9 +456,20 @@ def _write_table(table: dict[str, Any], as_json: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.tabulate:
-        table = tabulate(flown_runs(args.tabulate))
+        if args.oracle_pack is not None and not 0.5 <= args.oracle_pack <= 1.5:
+            raise SystemExit("emplan-mav campaign --oracle-pack: a fraction of the label "
+                             f"in [0.5, 1.5], not {args.oracle_pack:g}")
+        runs = flown_runs(args.tabulate)
+        if args.oracle_pack is not None:
+            runs = pack_blind(runs, args.mission, args.oracle_pack)
+        table = tabulate(runs)
+        if args.oracle_pack is not None:
+            table["pack_blind"] = _pack_blind_table(runs, args.oracle_pack)
         _write_table(table, args.json)
         return 0 if table["crashed"] == 0 else 1
+    if args.oracle_pack is not None:
+        raise SystemExit("emplan-mav campaign: --oracle-pack re-scores campaigns already "
+                         "flown: give them with --tabulate")
     out = Path(args.out)
     settings = _settings(args)
     results = _resumed(out, settings) if args.resume else _fresh(out)

@@ -200,8 +200,14 @@ class Oracle:
     completes: bool
 
 
-def oracle(mission: Mission, logs: FlightLogs) -> Oracle | None:
-    """:func:`oracle_value` with whether the clairvoyant plan completes the mission."""
+def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> Oracle | None:
+    """:func:`oracle_value` with whether the clairvoyant plan completes the mission.
+
+    ``usable_scale`` scales the pack's true usable energy at activation: the same
+    clairvoyant plan on the same flight power, on another pack (the reserve, in Wh, stays).
+    ``label_fraction / true capacity factor`` is the pack-blind oracle, which knows the
+    flight's power but not the pack, and plans on ``label_fraction`` of the label.
+    """
     run = read_csv(logs.folder / "run.csv")
     truth = read_csv(logs.folder / "truth.csv")
     window = _active_window(run) if run else None
@@ -229,8 +235,8 @@ def oracle(mission: Mission, logs: FlightLogs) -> Oracle | None:
     # the flight's (its first seconds hold the launch transient), plus what was drawn since
     i_ref = min(int(np.searchsorted(tt, t0 + USABLE_SETTLE_S)), tt.size - 1)
     energy_j = floats(truth, "energy_j")
-    usable_j = float(floats(truth, "usable_wh")[i_ref]) * 3600.0 + float(
-        energy_j[i_ref] - energy_j[i0])
+    usable_j = usable_scale * (float(floats(truth, "usable_wh")[i_ref]) * 3600.0 + float(
+        energy_j[i_ref] - energy_j[i0]))
     p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j)
     times = np.concatenate(([0.0], np.cumsum(problem.step_s)))
     n = problem.n_steps
