@@ -162,13 +162,18 @@ def _baselines(ok: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             for name in names}
 
 
+def _per_scenario(results: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The runs of each scenario (its file's stem), by name."""
+    names = sorted({Path(r["scenario"]).stem for r in results})
+    return {n: [r for r in results if Path(r["scenario"]).stem == n] for n in names}
+
+
 def _by_scenario(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per scenario (its file's stem): the planner's figures, its closest approach to the
     reserve (true energy left less the reserve, Wh; negative is a violation) and its
     cross-track error. Crashed runs count in ``runs`` and ``crashed``."""
     out: dict[str, dict[str, Any]] = {}
-    for name in sorted({Path(r["scenario"]).stem for r in results}):
-        mine = [r for r in results if Path(r["scenario"]).stem == name]
+    for name, mine in _per_scenario(results).items():
         ok = [r for r in mine if not r.get("crashed")]
         margins = [r["reserve_left_wh"] - r["reserve_required_wh"] for r in ok
                    if r.get("reserve_left_wh") is not None
@@ -419,10 +424,8 @@ def _pack_blind_table(runs: list[dict[str, Any]], label_fraction: float) -> dict
                 "value_ratio_worst": min(ratios) if ratios else None,
                 "oracle_ratio_median": _median(worth)}
 
-    names = sorted({Path(r["scenario"]).stem for r in runs})
     return {"label_fraction": label_fraction, **figures(runs),
-            "scenarios": {n: figures([r for r in runs if Path(r["scenario"]).stem == n])
-                          for n in names}}
+            "scenarios": {n: figures(mine) for n, mine in _per_scenario(runs).items()}}
 
 
 def _shown(v: Any) -> Any:
