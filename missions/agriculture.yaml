@@ -27,8 +27,8 @@ battery:
   # agriculture-short does: flown as written on 90 % packs in 8 m/s of wind, this mission
   # ended inside the reserve on 3 of 8 flights (docs/campaigns.md, "The full mission").
   # A fleet that also retires its packs below 90 % of their label should add
-  # capacity_min_fraction: 0.90 (in the campaign: value ratio 0.67 against 0.54, with no
-  # reserve violation in 60 flights; docs/campaigns.md, "with a capacity floor")
+  # capacity_min_fraction: 0.90 (in the campaign: value ratio 0.67 against 0.56 on the
+  # same 60 flights, none inside the reserve; docs/campaigns.md, "with a capacity floor")
   equivalent_circuit:
     r_internal_ohm: 0.045
     rc_pairs: [{r_ohm: 0.015, c_f: 2000.0}]
