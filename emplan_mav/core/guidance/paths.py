@@ -75,7 +75,8 @@ def _ground_speed_along(tn: np.ndarray, te: np.ndarray, airspeed_mps: float,
     """
     wn, we = float(wind_ne_mps[0]), float(wind_ne_mps[1])
     td = tn * wn + te * we
-    return td + np.sqrt(airspeed_mps**2 - (wn * wn + we * we) + td * td)
+    ground_speed_mps: np.ndarray = td + np.sqrt(airspeed_mps**2 - (wn * wn + we * we) + td * td)
+    return ground_speed_mps
 
 
 def _check_flyable(airspeed_mps: float, wind_ne_mps: np.ndarray) -> bool:
