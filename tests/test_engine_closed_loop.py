@@ -3,6 +3,7 @@ kinematic aircraft of draft eq. 1 and a synthetic battery, lockstep and seeded."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -133,6 +134,28 @@ def test_mission_flies_all_stages_and_converges() -> None:
     landing_qos = [q for t, q in f.qos_log if t > changed.t_s + 1.0]
     assert landing_qos
     assert max(landing_qos) <= 4.0
+
+
+
+@pytest.mark.parametrize("bank_deg", [30.0, 45.0, 60.0])
+def test_course_command_carries_the_missions_bank_as_a_lateral_acceleration(
+        bank_deg: float) -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3. The command's limit is
+    g·tan(bank_limit) of the mission: sent as param3, ArduPlane's atan(param3/g) gives back
+    the mission's bank."""
+    m = _mission(survey_s=600.0, capacity_mah=5000.0)
+    m = dataclasses.replace(m, vehicle=dataclasses.replace(m.vehicle, bank_limit_deg=bank_deg))
+    engine = MissionEngine(m)
+    frame = LocalFrame(m.origin.lat_deg, m.origin.lon_deg, m.origin.alt_amsl_m)
+    engine.activate(0.0)
+    lat, lon, alt = frame.to_geodetic(np.array([-400.0, 300.0, -80.0]))
+    engine.on_nav(NavRecord(0.0, lat, lon, alt, 80.0, 16.0, 0.0, 0.0))
+    engine.on_attitude(AttitudeRecord(0.0, 0.0, 0.0, 0.0))
+    cmd = engine.guidance(0.0)
+    assert cmd is not None
+    assert cmd.lateral_accel_limit_mps2 == pytest.approx(G_MPS2 * math.tan(math.radians(bank_deg)))
+    assert math.degrees(math.atan(cmd.lateral_accel_limit_mps2 / G_MPS2)) == pytest.approx(
+        bank_deg)
 
 
 def test_tight_budget_lowers_qos_and_keeps_reserve() -> None:

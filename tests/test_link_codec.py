@@ -140,12 +140,28 @@ def test_guided_change_commands(pair: tuple[Codec, Codec]) -> None:
     assert a.get("command") == mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE
     assert (a.get("frame"), a.get("z")) == (mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                                             pytest.approx(150.0))
-    h = one(rx, tx.guided_change_heading(1, 1, -math.pi / 2, max_lateral_accel_mps2=3.0))
+    h = one(rx, tx.guided_change_heading(1, 1, -math.pi / 2, lateral_accel_mps2=3.0))
     assert h.get("command") == mav.MAV_CMD_GUIDED_CHANGE_HEADING
     assert h.get("param1") == mav.HEADING_TYPE_COURSE_OVER_GROUND
     assert h.get("param2") == pytest.approx(270.0)  # ArduPlane accepts only [0, 360)
-    h0 = one(rx, tx.guided_change_heading(1, 1, -1e-18))
+    assert h.get("param3") == pytest.approx(3.0)
+    h0 = one(rx, tx.guided_change_heading(1, 1, -1e-18, lateral_accel_mps2=3.0))
     assert 0.0 <= h0.get("param2") < 360.0
+    hh = one(rx, tx.guided_change_heading(1, 1, 0.5, lateral_accel_mps2=3.0,
+                                          course_over_ground=False))
+    assert hh.get("param1") == mav.HEADING_TYPE_HEADING
+
+
+def test_change_heading_needs_a_lateral_acceleration_limit(pair: tuple[Codec, Codec]) -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3. ArduPlane banks at most
+    atan(max(param3, 0.05)/g): a 0 (the codec's old default) is 0.3° of bank, so the limit
+    has no default and must be > 0."""
+    tx, _ = pair
+    with pytest.raises(TypeError):
+        tx.guided_change_heading(1, 1, 0.5)  # type: ignore[call-arg]
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="lateral_accel_mps2"):
+            tx.guided_change_heading(1, 1, 0.5, lateral_accel_mps2=bad)
 
 
 def test_param_set_statustext_named_value(pair: tuple[Codec, Codec]) -> None:

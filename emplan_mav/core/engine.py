@@ -159,6 +159,10 @@ class GuidanceCommand:
     stage: str
     status: str  # guidance status (ok, saturated, wind_too_strong, ...)
     crosstrack_m: float
+    #: the lateral acceleration of the mission's bank limit, g·tan(φ_max): course mode sends
+    #: it as GUIDED_CHANGE_HEADING's param3, which ArduPlane turns back into its bank limit
+    #: atan(param3/g) (docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3)
+    lateral_accel_limit_mps2: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -1046,7 +1050,8 @@ class MissionEngine:
             t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,
             altitude_m=self._altitude_m(path), airspeed_mps=v.airspeed_mps,
             stage=self.stage.name, status=sp.status.value,
-            crosstrack_m=float(tee.distance_m(self._nav.pos_ne_m, params)))
+            crosstrack_m=float(tee.distance_m(self._nav.pos_ne_m, params)),
+            lateral_accel_limit_mps2=G_MPS2 * math.tan(v.bank_limit_rad))
 
     def guided_point(self) -> GuidedPoint:
         """The centre of the active ellipse/circle, or the end of a line, as a loiter point."""

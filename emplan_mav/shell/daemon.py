@@ -975,8 +975,9 @@ class Daemon:
             last = self._sent_course
             if (last is None or abs(_wrap_pi(cmd.course_rad - last[0])) > math.radians(1.0)
                     or t_s - last[1] >= 1.0):
-                self._send(self.codec.guided_change_heading(tgt, MAV_COMP_ID_AUTOPILOT1,
-                                                            cmd.course_rad))
+                self._send(self.codec.guided_change_heading(
+                    tgt, MAV_COMP_ID_AUTOPILOT1, cmd.course_rad,
+                    lateral_accel_mps2=cmd.lateral_accel_limit_mps2))
                 self._sent_course = (cmd.course_rad, t_s)
         self.setpoints += 1
         self.latency_ms.append((time.perf_counter() - self._nav_wall_s) * 1e3)

@@ -482,19 +482,27 @@ class Codec:
 
     def guided_change_altitude(self, target_system: int, target_component: int, alt_m: float,
                                *, alt_frame: AltFrame = "relative",
-                               rate_mps2: float = 0.0) -> bytes:
-        """COMMAND_INT MAV_CMD_GUIDED_CHANGE_ALTITUDE (z = altitude, m). ArduPlane denies
-        exactly 0 and -1 m."""
-        _finite(alt_m=alt_m, rate_mps2=rate_mps2)
+                               climb_rate_mps: float = 0.0) -> bytes:
+        """COMMAND_INT MAV_CMD_GUIDED_CHANGE_ALTITUDE (z = altitude, m). param3 is the
+        vertical speed towards it (m/s; ArduPlane reads 0 as "as fast as allowed"), not an
+        acceleration. ArduPlane denies exactly 0 and -1 m."""
+        _finite(alt_m=alt_m, climb_rate_mps=climb_rate_mps)
         return self._command_int(target_system, target_component,
                                  _mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, _ALT_FRAMES[alt_frame],
-                                 p3=rate_mps2, z=alt_m)
+                                 p3=climb_rate_mps, z=alt_m)
 
     def guided_change_heading(self, target_system: int, target_component: int,
-                              course_rad: float, *, max_lateral_accel_mps2: float = 0.0,
+                              course_rad: float, *, lateral_accel_mps2: float,
                               course_over_ground: bool = True) -> bytes:
-        """COMMAND_INT MAV_CMD_GUIDED_CHANGE_HEADING; the angle is sent in degrees [0, 360)."""
-        _finite(course_rad=course_rad, max_lateral_accel_mps2=max_lateral_accel_mps2)
+        """COMMAND_INT MAV_CMD_GUIDED_CHANGE_HEADING: param1 the heading type (course over
+        ground, or the vehicle's heading), param2 the angle in degrees [0, 360) (ArduPlane
+        denies others), param3 the lateral acceleration limit (m/s², > 0). ArduPlane banks at
+        most atan(max(param3, 0.05)/g) towards it (and ROLL_LIMIT_DEG): a 0 there is 0.3° of
+        bank, so there is no default; send g·tan(φ_max). The target has no timeout on the
+        autopilot (docs/ardupilot.md rows: GUIDED_CHANGE_HEADING)."""
+        _finite(course_rad=course_rad, lateral_accel_mps2=lateral_accel_mps2)
+        if lateral_accel_mps2 <= 0.0:
+            raise ValueError(f"lateral_accel_mps2 must be > 0, got {lateral_accel_mps2}")
         deg = math.degrees(course_rad) % 360.0
         if deg >= 360.0:  # -tiny % 360 rounds to 360.0
             deg = 0.0
@@ -502,7 +510,7 @@ class Codec:
                 else _mav.HEADING_TYPE_HEADING)
         return self._command_int(target_system, target_component,
                                  _mav.MAV_CMD_GUIDED_CHANGE_HEADING, _mav.MAV_FRAME_GLOBAL,
-                                 p1=float(kind), p2=deg, p3=max_lateral_accel_mps2)
+                                 p1=float(kind), p2=deg, p3=lateral_accel_mps2)
 
     def param_set(self, target_system: int, target_component: int, name: str,
                   value: float, *, param_type: int = _mav.MAV_PARAM_TYPE_REAL32) -> bytes:
