@@ -9,7 +9,10 @@ airspeed rises with ``sqrt(load factor)`` and below it the pitch loop gives up h
 Outer loop (:class:`Navigator`): the ArduPlane-like modes the daemon depends on: LOITER / RTL /
 AUTO / CIRCLE circle a point with a circular guiding vector field; GUIDED loiters at the guided
 point unless an external roll (SET_ATTITUDE_TARGET) is fresher than ``guided_timeout_s``, which
-is how ArduPlane's ``guided_state.last_forced_rpy_ms`` behaves.  Sign conventions: positive
+is how ArduPlane's ``guided_state.last_forced_rpy_ms`` behaves; without one, a heading target
+(GUIDED_CHANGE_HEADING) is flown as ArduPlane's ``ModeGuided::update`` flies it: roll
+``GUIDED_P``·(heading error), clamped at atan(accel limit/g) and the bank limit, with no
+timeout (docs/ardupilot.md rows: GUIDED_CHANGE_HEADING).  Sign conventions: positive
 elevator is trailing edge down (nose down), positive aileron rolls right.
 """
 
@@ -65,6 +68,9 @@ class AutopilotParams:
     loiter_radius_m: float = 60.0
     loiter_field_length_m: float = 25.0
     guided_timeout_s: float = 3.0
+    #: ArduPlane's guided heading PID (``g2.guidedHeading``, parameters GUIDED_*): P of 5000
+    #: centidegrees of roll per radian of heading error, I = D = FF = 0 by default
+    guided_p_cd_per_rad: float = 5000.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +190,29 @@ class NavInput:
     alt_m: float
     vn_mps: float
     ve_mps: float
+    yaw_rad: float = 0.0
+
+
+#: ArduPlane's floor on GUIDED_CHANGE_HEADING's param3 (``MAX(packet.param3, 0.05f)``)
+HEADING_ACCEL_FLOOR_MPS2 = 0.05
+
+
+def heading_accel_limit(param3: float) -> float:
+    """The lateral acceleration limit ArduPlane keeps from param3: at least 0.05 m/s² (a NaN
+    fails the comparison and gives the floor, as ``MAX`` does)."""
+    return param3 if param3 > HEADING_ACCEL_FLOOR_MPS2 else HEADING_ACCEL_FLOOR_MPS2
+
+
+def heading_roll(nav: NavInput, target_rad: float, heading_is_yaw: bool,
+                 accel_limit_mps2: float, params: AutopilotParams) -> float:
+    """Roll demand towards a GUIDED_CHANGE_HEADING target, as ``ModeGuided::update``: the
+    error to the course over ground (type 0) or to the yaw (type 1), times GUIDED_P, clamped
+    at ±min(atan(accel_limit/g), bank limit). The PID's 5 Hz error filter is not modelled."""
+    chi = nav.yaw_rad if heading_is_yaw else math.atan2(nav.ve_mps, nav.vn_mps)
+    err = wrap_pi(target_rad - chi)
+    desired = math.radians(params.guided_p_cd_per_rad / 100.0 * err)
+    limit = min(math.atan(accel_limit_mps2 / G_MPS2), params.bank_limit_rad)
+    return _clip(desired, -limit, limit)
 
 
 def loiter_roll(nav: NavInput, centre_ne_m: tuple[float, float], radius_m: float,
@@ -227,6 +256,8 @@ class NavState:
     forced_throttle: float = 0.0
     forced_throttle_t_s: float = -1e9
     heading_target_rad: float | None = None
+    heading_is_yaw: bool = False  # HEADING_TYPE_HEADING (1); else course over ground (0)
+    heading_accel_limit_mps2: float = HEADING_ACCEL_FLOOR_MPS2
 
 
 def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) -> InnerTarget:
@@ -237,11 +268,9 @@ def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) ->
         thr = x.forced_throttle if t_s - x.forced_throttle_t_s < tmo else None
         if t_s - x.forced_roll_t_s < tmo:
             roll = x.forced_roll_rad
-        elif x.heading_target_rad is not None:
-            chi = math.atan2(nav.ve_mps, nav.vn_mps)
-            vg = max(math.hypot(nav.vn_mps, nav.ve_mps), 3.0)
-            acc = vg * params.course_gain_per_s * wrap_pi(x.heading_target_rad - chi) * 3.0
-            roll = _clip(math.atan(acc / G_MPS2), -params.bank_limit_rad, params.bank_limit_rad)
+        elif x.heading_target_rad is not None:  # no timeout: held until cleared
+            roll = heading_roll(nav, x.heading_target_rad, x.heading_is_yaw,
+                                x.heading_accel_limit_mps2, params)
         else:
             roll = loiter_roll(nav, x.guided_ne_m, x.loiter_radius_m, x.loiter_clockwise,
                                params)

@@ -240,8 +240,16 @@ class Bridge:
     def change_altitude(self, alt_amsl_m: float) -> None:
         self.nav = replace(self.nav, guided_alt_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
 
-    def change_heading(self, heading_rad: float | None) -> None:
-        self.nav = replace(self.nav, heading_target_rad=heading_rad)
+    def change_heading(self, heading_rad: float | None, *, heading_is_yaw: bool = False,
+                       accel_param3: float = 0.0) -> None:
+        """GUIDED_CHANGE_HEADING accepted: a target (None clears it, HEADING_TYPE_DEFAULT);
+        ``accel_param3`` as sent, floored as ArduPlane floors it."""
+        if heading_rad is None:
+            self.nav = replace(self.nav, heading_target_rad=None)
+            return
+        self.nav = replace(self.nav, heading_target_rad=heading_rad,
+                           heading_is_yaw=heading_is_yaw,
+                           heading_accel_limit_mps2=ap.heading_accel_limit(accel_param3))
 
     def nav_target_source(self) -> str:
         """Where the roll demand comes from now: ``forced``, ``heading`` or ``loiter``."""
@@ -261,7 +269,7 @@ class Bridge:
 
     def _nav_input(self) -> ap.NavInput:
         s = self.state
-        return ap.NavInput(s.north_m, s.east_m, s.alt_agl_m, s.vn_mps, s.ve_mps)
+        return ap.NavInput(s.north_m, s.east_m, s.alt_agl_m, s.vn_mps, s.ve_mps, s.yaw_rad)
 
     def _sensor_battery(self) -> None:
         """Battery monitor readings: noise, then the stuck / spike faults of the scenario."""

@@ -145,7 +145,8 @@ class Vehicle(Protocol):
                    radius_m: float | None, ccw: bool) -> None: ...
     def change_airspeed(self, airspeed_mps: float) -> bool: ...
     def change_altitude(self, alt_amsl_m: float) -> None: ...
-    def change_heading(self, heading_rad: float | None) -> None: ...
+    def change_heading(self, heading_rad: float | None, *, heading_is_yaw: bool = False,
+                       accel_param3: float = 0.0) -> None: ...
     @property
     def home_alt_amsl_m(self) -> float: ...
 
@@ -466,7 +467,10 @@ class VehicleEndpoint:
                 return acc
             if htype not in (0, 1):
                 return deny
-            self._vehicle.change_heading(math.radians(p[1]))
+            # docs/ardupilot.md rows: GUIDED_CHANGE_HEADING (0 course over ground, 1 heading;
+            # param3 the lateral acceleration limit, floored at 0.05 m/s²)
+            self._vehicle.change_heading(math.radians(p[1]), heading_is_yaw=htype == 1,
+                                         accel_param3=p[2])
             return acc
         return int(mav.MAV_RESULT_UNSUPPORTED)
 

@@ -209,8 +209,9 @@ def test_guided_commands_ack_like_arduplane(client: Client) -> None:
     assert abs(pos[-1].relative_alt / 1000.0 - 110.0) < 4.0
     vfr = _last(client.msgs, "VFR_HUD")
     assert vfr.airspeed == pytest.approx(20.0, abs=1.5)
-    # a course over ground replaces the loiter until HEADING_TYPE_DEFAULT
-    c.command_int_send(1, 1, 0, hdg, 0, 0, 0, 90.0, 0, 0, 0, 0, 0)
+    # a course over ground replaces the loiter until HEADING_TYPE_DEFAULT (param3: the
+    # lateral acceleration of a 45° bank)
+    c.command_int_send(1, 1, 0, hdg, 0, 0, 0, 90.0, 9.80665, 0, 0, 0, 0)
     assert client.ack(hdg) == mav.MAV_RESULT_ACCEPTED
     client.advance(20.0)
     gpi = [m for m in client.advance(5.0) if m.get_type() == "GLOBAL_POSITION_INT"]
@@ -219,6 +220,84 @@ def test_guided_commands_ack_like_arduplane(client: Client) -> None:
     c.command_int_send(1, 1, 0, hdg, 0, 0, 2, 0.0, 0, 0, 0, 0, 0)
     assert client.ack(hdg) == mav.MAV_RESULT_ACCEPTED
     assert client.bridge.nav_target_source() == "loiter"
+
+
+
+def _heading(client: Client, param1: int, deg: float, param3: float) -> None:
+    hdg = mav.MAV_CMD_GUIDED_CHANGE_HEADING
+    client.conn.mav.command_int_send(1, 1, 0, hdg, 0, 0, param1, deg, param3, 0, 0, 0, 0)
+    assert client.ack(hdg) == mav.MAV_RESULT_ACCEPTED
+
+
+def _fly_sampled(client: Client, seconds: float) -> dict[str, list[float]]:
+    """Advance ``seconds``; the truth each 0.1 s: roll, yaw and course over ground (deg)."""
+    out: dict[str, list[float]] = {"roll": [], "yaw": [], "course": []}
+    for _ in range(round(seconds / 0.1)):
+        client.advance(0.1)
+        s = client.bridge.state
+        out["roll"].append(math.degrees(s.roll_rad))
+        out["yaw"].append(math.degrees(s.yaw_rad) % 360.0)
+        out["course"].append(math.degrees(math.atan2(s.ve_mps, s.vn_mps)) % 360.0)
+    return out
+
+
+def test_change_heading_banks_at_most_atan_param3_over_g() -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3. As ArduPlane's
+    ModeGuided::update, the bank towards a heading target is clamped at
+    atan(max(param3, 0.05)/g): param3 = 0 (what course mode used to send) is 0.29° of bank,
+    a 90° turn at it takes minutes; g·tan(30°) turns at 30°, and not beyond."""
+    client = Client("calm")
+    try:
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        client.advance(30.0)  # loitering at the guided point, banked
+        course0 = math.degrees(math.atan2(client.bridge.state.ve_mps, client.bridge.state.vn_mps))
+        _heading(client, 0, (course0 + 90.0) % 360.0, 0.0)
+        _fly_sampled(client, 8.0)  # the loiter's bank unwinds
+        slow = _fly_sampled(client, 20.0)
+        assert max(abs(r) for r in slow["roll"]) < 0.5, max(abs(r) for r in slow["roll"])
+        assert abs(math.degrees(math.atan(0.05 / 9.80665)) - 0.29) < 0.01
+        # 0.29° at 16 m/s is 0.18°/s: the course hardly moved
+        turned = (slow["course"][-1] - slow["course"][0] + 180.0) % 360.0 - 180.0
+        assert abs(turned) < 8.0, turned
+        _heading(client, 0, (course0 + 90.0) % 360.0, 9.80665 * math.tan(math.radians(30.0)))
+        fast = _fly_sampled(client, 10.0)
+        peak = max(abs(r) for r in fast["roll"])
+        assert 26.0 < peak < 32.0, peak
+        assert client.bridge.nav_target_source() == "heading"
+    finally:
+        client.close()
+
+
+@pytest.mark.parametrize("param1", [0, 1])
+def test_change_heading_type_course_over_ground_or_heading(param1: int) -> None:
+    """docs/ardupilot.md rows: GUIDED_CHANGE_HEADING param1, the heading target's lack of a
+    timeout. In 8 m/s from the north, a target of 90° is the course over ground for type 0
+    (the nose crabs 30° into the wind) and the yaw for type 1 (the track drifts 27° south of
+    it); the target is held for a minute without another command, until a DO_REPOSITION
+    clears it (handle_command_int_do_reposition)."""
+    calm = load_scenario("calm")
+    client = Client("calm", wind=replace(calm.wind, speed_mps=8.0, direction_from_deg=0.0))
+    try:
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        client.advance(5.0)
+        _heading(client, param1, 90.0, 9.80665)
+        _fly_sampled(client, 40.0)
+        held = _fly_sampled(client, 60.0)  # no command for a minute: no timeout
+        yaw = sum(held["yaw"]) / len(held["yaw"])
+        course = sum(held["course"]) / len(held["course"])
+        flown = course if param1 == 0 else yaw
+        assert abs(flown - 90.0) < 3.0, (yaw, course)
+        assert yaw + 20.0 < course, (yaw, course)  # crabbed into the wind, or drifting
+        assert client.bridge.nav_target_source() == "heading"
+        repo = mav.MAV_CMD_DO_REPOSITION
+        lat, lon = 55.4700, 10.3300
+        client.conn.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0,
+                                         0, -1, 0, 80, 0, int(lat * 1e7), int(lon * 1e7),
+                                         100.0)
+        assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+        assert client.bridge.nav_target_source() == "loiter"
+    finally:
+        client.close()
 
 
 @pytest.mark.parametrize("scenario", ["calm", "default"])
