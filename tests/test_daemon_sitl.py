@@ -165,6 +165,63 @@ def test_course_mode_guides_with_change_heading(tmp_path: Path) -> None:
         assert float(np.median(errs)) < 15.0, np.percentile(errs, [50, 90, 100])
 
 
+def _positions_after(port: int, wall_s: float) -> list[tuple[float, float]]:
+    """The SITL's GLOBAL_POSITION_INT (lat, lon) heard on the daemon's port once it is gone:
+    the streams it asked for go on."""
+    from pymavlink import mavutil
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="ardupilotmega")
+    out = []
+    try:
+        deadline = time.monotonic() + wall_s
+        while time.monotonic() < deadline:
+            m = conn.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.5)
+            if m is not None:
+                out.append((m.lat * 1e-7, m.lon * 1e-7))
+    finally:
+        conn.close()
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_course_mode_stop_leaves_the_aircraft_loitering(tmp_path: Path,
+                                                         sig: signal.Signals) -> None:
+    """docs/ardupilot.md rows: clean stop in course mode, the heading target's lack of a
+    timeout. SIGTERM in course mode: after its last GUIDED_CHANGE_HEADING the daemon sends a
+    DO_REPOSITION to the guided point, acknowledged, and the aircraft loiters there (within
+    its radius ± 25 m for 80 s). SIGKILL (the daemon dies): the heading target stays, and
+    the aircraft flies on in a straight line, away from the guided point."""
+    for f in _fly(tmp_path, guidance="course"):
+        f.wait(lambda s: s["t_s"] > 60 and s["guiding"], 60, "60 s of course guidance")
+        assert f.daemon is not None
+        f.daemon.send_signal(sig)
+        assert f.daemon.wait(15) == (0 if sig == signal.SIGTERM else -signal.SIGKILL)
+        frames = f.messages()
+        ours = [m for m in frames if m.system_id != 1 or m.component_id != 1]
+        cmds = [m for m in ours if m.name == "COMMAND_INT"]
+        heading = [i for i, m in enumerate(cmds) if m.get("command") == 43002]
+        repos = [i for i, m in enumerate(cmds) if m.get("command") == 192]
+        assert heading
+        assert repos
+        gp = cmds[repos[-1]]
+        lat0, lon0, radius = gp.get("x") * 1e-7, gp.get("y") * 1e-7, gp.get("param3")
+        pos = _positions_after(f.port, 8.0)  # 80 s of flight at speed-up 10
+        assert len(pos) > 500, len(pos)
+        d = np.array([math.hypot((la - lat0) * 111_320.0,
+                                 (lo - lon0) * 111_320.0 * math.cos(math.radians(lat0)))
+                      for la, lo in pos[len(pos) // 4:]])  # after 20 s to settle
+        if sig == signal.SIGTERM:
+            assert repos[-1] > heading[-1], "no DO_REPOSITION after the last heading"
+            acks = [m for m in frames if m.name == "COMMAND_ACK" and m.component_id == 1
+                    and m.get("command") == 192]
+            assert acks
+            assert acks[-1].get("result") == 0
+            assert "heading target released" in f.log()
+            assert float(np.max(np.abs(d - radius))) < 25.0, (radius, d.min(), d.max())
+        else:
+            assert repos[-1] < heading[-1]
+            assert d[-1] > d[0] + 500.0, (d[0], d[-1])  # 60 s at 16 m/s on one heading
+
+
 def test_broken_upload_rejected_old_mission_goes_on(flight: Flight) -> None:
     before = flight.status()
     broken = _mission_text("broken").replace("cell_count: 4", "cell_count: four")

@@ -7,9 +7,12 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   COMMAND_ACK / PARAM_VALUE / MESSAGE_INTERVAL routing; the .tlog of every frame.
 * **guidance**: at 25 Hz of *vehicle* time, woken by position messages, while the vehicle
   is in GUIDED (ArduPlane custom_mode 15), the link is up and the mission is active:
-  SET_ATTITUDE_TARGET roll-only (or GUIDED_CHANGE_HEADING in course mode), speed and
-  altitude with GUIDED_CHANGE_* when they change, DO_REPOSITION to the guided point on
-  entering GUIDED and on stage changes. Outside GUIDED the vehicle is never commanded.
+  SET_ATTITUDE_TARGET roll-only (or GUIDED_CHANGE_HEADING in course mode, its lateral
+  acceleration limit g·tan of the mission's bank limit), speed and altitude with
+  GUIDED_CHANGE_* when they change, DO_REPOSITION to the guided point on entering GUIDED
+  and on stage changes; in course mode also at mission complete and on a clean stop (the
+  heading target has no timeout on ArduPlane; the DO_REPOSITION clears it). Outside GUIDED
+  the vehicle is never commanded.
 * **planner**: every planning period of vehicle time, ``make_problem`` in the loop,
   ``solve`` in a worker thread with a vehicle-time deadline; late or failed →
   ``apply_plan(t, None)``. QoS changes go to the sinks.
@@ -133,6 +136,9 @@ CMD_REQUEST_MESSAGE = 512
 CMD_DO_REPOSITION = 192
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
+#: a clean stop in course mode waits this long (wall clock) for the vehicle to acknowledge
+#: the DO_REPOSITION that clears its heading target (three attempts, 1 s apart)
+RELEASE_WAIT_S = 3.5
 #: a mission that trusts a smart battery asks for SMART_BATTERY_INFO this many times at
 #: most, this far apart (wall clock), until a report comes or the vehicle refuses; then it
 #: plans on the label
@@ -322,6 +328,10 @@ class CommandTracker:
         self._pending.append(_PendingCommand(command, frame, what, self._clock(), 1))
         self._send(frame())
 
+    def pending(self, command: int) -> bool:
+        """A ``command`` sent and not yet answered (nor given up on)."""
+        return any(p.command == command for p in self._pending)
+
     def on_ack(self, ack: CommandAck) -> None:
         for p in self._pending:
             if p.command == ack.command:
@@ -431,6 +441,7 @@ class Daemon:
         self._stop = asyncio.Event()
         self._tg: asyncio.TaskGroup | None = None
         self._guided = False
+        self._stopping = False  # a clean stop under way: no more setpoints
         self._nav_wall_s = 0.0
         self._last_cmd: GuidanceCommand | None = None
         self._sent_speed: float | None = None
@@ -651,7 +662,25 @@ class Daemon:
 
     async def _stopper(self) -> None:
         await self._stop.wait()
+        self._stopping = True
+        if self.release_heading():
+            deadline = time.monotonic() + RELEASE_WAIT_S
+            while self.commands.pending(CMD_DO_REPOSITION) and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            log.info("heading target released: loitering at the guided point",
+                     extra={"acknowledged": not self.commands.pending(CMD_DO_REPOSITION)})
         raise _StopError
+
+    def release_heading(self) -> bool:
+        """In course mode, leave the aircraft loitering at the guided point rather than
+        holding the last heading: ArduPlane keeps a GUIDED_CHANGE_HEADING target with no
+        timeout, and a DO_REPOSITION in GUIDED clears it (docs/ardupilot.md row: clean stop
+        in course mode). Roll mode needs nothing: the forced roll times out in 3 s. True when
+        the DO_REPOSITION went out."""
+        if self.cfg.guidance != "course" or not (self._guided and self.link_up):
+            return False
+        self.send_guided_point()
+        return True
 
     # -------------------------------------------------------------- reader
 
@@ -842,6 +871,7 @@ class Daemon:
                 self.statustext(f"mission {ev.mission} complete")
                 if self.run_log is not None:
                     self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+                self.release_heading()  # no more courses: loiter, not the last heading
                 if self.cfg.exit_on_complete:
                     self.stop()
             elif isinstance(ev, PlanInfeasible):
@@ -942,6 +972,8 @@ class Daemon:
             self.guidance_step(t)
 
     def guidance_step(self, t_s: float) -> None:
+        if self._stopping:
+            return
         in_guided = self.link_up and self.mode == PLANE_MODE_GUIDED
         if not in_guided:
             if self._guided:
