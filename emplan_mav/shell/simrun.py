@@ -44,6 +44,7 @@ from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
     SMART_CAPACITY_STD_FRACTION_RANGE,
 )
+from emplan_mav.shell.config import GUIDANCE_MODES
 from emplan_mav.shell.missionfile import load_mission
 from emplan_mav.shell.runreport import FlightLogs, summarize_runs, write_report
 
@@ -73,6 +74,8 @@ class FlightSpec:
     daemon_mission_path: Path | None = None
     #: ``--parent-pid``: the flight stops when this process is no longer the parent
     parent_pid: int | None = None
+    #: the daemon's ``--guidance``: roll setpoints or course (GUIDED_CHANGE_HEADING)
+    guidance: str = "roll"
 
 
 class ParentGoneError(Exception):
@@ -212,7 +215,7 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
                   "--state-dir", str(out / "state"),
                   "--socket", str(out / "control.sock"), "--tlog", str(out / "flight.tlog"),
                   "--policy", spec.policy, "--run-log", str(out / "run.csv"),
-                  "--exit-on-complete"]
+                  "--guidance", spec.guidance, "--exit-on-complete"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with (out / "daemon.log").open("wb") as dlog, (out / "sitl.log").open("wb") as slog:
         daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=subprocess.STDOUT, env=env)
@@ -268,6 +271,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="fly a smart battery whose gauge reports the pack measured the "
                              "same way over MAVLink, and a mission that trusts it to ±STD")
+    parser.add_argument("--guidance", choices=GUIDANCE_MODES, default="roll",
+                        help="the daemon's guidance: roll setpoints (default) or course "
+                             "(GUIDED_CHANGE_HEADING, flown by the autopilot's heading "
+                             "controller)")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
     parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                         help="stop the flight, as on SIGTERM, once process PID is no longer "
@@ -396,11 +403,13 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
                          f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated)\n")
         flights.append(fly(FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
                                       args.speedup, max_sim, out_dir, daemon_mission,
-                                      args.parent_pid),
+                                      args.parent_pid, args.guidance),
                            show_progress=not args.json))
     summary: dict[str, Any] = summarize_runs(mission, flights)
     if declared is not None:
         summary["declared_pack"] = declared
+    if args.guidance != "roll":
+        summary["guidance"] = args.guidance
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     report = write_report(mission, flights, summary, out_dir)
     if args.json:
