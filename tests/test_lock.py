@@ -28,12 +28,13 @@ EXTRAS = ("test", "plot", "serial", "dask")
 
 def _lock(path: Path = LOCK) -> dict[str, Version]:
     pins: dict[str, Version] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
         if not line:
             continue
         name, sep, version = line.partition("==")
-        assert sep and version, f"constraints.txt:{n}: not an exact pin: {line!r}"
+        assert sep, f"constraints.txt:{n}: not an exact pin: {line!r}"
+        assert version, f"constraints.txt:{n}: not an exact pin: {line!r}"
         key = canonicalize_name(name)
         assert key not in pins, f"constraints.txt:{n}: {name} pinned twice"
         pins[key] = Version(version)
