@@ -3,7 +3,8 @@
 Everything runs on the simulated clock: ``time_boot_ms`` and SYSTEM_TIME follow ``t_s``; a
 run with the same scenario (seed) and the same inbound messages at the same ticks produces
 the same telemetry bytes.  :meth:`Bridge.run` paces the loop against the wall clock
-(``speedup`` 1 = real time, 0 = as fast as possible).
+(``speedup`` 1 = real time, 0 = as fast as possible), or, after :meth:`Bridge.use_lockstep`,
+steps only once the companion has answered for the ticks so far (:mod:`emplan_sim.lockstep`).
 
 Electrical power of the propulsion is computed from the shaft with the three-constant motor
 model of the engine file (``I = τ/K_t + I0``, ``V = ω/K_v + I·R``, ``P = V·I / η_esc``);
@@ -34,6 +35,7 @@ from emplan_sim import autopilot as ap
 from emplan_sim import battery as bat
 from emplan_sim.faults import FaultInjector, FaultyTransport
 from emplan_sim.fdm import AIRCRAFT_ROOT, EARTH_RADIUS_M, FdmState, InitialCondition, JsbsimFdm
+from emplan_sim.lockstep import Lockstep
 from emplan_sim.mavlink_endpoint import SmartBatteryInfo, Telemetry, Transport, VehicleEndpoint
 from emplan_sim.payload import PayloadComputer, PowerTable, QosParam, linear_power
 from emplan_sim.scenario import Scenario
@@ -176,6 +178,19 @@ class Bridge:
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
                                         signing_key=signing_key, smart_battery=smart)
+        #: in step with the companion (:meth:`use_lockstep`); None: paced by the wall clock
+        self.lockstep: Lockstep | None = None
+        self._transport = transport
+
+    def use_lockstep(self, *, timeout_s: float = 5.0, handshake_timeout_s: float = 60.0,
+                     free_speedup: float = 10.0) -> Lockstep:
+        """Step in lockstep with the companion from now on (:mod:`emplan_sim.lockstep`)."""
+        if self._transport is None:
+            raise ValueError("lockstep needs a transport")
+        self.lockstep = Lockstep(self.endpoint, self._transport, timeout_s=timeout_s,
+                                 handshake_timeout_s=handshake_timeout_s,
+                                 free_speedup=free_speedup)
+        return self.lockstep
 
     # ---------------------------------------------------------------- Vehicle protocol
     @property
@@ -325,9 +340,12 @@ class Bridge:
     def step(self) -> None:
         """One 20 ms tick: link in, navigation, inner loop, FDM, battery, link out."""
         if self.faults is None:
-            self.endpoint.tick(self.telemetry())
+            tel: Telemetry | None = self.telemetry()
+            self.endpoint.tick(tel)
         else:
-            self._faulty_link_tick()
+            tel = self._faulty_link_tick()
+        if self.lockstep is not None and tel is not None:
+            self.lockstep.after_tick(tel)
         s = self.state
         target = ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
         meas = ap.Measurement(s.roll_rad, s.pitch_rad, s.p_radps, s.q_radps, s.airspeed_mps,
@@ -358,14 +376,15 @@ class Bridge:
         self._sensor_battery()
         self._battery_failsafe()
 
-    def _faulty_link_tick(self) -> None:
-        """The endpoint's tick under reboot and flood faults."""
+    def _faulty_link_tick(self) -> Telemetry | None:
+        """The endpoint's tick under reboot and flood faults; the telemetry it was given
+        (None while the autopilot is booting)."""
         f = self.faults
         assert f is not None
         phase, reboot = f.reboot_step(self.t_s)
         if phase == "down":
             self.endpoint.discard_inbound()  # a booting autopilot hears nothing
-            return
+            return None
         if phase == "up":
             assert reboot is not None
             self._boot_t_s = self.t_s
@@ -378,7 +397,9 @@ class Bridge:
         n = f.flood_count(self.t_s, TICK_S)
         if n:
             self.endpoint.send_flood(n)
-        self.endpoint.tick(self.telemetry())
+        tel = self.telemetry()
+        self.endpoint.tick(tel)
+        return tel
 
     def _battery_failsafe(self) -> None:
         """Low voltage held for the timer → RTL, once (ArduPlane BATT_FS_LOW_ACT = RTL)."""
@@ -441,20 +462,33 @@ class Bridge:
     def run(self, duration_s: float | None, speedup: float,
             should_stop: Callable[[], bool] = lambda: False,
             every_s: tuple[float, Callable[[Bridge], None]] | None = None) -> None:
-        """Run paced to the wall clock (``speedup`` × real time; 0 = as fast as possible).
+        """Run paced to the wall clock (``speedup`` × real time; 0 = as fast as possible),
+        or, with :attr:`lockstep`, in step with the companion (paced at the lockstep's
+        ``free_speedup`` only while it runs free).
 
         ``every_s = (period, fn)`` calls ``fn(self)`` every ``period`` simulated seconds
         (a truth logger, say), on ticks that are multiples of the period since boot.
         """
         end = None if duration_s is None else self.tick_count + round(duration_s / TICK_S)
-        t0_wall = time.monotonic()
-        t0_sim = self.t_s
+        lockstep = self.lockstep
+        if lockstep is not None:
+            lockstep.should_stop = should_stop
+            if not lockstep.connected:
+                lockstep.handshake(self.telemetry())
+        #: (simulated, wall) time from which the loop is paced; None while in lockstep
+        paced_from = None if lockstep is not None else (self.t_s, time.monotonic())
         every_ticks = 0 if every_s is None else max(round(every_s[0] / TICK_S), 1)
         while (end is None or self.tick_count < end) and not should_stop():
             if every_s is not None and self.tick_count % every_ticks == 0:
                 every_s[1](self)
             self.step()
-            if speedup > 0:
-                ahead = (self.t_s - t0_sim) / speedup - (time.monotonic() - t0_wall)
-                if ahead > 0:
-                    time.sleep(ahead)
+            rate = speedup if lockstep is None else (
+                lockstep.free_speedup if lockstep.free else 0.0)
+            if rate <= 0:
+                paced_from = None
+                continue
+            if paced_from is None:
+                paced_from = (self.t_s, time.monotonic())
+            ahead = (self.t_s - paced_from[0]) / rate - (time.monotonic() - paced_from[1])
+            if ahead > 0:
+                time.sleep(ahead)

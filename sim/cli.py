@@ -12,6 +12,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from emplan_sim.faults import (
     BATTERY_KINDS,
@@ -22,6 +23,9 @@ from emplan_sim.faults import (
     Reboot,
 )
 from emplan_sim.scenario import SCENARIO_DIR, Scenario, ScenarioError, load_scenario
+
+if TYPE_CHECKING:
+    from emplan_sim.bridge import Bridge
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +123,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
                       metavar="udp:HOST:PORT",
                       help="send MAVLink to this UDP port (replies come back to our socket)")
     link.add_argument("--tcp", type=int, metavar="PORT", help="serve MAVLink on a TCP port")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="step only once the companion has answered TIMESYNC for the "
+                             "ticks so far (its daemon does); --speedup then paces only a "
+                             "stretch where it stays silent for --lockstep-timeout")
+    parser.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                        help="wall seconds of a silent companion before running free "
+                             "(default 5)")
+    parser.add_argument("--lockstep-stats", type=Path, metavar="JSON",
+                        help="write the lockstep's counters (syncs, timeouts, ...) here")
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S simulated seconds (default: run until interrupted)")
     parser.add_argument("--seed", type=int, help="override the scenario's seed")
@@ -157,6 +170,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from emplan_sim.bridge import Bridge
     from emplan_sim.fdm import FdmError
+    from emplan_sim.lockstep import LockstepError
     from emplan_sim.mavlink_endpoint import TcpServer, Transport, UdpOut
 
     try:
@@ -204,6 +218,10 @@ def run(args: argparse.Namespace) -> int:
     if args.speedup < 0:
         sys.stderr.write("emplan-mav sitl: --speedup must be >= 0\n")
         return 2
+    if args.lockstep and not (args.speedup > 0 and args.lockstep_timeout > 0):
+        sys.stderr.write("emplan-mav sitl: --lockstep needs --speedup > 0 (the pace while "
+                         "the companion is silent) and --lockstep-timeout > 0\n")
+        return 2
     transport: Transport
     if args.tcp is not None:
         server = TcpServer(args.tcp)
@@ -228,10 +246,14 @@ def run(args: argparse.Namespace) -> int:
                         signing_key=signing_key,
                         cutoff_v=cutoff_v)
         made.append(bridge)
+        if args.lockstep:
+            bridge.use_lockstep(timeout_s=args.lockstep_timeout, free_speedup=args.speedup)
+        clock = "lockstep" if args.lockstep else f"speed-up {args.speedup:g}"
         log.info("sitl_started", extra={"link": where, "scenario": scenario.name,
-                                           "seed": scenario.seed, "speedup": args.speedup})
+                                           "seed": scenario.seed, "speedup": args.speedup,
+                                           "lockstep": args.lockstep})
         sys.stderr.write(f"emplan-mav sitl: scenario {scenario.name}, seed {scenario.seed}, "
-                         f"MAVLink on {where}, speed-up {args.speedup:g}\n")
+                         f"MAVLink on {where}, {clock}\n")
         every = None
         if args.truth_log is not None:
             truth_file = open(args.truth_log, "w", newline="", encoding="utf-8")  # noqa: SIM115
@@ -257,10 +279,11 @@ def run(args: argparse.Namespace) -> int:
         if bridge.failsafe:
             sys.stderr.write(f"emplan-mav sitl: battery failsafe (RTL) at t = "
                              f"{bridge.t_s:.1f} s\n")
-    except FdmError as exc:
+    except (FdmError, LockstepError) as exc:
         sys.stderr.write(f"emplan-mav sitl: {exc}\n")
         return 1
     finally:
+        _write_lockstep_stats(args, made[0] if made else None)
         signal.signal(signal.SIGINT, old)
         signal.signal(signal.SIGTERM, old_term)
         transport.close()
@@ -273,6 +296,17 @@ def run(args: argparse.Namespace) -> int:
 def ap_modes() -> tuple[str, ...]:
     from emplan_sim.autopilot import PlaneMode
     return tuple(PlaneMode.__members__)
+
+
+def _write_lockstep_stats(args: argparse.Namespace, bridge: Bridge | None) -> None:
+    path = args.lockstep_stats
+    if path is None or bridge is None or bridge.lockstep is None:
+        return
+    body = {"t_s": bridge.t_s, **bridge.lockstep.stats.as_dict()}
+    try:
+        Path(path).write_text(json.dumps(body, sort_keys=True) + "\n", encoding="utf-8")
+    except OSError as exc:
+        sys.stderr.write(f"emplan-mav sitl: {path}: {exc}\n")
 
 
 def _write_fault_stats(args: argparse.Namespace, bridge: object) -> None:

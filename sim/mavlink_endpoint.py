@@ -29,6 +29,11 @@ What it emulates, with ArduPlane's units and sentinels:
   SPEED / _ALTITUDE / _HEADING (FAILED outside GUIDED, DENIED for bad arguments), as
   ``GCS_MAVLINK_Plane`` does.  COMMAND_LONG is converted to COMMAND_INT semantics as
   ArduPilot does (x, y = param5, param6 in degrees; z = param7; relative-altitude frame).
+* TIMESYNC as ``GCS_MAVLINK::handle_timesync`` / ``send_timesync`` do: a request (``tc1``
+  0) is answered with ``tc1`` our time in ns and ``ts1`` echoed; :meth:`VehicleEndpoint.
+  send_timesync` asks (``ts1`` = boot time in ns + system id), and only the answer with
+  that ``ts1`` counts (:attr:`VehicleEndpoint.timesync_answered`). ArduPilot only logs the
+  round trip; the lockstep (:mod:`emplan_sim.lockstep`) waits for the answer.
 * The payload computer answers as its own component(s): one per distinct
   ``QosParam.component_id`` (default ``payload_component_id``), each with HEARTBEAT
   (MAV_TYPE_ONBOARD_CONTROLLER) and PARAM_SET / PARAM_REQUEST_READ / PARAM_REQUEST_LIST →
@@ -54,6 +59,7 @@ from __future__ import annotations
 import errno
 import logging
 import math
+import select
 import socket
 import time
 from collections.abc import Callable
@@ -163,7 +169,17 @@ class Payload(Protocol):
 class Transport(Protocol):
     def send(self, data: bytes) -> None: ...
     def recv(self) -> list[bytes]: ...
+    def wait(self, timeout_s: float) -> bool: ...
     def close(self) -> None: ...
+
+
+def _readable(socks: list[socket.socket], timeout_s: float) -> bool:
+    """Whether one of ``socks`` has data (or a connection) within ``timeout_s``."""
+    try:
+        ready, _, _ = select.select(socks, [], [], max(timeout_s, 0.0))
+    except (OSError, ValueError):  # a socket closed under us
+        return False
+    return bool(ready)
 
 
 class UdpOut:
@@ -194,6 +210,9 @@ class UdpOut:
             except (BlockingIOError, ConnectionRefusedError):
                 return out
             out.append(data)
+
+    def wait(self, timeout_s: float) -> bool:
+        return _readable([self._sock], timeout_s)
 
     def close(self) -> None:
         self._sock.close()
@@ -248,6 +267,9 @@ class TcpServer:
             else:
                 out.append(data)
         return out
+
+    def wait(self, timeout_s: float) -> bool:
+        return _readable([self._srv, *self._clients], timeout_s)
 
     def _drop(self, c: socket.socket) -> None:
         c.close()
@@ -331,6 +353,11 @@ class VehicleEndpoint:
         self.rejected = 0  # bad data and badly signed or unsigned frames (with a key)
         self._flood_pool: list[bytes] | None = None
         self._flood_i = 0
+        #: ``ts1`` of our last TIMESYNC request, and whether it has been answered
+        self.timesync_sent_ts1: int | None = None
+        self.timesync_answered = False
+        #: datagrams sent so far (the lockstep syncs after a tick that sent one)
+        self.datagrams_sent = 0
 
     # ------------------------------------------------------------------ inbound
     def feed(self, data: bytes, tel: Telemetry) -> None:
@@ -375,6 +402,12 @@ class VehicleEndpoint:
         elif mid == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             if self._for_me(msg, self.component_id):
                 self._attitude_target(msg)
+        elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:
+                self._ap.send(self._ap.timesync_encode(max(tel.time_boot_ms, 1) * 1_000_000,
+                                                      msg.ts1))
+            elif msg.ts1 == self.timesync_sent_ts1:
+                self.timesync_answered = True
         elif mid in (mav.MAVLINK_MSG_ID_PARAM_SET, mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
                      mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST) and self._payload is not None \
                 and getattr(msg, "target_system", 0) in (0, self.system_id) \
@@ -548,6 +581,20 @@ class VehicleEndpoint:
             self._pl_next_hb_ms = now + 1000
         self.flush()
 
+    def send_timesync(self, tel: Telemetry) -> int:
+        """Ask for a TIMESYNC answer now (as ArduPilot's broadcast); returns its ``ts1``."""
+        ts1 = tel.time_boot_ms * 1_000_000 + self.system_id
+        self.timesync_sent_ts1 = ts1
+        self.timesync_answered = False
+        self._ap.send(self._ap.timesync_encode(0, ts1))
+        self.flush()
+        return ts1
+
+    def send_heartbeat(self, tel: Telemetry) -> None:
+        """One HEARTBEAT now, outside the stream schedule (the lockstep's handshake)."""
+        self._send(mav.MAVLINK_MSG_ID_HEARTBEAT, tel)
+        self.flush()
+
     # ------------------------------------------------------------------ fault hooks
     def reboot(self) -> None:
         """The autopilot restarted: default stream intervals, nothing pending."""
@@ -615,6 +662,7 @@ class VehicleEndpoint:
             self._tap(data)
         if self._transport is not None:
             self._transport.send(data)
+        self.datagrams_sent += 1
 
     def _send(self, mid: int, t: Telemetry) -> None:
         ap = self._ap

@@ -62,6 +62,7 @@ class PayloadComputer:
         self._tc = noise_tc_s
         self._noise = 0.0
         self._rng = np.random.default_rng([int(seed), 0x5041594C])
+        self._g_w: float | None = None  # g(qos), looked up again when the QoS changes
 
     @property
     def qos(self) -> np.ndarray:
@@ -79,6 +80,7 @@ class PayloadComputer:
         if not p.minimum <= value <= p.maximum:
             return False
         self._qos[i] = float(round(value)) if p.integer else value
+        self._g_w = None
         return True
 
     def power_w(self, dt_s: float) -> float:
@@ -87,4 +89,6 @@ class PayloadComputer:
             a = math.exp(-dt_s / self._tc)
             self._noise = a * self._noise + self._std * math.sqrt(1.0 - a * a) * float(
                 self._rng.standard_normal())
-        return max(float(self._table(self._qos)) + self._noise, 0.0)
+        if self._g_w is None:
+            self._g_w = float(self._table(self._qos))
+        return max(self._g_w + self._noise, 0.0)

@@ -28,7 +28,7 @@ def _daemon(tmp_path: Path) -> Daemon:
 
 
 def _ask_again(d: Daemon) -> None:
-    d._pack_info_wall_s = -math.inf  # the retry interval has passed
+    d._pack_info_asked_s = -math.inf  # the retry interval has passed
     d._request_pack_info()
 
 

@@ -1,16 +1,28 @@
-"""``emplan-mav bench sitl``: real-time factor of the SITL bridge.
+"""``emplan-mav bench sitl``: real-time factor of the SITL bridge, alone and in closed loop.
 
 Case ``realtime-factor`` (unit ``x``, simulated seconds per wall second): the whole bridge
 (JSBSim, inner loops, battery, payload) with the MAVLink endpoint streaming at its default
 rates to a loopback UDP port.  Baseline ``fdm-only``: JSBSim stepped alone at the same rate,
 measured in the same process.  ``ratio_to_baseline`` = case / baseline (the share of the bare
 FDM speed that the full bridge keeps; ≤ 1).
+
+Case ``closed-loop-realtime-factor`` (unit ``x``): one whole flight of
+``missions/agriculture-short.yaml`` (the first 120 s with ``--quick``) by ``emplan-mav sim
+--baselines ''``, the daemon and the SITL as two processes in lockstep over loopback UDP:
+vehicle seconds flown per wall second of the command, start-up included. Its baseline is
+``realtime-factor`` (the bridge alone, this run): the ratio is the share of the SITL's own
+speed that the closed loop keeps.
 """
 
 from __future__ import annotations
 
+import json
 import socket
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -79,4 +91,32 @@ def run(quick: bool) -> list[Case]:
                 samples=int(rates.size),
                 note=f"full bridge, MAVLink streaming to loopback UDP ({received[0]} bytes "
                      "received); target >= 50x; p99 column is the slowest 1 %")
-    return [baseline, case]
+    return [baseline, case, closed_loop(case, quick)]
+
+
+CLOSED_LOOP_MISSION = Path("missions/agriculture-short.yaml")
+
+
+def closed_loop(bridge_alone: Case, quick: bool) -> Case:
+    """The closed-loop case (module docstring); run from the repository root."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "emplan_mav", "sim", str(CLOSED_LOOP_MISSION),
+               "--baselines", "", "--out", str(out), "--json",
+               *(["--max-sim-s", "120"] if quick else [])]
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        wall_s = time.perf_counter() - t0
+        if r.returncode != 0:
+            raise RuntimeError(f"closed-loop flight failed: {r.stderr[-2000:]}")
+        summary = json.loads(r.stdout)
+    stats = (summary.get("lockstep") or {}).get("mpc") or {}
+    flown_s = float(stats.get("t_s", 0.0))
+    rate = flown_s / wall_s
+    return Case(name="closed-loop-realtime-factor", unit="x", p50=rate, p99=rate,
+                baseline=bridge_alone.name,
+                ratio_to_baseline=rate / bridge_alone.p50 if bridge_alone.p50 > 0 else None,
+                samples=1,
+                note=f"{flown_s:.0f} s of {CLOSED_LOOP_MISSION.name} by emplan-mav sim in "
+                     f"lockstep, {wall_s:.1f} s wall with start-up; lockstep timeouts "
+                     f"{stats.get('timeouts')}; target >= 50x")

@@ -400,6 +400,9 @@ class MissionEngine:
                                 mission.origin.alt_amsl_m)
         self.tees: dict[str, Tee] = {name: build_tee(p) for name, p in mission.paths.items()}
         self.table: ComputePowerTable = power_table(mission)
+        #: g(QoS) of the last QoS looked up, by (table, QoS vector): asked at every
+        #: battery sample, it changes only with the plan
+        self._compute_power: tuple[ComputePowerTable, bytes, float] | None = None
         self.qos_names: tuple[str, ...] = mission.payload.qos_names()
         self._qos: dict[str, float] = {
             f"{n.name}.{q.name}": q.default for n in mission.payload.nodes for q in n.qos}
@@ -430,7 +433,11 @@ class MissionEngine:
 
     def compute_power_w(self) -> float:
         """g(QoS) of the QoS in use now, from the mission's table."""
-        return self.table.power_w(qos_vector(self.mission, self._qos))
+        q = qos_vector(self.mission, self._qos)
+        last = self._compute_power
+        if last is None or last[0] is not self.table or last[1] != q.tobytes():
+            last = self._compute_power = (self.table, q.tobytes(), self.table.power_w(q))
+        return last[2]
 
     # -- telemetry in -------------------------------------------------------------------
     def on_battery(self, rec: BatteryRecord) -> list[Event]:

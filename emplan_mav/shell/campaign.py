@@ -50,7 +50,8 @@ class RunSpec:
     mission: str
     scenario: str
     seed: int
-    speedup: float
+    #: ``emplan-mav sim --speedup``; None: lockstep (sim's default)
+    speedup: float | None
     baselines: str
     out_dir: str
     #: ``emplan-mav sim --pack-measured``: the pack declared as measured to ±this fraction
@@ -62,8 +63,9 @@ class RunSpec:
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """One simulated mission; returns its summary or a record of the crash."""
     cmd = [sys.executable, "-m", "emplan_mav", "sim", spec.mission, "--scenario",
-           spec.scenario, "--seed", str(spec.seed), "--speedup", f"{spec.speedup:g}",
-           "--baselines", spec.baselines, "--out", spec.out_dir, "--json",
+           spec.scenario, "--seed", str(spec.seed),
+           *(() if spec.speedup is None else ("--speedup", f"{spec.speedup:g}")),
+           "--baselines", spec.baselines, "--out", spec.out_dir, "--json", "--jobs", "1",
            "--parent-pid", str(os.getpid())]
     if spec.pack_measured is not None:
         cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
@@ -292,7 +294,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="local runs in parallel (each uses about one core)")
     parser.add_argument("--dask", metavar="SCHEDULER_ADDRESS",
                         help="run on a Dask distributed cluster instead")
-    parser.add_argument("--speedup", type=float, default=10.0)
+    parser.add_argument("--speedup", type=float, default=None, metavar="X",
+                        help="fly each run paced at X times real time instead of in "
+                             "lockstep (emplan-mav sim --speedup)")
     parser.add_argument("--baselines", default="static")
     parser.add_argument("--out", default="runs/campaign", metavar="DIR")
     parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",

@@ -103,6 +103,7 @@ from emplan_mav.shell.link.decode import (
     MessageInterval,
     ParamValue,
     StatusText,
+    TimesyncRequest,
     VehicleRebooted,
 )
 from emplan_mav.shell.link.tlog import TlogWriter
@@ -156,13 +157,63 @@ PENDING_MISSION_NAME = "pending-mission.yaml"
 # ======================================================================== vehicle time
 
 
-class VehicleTimer:
-    """Wakes waiters when the vehicle clock reaches their deadline (``t_s`` seconds)."""
+class Quiescence:
+    """Which tasks a vehicle-time deadline has woken and that have not waited on the clock
+    again: while one of them runs (a guidance step, a solve that the plan waits for, a
+    checkpoint), the daemon has not yet answered for the vehicle time so far.
+
+    The daemon answers the autopilot's TIMESYNC once :meth:`settled`: a lockstep SITL,
+    which waits for that answer before it steps, sees every setpoint and plan stamped for
+    the telemetry it sent (docs/architecture.md, "Lockstep").
+    """
 
     def __init__(self) -> None:
+        self._busy: set[asyncio.Task[Any]] = set()
+        self._idle = asyncio.Event()
+        self._idle.set()
+
+    def woke(self, task: asyncio.Task[Any] | None) -> None:
+        if task is None or task.done() or task in self._busy:
+            return
+        self._busy.add(task)
+        self._idle.clear()
+        task.add_done_callback(self.waiting)
+
+    def waiting(self, task: asyncio.Task[Any] | None) -> None:
+        if task is not None:
+            self._busy.discard(task)
+        if not self._busy:
+            self._idle.set()
+
+    @property
+    def busy(self) -> int:
+        return len(self._busy)
+
+    async def settled(self) -> None:
+        while self._busy:
+            await self._idle.wait()
+
+
+class VehicleTimer:
+    """Wakes waiters when the vehicle clock reaches their deadline (``t_s`` seconds).
+
+    A task that waits with :meth:`until` counts as busy in ``quiescence`` from its wake-up
+    until it waits on the clock again (or ends).
+    """
+
+    def __init__(self, quiescence: Quiescence | None = None) -> None:
         self.t_s: float | None = None
-        self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
+        self.quiescence = quiescence or Quiescence()
+        self._heap: list[tuple[float, int, asyncio.Future[None],
+                               asyncio.Task[Any] | None]] = []
         self._seq = itertools.count()
+
+    def _fire(self, fut: asyncio.Future[None], owner: asyncio.Task[Any] | None) -> bool:
+        if fut.done():
+            return False
+        fut.set_result(None)
+        self.quiescence.woke(owner)
+        return True
 
     def advance(self, t_s: float) -> bool:
         """Move the clock forward (never back); True when a waiter was woken."""
@@ -172,30 +223,29 @@ class VehicleTimer:
         fired = False
         heap = self._heap
         while heap and heap[0][0] <= t_s:
-            _, _, fut = heapq.heappop(heap)
-            if not fut.done():
-                fut.set_result(None)
-                fired = True
+            _, _, fut, owner = heapq.heappop(heap)
+            fired |= self._fire(fut, owner)
         return fired
 
     def reset(self, t_s: float) -> None:
         """The vehicle rebooted: the clock goes back; every waiter is woken to re-plan."""
         self.t_s = t_s
         while self._heap:
-            _, _, fut = heapq.heappop(self._heap)
-            if not fut.done():
-                fut.set_result(None)
+            _, _, fut, owner = heapq.heappop(self._heap)
+            self._fire(fut, owner)
 
-    def at(self, t_s: float) -> asyncio.Future[None]:
+    def at(self, t_s: float, owner: asyncio.Task[Any] | None = None) -> asyncio.Future[None]:
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         if self.t_s is not None and self.t_s >= t_s:
-            fut.set_result(None)
+            self._fire(fut, owner)
         else:
-            heapq.heappush(self._heap, (t_s, next(self._seq), fut))
+            heapq.heappush(self._heap, (t_s, next(self._seq), fut, owner))
         return fut
 
     async def until(self, t_s: float) -> None:
-        fut = self.at(t_s)
+        task = asyncio.current_task()
+        self.quiescence.waiting(task)
+        fut = self.at(t_s, task)
         try:
             await fut
         finally:
@@ -413,9 +463,13 @@ class Daemon:
         self.mission_text = mission_text
         self.engine = MissionEngine(mission, policy=cfg.policy)
         self.notifier = notifier or Notifier()
-        self.clock = VehicleTimer()  # every time-carrying vehicle message
-        self.nav_clock = VehicleTimer()  # position messages only: guidance wakes on these
+        self.quiescence = Quiescence()
+        self.clock = VehicleTimer(self.quiescence)  # every time-carrying vehicle message
+        # position messages only: guidance wakes on these
+        self.nav_clock = VehicleTimer(self.quiescence)
         self.monitor = LinkMonitor(cfg.link_timeout_s)
+        #: vehicle time of the boots before this one (see :meth:`vehicle_elapsed_s`)
+        self._earlier_boots_s = 0.0
         self.vehicle_system_id: int = cfg.vehicle_system_id
         self.system_id: int = cfg.system_id or cfg.vehicle_system_id
         self.signing = _signing_config(cfg)
@@ -425,12 +479,12 @@ class Daemon:
         self.tlog: TlogWriter | None = None
         self.control: ControlServer | None = None
         self.publisher = self._make_publisher(mission)
-        self.commands = CommandTracker(self._send)
+        self.commands = CommandTracker(self._send, clock=self.vehicle_elapsed_s)
         ids = {message_id(n): n for n in STREAM_RATES_HZ}
         self.rates = RateMonitor({message_id(n): hz for n, hz in STREAM_RATES_HZ.items()}, ids)
         self._rate_requests = 0
         self._pack_info_requests = 0
-        self._pack_info_wall_s = -math.inf
+        self._pack_info_asked_s = -math.inf
         self._pack_info_seen = False
         self._pack_info_refused = False
         self.mode: int | None = None
@@ -448,6 +502,8 @@ class Daemon:
         self._sent_alt: float | None = None
         self._sent_course: tuple[float, float] | None = None  # (course, vehicle t)
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
+        self._timesync_due: collections.deque[int] = collections.deque(maxlen=64)
+        self._timesync_asked = asyncio.Event()
         self.setpoints = 0
         self.reader_errors = 0
         self.restored_from: float | None = None
@@ -462,7 +518,8 @@ class Daemon:
                      datagram=True)
 
     def _make_publisher(self, mission: Mission) -> QosPublisher:
-        return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks)
+        return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks,
+                            clock=self.vehicle_elapsed_s)
 
     # -------------------------------------------------------------- sending
 
@@ -475,6 +532,13 @@ class Daemon:
 
     def _target(self) -> int:
         return self.vehicle_system_id
+
+    def vehicle_elapsed_s(self) -> float:
+        """Vehicle time since the first message, across autopilot reboots: the clock of
+        every retry (commands, QoS parameters, the smart-battery request), so that they
+        fall at the same vehicle times at any SITL speed or machine load. 0 until the
+        vehicle has sent a time."""
+        return self._earlier_boots_s + (self.clock.t_s or 0.0)
 
     def _send_param_set(self, component_id: int, param_id: str, value: float) -> None:
         if self.link_up:
@@ -622,10 +686,12 @@ class Daemon:
                 self._tg = tg
                 tg.create_task(self._reader(), name="reader")
                 tg.create_task(self._heartbeat(), name="heartbeat")
+                tg.create_task(self._timesync(), name="timesync")
                 tg.create_task(self._guidance(), name="guidance")
                 tg.create_task(self._planner(), name="planner")
                 tg.create_task(self._telemetry(), name="telemetry")
                 tg.create_task(self._checkpointer(), name="checkpoint")
+                tg.create_task(self._retries(), name="retries")
                 tg.create_task(self._watch(), name="watch")
                 tg.create_task(self._reloader(), name="reload")
                 tg.create_task(self.control.serve(tg), name="control")
@@ -762,9 +828,13 @@ class Daemon:
         elif isinstance(item, StatusText):
             log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
                                             "component_id": item.component_id})
+        elif isinstance(item, TimesyncRequest):
+            self._timesync_due.append(item.ts1_ns)
+            self._timesync_asked.set()
         elif isinstance(item, VehicleRebooted):
             log.warning("vehicle rebooted", extra={"t_s": item.t_s,
                                                    "previous_t_s": item.previous_t_s})
+            self._earlier_boots_s += item.previous_t_s
             self.clock.reset(item.t_s)
             self.nav_clock.reset(item.t_s)
             self.rates.restart(item.t_s)
@@ -824,11 +894,11 @@ class Daemon:
                 or self._pack_info_seen or self._pack_info_refused or not self.link_up
                 or self._pack_info_requests >= PACK_INFO_REQUESTS):
             return
-        now = time.monotonic()
-        if now - self._pack_info_wall_s < PACK_INFO_RETRY_S:
+        now = self.vehicle_elapsed_s()
+        if now - self._pack_info_asked_s < PACK_INFO_RETRY_S:
             return
         self._pack_info_requests += 1
-        self._pack_info_wall_s = now
+        self._pack_info_asked_s = now
         mid = message_id("SMART_BATTERY_INFO")
         self.commands.send(CMD_REQUEST_MESSAGE, functools.partial(
             self.codec.request_message, self._target(), MAV_COMP_ID_AUTOPILOT1, mid),
@@ -1106,12 +1176,35 @@ class Daemon:
                 if math.isfinite(v):
                     self._send(self.codec.named_value_float(name, v, time_boot_ms=ms))
 
+    async def _retries(self) -> None:
+        """Commands and QoS parameters not acknowledged in time are sent again: polled on
+        vehicle time, as their clocks are (:meth:`vehicle_elapsed_s`)."""
+        ticker = Ticker(self.clock, 0.25)
+        while True:
+            await ticker.tick()
+            self.commands.poll()
+            for r in self.publisher.poll():
+                self._sink_report(r)
+
     async def _checkpointer(self) -> None:
         ticker = Ticker(self.clock, self.cfg.checkpoint_period_s)
         await ticker.tick()  # not at t0: the first one after a period
         while True:
             await ticker.tick()
             await self.write_checkpoint()
+
+    async def _timesync(self) -> None:
+        """Answer the autopilot's TIMESYNC requests, each once every task that the vehicle
+        time so far woke has done its work (its setpoint sent, its plan applied): ArduPilot
+        takes the answer as a round-trip measurement; a lockstep SITL waits for it before
+        it steps on. ``tc1`` is the vehicle time answered for, in ns (never 0: 0 asks)."""
+        while True:
+            await self._timesync_asked.wait()
+            self._timesync_asked.clear()
+            await self.quiescence.settled()
+            t_ns = max(round((self.clock.t_s or 0.0) * 1e9), 1)
+            while self._timesync_due:
+                self._send(self.codec.timesync(t_ns, self._timesync_due.popleft()))
 
     async def _heartbeat(self) -> None:
         """1 Hz of vehicle time; at least once a wall second while the vehicle is silent."""
@@ -1142,9 +1235,6 @@ class Daemon:
                             extra={"silence_s": round(lost.silence_s, 2)})
                 self.statustext("link lost", SEV_WARNING)
                 self.notifier.status("link lost: waiting for the vehicle")
-            self.commands.poll()
-            for r in self.publisher.poll():
-                self._sink_report(r)
             if wd is not None and now - last_wd >= wd / 2.0:
                 self.notifier.watchdog()
                 last_wd = now

@@ -400,6 +400,18 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    clock = summary.get("clock")
+    if clock == "lockstep":
+        lapses = {k: v["timeouts"] for k, v in (summary.get("lockstep") or {}).items()
+                  if v and v.get("timeouts")}
+        lines += ["", "Clock: lockstep. The SITL stepped only once the daemon had answered "
+                  "for each tick, so these figures depend on the seed, not on the machine's "
+                  "load." + ("" if not lapses else
+                             f" **Except**: the daemon stayed silent and the SITL ran free "
+                             f"({', '.join(f'{k}: {n}x' for k, n in lapses.items())}).")]
+    elif clock is not None:
+        lines += ["", f"Clock: {clock} real time, by the wall clock; the daemon followed as "
+                  "fast as the machine let it."]
     late = [name for name, fig in rows if fig.get("guidance_late")]
     if late:
         lines += ["", f"**Guidance came late** ({', '.join(late)}): for "

@@ -21,6 +21,7 @@ keeps its label and trusts the gauge to ±STD (``battery.smart_battery``).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import fcntl
 import importlib.resources
@@ -32,6 +33,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +56,11 @@ DEFAULT_MISSION = Path("missions") / "agriculture.yaml"
 DEFAULT_SCENARIO = "default"
 POLICIES = ("mpc", "static", "greedy", "floor")
 #: a speed-up at which the daemon keeps up with the telemetry on a 2-core machine
-DEFAULT_SPEEDUP = 10.0
+DEFAULT_SPEEDUP = 10.0  # the paced mode's, and the lockstep's pace while the daemon is silent
 #: wall-clock allowance per simulated second at the requested speed-up, plus start-up
 WALL_MARGIN = 3.0
+#: the SITL's lockstep counters, in each policy's folder
+LOCKSTEP_STATS = "lockstep.json"
 STARTUP_S = 60.0
 
 
@@ -66,7 +70,8 @@ class FlightSpec:
     mission_path: Path
     scenario: str
     seed: int | None
-    speedup: float
+    #: the SITL's pace, ``speedup`` × real time; None: lockstep with the daemon
+    speedup: float | None
     max_sim_s: float
     out_dir: Path
     #: the daemon's mission, when it differs from the SITL's (``--pack-measured``,
@@ -157,6 +162,28 @@ def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int |
     return path.resolve(), declared
 
 
+def flight_jobs(jobs: int | None, speedup: float | None, n_policies: int) -> int:
+    """How many policies fly at once: ``--jobs``, else one per core in lockstep (where
+    the machine's load changes no figure) and one at a time when paced (where it does)."""
+    if jobs is not None:
+        return max(1, min(jobs, n_policies))
+    return max(1, min(os.cpu_count() or 1, n_policies)) if speedup is None else 1
+
+
+def clock_name(speedup: float | None) -> str:
+    """How a flight's SITL kept time, as summary.json and the report say it."""
+    return "lockstep" if speedup is None else f"paced {speedup:g}x"
+
+
+def lockstep_stats(folder: Path) -> dict[str, Any] | None:
+    """The SITL's lockstep counters of a flight (None when it wrote none)."""
+    try:
+        body: dict[str, Any] = json.loads((folder / LOCKSTEP_STATS).read_text())
+    except (OSError, ValueError):
+        return None
+    return body
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -204,8 +231,11 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
     out.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
     py = sys.executable
+    clock = (["--lockstep", "--speedup", f"{DEFAULT_SPEEDUP:g}", "--lockstep-stats",
+              str(out / LOCKSTEP_STATS)] if spec.speedup is None
+             else ["--speedup", f"{spec.speedup:g}"])
     sitl_cmd = [py, "-m", "emplan_mav", "sitl", "--mission", str(spec.mission_path),
-                "--scenario", spec.scenario, "--speedup", f"{spec.speedup:g}",
+                "--scenario", spec.scenario, *clock,
                 "--out", f"udp:127.0.0.1:{port}", "--duration", f"{spec.max_sim_s:g}",
                 "--truth-log", str(out / "truth.csv"), "--stop-on-failsafe"]
     if spec.seed is not None:
@@ -221,11 +251,13 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
         daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=subprocess.STDOUT, env=env)
         time.sleep(0.5)  # the daemon listens before the vehicle starts talking
         sitl = subprocess.Popen(sitl_cmd, stdout=slog, stderr=subprocess.STDOUT, env=env)
-        wall_limit = STARTUP_S + WALL_MARGIN * spec.max_sim_s / max(spec.speedup, 20.0)
+        wall_limit = STARTUP_S + WALL_MARGIN * spec.max_sim_s / max(spec.speedup or 0.0, 20.0)
         start = time.monotonic()
         last_progress = 0.0
         try:
             while daemon.poll() is None and sitl.poll() is None:
+                if _STOP.is_set():  # SIGINT or SIGTERM: the flights fly in threads
+                    raise KeyboardInterrupt
                 if spec.parent_pid is not None and os.getppid() != spec.parent_pid:
                     raise ParentGoneError(f"the process that started it (pid "
                                           f"{spec.parent_pid}) has ended")
@@ -251,13 +283,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="scenario file or bundled name (default: default, with wind)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="run folder (default: runs/<mission>-<time>)")
-    parser.add_argument("--speedup", type=float, default=DEFAULT_SPEEDUP, metavar="X",
-                        help=f"SITL speed-up (default {DEFAULT_SPEEDUP:g}). The daemon "
-                             "follows the vehicle clock at any speed-up as long as it keeps "
-                             "up with the telemetry: at about 10x it uses a quarter of a "
-                             "core; as fast as possible (0) it falls behind and its "
-                             "guidance degrades")
+    parser.add_argument("--speedup", type=float, default=None, metavar="X",
+                        help="pace the SITL at X times real time instead of the default "
+                             "lockstep (the SITL steps once the daemon has answered for "
+                             "each tick, as fast as the two allow, and the flight does not "
+                             "depend on the machine's load). Paced, the daemon follows as "
+                             "long as it keeps up (at 10x about a quarter of a core; 0, as "
+                             "fast as possible, it falls behind), and the report measures "
+                             "how late its setpoints came")
     parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
+    parser.add_argument("--jobs", type=int, default=None, metavar="N",
+                        help="fly N policies at once (default: one per core in lockstep, "
+                             "one at a time with --speedup)")
     parser.add_argument("--baselines", default="static,greedy",
                         help="comma-separated baselines to fly besides the planner "
                              "(static, greedy, floor; empty for none)")
@@ -302,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
     # SIGINT and SIGTERM stop the run as Ctrl-C would, also where this process was started
     # with SIGINT ignored (a shell's background job, a campaign in one): the flight's
     # daemon and SITL are stopped on the way out (``fly``)
+    _STOP.clear()
     handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with lock:
@@ -325,7 +363,12 @@ def _interrupt(signum: int, frame: object) -> None:
     bounds it: each is SIGKILLed after 15 s at most)."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
+    _STOP.set()
     raise KeyboardInterrupt
+
+
+#: set by the first SIGINT or SIGTERM: every flight in flight stops its daemon and SITL
+_STOP = threading.Event()
 
 
 class RunFolderError(Exception):
@@ -397,15 +440,21 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
             sys.stderr.write(f"error: unknown baseline {b!r} (expected one of "
                              f"{', '.join(POLICIES[1:])})\n")
             return 2
-    flights: list[FlightLogs] = []
-    for policy in ["mpc", *baselines]:
-        sys.stderr.write(f"emplan-mav sim: flying {mission.name} with policy {policy} "
-                         f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated)\n")
-        flights.append(fly(FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
-                                      args.speedup, max_sim, out_dir, daemon_mission,
-                                      args.parent_pid, args.guidance),
-                           show_progress=not args.json))
+    policies = ["mpc", *baselines]
+    jobs = flight_jobs(args.jobs, args.speedup, len(policies))
+    sys.stderr.write(f"emplan-mav sim: flying {mission.name} with {', '.join(policies)} "
+                     f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated, "
+                     f"{clock_name(args.speedup)}, {jobs} at a time)\n")
+    specs = [FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
+                        args.speedup, max_sim, out_dir, daemon_mission, args.parent_pid,
+                        args.guidance)
+             for policy in policies]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        flights = list(pool.map(lambda spec: fly(spec, show_progress=not args.json), specs))
     summary: dict[str, Any] = summarize_runs(mission, flights)
+    summary["clock"] = clock_name(args.speedup)
+    if args.speedup is None:
+        summary["lockstep"] = {f.policy: lockstep_stats(f.folder) for f in flights}
     if declared is not None:
         summary["declared_pack"] = declared
     if args.guidance != "roll":

@@ -533,6 +533,10 @@ class Codec:
         return [self.encode(self._tx.statustext_encode(severity, ch, self._statustext_id, seq))
                 for seq, ch in enumerate(chunks)]
 
+    def timesync(self, tc1_ns: int, ts1_ns: int) -> bytes:
+        """TIMESYNC: ``tc1_ns`` 0 asks, a non-zero ``tc1_ns`` answers the request ``ts1_ns``."""
+        return self.encode(self._tx.timesync_encode(tc1_ns, ts1_ns))
+
     def named_value_float(self, name: str, value: float, *,
                           time_boot_ms: int | None = None) -> bytes:
         raw = name.encode("ascii")

@@ -107,6 +107,18 @@ class StatusText:
 
 
 @dataclass(frozen=True, slots=True)
+class TimesyncRequest:
+    """The autopilot's TIMESYNC request (``tc1`` 0): answer with ``ts1_ns`` echoed.
+
+    ArduPilot broadcasts one now and then to measure a companion's round trip; the SITL's
+    lockstep sends one after every tick it talked in and waits for the answer.
+    """
+
+    t_s: float
+    ts1_ns: int
+
+
+@dataclass(frozen=True, slots=True)
 class LinkLost:
     """No vehicle heartbeat for ``silence_s`` (wall clock)."""
 
@@ -119,7 +131,7 @@ class LinkRestored:
 
 
 LinkEvent = (VehicleRebooted | CommandAck | ParamValue | MessageInterval | StatusText
-             | LinkLost | LinkRestored)
+             | TimesyncRequest | LinkLost | LinkRestored)
 Item = Record | LinkEvent
 
 
@@ -233,6 +245,9 @@ class Decoder:
         elif name == "STATUSTEXT":
             out.append(StatusText(self.clock.t_s or 0.0, int(msg.get("severity")),
                                   str(msg.get("text")), msg.system_id, msg.component_id))
+        elif name == "TIMESYNC" and self.is_autopilot(msg) and int(msg.get("tc1")) == 0:
+            # no clock needed: the lockstep SITL asks before its first tick
+            out.append(TimesyncRequest(self.clock.t_s or 0.0, int(msg.get("ts1"))))
         elif name not in self._handlers:
             c["ignored"] += 1
             return out
