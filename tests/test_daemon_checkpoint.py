@@ -5,14 +5,17 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
 
+from emplan_mav.core.lifecycle import MAV_STATE_ACTIVE, Resume, Retire
 from emplan_mav.core.records import BatteryRecord, NavRecord
 from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.daemon import (
     CHECKPOINT_NAME,
+    FLIGHTS_DIR,
     PENDING_MISSION_NAME,
     Daemon,
     read_checkpoint,
@@ -87,6 +90,13 @@ def _fly(d: Daemon, seconds: float) -> None:
         e.on_battery(BatteryRecord(t, 15.8, 6.0 + 0.5 * (k % 7), energy_consumed_j=90.0 * t))
 
 
+def _heard(d: Daemon, t_s: float, armed: bool = True,
+           status: int = MAV_STATE_ACTIVE) -> Resume | Retire:
+    """The restarted daemon hears the vehicle: same boot when ``t_s`` continues the
+    checkpoint's clock (written a moment ago on the wall clock)."""
+    return d.decide(t_s, armed, status, time.time())
+
+
 def test_daemon_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     d = _daemon(tmp_path)
     _fly(d, 30.0)
@@ -94,6 +104,12 @@ def test_daemon_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     write_checkpoint(tmp_path / CHECKPOINT_NAME, d.checkpoint_body())
     fresh = _daemon(tmp_path)
     fresh.restore_checkpoint()
+    assert not fresh.decided  # nothing is commanded nor written before the vehicle is heard
+    fresh.mode, fresh.link_up = 15, True
+    fresh.guidance_step(30.5)
+    assert fresh.setpoints == 0
+    assert not fresh._guided
+    assert isinstance(_heard(fresh, 32.0), Resume)
     assert fresh.restored_from == 30.0
     assert fresh.engine.active
     before, after = d.engine.status(30.0), fresh.engine.status(30.0)
@@ -111,9 +127,15 @@ def test_checkpoint_of_another_mission_is_ignored(tmp_path: Path,
     fresh = _daemon(tmp_path)
     with caplog.at_level("WARNING"):
         fresh.restore_checkpoint()
+    assert fresh.decided
     assert fresh.restored_from is None
     assert not fresh.engine.active
     assert any("another mission" in r.getMessage() for r in caplog.records)
+    # not lost: moved to the history with the reason
+    (record,) = (tmp_path / FLIGHTS_DIR).iterdir()
+    assert read_checkpoint(record / CHECKPOINT_NAME) == body
+    assert "another mission" in json.loads((record / "end.json").read_text())["reason"]
+    assert not (tmp_path / CHECKPOINT_NAME).exists()
 
 
 def test_corrupted_daemon_checkpoint_starts_fresh(tmp_path: Path) -> None:
@@ -124,7 +146,8 @@ def test_corrupted_daemon_checkpoint_starts_fresh(tmp_path: Path) -> None:
     assert not fresh.engine.active
 
 
-def test_a_mission_waiting_for_the_stage_end_survives_a_restart(tmp_path: Path) -> None:
+def test_a_mission_waiting_for_the_stage_end_survives_a_restart(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """An upload accepted for the end of the stage is kept in the state directory: after a
     crash the resumed daemon swaps it in as it would have; once swapped it is gone, and a
     stale one is not applied to a fresh start."""
@@ -140,6 +163,7 @@ def test_a_mission_waiting_for_the_stage_end_survives_a_restart(tmp_path: Path) 
     # SIGKILL: a new process on the same state
     fresh = _daemon(tmp_path)
     fresh.restore_checkpoint()
+    assert isinstance(_heard(fresh, 31.0), Resume)
     assert fresh.restored_from == 30.0
     assert fresh.status_dict()["pending_swap"] == "next-survey"
     assert fresh.mission.name == "agriculture-survey"  # still flying the stage it was in
@@ -148,10 +172,23 @@ def test_a_mission_waiting_for_the_stage_end_survives_a_restart(tmp_path: Path) 
     assert fresh.mission.name == "next-survey"
     assert fresh.status_dict()["pending_swap"] is None
     assert not (tmp_path / PENDING_MISSION_NAME).exists()
-    # a pending file left over from another flight is not applied to a fresh start
+    # a pending upload whose flight is over is not dropped: with no flight to wait for,
+    # it is swapped in at once, and status shows it
     (tmp_path / PENDING_MISSION_NAME).write_text(text)
     (tmp_path / CHECKPOINT_NAME).unlink()
     cold = _daemon(tmp_path)
     cold.restore_checkpoint()
-    assert cold.status_dict()["pending_swap"] is None
+    st = cold.status_dict()
+    assert st["pending_swap"] is None
+    assert st["mission"] == "next-survey"
     assert not (tmp_path / PENDING_MISSION_NAME).exists()
+    # one that is no longer valid is refused with the reason, and kept
+    (tmp_path / PENDING_MISSION_NAME).write_text(text.replace("cell_count: 4",
+                                                              "cell_count: four"))
+    with caplog.at_level("WARNING"):
+        broken = _daemon(tmp_path)
+        broken.restore_checkpoint()
+    assert broken.mission.name == "agriculture-survey"
+    assert (tmp_path / "pending-refused.yaml").exists()
+    assert any("pending mission refused" in r.getMessage() and "cell_count" in
+               str(getattr(r, "error", "")) for r in caplog.records)

@@ -66,9 +66,11 @@ def test_invalid_upload_rejected_old_mission_stays(tmp_path: Path) -> None:
         b = await asyncio.to_thread(_upload, server.path, renamed)
         assert b["ok"], b
         assert b["result"] == "accepted"
-        assert d._pending_swap is not None
-        assert d._pending_swap[0].name == "agriculture-2"
-        assert d.engine.mission.name == "agriculture-survey"  # swapped at a safe point
+        # no mission is flying: swapped in at once, as the answer says (issue 31)
+        assert "at once" in b["detail"]
+        assert d._pending_swap is None
+        assert d.engine.mission.name == "agriculture-2"
+        assert d.status_dict()["mission"] == "agriculture-2"
 
     serve_during(server, body)
 

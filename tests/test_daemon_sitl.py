@@ -8,6 +8,7 @@ socket, and its checkpoint.
 from __future__ import annotations
 
 import functools
+import json
 import math
 import signal
 import subprocess
@@ -25,6 +26,7 @@ from sitl_helpers import ENV, SITL, DaemonRun, stop
 from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
 from emplan_mav.core.engine import MissionEngine
 from emplan_mav.shell.control import request
+from emplan_mav.shell.daemon import read_checkpoint
 from emplan_mav.shell.missionfile import load_mission
 
 pytestmark = pytest.mark.slow
@@ -65,9 +67,19 @@ class Flight(DaemonRun):
                                      "now": now}, body, timeout_s=20)
 
 
-def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
+def _start_sitl(root: Path, port: int, n: int = 0) -> subprocess.Popen[bytes]:
+    """A SITL process: a new autopilot boot (time_boot_ms from 0) on a full pack."""
+    with (root / f"sitl{n}.log").open("wb") as sitl_log:
+        return subprocess.Popen(
+            [sys.executable, "-c", SITL, "--scenario", str(root / "scenario.yaml"),
+             "--speedup", str(SPEEDUP), "--duration", "3000", "--out",
+             f"udp:127.0.0.1:{port}"],
+            stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
+
+
+def _fly(root: Path, guidance: str = "roll", survey_s: float = 900.0) -> Iterator[Flight]:
     """The SITL at speed-up 10 in GUIDED and the daemon on it, stopped at the end."""
-    (root / "mission.yaml").write_text(_mission_text())
+    (root / "mission.yaml").write_text(_mission_text(survey_s=survey_s))
     scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
     (root / "scenario.yaml").write_text(
         scenario.replace("initial_mode: LOITER", "initial_mode: GUIDED"))
@@ -75,18 +87,12 @@ def _fly(root: Path, guidance: str = "roll") -> Iterator[Flight]:
     (root / "daemon.yaml").write_text(
         f"connection: udpin:127.0.0.1:{port}\nmission: mission.yaml\nstate_dir: state\n"
         f"tlog: state/flight.tlog\ncheckpoint_period_s: 2\nguidance: {guidance}\n")
-    sitl_log = (root / "sitl.log").open("wb")
-    sitl = subprocess.Popen(
-        [sys.executable, "-c", SITL, "--scenario", str(root / "scenario.yaml"), "--speedup",
-         str(SPEEDUP), "--duration", "3000", "--out", f"udp:127.0.0.1:{port}"],
-        stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
-    f = Flight(root, port, sitl)
+    f = Flight(root, port, _start_sitl(root, port))
     f.start_daemon()
     try:
         yield f
     finally:
-        stop(f.daemon, sitl)
-        sitl_log.close()
+        stop(f.daemon, f.sitl)
 
 
 @pytest.fixture(scope="module")
@@ -296,3 +302,34 @@ def test_sigkill_restart_resumes_from_checkpoint(flight: Flight) -> None:
     # starts from 0 and re-reads the state of charge from the loaded voltage)
     assert st["engine"]["battery_consumed_j"] > before["engine"]["battery_consumed_j"] > 0, (
         before["engine"]["battery_consumed_j"], st["engine"]["battery_consumed_j"])
+
+
+def test_a_finished_flight_is_not_resumed_on_a_new_pack(tmp_path: Path) -> None:
+    """Issue 31: flight 1 completes; the daemon is restarted on its state directory, the
+    aircraft on a new boot with a new (full) pack: the checkpoint is retired to the flight
+    history and flight 2 is flown from a fresh estimate, not resumed as complete on the old
+    pack's energy. docs/ardupilot.md row: "HEARTBEAT armed flag"."""
+    for f in _fly(tmp_path, survey_s=40.0):
+        done = f.wait(lambda s: s["engine"]["complete"], 120, "flight 1 complete")
+        fid = done["flight"]["id"]
+        assert fid is not None
+        used_1 = done["engine"]["battery_consumed_j"]
+        assert used_1 > 0
+        record = f.root / "state" / "flights" / fid
+        assert json.loads((record / "end.json").read_text())["reason"] == "mission complete"
+        stop(f.daemon, f.sitl)
+        f.sitl = _start_sitl(f.root, f.port, 1)  # a new boot, a full pack
+        f.start_daemon()
+        st = f.wait(lambda s: s["guiding"] and s["engine"]["active"]
+                    and s["engine"]["battery_consumed_j"] > 0, 60, "flight 2 flying")
+        assert not st["engine"]["complete"]
+        assert st["engine"]["stage"] == "survey"
+        assert st["restored_from_t_s"] is None
+        assert "rebooted" in st["flight"]["last_ended"]["reason"]
+        assert st["flight"]["id"] not in (None, fid)
+        # the battery filter counts this pack from its start, not the old pack's draw
+        assert st["engine"]["battery_consumed_j"] < 0.5 * used_1, (st["engine"], used_1)
+        kept = read_checkpoint(record / "checkpoint.json")
+        assert kept is not None
+        assert kept["engine"]["complete"]
+        assert "checkpoint not resumed" in f.log()

@@ -556,6 +556,13 @@ class MissionEngine:
         self._pending = mission
         self._pending_now = now
 
+    def swap_if_idle(self, t_s: float) -> list[Event]:
+        """Swap in the requested mission at once when none is flying (not started, or
+        complete); a mission in flight keeps it for the end of its stage."""
+        if self._pending is None or (self.active and not self.complete):
+            return []
+        return self._swap(t_s)
+
     def _swap(self, t_s: float) -> list[Event]:
         assert self._pending is not None
         previous = self.mission.name

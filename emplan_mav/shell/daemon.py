@@ -19,7 +19,11 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
 * **telemetry** (1 Hz vehicle time): NAMED_VALUE_FLOAT energy figures and QoS; systemd
   STATUS.
 * **checkpoint**: every ``checkpoint_period_s`` of vehicle time, an atomic write (tmp +
-  fsync + rename + directory fsync) with a SHA-256 checksum; restored at start when valid.
+  fsync + rename + directory fsync) with a SHA-256 checksum. One found at start-up is judged
+  when the vehicle is first heard (``emplan_mav.core.lifecycle``): it resumes only the
+  flight still in progress (same autopilot boot, armed, not on the ground), else it moves
+  to ``flights/<flight id>/``; a disarm or an autopilot reboot on the ground ends the flight
+  the same way while running, and a completed mission moves its record there at once.
   The mission flying and one accepted for the end of the stage are kept beside it
   (``active-mission.yaml``, ``pending-mission.yaml``), so a crash loses neither.
 * **heartbeat**: 1 Hz (vehicle time, and at least every wall second when the vehicle is
@@ -69,6 +73,14 @@ from emplan_mav.core.engine import (
     PlanInfeasible,
     StageChanged,
     StageCut,
+)
+from emplan_mav.core.lifecycle import (
+    CheckpointFlight,
+    Decision,
+    Resume,
+    Retire,
+    on_ground,
+    resume_decision,
 )
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.planner.problem import Plan, PlanningProblem
@@ -152,6 +164,8 @@ CHECKPOINT_NAME = "checkpoint.json"
 ACTIVE_MISSION_NAME = "active-mission.yaml"
 #: an accepted mission waiting for the end of the stage (kept so that a crash loses nothing)
 PENDING_MISSION_NAME = "pending-mission.yaml"
+#: ended flights: ``flights/<flight id>/`` holds its last checkpoint and ``end.json``
+FLIGHTS_DIR = "flights"
 
 
 # ======================================================================== vehicle time
@@ -507,6 +521,15 @@ class Daemon:
         self.setpoints = 0
         self.reader_errors = 0
         self.restored_from: float | None = None
+        #: the checkpoint found at start-up, until :meth:`decide` has judged it
+        self._candidate: dict[str, Any] | None = None
+        self.decided = True
+        #: the flight flying (UTC time of its start), None between flights
+        self.flight_id: str | None = None
+        self.last_ended: dict[str, Any] | None = None
+        self._last_hb: HeartbeatRecord | None = None
+        #: the autopilot rebooted: in the air or on the ground, says its next heartbeat
+        self._reboot_unjudged = False
         self.measured_power_w: float | None = None
         self.run_log: RunLog | None = None
 
@@ -553,15 +576,15 @@ class Daemon:
     # -------------------------------------------------------------- startup
 
     def restore_checkpoint(self) -> None:
-        """Resume the engine from the checkpoint and re-queue the mission that was waiting
-        for the end of the stage; either that does not fit is ignored, with a log line."""
-        self._restore_engine()
-        self._restore_pending()
-
-    def _restore_engine(self) -> None:
+        """Start-up: read the checkpoint and take up the mission it flew. Whether its flight
+        resumes is decided once the vehicle is heard (:meth:`decide`); until then the daemon
+        neither commands the vehicle nor writes a checkpoint. Without a checkpoint there is
+        nothing to decide: a mission waiting in the state directory is swapped in at once."""
         path = self.cfg.state_dir / CHECKPOINT_NAME
         body = read_checkpoint(path)
         if body is None:
+            self.decided = True
+            self._pending_at_rest(None)
             return
         digest = body.get("mission_sha256")
         if digest != mission_digest(self.mission_text):
@@ -570,41 +593,170 @@ class Daemon:
                 log.warning("checkpoint is for another mission: ignored",
                             extra={"checkpoint_mission": body.get("mission"),
                                    "mission": self.mission.name})
+                self.decided = True
+                record = self._archive(_flight_id(body), "checkpoint for another mission "
+                                       f"({body.get('mission')!r}) than the configured one")
+                self._pending_at_rest(record)
                 return
             self.mission, self.mission_text = stored
             self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
             self.publisher.close()
             self.publisher = self._make_publisher(self.mission)
-        try:
-            self.engine.restore(body["engine"])
-        except (ValueError, KeyError, TypeError, IndexError) as exc:
-            log.warning("checkpoint does not fit the mission: ignored",
-                        extra={"error": str(exc)})
-            self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
-            return
-        self.restored_from = float(body.get("t_s", 0.0))
-        log.info("resumed from checkpoint", extra={
-            "mission": self.mission.name, "checkpoint_t_s": self.restored_from,
-            "stage": self.engine.stage.name, "active": self.engine.active})
+        self._candidate = body
+        self.decided = False
+        log.info("checkpoint found: resumed only if its flight is still in progress "
+                 "(decided when the vehicle is heard)",
+                 extra={"mission": self.mission.name, "checkpoint_t_s": body.get("t_s")})
+
+    def decide(self, vehicle_t_s: float, armed: bool, system_status: int,
+               wall_s: float) -> Decision:
+        """Resume the checkpoint found at start-up, or retire it to the flight history."""
+        body = self._candidate
+        assert body is not None
+        assert not self.decided
+        self._candidate = None
+        self.decided = True
+        eng = body["engine"]
+        cp = CheckpointFlight(t_s=_opt_float(body.get("t_s")),
+                              wall_unix_s=_opt_float(body.get("wall_unix_s")),
+                              active=bool(eng.get("active")), complete=bool(eng.get("complete")))
+        decision = resume_decision(cp, vehicle_t_s=vehicle_t_s, armed=armed,
+                                   system_status=system_status, wall_s=wall_s)
+        if isinstance(decision, Resume):
+            try:
+                self.engine.restore(eng)
+            except (ValueError, KeyError, TypeError, IndexError) as exc:
+                log.warning("checkpoint does not fit the mission: ignored",
+                            extra={"error": str(exc)})
+                self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+                decision = Retire(f"checkpoint does not fit the mission: {exc}")
+        if isinstance(decision, Resume):
+            self.restored_from = cp.t_s
+            self.flight_id = _flight_id(body)
+            log.info("resumed from checkpoint", extra={
+                "mission": self.mission.name, "checkpoint_t_s": self.restored_from,
+                "stage": self.engine.stage.name, "active": self.engine.active,
+                "complete": self.engine.complete, "reason": decision.reason,
+                "flight_id": self.flight_id})
+            self._restore_pending()
+            return decision
+        record = None
+        if cp.active or cp.complete:
+            record = self._archive(_flight_id(body), decision.reason)
+        log.warning("checkpoint not resumed: a new flight starts from a fresh estimate",
+                    extra={"reason": decision.reason, "checkpoint_t_s": cp.t_s,
+                           "vehicle_t_s": vehicle_t_s, "armed": armed,
+                           "record": None if record is None else str(record)})
+        self.last_ended = {"reason": decision.reason,
+                           "record": None if record is None else str(record)}
+        self._pending_at_rest(record)
+        return decision
 
     def _restore_pending(self) -> None:
+        """The flight resumes: a mission it had waiting for the end of the stage waits on."""
         path = self.cfg.state_dir / PENDING_MISSION_NAME
         if not path.exists():
             return
-        text: str | None = None
-        if self.restored_from is not None:  # pending on the flight we resume, not a new one
-            try:
-                text = read_mission_text(path)
-                mission = parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent)
-            except MissionError as exc:
-                log.warning("stored pending mission invalid: ignored", extra={"error": str(exc)})
-                text = None
-        if text is None or mission_digest(text) == mission_digest(self.mission_text):
+        try:
+            text = read_mission_text(path)
+            mission = parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent)
+        except MissionError as exc:
+            self._refuse_pending(path, str(exc), None)
+            return
+        if mission_digest(text) == mission_digest(self.mission_text):
             path.unlink(missing_ok=True)
             return
         self._pending_swap = (mission, text)
         self.engine.request_swap(mission)
         log.info("pending mission restored", extra={"mission": mission.name})
+
+    def _pending_at_rest(self, record: Path | None) -> None:
+        """No mission is flying (a fresh start, or a flight just ended): a mission accepted
+        for the end of the stage is swapped in now; one that cannot be is refused, with the
+        reason in the log and the file kept beside the flight's record."""
+        if self._pending_swap is None:
+            path = self.cfg.state_dir / PENDING_MISSION_NAME
+            if not path.exists():
+                return
+            try:
+                text = read_mission_text(path)
+                mission = parse_uploaded(text, source=str(path),
+                                         base_dir=self.cfg.mission.parent)
+            except MissionError as exc:
+                self._refuse_pending(path, str(exc), record)
+                return
+            if mission_digest(text) == mission_digest(self.mission_text):
+                path.unlink(missing_ok=True)
+                return
+            self._pending_swap = (mission, text)
+        mission = self._pending_swap[0]
+        self.engine.request_swap(mission)
+        log.info("pending mission swapped in: the flight it waited for has ended",
+                 extra={"mission": mission.name})
+        self._events(self.engine.swap_if_idle(self.clock.t_s or 0.0))
+
+    def _refuse_pending(self, path: Path, reason: str, record: Path | None) -> None:
+        dest = (record if record is not None else self.cfg.state_dir) / "pending-refused.yaml"
+        try:
+            os.replace(path, dest)
+        except OSError as exc:
+            log.error("refused pending mission not moved", extra={"error": str(exc)})
+            dest = path
+        log.warning("pending mission refused", extra={"error": reason, "kept": str(dest)})
+        self.last_ended = {**(self.last_ended or {}), "pending_refused": reason}
+
+    # -------------------------------------------------------------- flight lifecycle
+
+    def _archive(self, flight_id: str | None, reason: str) -> Path | None:
+        """Move the checkpoint into ``flights/<flight id>/`` (a rename), beside ``end.json``
+        (why and when the flight ended, written once: the first end is the end)."""
+        src = self.cfg.state_dir / CHECKPOINT_NAME
+        flights = self.cfg.state_dir / FLIGHTS_DIR
+        name = flight_id or _new_flight_id(flights)
+        dest = flights / name
+        try:
+            dest.mkdir(parents=True, exist_ok=True)
+            end = dest / "end.json"
+            if not end.exists():
+                _atomic_write(end, (json.dumps({
+                    "reason": reason, "mission": self.mission.name,
+                    "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "vehicle_t_s": self.clock.t_s}, sort_keys=True) + "\n").encode())
+            if src.exists():
+                os.replace(src, dest / CHECKPOINT_NAME)
+                for d in (self.cfg.state_dir, dest):
+                    dfd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+                    try:
+                        os.fsync(dfd)
+                    finally:
+                        os.close(dfd)
+        except OSError as exc:
+            log.error("flight record not moved to the history", extra={
+                "error": str(exc), "record": str(dest)})
+            return None
+        log.info("flight record moved to the history", extra={"record": str(dest),
+                                                               "reason": reason})
+        return dest
+
+    def end_flight(self, reason: str) -> None:
+        """The flight is over (disarmed, autopilot rebooted on the ground): its record goes
+        to the history and the engine starts afresh; the next arming starts a new flight."""
+        e = self.engine
+        if not (e.active or e.complete) or not self.decided:
+            return
+        self.checkpoint_now()
+        record = self._archive(self.flight_id, reason)
+        log.warning("flight ended", extra={"reason": reason, "flight_id": self.flight_id,
+                                           "record": None if record is None else str(record)})
+        self.statustext(f"flight ended: {reason}", SEV_NOTICE)
+        self.last_ended = {"reason": reason, "record": None if record is None else str(record)}
+        self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+        self.flight_id = None
+        self.restored_from = None
+        self._guided = False
+        self._last_cmd = None
+        self._pending_at_rest(record)
+        self.checkpoint_now()
 
     def _stored_active_mission(self, digest: object) -> tuple[Mission, str] | None:
         path = self.cfg.state_dir / ACTIVE_MISSION_NAME
@@ -624,9 +776,12 @@ class Daemon:
         return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                 "mission": self.mission.name,
                 "mission_sha256": mission_digest(self.mission_text),
-                "t_s": self.clock.t_s, "engine": self.engine.checkpoint()}
+                "t_s": self.clock.t_s, "wall_unix_s": time.time(),
+                "flight_id": self.flight_id, "engine": self.engine.checkpoint()}
 
     async def write_checkpoint(self) -> None:
+        if not self.decided:  # the checkpoint found at start-up is still to be judged
+            return
         try:
             body = self.checkpoint_body()
             await asyncio.to_thread(write_checkpoint, self.cfg.state_dir / CHECKPOINT_NAME,
@@ -637,7 +792,7 @@ class Daemon:
     def checkpoint_now(self) -> None:
         """Persist at once after a state transition (mission swap, stage change): a crash
         right after it must not resume the state before it. A small file, written rarely."""
-        if self.clock.t_s is None:
+        if self.clock.t_s is None or not self.decided:
             return
         try:
             write_checkpoint(self.cfg.state_dir / CHECKPOINT_NAME, self.checkpoint_body())
@@ -780,6 +935,9 @@ class Daemon:
                     log.exception("error handling a record", extra={"record": type(item)
                                                                      .__name__})
             t = self.decoder.clock.t_s
+            if not self.decided and t is not None and self._last_hb is not None:
+                hb = self._last_hb  # the vehicle heard: its boot, armed state, in the air
+                self.decide(t, hb.armed, hb.system_status, time.time())
             if t is not None and self.decoder.is_autopilot(msg):
                 slow = self.rates.count(msg.msg_id, t)
                 if slow:
@@ -843,6 +1001,7 @@ class Daemon:
             self._rate_requests = 0
             self._pack_info_requests = 0
             self._pack_info_seen = self._pack_info_refused = False
+            self._reboot_unjudged = self.decided
             if self.link is not None:
                 self.request_streams()
         return False
@@ -854,6 +1013,16 @@ class Daemon:
         restored = self.monitor.heartbeat(time.monotonic())
         prev_mode, self.mode = self.mode, hb.custom_mode
         prev_armed, self.armed = self.armed, hb.armed
+        self._last_hb = hb
+        if self._reboot_unjudged:
+            self._reboot_unjudged = False
+            if on_ground(hb.armed, hb.system_status):
+                self.end_flight("autopilot rebooted on the ground")
+            elif self.engine.active:
+                log.warning("autopilot rebooted in the air: the flight goes on",
+                            extra={"system_status": hb.system_status})
+        if prev_armed and not hb.armed and not first:
+            self.end_flight("vehicle disarmed")
         if first or restored is not None:
             self.link_up = True
             self.request_streams()
@@ -926,7 +1095,10 @@ class Daemon:
     def _events(self, events: list[Event]) -> None:
         for ev in events:
             if isinstance(ev, MissionStarted):
-                log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s})
+                if self.flight_id is None:
+                    self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR)
+                log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
+                                                   "flight_id": self.flight_id})
                 self.statustext(f"mission {ev.mission} started")
                 self.notifier.status(f"flying {ev.mission}")
             elif isinstance(ev, StageChanged):
@@ -942,6 +1114,14 @@ class Daemon:
                 if self.run_log is not None:
                     self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
                 self.release_heading()  # no more courses: loiter, not the last heading
+                # the mission's record goes to the history now; a checkpoint of the complete
+                # state stays behind, so that a restart on this boot, in the air, does not
+                # fly the mission again (the flight ends at the disarm or a reboot)
+                self.checkpoint_now()
+                self._archive(self.flight_id, "mission complete")
+                self.checkpoint_now()
+                self.statustext("mission complete: the aircraft stays in GUIDED at the last "
+                                "guided point; RTL or land it", SEV_NOTICE)
                 if self.cfg.exit_on_complete:
                     self.stop()
             elif isinstance(ev, PlanInfeasible):
@@ -1044,7 +1224,10 @@ class Daemon:
     def guidance_step(self, t_s: float) -> None:
         if self._stopping:
             return
-        in_guided = self.link_up and self.mode == PLANE_MODE_GUIDED
+        # nothing is commanded before the start-up checkpoint is judged, nor after an
+        # autopilot reboot until its heartbeat says whether it is in the air
+        in_guided = (self.link_up and self.mode == PLANE_MODE_GUIDED and self.decided
+                     and not self._reboot_unjudged)
         if not in_guided:
             if self._guided:
                 log.info("not commanding the vehicle", extra={
@@ -1156,7 +1339,7 @@ class Daemon:
                     self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd)
                 except Exception:
                     log.exception("run log failed")
-            if not self.link_up:
+            if not self.link_up or not self.decided:
                 continue
             try:
                 s = self.engine.status(t)
@@ -1269,6 +1452,9 @@ class Daemon:
             log.warning("mission rejected", extra={"source": source, "error": str(exc)})
             return False, str(exc)
         if mission_digest(text) == mission_digest(self.mission_text) and self._pending_swap is None:
+            if self.engine.complete:
+                return True, (f"{mission.name} is the mission just completed: it flies again "
+                              "on the next flight (after a disarm and an arming)")
             return True, f"{mission.name} is already the running mission"
         try:  # before the swap can happen (a small file, as checkpoint_now writes)
             _atomic_write(self.cfg.state_dir / PENDING_MISSION_NAME, text.encode("utf-8"))
@@ -1276,8 +1462,17 @@ class Daemon:
             log.error("pending mission not stored", extra={"error": str(exc)})
         self._pending_swap = (mission, text)
         self.engine.request_swap(mission, now=now)
-        when = "now" if now else ("at once (mission not flying)" if not self.engine.active
-                                  or self.engine.complete else "at the end of the stage")
+        flying = self.engine.active and not self.engine.complete
+        if not self.decided:
+            when = ("once the vehicle is heard (the last flight resumes, or the mission is "
+                    "swapped in as the next one)")
+        elif now:
+            when = "now"
+        elif not flying:
+            when = "at once (mission not flying)"
+            self._events(self.engine.swap_if_idle(self.clock.t_s or 0.0))
+        else:
+            when = "at the end of the stage"
         log.info("mission accepted", extra={"source": source, "mission": mission.name,
                                             "when": when})
         return True, f"{mission.name} will be swapped in {when}"
@@ -1291,6 +1486,8 @@ class Daemon:
             "armed": self.armed, "guiding": self._guided, "setpoints": self.setpoints,
             "pending_swap": None if self._pending_swap is None else self._pending_swap[0].name,
             "restored_from_t_s": self.restored_from,
+            "flight": {"id": self.flight_id, "decided": self.decided,
+                       "last_ended": self.last_ended},
             "streams_hz": {self.rates.names[k]: round(v, 2)
                            for k, v in self.rates.measured_hz.items()},
             "codec": asdict(self.codec.stats()), "decoder": asdict(self.decoder.stats()),
@@ -1307,6 +1504,27 @@ class Daemon:
         except Exception as exc:
             out["engine_error"] = str(exc)
         return out
+
+
+def _opt_float(v: object) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+
+
+def _flight_id(body: dict[str, Any]) -> str | None:
+    fid = body.get("flight_id")
+    if isinstance(fid, str) and fid and all(c.isalnum() or c in "-_" for c in fid):
+        return fid
+    return None
+
+
+def _new_flight_id(flights: Path) -> str:
+    """The UTC time now, made unique among the flights already in the history."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    name, n = stamp, 1
+    while (flights / name).exists():
+        n += 1
+        name = f"{stamp}-{n}"
+    return name
 
 
 def _wrap_pi(a: float) -> float:
