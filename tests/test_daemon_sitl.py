@@ -333,3 +333,31 @@ def test_a_finished_flight_is_not_resumed_on_a_new_pack(tmp_path: Path) -> None:
         assert kept is not None
         assert kept["engine"]["complete"]
         assert "checkpoint not resumed" in f.log()
+
+
+def test_after_the_mission_the_aircraft_loiters_at_the_last_guided_point(
+        tmp_path: Path) -> None:
+    """The mission over, the daemon gives control back in GUIDED: in course mode the last
+    GUIDED_CHANGE_HEADING would be flown on with no timeout, straight away from the field;
+    the daemon re-sends the guided point (DO_REPOSITION clears the course) and the aircraft
+    loiters there. docs/ardupilot.md row: "GUIDED after the last setpoint"."""
+    for f in _fly(tmp_path, guidance="course", survey_s=40.0):
+        done = f.wait(lambda s: s["engine"]["complete"], 120, "the mission complete")
+        t_done = done["t_s"]
+        f.wait(lambda s, t0=t_done: s["t_s"] > t0 + 60.0, 60, "60 s after the mission")
+        frames = f.messages()
+        ours = [m for m in frames if m.system_id != 1 or m.component_id != 1]
+        repos = [m for m in ours if m.name == "COMMAND_INT" and m.get("command") == 192]
+        assert repos
+        last = repos[-1]
+        mission = load_mission(f.root / "mission.yaml")
+        frame = MissionEngine(mission).frame
+        point = frame.to_ned(last.get("x") * 1e-7, last.get("y") * 1e-7, 0.0)
+        radius = last.get("param3")
+        dist = [math.hypot(*(np.array(frame.to_ned(m.get("lat") * 1e-7, m.get("lon") * 1e-7,
+                                                   0.0)[:2]) - point[:2]))
+                for m in frames if m.name == "GLOBAL_POSITION_INT" and m.component_id == 1
+                and m.get("time_boot_ms") > (t_done + 30.0) * 1000]
+        assert dist
+        # 16 m/s on a fixed course would be ~500 m away by now
+        assert max(dist) < radius + 80.0, (max(dist), radius)
