@@ -17,7 +17,7 @@ guidance: roll             # roll: SET_ATTITUDE_TARGET roll-only; course: GUIDED
 # sinks:
 #   detector: {udp_json: {host: 127.0.0.1, port: 9100}}
 
-state_dir: /var/lib/emplan-mav          # checkpoint and the active mission (writable)
+state_dir: /var/lib/emplan-mav          # checkpoint, active mission, flights/ history (writable)
 control_socket: /run/emplan-mav/control.sock
 tlog: /var/lib/emplan-mav/flight.tlog
 checkpoint_period_s: 5                  # seconds of vehicle time
