@@ -77,9 +77,10 @@ def _start_sitl(root: Path, port: int, n: int = 0) -> subprocess.Popen[bytes]:
             stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
 
 
-def _fly(root: Path, guidance: str = "roll", survey_s: float = 900.0) -> Iterator[Flight]:
+def _fly(root: Path, guidance: str = "roll", survey_s: float = 900.0,
+         extra: str = "") -> Iterator[Flight]:
     """The SITL at speed-up 10 in GUIDED and the daemon on it, stopped at the end."""
-    (root / "mission.yaml").write_text(_mission_text(survey_s=survey_s))
+    (root / "mission.yaml").write_text(_mission_text(survey_s=survey_s) + extra)
     scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
     (root / "scenario.yaml").write_text(
         scenario.replace("initial_mode: LOITER", "initial_mode: GUIDED"))
@@ -361,3 +362,19 @@ def test_after_the_mission_the_aircraft_loiters_at_the_last_guided_point(
         assert dist
         # 16 m/s on a fixed course would be ~500 m away by now
         assert max(dist) < radius + 80.0, (max(dist), radius)
+
+
+def test_end_action_rtl_switches_to_rtl_when_the_mission_ends(tmp_path: Path) -> None:
+    """``end_action: rtl``: the last stage over, the daemon commands RTL (DO_SET_MODE with
+    the custom mode) and the autopilot takes it. docs/ardupilot.md row: "DO_SET_MODE"."""
+    for f in _fly(tmp_path, survey_s=40.0, extra="\nend_action: rtl\n"):
+        st = f.wait(lambda s: s["engine"]["complete"] and s["mode"] == "RTL", 120,
+                    "the mission complete and the vehicle in RTL")
+        assert st["mode"] == "RTL"
+        sent = [m for m in f.messages() if m.name == "COMMAND_LONG"
+                and m.get("command") == 176 and m.component_id == 191]
+        assert sent
+        assert sent[-1].get("param2") == 11  # ArduPlane RTL
+        acks = [m for m in f.messages() if m.name == "COMMAND_ACK" and m.get("command") == 176]
+        assert acks
+        assert acks[-1].get("result") == 0

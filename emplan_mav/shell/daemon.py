@@ -128,6 +128,7 @@ from emplan_mav.shell.sinks import QosPublisher, SinkReport
 log = logging.getLogger("emplan_mav.daemon")
 
 PLANE_MODE_GUIDED = 15
+PLANE_MODE_RTL = 11
 MAV_COMP_ID_AUTOPILOT1 = 1
 GUIDANCE_RATE_HZ = 25.0
 SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 3, 4, 5, 6
@@ -147,6 +148,7 @@ RATE_WINDOW_S = 5.0
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
 CMD_DO_REPOSITION = 192
+CMD_DO_SET_MODE = 176
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
 #: a clean stop in course mode waits this long (wall clock) for the vehicle to acknowledge
@@ -1113,15 +1115,13 @@ class Daemon:
                 self.statustext(f"mission {ev.mission} complete")
                 if self.run_log is not None:
                     self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
-                self.release_heading()  # no more courses: loiter, not the last heading
                 # the mission's record goes to the history now; a checkpoint of the complete
                 # state stays behind, so that a restart on this boot, in the air, does not
                 # fly the mission again (the flight ends at the disarm or a reboot)
                 self.checkpoint_now()
                 self._archive(self.flight_id, "mission complete")
                 self.checkpoint_now()
-                self.statustext("mission complete: the aircraft stays in GUIDED at the last "
-                                "guided point; RTL or land it", SEV_NOTICE)
+                self._end_action()
                 if self.cfg.exit_on_complete:
                     self.stop()
             elif isinstance(ev, PlanInfeasible):
@@ -1214,6 +1214,21 @@ class Daemon:
         log.info("guided point", extra={"lat_deg": round(gp.lat_deg, 7),
                                         "lon_deg": round(gp.lon_deg, 7),
                                         "altitude_m": gp.altitude_m, "radius_m": gp.radius_m})
+
+    def _end_action(self) -> None:
+        """The last stage has ended: the mission's ``end_action`` with the vehicle in GUIDED
+        (RTL: MAV_CMD_DO_SET_MODE; loiter: at the last guided point, where course mode sends
+        it once more to clear the heading target)."""
+        in_guided = self._guided and self.link_up and self.mode == PLANE_MODE_GUIDED
+        if self.mission.end_action == "rtl" and in_guided:
+            self.commands.send(CMD_DO_SET_MODE, lambda: self.codec.set_mode(
+                self._target(), MAV_COMP_ID_AUTOPILOT1, PLANE_MODE_RTL), "DO_SET_MODE RTL")
+            log.info("mission complete: end_action rtl, RTL commanded")
+            self.statustext("mission complete: RTL commanded; land it", SEV_NOTICE)
+            return
+        self.release_heading()  # course mode: loiter, not the last heading
+        self.statustext("mission complete: the aircraft stays in GUIDED at the last "
+                        "guided point; RTL or land it", SEV_NOTICE)
 
     async def _guidance(self) -> None:
         ticker = Ticker(self.nav_clock, 1.0 / GUIDANCE_RATE_HZ)

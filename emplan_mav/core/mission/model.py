@@ -283,6 +283,9 @@ class Mission:
     stages: tuple[StageSpec, ...]
     objective: ObjectiveSpec
     planner: PlannerSpec
+    #: what the daemon leaves the aircraft doing when the last stage ends, still in GUIDED:
+    #: "loiter" (at the last guided point) or "rtl" (switch to RTL)
+    end_action: str = "loiter"
 
     def bound(self, stage: StageSpec, name: str) -> Bound:
         """The bound of a QoS (``node.qos``) or TEE (``path.param``) variable in ``stage``."""

@@ -767,6 +767,10 @@ def _planner(n: _Node) -> PlannerSpec:
     return spec
 
 
+#: ``end_action``: what the aircraft is left doing when the last stage ends
+END_ACTIONS = ("loiter", "rtl")
+
+
 def parse_mission(text: str, *, source: str = "<mission>",
                   read_text: ReadText | None = None) -> Mission:
     """Parse and validate mission YAML ``text``; raise :class:`MissionError` on any fault."""
@@ -814,7 +818,9 @@ def parse_mission(text: str, *, source: str = "<mission>",
         stages_node.fail("duplicate stage name")
     objective = _objective(root.req("objective"), variables)
     planner = _planner(root.req("planner"))
+    end_node = root.get("end_action")
+    end_action = "loiter" if end_node is None else end_node.choice(END_ACTIONS)
     root.done()
     return Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
                    battery=battery, energy_model=energy, payload=payload, paths=paths,
-                   stages=stages, objective=objective, planner=planner)
+                   stages=stages, objective=objective, planner=planner, end_action=end_action)
