@@ -47,12 +47,14 @@ def test_ten_minute_mission_regression(ten_minute_mission: Path, tmp_path: Path)
     out = tmp_path / "run"
     r = subprocess.run(
         [sys.executable, "-m", "emplan_mav", "sim", str(ten_minute_mission), "--scenario",
-         "default", "--seed", str(seed), "--speedup", "10", "--baselines", "", "--out",
-         str(out), "--json"],
+         "default", "--seed", str(seed), "--baselines", "", "--out", str(out), "--json"],
         capture_output=True, text=True, cwd=tmp_path, timeout=560, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout)
     assert summary == json.loads((out / "summary.json").read_text())
+    # in lockstep (sim's default) the figures are the seed's, whatever the machine's load
+    assert summary["clock"] == "lockstep"
+    assert summary["lockstep"]["mpc"]["timeouts"] == 0
     _assert_regression_bounds(summary)
     for name in ("flight.tlog", "run.csv", "truth.csv", "daemon.log"):
         assert (out / "mpc" / name).stat().st_size > 0
@@ -206,7 +208,7 @@ def test_an_interrupted_sim_stops_its_daemon_and_sitl(
 
     proc = subprocess.Popen(
         [sys.executable, "-c", _BACKGROUND, "sim", str(ten_minute_mission), "--seed", "1",
-         "--speedup", "10", "--baselines", "", "--out", str(tmp_path / "run"), "--json"],
+         "--baselines", "", "--out", str(tmp_path / "run"), "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     flight: list[int] = []
     try:
@@ -276,7 +278,7 @@ def _short_flight(out: Path, mission: Path, *extra: str) -> dict[str, Any]:
     r = subprocess.run(
         [sys.executable, "-m", "emplan_mav", "sim", str(mission), "--scenario",
          str(REPO / "sim" / "scenarios" / "campaign-calm-cap090.yaml"),
-         "--seed", "3", "--speedup", "10", "--baselines", "", "--max-sim-s", "60",
+         "--seed", "3", "--baselines", "", "--max-sim-s", "60",
          "--out", str(out), "--json", *extra],
         capture_output=True, text=True, timeout=280, check=False)
     assert r.returncode == 0, r.stderr[-3000:]

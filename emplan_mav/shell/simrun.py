@@ -163,11 +163,12 @@ def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int |
 
 
 def flight_jobs(jobs: int | None, speedup: float | None, n_policies: int) -> int:
-    """How many policies fly at once: ``--jobs``, else one per core in lockstep (where
-    the machine's load changes no figure) and one at a time when paced (where it does)."""
+    """How many policies fly at once: ``--jobs``, else all of them in lockstep (where the
+    machine's load changes no figure; a flight's two processes take turns, so one flight
+    keeps about one core busy) and one at a time when paced (where the load does)."""
     if jobs is not None:
         return max(1, min(jobs, n_policies))
-    return max(1, min(os.cpu_count() or 1, n_policies)) if speedup is None else 1
+    return n_policies if speedup is None else 1
 
 
 def clock_name(speedup: float | None) -> str:
@@ -293,7 +294,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "how late its setpoints came")
     parser.add_argument("--seed", type=int, default=None, help="scenario seed override")
     parser.add_argument("--jobs", type=int, default=None, metavar="N",
-                        help="fly N policies at once (default: one per core in lockstep, "
+                        help="fly N policies at once (default: all of them in lockstep, "
                              "one at a time with --speedup)")
     parser.add_argument("--baselines", default="static,greedy",
                         help="comma-separated baselines to fly besides the planner "
