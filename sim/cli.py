@@ -167,7 +167,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
                     help="write the counts of injected faults here when the run ends")
 
 
+#: what to say when the SITL's flight model is not installed (the board's install leaves it out)
+NO_JSBSIM = ("the SITL needs JSBSim, which the aircraft's install leaves out: "
+             "pip install -c constraints.txt '.[sim]' (or emplan-mav[sim])")
+
+
+def jsbsim_missing() -> bool:
+    import importlib.util
+    return importlib.util.find_spec("jsbsim") is None
+
+
 def run(args: argparse.Namespace) -> int:
+    if jsbsim_missing():
+        sys.stderr.write(f"emplan-mav sitl: {NO_JSBSIM}\n")
+        return 2
     from emplan_sim.bridge import Bridge
     from emplan_sim.fdm import FdmError
     from emplan_sim.lockstep import LockstepError

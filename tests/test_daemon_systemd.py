@@ -38,9 +38,9 @@ def test_unit_has_the_required_settings() -> None:
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze absent")
 def test_systemd_analyze_verify(tmp_path: Path) -> None:
-    # The installed path /usr/bin/emplan-mav does not exist here: verify the unit with the
-    # interpreter that runs these tests in its place (everything else is checked as is).
-    text = UNIT.read_text().replace("/usr/bin/emplan-mav run",
+    # The installed path /opt/emplan-mav/bin/emplan-mav does not exist here: verify the unit
+    # with the interpreter that runs these tests in its place (everything else as is).
+    text = UNIT.read_text().replace("/opt/emplan-mav/bin/emplan-mav run",
                                     f"{Path(sys.executable).resolve()} -m emplan_mav run")
     unit = tmp_path / "emplan-mav.service"
     unit.write_text(text)

@@ -21,9 +21,9 @@ from packaging.version import Version
 
 LOCK = REPO / "constraints.txt"
 PROJECT = "emplan-mav"
-#: the extras a user installs through the README (test, plot) and the ones the test extra
-#: already contains (serial, dask): the lock covers them all
-EXTRAS = ("test", "plot", "serial", "dask")
+#: the extras a user installs through the README (test; sim and plot) and the ones the test
+#: extra already contains (serial, dask): the lock covers them all
+EXTRAS = ("test", "plot", "sim", "serial", "dask")
 
 
 def _lock(path: Path = LOCK) -> dict[str, Version]:

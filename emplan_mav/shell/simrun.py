@@ -321,6 +321,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from emplan_sim.cli import NO_JSBSIM, jsbsim_missing
+    if jsbsim_missing():
+        sys.stderr.write(f"error: {NO_JSBSIM}\n")
+        return 2
     try:
         mission: Mission = load_mission(args.mission)
     except MissionError as exc:
