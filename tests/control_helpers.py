@@ -44,13 +44,15 @@ def serve_during(server: ControlServer, body: Callable[[], Awaitable[None]]) -> 
     asyncio.run(main())
 
 
-def status_as(path: Path, uid: int, gid: int) -> dict[str, Any]:
-    """Fork, become uid/gid, ask for status; the outcome comes back through a pipe."""
+def status_as(path: Path, uid: int, gid: int, groups: tuple[int, ...] = ()
+              ) -> dict[str, Any]:
+    """Fork, become uid/gid (with supplementary ``groups``), ask for status; the outcome
+    comes back through a pipe."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:  # child: plain syscalls, then _exit
         try:
-            os.setgroups([])
+            os.setgroups(list(groups))
             os.setgid(gid)
             os.setuid(uid)
             s = socket.socket(socket.AF_UNIX)

@@ -97,6 +97,37 @@ def test_peer_allowed_rule() -> None:
     assert peer_allowed(PeerCred(1, 1000, 5), 1000, 1000)  # owner
     assert peer_allowed(PeerCred(1, 2000, 1000), 1000, 1000)  # owner group
     assert not peer_allowed(PeerCred(1, 2000, 2000), 1000, 1000)
+    # an operator added to the group (usermod -aG): a supplementary group
+    assert peer_allowed(PeerCred(1, 2000, 2000, (27, 1000)), 1000, 1000)
+    assert not peer_allowed(PeerCred(1, 2000, 2000, (27, 999)), 1000, 1000)
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to become another user")
+def test_a_member_of_the_owner_group_by_usermod_aG_may_talk(tmp_path: Path) -> None:
+    """A real unprivileged peer (nobody) whose primary group is its own: with the owner
+    group among its supplementary groups (SO_PEERGROUPS) it is answered, without it it is
+    refused. The file mode is opened up so that only the peer check stands in the way."""
+    d = daemon_in(tmp_path)
+    open_dir = Path(tempfile.mkdtemp(prefix="emplan-ctl-"))
+    open_dir.chmod(0o755)
+    owner_gid = 4242
+    server = ControlServer(open_dir / "c.sock", d.on_upload, d.status_dict,
+                           owner_uid=4000, owner_gid=owner_gid)
+
+    async def body() -> None:
+        os.chmod(server.path, 0o666)
+        member = await asyncio.to_thread(status_as, server.path, 65534, 65534,
+                                         (100, owner_gid))
+        assert member["ok"], member
+        assert member["status"]["mission"] == "agriculture-survey"
+        stranger = await asyncio.to_thread(status_as, server.path, 65534, 65534, (100,))
+        assert stranger == {"ok": False, "error": "permission denied"}
+        assert server.rejected_peers == 1
+
+    try:
+        serve_during(server, body)
+    finally:
+        shutil.rmtree(open_dir, ignore_errors=True)
 
 
 def test_peer_credentials_checked(tmp_path: Path) -> None:

@@ -1,8 +1,10 @@
 """The daemon's control socket, and the ``emplan-mav upload`` client.
 
 A Unix stream socket, mode 0660, owned by the service user. Every connection's peer
-credentials (``SO_PEERCRED``) are checked: only the owner uid, the owner gid, or root may
-talk. The protocol is one JSON header line, an optional body, one JSON answer line:
+credentials (``SO_PEERCRED``, and ``SO_PEERGROUPS`` for its supplementary groups) are
+checked: only the owner uid, a member of the owner gid (primary or supplementary: an operator
+added with ``usermod -aG emplan``), or root may talk. The protocol is one JSON header line,
+an optional body, one JSON answer line:
 
     → {"cmd": "status"}\\n
     ← {"ok": true, "status": {...}}\\n
@@ -47,22 +49,47 @@ UploadHandler = Callable[[str, str, bool], Awaitable[tuple[bool, str]]]
 StatusHandler = Callable[[], dict[str, Any]]
 
 
+#: Linux's SO_PEERGROUPS (since 4.13; not in Python's socket module): the peer's
+#: supplementary groups at connect() time, as an array of gid_t
+SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)
+_MAX_GROUPS = 65536
+
+
 @dataclass(frozen=True, slots=True)
 class PeerCred:
     pid: int
     uid: int
     gid: int
+    #: supplementary groups (empty when the kernel cannot tell)
+    groups: tuple[int, ...] = ()
+
+
+def peer_groups(sock: socket.socket) -> tuple[int, ...]:
+    """The peer's supplementary groups (``SO_PEERGROUPS``); () where unsupported."""
+    size = 64 * 4
+    while size <= _MAX_GROUPS * 4:
+        try:
+            raw = sock.getsockopt(socket.SOL_SOCKET, SO_PEERGROUPS, size)
+        except OSError as exc:
+            if exc.errno == 34:  # ERANGE: the buffer is too small for the list
+                size *= 4
+                continue
+            return ()
+        n = len(raw) // 4
+        return tuple(struct.unpack(f"{n}I", raw[:4 * n]))
+    return ()
 
 
 def peer_credentials(sock: socket.socket) -> PeerCred:
     raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
     pid, uid, gid = struct.unpack("3i", raw)
-    return PeerCred(pid, uid, gid)
+    return PeerCred(pid, uid, gid, peer_groups(sock))
 
 
 def peer_allowed(peer: PeerCred, owner_uid: int, owner_gid: int) -> bool:
-    """Root, the owner user, or a process whose primary group is the owner group."""
-    return peer.uid in (0, owner_uid) or peer.gid == owner_gid
+    """Root, the owner user, or a member of the owner group, primary or supplementary."""
+    return (peer.uid in (0, owner_uid) or peer.gid == owner_gid
+            or owner_gid in peer.groups)
 
 
 class ProtocolError(Exception):
@@ -165,7 +192,8 @@ class ControlServer:
             if not peer_allowed(peer, self.owner_uid, self.owner_gid):
                 self.rejected_peers += 1
                 log.warning("control connection refused", extra={
-                    "peer_uid": peer.uid, "peer_gid": peer.gid, "peer_pid": peer.pid})
+                    "peer_uid": peer.uid, "peer_gid": peer.gid, "peer_pid": peer.pid,
+                    "peer_groups": list(peer.groups)})
                 await loop.sock_sendall(conn, _answer(False, error="permission denied"))
                 return
             try:
