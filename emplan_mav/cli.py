@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("emplan_mav.shell.check", "validate mission files and print a summary"),
     "run": ("emplan_mav.shell.daemon", "run the companion daemon against a vehicle"),
     "upload": ("emplan_mav.shell.control", "upload a mission to a running daemon"),
+    "status": ("emplan_mav.shell.status", "show a running daemon's status on one screen"),
     "sitl": ("emplan_sim.cli", "start the JSBSim SITL bridge (an ArduPlane-like vehicle)"),
     "sim": ("emplan_mav.shell.simrun", "fly a mission: SITL + daemon, with baselines and report"),
     "replay": ("emplan_mav.shell.replay", "run the energy estimator over a recorded flight"),

@@ -68,11 +68,15 @@ class Flight(DaemonRun):
 
 
 def _start_sitl(root: Path, port: int, n: int = 0) -> subprocess.Popen[bytes]:
-    """A SITL process: a new autopilot boot (time_boot_ms from 0) on a full pack."""
+    """A SITL process: a new autopilot boot (time_boot_ms from 0) on a full pack, in
+    lockstep with the daemon (docs/architecture.md, "Lockstep": a busy machine cannot
+    starve the guidance) and at SPEEDUP once the daemon has been silent for 1 s (killed,
+    restarting)."""
     with (root / f"sitl{n}.log").open("wb") as sitl_log:
         return subprocess.Popen(
             [sys.executable, "-c", SITL, "--scenario", str(root / "scenario.yaml"),
-             "--speedup", str(SPEEDUP), "--duration", "3000", "--out",
+             "--lockstep", "--lockstep-timeout", "1", "--speedup", str(SPEEDUP),
+             "--duration", "3000", "--out",
              f"udp:127.0.0.1:{port}"],
             stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)
 
@@ -99,6 +103,24 @@ def _fly(root: Path, guidance: str = "roll", survey_s: float = 900.0,
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
     yield from _fly(tmp_path_factory.mktemp("sitl"))
+
+
+def test_emplan_mav_status_shows_the_flight(flight: Flight) -> None:
+    """``emplan-mav status`` against the running daemon (docs/status.md): the vehicle, the
+    stage, the energy with its margin once the mission flies, the plan and the pack."""
+    flight.wait(lambda s: s["guiding"] and s.get("margin_known"), 60, "the mission flying")
+    r = subprocess.run([sys.executable, "-m", "emplan_mav", "status", "--socket",
+                        str(flight.socket)], capture_output=True, text=True, env=ENV,
+                       timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("mission   sitl-survey   flight ")
+    assert "link up, GUIDED, armed, guiding" in lines[1]
+    assert any(ln.startswith("energy    usable ") and " Wh ± " in ln for ln in lines)
+    assert any("to the end " in ln and "margin " in ln and "unknown" not in ln
+               for ln in lines)
+    assert any(ln.startswith("plan      ") and "QoS detector.rate" in ln for ln in lines)
+    assert any(ln.startswith("pack      capacity ") for ln in lines)
 
 
 def _vehicle_times(frames: list[Any]) -> np.ndarray:

@@ -144,6 +144,8 @@ STREAM_RATES_HZ: dict[str, float] = {
 #: a stream below this fraction of the requested rate is "not honoured"
 RATE_TOLERANCE = 0.7
 RATE_WINDOW_S = 5.0
+#: while the vehicle is silent, "waiting for the vehicle" is logged this often (wall s)
+WAITING_LOG_S = 60.0
 
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
@@ -519,6 +521,8 @@ class Daemon:
         self._sent_course: tuple[float, float] | None = None  # (course, vehicle t)
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
         self._timesync_due: collections.deque[int] = collections.deque(maxlen=64)
+        #: the last STATUSTEXTs of severity WARNING or worse, for ``emplan-mav status``
+        self.warnings: collections.deque[dict[str, Any]] = collections.deque(maxlen=8)
         self._timesync_asked = asyncio.Event()
         self.setpoints = 0
         self.reader_errors = 0
@@ -570,6 +574,8 @@ class Daemon:
             self._send(self.codec.param_set(self._target(), component_id, param_id, value))
 
     def statustext(self, text: str, severity: int = SEV_INFO) -> None:
+        if severity <= SEV_WARNING:  # what the operator should see: in status too
+            self.warnings.append({"t_s": self.clock.t_s, "severity": severity, "text": text})
         if self.link is None:
             return
         for frame in self.codec.statustext("emplan: " + text, severity):
@@ -1422,9 +1428,17 @@ class Daemon:
         interval = 0.25
         wd = self.notifier.watchdog_interval_s
         last_wd = 0.0
+        waiting_logged = -math.inf
         while True:
             await asyncio.sleep(interval)
             now = time.monotonic()
+            if self.link_up:
+                waiting_logged = -math.inf
+            elif now - waiting_logged >= WAITING_LOG_S:  # once, then every minute
+                waiting_logged = now
+                log.info("waiting for the vehicle", extra={
+                    "connection": self.cfg.connection,
+                    "vehicle_system_id": self.vehicle_system_id})
             lost = self.monitor.poll(now)
             if lost is not None:
                 self.link_up = False
@@ -1513,9 +1527,12 @@ class Daemon:
             out["setpoint_latency_ms"] = {"p50": lat[len(lat) // 2],
                                           "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
                                           "n": len(lat)}
+        out["warnings"] = list(self.warnings)
         try:
             s = self.engine.status(t)
             out["engine"] = asdict(s)
+            # before the mission starts nothing is predicted: its margin is not yet known
+            out["margin_known"] = s.active or s.complete
         except Exception as exc:
             out["engine_error"] = str(exc)
         return out
