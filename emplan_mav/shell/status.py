@@ -63,7 +63,7 @@ def render(status: dict[str, Any]) -> str:
     if last:
         lines.append(f"ended     {json.dumps(last)}")
     warnings = status.get("warnings") or []
-    lines.append("warnings  " + ("none" if not warnings else ""))
+    lines.append("warnings  none" if not warnings else "warnings")
     for w in warnings[-5:]:
         t = w.get("t_s")
         when = "?" if t is None else f"{t:.0f} s"
