@@ -119,7 +119,7 @@ from emplan_mav.shell.link.decode import (
     VehicleRebooted,
 )
 from emplan_mav.shell.link.tlog import TlogWriter
-from emplan_mav.shell.link.transport import Link, LinkError, open_link
+from emplan_mav.shell.link.transport import Link, LinkError, open_link, parse_url
 from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
 from emplan_mav.shell.runlog import RunLog
 from emplan_mav.shell.service import Notifier
@@ -146,6 +146,8 @@ RATE_TOLERANCE = 0.7
 RATE_WINDOW_S = 5.0
 #: while the vehicle is silent, "waiting for the vehicle" is logged this often (wall s)
 WAITING_LOG_S = 60.0
+#: a serial device not there yet is looked for again this often (wall s)
+SERIAL_WAIT_S = 1.0
 
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
@@ -813,11 +815,9 @@ class Daemon:
         cfg = self.cfg
         cfg.state_dir.mkdir(parents=True, exist_ok=True)
         self.restore_checkpoint()
-        try:
-            self.link = await open_link(cfg.connection, confirm_peer=True)
-        except LinkError as exc:
-            log.error("cannot open the link", extra={"error": str(exc)})
-            return 1
+        self.link = await self._open_link()
+        if self.link is None:
+            return 0 if self._stop.is_set() else 1
         if cfg.tlog is not None:
             cfg.tlog.parent.mkdir(parents=True, exist_ok=True)
             self.tlog = TlogWriter(cfg.tlog)
@@ -873,6 +873,49 @@ class Daemon:
                 await self.write_checkpoint()
             self._close()
         return code
+
+    async def _open_link(self) -> Link | None:
+        """The link; None when it cannot be opened (logged) or the daemon was stopped.
+
+        A serial device that is not there (a USB adapter or a flight controller still
+        booting) is waited for, not a failure: the service says it is ready and waiting,
+        its watchdog is fed, "waiting for DEVICE" is logged once and every minute, and
+        SIGTERM ends the wait. (A restart loop would exhaust systemd's StartLimitBurst.)
+        """
+        url = self.cfg.connection
+        loop = asyncio.get_running_loop()
+        installed: list[signal.Signals] = []
+        logged = -math.inf
+        try:
+            while True:
+                try:
+                    return await open_link(url, confirm_peer=True)
+                except LinkError as exc:
+                    u = parse_url(url)
+                    if (u.kind != "serial" or os.path.exists(u.device)
+                            or isinstance(exc.__cause__, ImportError)):  # no pyserial
+                        log.error("cannot open the link", extra={"error": str(exc)})
+                        return None
+                    if not installed:
+                        for sig in (signal.SIGTERM, signal.SIGINT):
+                            with contextlib.suppress(NotImplementedError, RuntimeError):
+                                loop.add_signal_handler(sig, self._stop.set)
+                                installed.append(sig)
+                        self.notifier.ready(f"waiting for {u.device}")
+                    now = time.monotonic()
+                    if now - logged >= WAITING_LOG_S:
+                        logged = now
+                        log.warning("waiting for the serial device",
+                                    extra={"device": u.device, "connection": url})
+                    self.notifier.watchdog()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._stop.wait(), SERIAL_WAIT_S)
+                    if self._stop.is_set():
+                        log.info("stopped while waiting for the serial device")
+                        return None
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
 
     def _close(self) -> None:
         if self.control is not None:
