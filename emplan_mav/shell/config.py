@@ -94,6 +94,8 @@ def _connection(n: _Node) -> str:
 def _signing(n: _Node, base: Path) -> SigningSpec:
     kf, pp = n.get("key_file"), n.get("passphrase")
     if (kf is None) == (pp is None):
+        if kf is None:
+            n.fail_on_typo("key_file", "passphrase")
         n.fail("expected exactly one of 'key_file' or 'passphrase'")
     key_file = None if kf is None else _path(kf, base)
     passphrase = None

@@ -75,6 +75,8 @@ class _Node:
         self.path = path
         self.source = source
         self._used: set[str] = set()
+        #: every key looked for (read or not): the valid keys an unknown one is matched to
+        self._asked: set[str] = set()
 
     # -- errors -------------------------------------------------------------------------
     def fail(self, message: str) -> NoReturn:
@@ -178,12 +180,14 @@ class _Node:
         return [k for k, _, _ in self._pairs()]
 
     def has(self, key: str) -> bool:
+        self._asked.add(key)
         return key in self.keys()
 
     def _child_path(self, key: str) -> str:
         return f"{self.path}.{key}" if self.path else key
 
     def get(self, key: str) -> _Node | None:
+        self._asked.add(key)
         for k, _, v in self._pairs():
             if k == key:
                 self._used.add(key)
@@ -194,12 +198,19 @@ class _Node:
         child = self.get(key)
         if child is None:
             # a typo is more helpful pointed at where it is than reported as a missing key
-            for k, knode, _ in self._pairs():
-                if k not in self._used and difflib.get_close_matches(key, [k], 1, 0.75):
-                    _Node(knode, self._child_path(k), self.source).fail(
-                        f"unknown key {k!r} (did you mean {key!r}?)")
+            self.fail_on_typo(key)
             self.fail(f"missing required key {key!r}")
         return child
+
+    def fail_on_typo(self, *keys: str) -> None:
+        """Fail at an unread key that looks like a misspelling of one of ``keys``."""
+        for k, knode, _ in self._pairs():
+            if k in self._used or k in keys:
+                continue
+            close = difflib.get_close_matches(k, keys, 1, 0.75)
+            if close:
+                _Node(knode, self._child_path(k), self.source).fail(
+                    f"unknown key {k!r} (did you mean {close[0]!r}?)")
 
     def items(self) -> Iterator[tuple[str, _Node]]:
         for k, _, v in self._pairs():
@@ -207,12 +218,17 @@ class _Node:
             yield k, _Node(v, self._child_path(k), self.source)
 
     def done(self, allowed: tuple[str, ...] = ()) -> None:
-        """Fail on the first key that was neither read nor listed in ``allowed``."""
+        """Fail on the first key that was neither read nor listed in ``allowed``.
+
+        The message lists every valid key (each one the parser looked for, read or absent)
+        and names the closest as "did you mean" when the unknown key looks like a typo."""
+        valid = self._asked | self._used | set(allowed)
         for k, knode, _ in self._pairs():
             if k not in self._used and k not in allowed:
-                expected = sorted(self._used | set(allowed))
+                close = difflib.get_close_matches(k, sorted(valid - {k}), 1, 0.75)
+                hint = f"did you mean {close[0]!r}? " if close else ""
                 _Node(knode, self._child_path(k), self.source).fail(
-                    f"unknown key {k!r} (expected one of: {', '.join(expected)})")
+                    f"unknown key {k!r} ({hint}expected one of: {', '.join(sorted(valid))})")
 
 
 def _kind(node: yaml.Node) -> str:
@@ -324,6 +340,7 @@ def _local(n: _Node, origin: GeoPoint) -> LocalPoint:
         if math.hypot(north, east) > 1e5:
             n.fail("point is more than 100 km from the mission origin")
         return LocalPoint(north, east)
+    n.fail_on_typo("north_m", "east_m", "lat_deg", "lon_deg")
     n.fail("expected a point as {north_m, east_m} or {lat_deg, lon_deg}")
 
 
@@ -371,6 +388,8 @@ def _battery(n: _Node) -> BatterySpec:
         min=1.0 * cells, max=4.5 * cells)
     has_wh, has_mah = n.has("capacity_wh"), n.has("capacity_mah")
     if has_wh == has_mah:
+        if not has_wh:
+            n.fail_on_typo("capacity_wh", "capacity_mah")
         n.fail("expected exactly one of capacity_wh or capacity_mah (with nominal_voltage_v)")
     if has_wh:
         wh = n.req("capacity_wh").float_(min=0.0, min_open=True, max=100_000.0)
@@ -387,6 +406,8 @@ def _battery(n: _Node) -> BatterySpec:
         cutoff_node.fail(f"expected cutoff_v below the nominal voltage ({nominal:g} V)")
     has_frac, has_rwh = n.has("reserve_fraction"), n.has("reserve_wh")
     if has_frac == has_rwh:
+        if not has_frac:
+            n.fail_on_typo("reserve_fraction", "reserve_wh")
         n.fail("expected exactly one of reserve_fraction or reserve_wh")
     if has_frac:
         reserve_wh = wh * n.req("reserve_fraction").float_(min=0.0, max=0.9)
@@ -476,6 +497,7 @@ def _energy_model(n: _Node) -> EnergyModelSpec:
 def _publish(n: _Node) -> PublishSpec:
     keys = n.keys()
     if len(keys) != 1 or keys[0] not in ("mavlink", "udp_json"):
+        n.fail_on_typo("mavlink", "udp_json")
         n.fail("expected exactly one of 'mavlink: {component_id}' or 'udp_json: {host, port}'")
     if keys[0] == "mavlink":
         m = n.req("mavlink")
@@ -694,6 +716,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
     e = n.req("end")
     ekeys = e.keys()
     if len(ekeys) != 1 or ekeys[0] not in ("duration_s", "laps", "reach"):
+        e.fail_on_typo("duration_s", "laps", "reach")
         e.fail("expected exactly one of duration_s, laps or reach")
     if ekeys[0] == "duration_s":
         end = StageEnd(EndKind.DURATION, duration_s=e.req("duration_s").float_(

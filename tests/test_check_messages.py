@@ -1,0 +1,118 @@
+"""What ``check`` refuses, with the exact message it prints (issue 31, part 4).
+
+Each case is a one-line edit of ``missions/agriculture-short.yaml`` (or of the daemon's
+example config); the message is asserted whole: file, line, column, field and text."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from emplan_mav.core.mission import MissionError
+from emplan_mav.shell.config import parse_config
+from emplan_mav.shell.missionfile import load_mission
+
+REPO = Path(__file__).resolve().parents[1]
+SHORT = REPO / "missions" / "agriculture-short.yaml"
+
+
+def _edited(tmp_path: Path, old: str, new: str, *, base: Path = SHORT) -> tuple[Path, int]:
+    """``base`` with ``old`` replaced by ``new`` (once), and the 1-based line of ``new``."""
+    text = base.read_text()
+    assert text.count(old) == 1, old
+    text = text.replace(old, new)
+    path = tmp_path / base.name
+    path.write_text(text)
+    line = text[:text.index(new)].count("\n") + 1
+    return path, line
+
+
+def _error(path: Path) -> str:
+    with pytest.raises(MissionError) as info:
+        load_mission(path)
+    return str(info.value)
+
+
+def _check_stderr(path: Path) -> str:
+    r = subprocess.run([sys.executable, "-m", "emplan_mav", "check", str(path)],
+                       capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
+    assert r.returncode == 2, r.stdout
+    return r.stderr
+
+
+# ------------------------------------------------------------------ typos in optional keys
+
+BATTERY_KEYS = ("capacity_mah, capacity_min_fraction, capacity_std_fraction, capacity_wh, "
+                "cell_count, cutoff_v, equivalent_circuit, nominal_voltage_v, "
+                "reserve_fraction, reserve_wh, smart_battery")
+
+
+def test_an_optional_key_typo_gets_did_you_mean_and_every_valid_key(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "  capacity_std_fraction: 0.08", "  capacity_std_fracton: 0.08")
+    msg = (f"{path}:{line}:3: battery.capacity_std_fracton: unknown key "
+           f"'capacity_std_fracton' (did you mean 'capacity_std_fraction'? expected one of: "
+           f"{BATTERY_KEYS})")
+    assert _error(path) == msg
+    assert _check_stderr(path) == f"error: {msg}\n"
+
+
+def test_a_tunable_key_typo_lists_the_tunable_keys(tmp_path: Path) -> None:
+    old = "b_m: {min: 140.0, max: 170.0, max_rate_per_s: 1.0, energy_w_per_unit: -0.02}"
+    path, line = _edited(tmp_path, old, old.replace("per_unit", "per_units"))
+    assert _error(path) == (
+        f"{path}:{line}:58: paths.survey.tunable.b_m.energy_w_per_units: unknown key "
+        "'energy_w_per_units' (did you mean 'energy_w_per_unit'? expected one of: "
+        "energy_w_per_unit, max, max_rate_per_s, min)")
+
+
+def test_a_reserve_typo_is_pointed_at_not_reported_as_a_missing_choice(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "  reserve_fraction: 0.20", "  reserve_fracton: 0.20")
+    assert _error(path) == (f"{path}:{line}:3: battery.reserve_fracton: unknown key "
+                            "'reserve_fracton' (did you mean 'reserve_fraction'?)")
+
+
+def test_a_capacity_typo_is_pointed_at(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "  capacity_mah: 1600", "  capacity_mha: 1600")
+    assert _error(path) == (f"{path}:{line}:3: battery.capacity_mha: unknown key "
+                            "'capacity_mha' (did you mean 'capacity_mah'?)")
+
+
+def test_a_stage_end_typo_is_pointed_at(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "end: {duration_s: 600}", "end: {duraton_s: 600}")
+    assert _error(path) == (f"{path}:{line}:11: stages[0].end.duraton_s: unknown key "
+                            "'duraton_s' (did you mean 'duration_s'?)")
+
+
+def test_an_unknown_key_with_no_near_match_lists_the_valid_keys(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "  mass_kg: 2.5\n", "  mass_kg: 2.5\n  max_g: 3.0\n")
+    assert _error(path) == (
+        f"{path}:{line + 1}:3: vehicle.max_g: unknown key 'max_g' (expected one of: "
+        "airspeed_max_mps, airspeed_min_mps, airspeed_mps, altitude_max_m, altitude_min_m, "
+        "bank_limit_deg, guidance, mass_kg)")
+
+
+CONFIG = """\
+connection: udpin:0.0.0.0:14550
+mission: m.yaml
+state_dir: state
+"""
+
+
+def test_config_typos_get_did_you_mean(tmp_path: Path) -> None:
+    def err(text: str) -> str:
+        with pytest.raises(MissionError) as info:
+            parse_config(text, source="c.yaml", base_dir=tmp_path)
+        return str(info.value)
+
+    assert err(CONFIG.replace("connection", "conection")) == (
+        "c.yaml:1:1: conection: unknown key 'conection' (did you mean 'connection'?)")
+    assert err(CONFIG + "control_sockt: x.sock\n") == (
+        "c.yaml:4:1: control_sockt: unknown key 'control_sockt' (did you mean "
+        "'control_socket'? expected one of: checkpoint_period_s, component_id, connection, "
+        "control_socket, guidance, link_timeout_s, mission, planner_deadline_s, policy, "
+        "run_log, signing, sinks, state_dir, system_id, tlog, vehicle_system_id)")
+    assert err(CONFIG + "signing: {key_fle: k}\n") == (
+        "c.yaml:4:11: signing.key_fle: unknown key 'key_fle' (did you mean 'key_file'?)")
