@@ -116,3 +116,68 @@ def test_config_typos_get_did_you_mean(tmp_path: Path) -> None:
         "run_log, signing, sinks, state_dir, system_id, tlog, vehicle_system_id)")
     assert err(CONFIG + "signing: {key_fle: k}\n") == (
         "c.yaml:4:11: signing.key_fle: unknown key 'key_fle' (did you mean 'key_file'?)")
+
+
+# ------------------------------------------------------------------ a stage that never ends
+
+LANDING_POINT = "point: {north_m: 250.0, east_m: 350.0}"
+
+
+def test_a_reach_point_off_its_line_is_refused_with_both_figures(tmp_path: Path) -> None:
+    """The approach runs east along north = 250 m; a point at north = 827 m is 577 m off it,
+    and the engine ends a line stage only within LINE_PASS_WIDTH_M (100 m) of the line."""
+    path, line = _edited(tmp_path, LANDING_POINT, "point: {north_m: 827.0, east_m: 350.0}")
+    msg = (f"{path}:{line}:26: stages[1].end.reach.point: the reach point is 577 m off the "
+           "line 'approach', but a line stage ends only within 100 m of its line "
+           "(LINE_PASS_WIDTH_M) or within radius_m = 30 m of the point: this stage would "
+           "never end")
+    assert _error(path) == msg
+    assert _check_stderr(path) == f"error: {msg}\n"
+
+
+@pytest.mark.parametrize(("north_m", "radius_m", "refused"), [
+    (349.0, 30.0, False), (351.0, 30.0, True), (400.0, 160.0, False), (400.0, 140.0, True)])
+def test_the_line_refusal_is_at_the_pass_width_or_the_radius(
+        tmp_path: Path, north_m: float, radius_m: float, refused: bool) -> None:
+    old = f"end: {{reach: {{{LANDING_POINT}, radius_m: 30.0}}}}"
+    new = f"end: {{reach: {{point: {{north_m: {north_m}, east_m: 350.0}}, radius_m: {radius_m}}}}}"
+    path, _ = _edited(tmp_path, old, new)
+    if refused:
+        assert "this stage would never end" in _error(path)
+    else:
+        load_mission(path)
+
+
+def test_a_reach_point_far_from_an_ellipse_at_every_size_is_refused(tmp_path: Path) -> None:
+    """The survey ellipse (a 180-240 m, b 140-170 m, centred on the origin) passes no nearer
+    than 2293 m to a point 2.5 km north; 150 m N, 100 m E lies on its smallest size
+    (a = 180 m along the 30° axis) and stays valid."""
+    text = SHORT.read_text().replace("path: approach", "path: survey")
+    base = tmp_path / "src" / SHORT.name
+    base.parent.mkdir()
+    base.write_text(text)
+    path, line = _edited(tmp_path, LANDING_POINT, "point: {north_m: 2500.0, east_m: 350.0}",
+                         base=base)
+    assert _error(path) == (
+        f"{path}:{line}:26: stages[1].end.reach.point: the reach point is 2293 m from the "
+        "ellipse 'survey' at any of its tunable sizes, but the stage ends only within "
+        "radius_m = 30 m of the point: this stage would never end")
+    path, _ = _edited(tmp_path, LANDING_POINT, "point: {north_m: 150.0, east_m: 100.0}",
+                      base=base)
+    load_mission(path)
+
+
+def test_a_reach_point_inside_a_circle_at_every_radius_is_refused(tmp_path: Path) -> None:
+    """search-and-relay's hold circle has radius 100 m about the origin: its centre is 100 m
+    from the circle, beyond a 30 m reach radius; a point on the circle stays valid."""
+    base = REPO / "missions" / "search-and-relay.yaml"
+    old = "end: {laps: 3}"
+    path, line = _edited(tmp_path, old, "end: {reach: {point: {north_m: 0, east_m: 0}}}",
+                         base=base)
+    assert _error(path) == (
+        f"{path}:{line}:26: stages[1].end.reach.point: the reach point is 100 m from the "
+        "circle 'home' (radius 100 m), but the stage ends only within radius_m = 30 m of the "
+        "point: this stage would never end")
+    path, _ = _edited(tmp_path, old, "end: {reach: {point: {north_m: 0, east_m: 100}}}",
+                      base=base)
+    load_mission(path)

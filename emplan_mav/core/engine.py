@@ -34,6 +34,7 @@ from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_para
 from emplan_mav.core.guidance.paths import Circle, Ellipse, Line, Tee
 from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
 from emplan_mav.core.mission.model import (
+    LINE_PASS_WIDTH_M,
     BatterySpec,
     EndKind,
     Mission,
@@ -242,8 +243,6 @@ SMART_CAPACITY_SIGMAS = 4.0
 MAX_PLAN_FAILURES = 3
 #: horizon cap (steps) so one solve stays within the companion board's budget
 MAX_STEPS = 480
-#: a line's REACH end also counts as reached when passed within this cross-track distance
-LINE_PASS_WIDTH_M = 100.0
 #: consecutive plans that must find the shortfall before the reserve guard ends a stage
 GUARD_CONFIRMATIONS = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter

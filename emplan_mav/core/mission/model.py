@@ -219,6 +219,11 @@ class PathSpec:
         raise KeyError(name)
 
 
+#: a line's REACH end also counts as reached when passed within this cross-track distance
+#: of its point (the engine's rule; the parser refuses a point that no pass can come near)
+LINE_PASS_WIDTH_M = 100.0
+
+
 class EndKind(Enum):
     DURATION = "duration_s"
     LAPS = "laps"

@@ -19,11 +19,13 @@ from collections.abc import Callable, Iterator
 from itertools import pairwise
 from typing import NoReturn
 
+import numpy as np
 import yaml
 
 from emplan_mav.core.mission.errors import MissionError
 from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
+    LINE_PASS_WIDTH_M,
     SMART_CAPACITY_STD_FRACTION_RANGE,
     BatterySpec,
     Bound,
@@ -732,6 +734,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
         pt_node = r.req("point")
         end = StageEnd(EndKind.REACH, point=_local(pt_node, origin), radius_m=radius)
         r.done()
+        _check_reachable(pt_node, end, paths[path])
     e.done()
     bounds: dict[str, Bound] = {}
     b = n.get("bounds")
@@ -753,6 +756,55 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
             bounds[key] = Bound(lo, hi)
     n.done()
     return StageSpec(name=name, path=path, end=end, bounds=bounds)
+
+
+def _check_reachable(n: _Node, end: StageEnd, path: PathSpec) -> None:
+    """Refuse a reach point that the flown path never comes near: the stage would never end.
+
+    The engine ends a reach when the aircraft is within ``radius_m`` of the point or, on a
+    line, when it passes the point within ``LINE_PASS_WIDTH_M`` across the line (the line
+    is flown on past its length). A circle or an ellipse is taken at every size its
+    tunables allow; the ellipse is sampled, and refused only beyond the sampling's error."""
+    assert end.point is not None
+    pn, pe = end.point.north_m, end.point.east_m
+    dn, de = pn - path.centre.north_m, pe - path.centre.east_m
+    c, s = math.cos(math.radians(path.rotation_deg)), math.sin(math.radians(path.rotation_deg))
+    if path.kind is PathKind.LINE:
+        across = abs(-dn * s + de * c)
+        if across > max(LINE_PASS_WIDTH_M, end.radius_m):
+            n.fail(f"the reach point is {across:.0f} m off the line {path.name!r}, but a "
+                   f"line stage ends only within {LINE_PASS_WIDTH_M:g} m of its line "
+                   f"(LINE_PASS_WIDTH_M) or within radius_m = {end.radius_m:g} m of the "
+                   "point: this stage would never end")
+        return
+
+    def size(name: str, nominal: float) -> tuple[float, float]:
+        for t in path.tunables:
+            if t.name == name:
+                return t.min, t.max
+        return nominal, nominal
+
+    if path.kind is PathKind.CIRCLE:
+        lo, hi = size("radius_m", path.radius_m)
+        d = math.hypot(dn, de)
+        gap, tol = max(lo - d, d - hi, 0.0), 0.0
+        shape = (f"the circle {path.name!r} (radius {lo:g} m)" if lo == hi else
+                 f"the circle {path.name!r} at any radius from {lo:g} to {hi:g} m")
+    else:
+        (a_lo, a_hi), (b_lo, b_hi) = size("a_m", path.a_m), size("b_m", path.b_m)
+        th = np.linspace(0.0, 2.0 * math.pi, 721)[:, None, None]
+        a = np.linspace(a_lo, a_hi, 9)[None, :, None]
+        b = np.linspace(b_lo, b_hi, 9)[None, None, :]
+        x, y = a * np.cos(th), b * np.sin(th)
+        gap = float(np.min(np.hypot(c * x - s * y - dn, s * x + c * y - de)))
+        # a sampled curve is at most half a step further than the true one
+        tol = 0.5 * (2.0 * math.pi * max(a_hi, b_hi) / 720 + (a_hi - a_lo) / 8
+                     + (b_hi - b_lo) / 8)
+        shape = (f"the ellipse {path.name!r}" + ("" if (a_lo, b_lo) == (a_hi, b_hi)
+                                                 else " at any of its tunable sizes"))
+    if gap - tol > end.radius_m:
+        n.fail(f"the reach point is {gap:.0f} m from {shape}, but the stage ends only within "
+               f"radius_m = {end.radius_m:g} m of the point: this stage would never end")
 
 
 def _variable(n: _Node, key: str, variables: dict[str, Bound]) -> Bound:
