@@ -181,3 +181,47 @@ def test_a_reach_point_inside_a_circle_at_every_radius_is_refused(tmp_path: Path
     path, _ = _edited(tmp_path, old, "end: {reach: {point: {north_m: 0, east_m: 100}}}",
                       base=base)
     load_mission(path)
+
+
+# ------------------------------------------------------------------ battery unit slips
+
+
+def test_a_capacity_in_wh_that_is_the_mah_figure_is_refused(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "capacity_mah: 1600", "capacity_wh: 6000")
+    msg = (f"{path}:{line}:16: battery.capacity_wh: 6000 Wh is 2400 Wh per kg of the "
+           "vehicle's 2.5 kg, more than any flight pack (bounds 2 to 500 Wh/kg, "
+           "missions/README.md): is 6000 the mAh figure? capacity_mah: 6000 is 88.8 Wh at "
+           "14.8 V")
+    assert _error(path) == msg
+    assert _check_stderr(path) == f"error: {msg}\n"
+
+
+def test_a_capacity_in_mah_that_is_the_ah_figure_is_refused(tmp_path: Path) -> None:
+    path, line = _edited(tmp_path, "capacity_mah: 1600", "capacity_mah: 6.0")
+    assert _error(path) == (
+        f"{path}:{line}:17: battery.capacity_mah: 6 mAh at 14.8 V is 0.0888 Wh, 0.0355 Wh "
+        "per kg of the vehicle's 2.5 kg, less than any flight pack (bounds 2 to 500 Wh/kg, "
+        "missions/README.md): is 6 the Ah figure? capacity_mah: 6000 is 88.8 Wh at 14.8 V")
+
+
+def test_without_a_mass_the_endurance_names_the_slip(tmp_path: Path) -> None:
+    """No vehicle mass, a flight power of 80 W (initial bias) + 4.8 W at 2 FPS: 6000 Wh
+    would fly 56.6 h and 6 mAh 3 s."""
+    text = SHORT.read_text().replace("  mass_kg: 2.5\n", "").replace(
+        "initial: learn", "initial: {bias_w: 80}")
+    base = tmp_path / "src" / SHORT.name
+    base.parent.mkdir()
+    base.write_text(text)
+    path, line = _edited(tmp_path, "capacity_mah: 1600", "capacity_wh: 6000", base=base)
+    assert _error(path) == (
+        f"{path}:{line}:16: battery.capacity_wh: the pack lasts 56.6 h at minimum QoS (4800 "
+        "Wh above the reserve at 84.8 W, the flight power guess and the least compute "
+        "power), outside 1 min to 24 h (missions/README.md): is 6000 the mAh figure? "
+        "capacity_mah: 6000 is 88.8 Wh at 14.8 V")
+    path, line = _edited(tmp_path, "capacity_mah: 1600", "capacity_mah: 6.0", base=base)
+    assert _error(path) == (
+        f"{path}:{line}:17: battery.capacity_mah: the pack lasts 3 s at minimum QoS (0.071 "
+        "Wh above the reserve at 84.8 W, the flight power guess and the least compute "
+        "power), outside 1 min to 24 h (missions/README.md): is 6 the Ah figure? "
+        "capacity_mah: 6000 is 88.8 Wh at 14.8 V")
+    load_mission(base)  # 1600 mAh: 16.7 min

@@ -383,7 +383,75 @@ def _vehicle(n: _Node) -> VehicleSpec:
     return v
 
 
-def _battery(n: _Node) -> BatterySpec:
+#: Bounds on the pack's energy per kilogram of the whole vehicle (``vehicle.mass_kg``). A
+#: pack holds at most what its cells do: LiPo packs 100-200 Wh/kg, Li-ion (18650/21700)
+#: packs up to about 250, silicon-anode cells about 450 Wh/kg; and the pack weighs less
+#: than the vehicle: beyond 500 Wh/kg of vehicle mass no battery can be. At the other end
+#: a flight pack is rarely under 10 % of an electric aircraft's mass (20-40 % is usual) at
+#: 100 Wh/kg or more, about 10 Wh/kg of vehicle; below 2 Wh/kg it is no flight pack.
+SPECIFIC_ENERGY_WH_PER_KG = (2.0, 500.0)
+#: Bounds on the endurance at minimum QoS by the flight power guess: under a minute is no
+#: flight; over 24 h is beyond a battery-electric aircraft (at 300 Wh/kg, half the mass in
+#: pack, L/D 15 and 50 % efficiency a 15 m/s aircraft flies about 8 h).
+ENDURANCE_S = (60.0, 24 * 3600.0)
+#: the typical figures a slip is matched against: about 30 Wh/kg of vehicle, 1 h
+_TYPICAL_WH_PER_KG = 30.0
+_TYPICAL_ENDURANCE_S = 3600.0
+
+
+def _fig(x: float) -> str:
+    """A figure to three significant digits, without an exponent."""
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}" if abs(x) >= 0.01 else f"{x:.1e}"
+
+
+def _duration(t_s: float) -> str:
+    return (f"{t_s:.0f} s" if t_s < 120 else f"{t_s / 60:.1f} min" if t_s < 7200
+            else f"{t_s / 3600:.1f} h")
+
+
+def _capacity_slip(key: str, value: float, nominal_v: float,
+                   plausible: Callable[[float], float | None]) -> str:
+    """': is X the ... figure? ...' naming the likeliest unit slip of ``key: value``.
+
+    ``plausible(wh)`` is None for an implausible capacity, else how far (in log) it is from
+    a typical one; the closest reading of the figure in another unit wins."""
+    readings = ([("mAh", "capacity_mah", value), ("Ah", "capacity_mah", value * 1000.0)]
+                if key == "capacity_wh" else
+                [("Ah", "capacity_mah", value * 1000.0), ("Wh", "capacity_wh", value)])
+    scored = []
+    for unit, k, v in readings:
+        wh = v / 1000.0 * nominal_v if k == "capacity_mah" else v
+        d = plausible(wh)
+        if d is not None:
+            scored.append((d, unit, k, v, wh))
+    if not scored:
+        return ": check the figure and its unit"
+    _, unit, k, v, wh = min(scored)
+    return (f": is {value:g} the {unit} figure? {k}: {v:g} is {_fig(wh)} Wh"
+            + (f" at {nominal_v:g} V" if k == "capacity_mah" else ""))
+
+
+def _check_specific_energy(n: _Node, key: str, value: float, wh: float, *, nominal_v: float,
+                           mass_kg: float | None) -> None:
+    if mass_kg is None:
+        return
+    lo, hi = SPECIFIC_ENERGY_WH_PER_KG
+    se = wh / mass_kg
+    if lo <= se <= hi:
+        return
+
+    def plausible(wh: float) -> float | None:
+        x = wh / mass_kg
+        return abs(math.log(x / _TYPICAL_WH_PER_KG)) if lo <= x <= hi else None
+
+    given = (f"{value:g} Wh is" if key == "capacity_wh"
+             else f"{value:g} mAh at {nominal_v:g} V is {_fig(wh)} Wh,")
+    n.fail(f"{given} {_fig(se)} Wh per kg of the vehicle's {mass_kg:g} kg, "
+           f"{'more' if se > hi else 'less'} than any flight pack (bounds {lo:g} to {hi:g} "
+           f"Wh/kg, missions/README.md){_capacity_slip(key, value, nominal_v, plausible)}")
+
+
+def _battery(n: _Node, mass_kg: float | None = None) -> BatterySpec:
     cells = n.req("cell_count").int_(min=1, max=24)
     nominal_node = n.get("nominal_voltage_v")
     nominal = 3.7 * cells if nominal_node is None else nominal_node.float_(
@@ -396,9 +464,13 @@ def _battery(n: _Node) -> BatterySpec:
     if has_wh:
         wh = n.req("capacity_wh").float_(min=0.0, min_open=True, max=100_000.0)
         mah = wh / nominal * 1000.0
+        _check_specific_energy(n.req("capacity_wh"), "capacity_wh", wh, wh, nominal_v=nominal,
+                               mass_kg=mass_kg)
     else:
         mah = n.req("capacity_mah").float_(min=0.0, min_open=True, max=10_000_000.0)
         wh = mah / 1000.0 * nominal
+        _check_specific_energy(n.req("capacity_mah"), "capacity_mah", mah, wh,
+                               nominal_v=nominal, mass_kg=mass_kg)
     cutoff_node = n.req("cutoff_v")
     cutoff = cutoff_node.float_(min=0.0, min_open=True)
     if not 2.5 * cells <= cutoff <= 4.2 * cells:
@@ -857,7 +929,7 @@ def parse_mission(text: str, *, source: str = "<mission>",
     name = root.req("name").str_()
     origin = _geo(root.req("origin"))
     vehicle = _vehicle(root.req("vehicle"))
-    battery = _battery(root.req("battery"))
+    battery = _battery(root.req("battery"), vehicle.mass_kg)
     energy = _energy_model(root.req("energy_model"))
     payload = _payload(root.req("payload"), read_text)
     paths: dict[str, PathSpec] = {}
@@ -896,6 +968,37 @@ def parse_mission(text: str, *, source: str = "<mission>",
     end_node = root.get("end_action")
     end_action = "loiter" if end_node is None else end_node.choice(END_ACTIONS)
     root.done()
-    return Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
-                   battery=battery, energy_model=energy, payload=payload, paths=paths,
-                   stages=stages, objective=objective, planner=planner, end_action=end_action)
+    mission = Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
+                      battery=battery, energy_model=energy, payload=payload, paths=paths,
+                      stages=stages, objective=objective, planner=planner,
+                      end_action=end_action)
+    _check_endurance(root.req("battery"), mission)
+    return mission
+
+
+def _check_endurance(n: _Node, mission: Mission) -> None:
+    """Refuse an endurance at minimum QoS outside :data:`ENDURANCE_S` (a unit slip)."""
+    from emplan_mav.core.mission.derived import summarize
+
+    s = summarize(mission)
+    power_w = s.flight_power_w + s.compute_power_min_w
+    if not math.isfinite(power_w) or power_w <= 0:
+        return  # no flight power guess: nothing to judge by
+    lo, hi = ENDURANCE_S
+    if lo <= s.endurance_min_qos_s <= hi:
+        return
+    b = mission.battery
+    key = "capacity_wh" if n.has("capacity_wh") else "capacity_mah"
+    value = b.capacity_wh if key == "capacity_wh" else b.capacity_mah
+    usable = s.usable_energy_wh / b.capacity_wh
+
+    def plausible(wh: float) -> float | None:
+        t = wh * usable * 3600.0 / power_w
+        return abs(math.log(t / _TYPICAL_ENDURANCE_S)) if lo <= t <= hi else None
+
+    n.req(key).fail(
+        f"the pack lasts {_duration(s.endurance_min_qos_s)} at minimum QoS "
+        f"({_fig(s.usable_energy_wh)} Wh above the reserve at {power_w:.1f} W, the flight "
+        f"power guess and the least compute power), outside {lo / 60:g} min to "
+        f"{hi / 3600:g} h (missions/README.md)"
+        f"{_capacity_slip(key, value, b.nominal_voltage_v, plausible)}")
