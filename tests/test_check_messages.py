@@ -91,7 +91,7 @@ def test_an_unknown_key_with_no_near_match_lists_the_valid_keys(tmp_path: Path) 
     assert _error(path) == (
         f"{path}:{line + 1}:3: vehicle.max_g: unknown key 'max_g' (expected one of: "
         "airspeed_max_mps, airspeed_min_mps, airspeed_mps, altitude_max_m, altitude_min_m, "
-        "bank_limit_deg, guidance, mass_kg)")
+        "bank_limit_deg, guidance, home, mass_kg)")
 
 
 CONFIG = """\
@@ -225,3 +225,40 @@ def test_without_a_mass_the_endurance_names_the_slip(tmp_path: Path) -> None:
         "power), outside 1 min to 24 h (missions/README.md): is 6 the Ah figure? "
         "capacity_mah: 6000 is 88.8 Wh at 14.8 V")
     load_mission(base)  # 1600 mAh: 16.7 min
+
+
+# ------------------------------------------------------------------ origin and vehicle home
+
+HOME = "  mass_kg: 2.5\n  home: {lat_deg: 55.4725, lon_deg: 10.3240}\n"
+ORIGIN = "origin: {lat_deg: 55.4720, lon_deg: 10.3250, alt_amsl_m: 20.0}"
+
+
+def _check_stdout(path: Path) -> str:
+    r = subprocess.run([sys.executable, "-m", "emplan_mav", "check", str(path)],
+                       capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_an_origin_with_latitude_and_longitude_swapped_is_warned_of(tmp_path: Path) -> None:
+    base = tmp_path / "src" / SHORT.name
+    base.parent.mkdir()
+    base.write_text(SHORT.read_text().replace("  mass_kg: 2.5\n", HOME))
+    assert "warning: the origin" not in _check_stdout(base)  # 84 m from home
+    path, _ = _edited(tmp_path, ORIGIN, ORIGIN.replace("55.4720", "X").replace(
+        "10.3250", "55.4720").replace("X", "10.3250"), base=base)
+    assert ("  warning: the origin (10.3250, 55.4720) is 6,366 km from the vehicle's home "
+            "(55.4725, 10.3240, vehicle.home), more than 10 km; with its latitude and "
+            "longitude swapped it would be 84 m from it: check origin.lat_deg and "
+            "origin.lon_deg\n") in _check_stdout(path)
+
+
+def test_an_origin_far_from_home_is_warned_of_without_a_swap_hint(tmp_path: Path) -> None:
+    base = tmp_path / "src" / SHORT.name
+    base.parent.mkdir()
+    base.write_text(SHORT.read_text().replace("  mass_kg: 2.5\n", HOME))
+    path, _ = _edited(tmp_path, ORIGIN, ORIGIN.replace("55.4720", "56.4720"), base=base)
+    out = _check_stdout(path)
+    assert ("  warning: the origin (56.4720, 10.3250) is 111 km from the vehicle's home "
+            "(55.4725, 10.3240, vehicle.home), more than 10 km\n") in out
+    assert "warning: the origin" not in _check_stdout(SHORT)  # no home: nothing to judge by

@@ -10,7 +10,7 @@ from dataclasses import asdict
 from typing import Any
 
 from emplan_mav.core.mission import Mission, MissionError
-from emplan_mav.core.mission.derived import summarize
+from emplan_mav.core.mission.derived import HOME_ORIGIN_WARN_M, summarize
 from emplan_mav.shell.missionfile import load_mission
 
 
@@ -34,7 +34,13 @@ def _describe(mission: Mission) -> dict[str, Any]:
                        "end": st.end.kind.value, "duration_guess_s": dur, "bounds": bounds})
     return {"name": mission.name, "source": mission.source, "mode": mission.objective.mode.value,
             "bank_limit_deg": mission.vehicle.bank_limit_deg,
+            "origin": [mission.origin.lat_deg, mission.origin.lon_deg],
+            "home": None if (h := mission.vehicle.home) is None else [h.lat_deg, h.lon_deg],
             "stages": stages, "summary": asdict(s)}
+
+
+def _fmt_km(metres: float) -> str:
+    return f"{metres:.0f} m" if metres < 1000 else f"{metres / 1000:,.0f} km"
 
 
 def _fmt_min(seconds: float) -> str:
@@ -98,6 +104,18 @@ def run(args: argparse.Namespace) -> int:
                 out.append("  warning: in strong wind the tightest turn needs more than 80 % of "
                            "the bank limit; guidance will saturate there (larger radii or a "
                            "higher limit)")
+            far_m = s["origin_from_home_m"]
+            if far_m is not None and far_m > HOME_ORIGIN_WARN_M:
+                o, h = d["origin"], d["home"]
+                swapped_m = s["origin_swapped_from_home_m"]
+                hint = ("; with its latitude and longitude swapped it would be "
+                        f"{_fmt_km(swapped_m)} from it: check origin.lat_deg and "
+                        "origin.lon_deg" if swapped_m is not None
+                        and swapped_m <= HOME_ORIGIN_WARN_M else "")
+                out.append(f"  warning: the origin ({o[0]:.4f}, {o[1]:.4f}) is "
+                           f"{_fmt_km(far_m)} from the vehicle's home ({h[0]:.4f}, "
+                           f"{h[1]:.4f}, vehicle.home), more than "
+                           f"{_fmt_km(HOME_ORIGIN_WARN_M)}{hint}")
             sys.stdout.write("\n".join(out) + "\n")
     for e in errors:
         sys.stderr.write(f"error: {e}\n")

@@ -12,7 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
-from emplan_mav.core.mission.model import EndKind, Mission, PathKind, PathSpec, StageSpec
+from emplan_mav.core.mission.model import (
+    EndKind,
+    GeoPoint,
+    Mission,
+    PathKind,
+    PathSpec,
+    StageSpec,
+)
 from emplan_mav.core.planner.problem import z_for_confidence
 
 G_MPS2 = 9.80665
@@ -117,6 +124,20 @@ def turn_bank_deg(radius_m: float, groundspeed_mps: float) -> float:
     return math.degrees(math.atan(groundspeed_mps**2 / (G_MPS2 * radius_m)))
 
 
+#: ``check`` warns when the mission's origin is further than this from ``vehicle.home``: a
+#: small electric fixed-wing's missions lie within a few km of where it is launched
+HOME_ORIGIN_WARN_M = 10_000.0
+EARTH_RADIUS_M = 6_371_008.8  # mean radius (IUGG)
+
+
+def great_circle_m(a: GeoPoint, b: GeoPoint) -> float:
+    """Distance between two points on the mean-radius sphere (haversine)."""
+    p1, p2 = math.radians(a.lat_deg), math.radians(b.lat_deg)
+    dp, dl = p2 - p1, math.radians(b.lon_deg - a.lon_deg)
+    h = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2.0 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(h)))
+
+
 @dataclass(frozen=True, slots=True)
 class MissionSummary:
     flight_power_w: float
@@ -145,6 +166,10 @@ class MissionSummary:
     #: 1.5 × airspeed ground speed (wind at half the airspeed); compare with the bank limit
     tightest_turn_bank_deg: float
     tightest_turn_bank_in_wind_deg: float
+    #: distance of the origin from ``vehicle.home``, and of the origin with its latitude and
+    #: longitude swapped; None without a declared home
+    origin_from_home_m: float | None = None
+    origin_swapped_from_home_m: float | None = None
 
 
 def summarize(mission: Mission) -> MissionSummary:
@@ -173,6 +198,7 @@ def summarize(mission: Mission) -> MissionSummary:
         return frac * b.capacity_wh
 
     smart = b.smart_capacity_std_fraction
+    o, home = mission.origin, mission.vehicle.home
     label_margin_wh = margin_wh(b.capacity_std_fraction)
     return MissionSummary(
         flight_power_w=flight, flight_power_source=source,
@@ -192,4 +218,7 @@ def summarize(mission: Mission) -> MissionSummary:
         stage_durations_s=tuple(durations),
         tightest_turn_bank_deg=turn_bank_deg(r_min, v),
         tightest_turn_bank_in_wind_deg=turn_bank_deg(r_min, TURN_CHECK_GROUNDSPEED_FACTOR * v),
+        origin_from_home_m=None if home is None else great_circle_m(o, home),
+        origin_swapped_from_home_m=None if home is None or abs(o.lon_deg) > 90 else
+        great_circle_m(GeoPoint(o.lon_deg, o.lat_deg), home),
     )

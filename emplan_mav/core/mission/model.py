@@ -46,6 +46,9 @@ class VehicleSpec:
     mass_kg: float | None = None
     airspeed_min_mps: float | None = None
     airspeed_max_mps: float | None = None
+    #: where the vehicle is based (optional): ``check`` warns when the mission's origin is
+    #: implausibly far from it (a latitude/longitude swap, another site's mission)
+    home: GeoPoint | None = None
 
     @property
     def bank_limit_rad(self) -> float:

@@ -370,6 +370,7 @@ def _vehicle(n: _Node) -> VehicleSpec:
                           else n.req("airspeed_min_mps").float_(min=1.0, max=80.0)),
         airspeed_max_mps=(None if n.get("airspeed_max_mps") is None
                           else n.req("airspeed_max_mps").float_(min=1.0, max=100.0)),
+        home=None if n.get("home") is None else _geo(n.req("home")),
     )
     if v.altitude_min_m >= v.altitude_max_m:
         n.req("altitude_max_m").fail(
