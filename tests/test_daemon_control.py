@@ -16,6 +16,7 @@ from control_helpers import daemon_in, serve_during, status_as
 
 from emplan_mav.shell import control
 from emplan_mav.shell.control import ControlServer, PeerCred, peer_allowed, request
+from emplan_mav.shell.missionfile import inline_tables, load_mission
 
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "agriculture.yaml"
@@ -180,3 +181,58 @@ def test_open_refuses_a_non_socket_and_replaces_a_stale_one(tmp_path: Path,
     else:
         server.open()
         server.close()
+
+
+CSV_TABLE = "    powprofiler_csv: tables/cam.csv\n"
+INLINE_TABLE = "    axes: [[2, 4, 6, 8, 10]]\n    power_w: [4.80, 5.90, 7.10, 8.40, 9.80]\n"
+
+
+def _csv_mission(where: Path) -> Path:
+    """agriculture.yaml renamed 'csv-table', its power table in ``where/tables/cam.csv``."""
+    (where / "tables").mkdir(parents=True)
+    (where / "tables" / "cam.csv").write_text("2,4.8\n4,5.9\n6,7.1\n8,8.4\n10,9.8\n")
+    text = MISSION.read_text()
+    assert INLINE_TABLE in text
+    path = where / "m.yaml"
+    path.write_text(text.replace(INLINE_TABLE, CSV_TABLE).replace(
+        "name: agriculture-survey", "name: csv-table"))
+    return path
+
+
+def test_upload_sends_a_csv_power_table_inline(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """The daemon's mission is in missions/, which has no tables/cam.csv: the table goes
+    inline in the uploaded text, which the daemon keeps and parses without our files."""
+    d = daemon_in(tmp_path / "state")
+    server = ControlServer(tmp_path / "c.sock", d.on_upload, d.status_dict)
+    path = _csv_mission(tmp_path / "ops")
+
+    async def body() -> None:
+        raw = await asyncio.to_thread(_upload, server.path, path.read_text())
+        assert not raw["ok"]
+        # the error says where the daemon looked (beside its configured mission)
+        assert raw["error"].endswith(
+            "payload.power_table.powprofiler_csv: cannot read 'tables/cam.csv' (looked for "
+            f"{(REPO / 'missions' / 'tables' / 'cam.csv')}): No such file or directory"), raw
+        code = await asyncio.to_thread(_client, [str(path), "--socket", str(server.path)])
+        assert code == 0
+
+    serve_during(server, body)
+    assert "accepted: csv-table" in capsys.readouterr().out
+    assert d.engine.mission.name == "csv-table"
+    assert d.engine.mission.payload.power_table == load_mission(path).payload.power_table
+    assert "powprofiler_csv:" not in d.mission_text
+    assert "# inlined from tables/cam.csv by emplan-mav upload" in d.mission_text
+
+
+def test_a_flow_style_csv_table_is_inlined_in_flow_style(tmp_path: Path) -> None:
+    path = _csv_mission(tmp_path)
+    text = path.read_text()
+    block = "  power_table:\n    parameters: [detector.fps]\n" + CSV_TABLE
+    assert block in text
+    path.write_text(text.replace(block, "  power_table: {parameters: [detector.fps], "
+                                        "powprofiler_csv: tables/cam.csv}\n"))
+    out = inline_tables(path.read_text(), load_mission(path))
+    assert ("  power_table: {parameters: [detector.fps], axes: [[2.0, 4.0, 6.0, 8.0, 10.0]], "
+            "power_w: [4.8, 5.9, 7.1, 8.4, 9.8]}\n") in out
+    assert inline_tables(MISSION.read_text(), load_mission(MISSION)) == MISSION.read_text()

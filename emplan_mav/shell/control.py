@@ -273,12 +273,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from emplan_mav.shell.missionfile import load_mission, read_mission_text
+    from emplan_mav.shell.missionfile import inline_tables, load_mission, read_mission_text
 
     path: Path = args.mission
     try:
-        text = read_mission_text(path)
         mission = load_mission(path)
+        # a CSV table goes with the mission, inline: the daemon reads none of our files
+        text = inline_tables(read_mission_text(path), mission)
     except MissionError as exc:
         sys.stderr.write(f"emplan-mav upload: invalid mission: {exc}\n")
         return 2

@@ -645,7 +645,8 @@ def _power_table(n: _Node, qos_names: tuple[str, ...], read_text: ReadText | Non
         try:
             text = read_text(rel)
         except OSError as exc:
-            csv_node.fail(f"cannot read {rel!r}: {exc.strerror or exc}")
+            where = f" (looked for {exc.filename})" if exc.filename else ""
+            csv_node.fail(f"cannot read {rel!r}{where}: {exc.strerror or exc}")
         from emplan_mav.core.energy.compute_power import from_powprofiler_csv
 
         try:
