@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import shutil
 import stat
@@ -142,6 +143,17 @@ def test_upload_client_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[
     # valid, but no daemon listening
     assert _client([str(MISSION), "--socket", str(tmp_path / "none.sock")]) == 1
     assert "none.sock" in capsys.readouterr().err
+    # --json: one JSON object on stdout whatever happened (issue 31)
+    assert _client([str(bad), "--json", "--socket", str(tmp_path / "none.sock")]) == 2
+    out = capsys.readouterr()
+    assert json.loads(out.out) == {
+        "ok": False, "result": "invalid",
+        "error": f"{bad}:4:9: schema: unsupported schema 7 (this build reads schema 1)"}
+    assert out.err == ""
+    assert _client([str(MISSION), "--json", "--socket", str(tmp_path / "none.sock")]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert (doc["ok"], doc["result"]) == (False, "unreachable")
+    assert "none.sock" in doc["error"]
 
 
 def test_upload_client_against_a_server(tmp_path: Path,

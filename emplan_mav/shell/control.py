@@ -269,7 +269,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help=f"the daemon's control socket (default {DEFAULT_SOCKET})")
     parser.add_argument("--now", action="store_true",
                         help="swap at once, even mid-stage (default: at the next stage end)")
-    parser.add_argument("--json", action="store_true", help="print the answer as JSON")
+    parser.add_argument("--json", action="store_true",
+                        help="print the answer as one JSON object on stdout, also when the "
+                             "mission is invalid here (result: invalid, exit 2) or the daemon "
+                             "cannot be reached (result: unreachable, exit 1)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -281,14 +284,22 @@ def run(args: argparse.Namespace) -> int:
         # a CSV table goes with the mission, inline: the daemon reads none of our files
         text = inline_tables(read_mission_text(path), mission)
     except MissionError as exc:
-        sys.stderr.write(f"emplan-mav upload: invalid mission: {exc}\n")
+        if args.json:  # the same shape as the daemon's refusal, without asking it
+            sys.stdout.write(json.dumps({"ok": False, "result": "invalid", "error": str(exc)})
+                             + "\n")
+        else:
+            sys.stderr.write(f"emplan-mav upload: invalid mission: {exc}\n")
         return 2
     body = text.encode("utf-8")
     header = {"cmd": "upload", "name": path.name, "size": len(body), "now": bool(args.now)}
     try:
         answer = request(args.socket, header, body)
     except (OSError, ProtocolError, json.JSONDecodeError) as exc:
-        sys.stderr.write(f"emplan-mav upload: {args.socket}: {exc}\n")
+        if args.json:
+            sys.stdout.write(json.dumps({"ok": False, "result": "unreachable",
+                                         "error": f"{args.socket}: {exc}"}) + "\n")
+        else:
+            sys.stderr.write(f"emplan-mav upload: {args.socket}: {exc}\n")
         return 1
     if args.json:
         sys.stdout.write(json.dumps(answer) + "\n")
