@@ -115,3 +115,48 @@ def test_example_config_in_systemd_dir_is_valid() -> None:
     cfg = load_config(REPO / "systemd" / "emplan-mav.yaml")
     assert cfg.component_id == 191
     assert cfg.state_dir.is_absolute()
+
+
+def test_a_missing_signing_key_file_names_its_field(tmp_path: Path) -> None:
+    text = ("connection: udpin:0.0.0.0:14550\nmission: m.yaml\nstate_dir: state\n"
+            "signing: {key_file: nokey.key}\n")
+    with pytest.raises(MissionError) as info:
+        parse_config(text, source="c.yaml", base_dir=tmp_path)
+    assert str(info.value) == (f"c.yaml:4:21: signing.key_file: cannot read the signing key "
+                               f"{tmp_path / 'nokey.key'}: No such file or directory")
+    args = _parser().parse_args(["--connection", "udpin:127.0.0.1:1", "--mission", "m.yaml",
+                                 "--state-dir", "/s", "--signing-key-file",
+                                 str(tmp_path / "nokey.key")])
+    with pytest.raises(MissionError) as info:
+        apply_overrides(None, args)
+    assert str(info.value) == (f"<command line>: signing-key-file: cannot read the signing "
+                               f"key {tmp_path / 'nokey.key'}: No such file or directory")
+
+
+def test_run_prints_a_config_error_once(tmp_path: Path) -> None:
+    """The error went to the log (stdout) and to stderr: a terminal showed it twice."""
+    import subprocess
+    import sys
+
+    (tmp_path / "c.yaml").write_text(GOOD.replace("connection:", "conection:"))
+    r = subprocess.run([sys.executable, "-m", "emplan_mav", "run", "--config", "c.yaml"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 2
+    assert r.stdout == ""
+    assert r.stderr == ("emplan-mav run: c.yaml:1:1: conection: unknown key 'conection' "
+                        "(did you mean 'connection'?)\n")
+
+
+def test_run_help_names_the_policies_the_urls_and_what_is_required() -> None:
+    import io
+    from contextlib import redirect_stdout
+
+    from emplan_mav.cli import build_parser
+
+    out = io.StringIO()
+    with redirect_stdout(out), pytest.raises(SystemExit):
+        build_parser().parse_args(["run", "--help"])
+    text = " ".join(out.getvalue().split())
+    assert "static, greedy, floor" in text
+    assert "tcpin:HOST:PORT" in text
+    assert "Without --config, --connection, --mission and --state-dir are required" in text

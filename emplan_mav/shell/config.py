@@ -33,6 +33,7 @@ from emplan_mav.core.engine import POLICIES, Policy
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.mission.model import PublishSpec
 from emplan_mav.core.mission.parse import _Node, _publish, compose_yaml
+from emplan_mav.shell.link.codec import load_key_file
 from emplan_mav.shell.link.transport import LinkError, parse_url
 
 MAX_CONFIG_BYTES = 64 * 1024
@@ -98,6 +99,10 @@ def _signing(n: _Node, base: Path) -> SigningSpec:
             n.fail_on_typo("key_file", "passphrase")
         n.fail("expected exactly one of 'key_file' or 'passphrase'")
     key_file = None if kf is None else _path(kf, base)
+    if kf is not None and key_file is not None:
+        problem = key_file_problem(key_file)
+        if problem is not None:
+            kf.fail(problem)
     passphrase = None
     if pp is not None:
         passphrase = pp.str_()
@@ -110,6 +115,17 @@ def _signing(n: _Node, base: Path) -> SigningSpec:
                        link_id=0 if link is None else link.int_(min=0, max=255))
     n.done()
     return spec
+
+
+def key_file_problem(path: Path) -> str | None:
+    """Why the signing key at ``path`` cannot be used (read as the daemon will), or None."""
+    try:
+        load_key_file(path)
+    except OSError as exc:
+        return f"cannot read the signing key {path}: {exc.strerror or exc}"
+    except ValueError as exc:
+        return str(exc)
+    return None
 
 
 def _opt_int(root: _Node, key: str, lo: int, hi: int) -> int | None:
@@ -188,11 +204,18 @@ def load_config(path: str | Path) -> DaemonConfig:
 
 
 def add_override_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("overrides (take precedence over the config file)")
+    g = parser.add_argument_group(
+        "overrides (take precedence over the config file)",
+        "Without --config, --connection, --mission and --state-dir are required; every other "
+        "setting has its default.")
     g.add_argument("--connection", metavar="URL",
-                   help="udpin:HOST:PORT | udpout:HOST:PORT | tcp:HOST:PORT | serial:DEV:BAUD")
-    g.add_argument("--mission", metavar="FILE", type=Path)
-    g.add_argument("--state-dir", metavar="DIR", type=Path)
+                   help="udpin:HOST:PORT | udpout:HOST:PORT | tcp:HOST:PORT | tcpin:HOST:PORT "
+                        "| serial:DEV:BAUD (required without --config)")
+    g.add_argument("--mission", metavar="FILE", type=Path,
+                   help="mission YAML (required without --config)")
+    g.add_argument("--state-dir", metavar="DIR", type=Path,
+                   help="checkpoint, active mission and flight history (required without "
+                        "--config)")
     g.add_argument("--socket", dest="control_socket", metavar="PATH", type=Path,
                    help="control socket path")
     g.add_argument("--system-id", type=int, metavar="N")
@@ -204,7 +227,8 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--checkpoint-period", dest="checkpoint_period_s", type=float,
                    metavar="S", help="checkpoint period, seconds of vehicle time")
     g.add_argument("--policy", choices=POLICIES,
-                   help="mpc (the planner) or an evaluation baseline: static, greedy")
+                   help="mpc (the planner) or an evaluation baseline: static, greedy, "
+                        "floor")
     g.add_argument("--run-log", metavar="FILE", type=Path,
                    help="CSV of estimates, predictions and decisions at 1 Hz vehicle time")
     g.add_argument("--exit-on-complete", action="store_true", default=None,
@@ -247,6 +271,9 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
         if v is not None:
             changes[k] = v
     if get("signing_key_file") is not None:
+        problem = key_file_problem(get("signing_key_file"))
+        if problem is not None:
+            raise MissionError(problem, source="<command line>", field="signing-key-file")
         old = cfg.signing or SigningSpec()
         changes["signing"] = dataclasses.replace(old, key_file=get("signing_key_file"),
                                                  passphrase=None)

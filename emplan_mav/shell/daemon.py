@@ -1622,8 +1622,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = apply_overrides(cfg, args)
         text = read_mission_text(cfg.mission)
         mission = load_mission(cfg.mission)
-    except MissionError as exc:
-        log.error("invalid configuration or mission", extra={"error": str(exc)})
+    except MissionError as exc:  # once, on stderr (the log goes to stdout: not twice)
         sys.stderr.write(f"emplan-mav run: {exc}\n")
         return 2
     try:
