@@ -160,3 +160,17 @@ def test_run_help_names_the_policies_the_urls_and_what_is_required() -> None:
     assert "static, greedy, floor" in text
     assert "tcpin:HOST:PORT" in text
     assert "Without --config, --connection, --mission and --state-dir are required" in text
+
+
+@pytest.mark.parametrize(("command", "flags"), [
+    ("campaign", ("--speedup", "--baselines", "--out", "--json")),
+    ("replay", ("--start-s", "--every-s"))])
+def test_every_flag_has_help(command: str, flags: tuple[str, ...]) -> None:
+    from emplan_mav.cli import build_parser
+
+    sub = next(a for a in build_parser()._subparsers._group_actions  # type: ignore[union-attr]
+               if a.dest == "command").choices[command]
+    for action in sub._actions:
+        if any(f in action.option_strings for f in flags):
+            assert action.help, action.option_strings
+    assert {f for a in sub._actions for f in a.option_strings} >= set(flags)

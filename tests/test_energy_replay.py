@@ -67,7 +67,13 @@ def test_px4_csv_outputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert m["estimator"]["60"]["mape_pct"] < m["estimator-r0"]["60"]["mape_pct"]
     assert doc["harmonic_explained_frac"] > 0.5
     assert replay.run(_args(log, period=90.0)) == 0
-    assert "MAPE@" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "MAPE@" in text
+    # the footer defines every figure and name the table and the counters print (issue 31)
+    footer = text[text.index("\nMAPE@Hs: "):]
+    for name in ["P95@Hs", *doc["metrics"], *doc["counters"]]:
+        word = "estimator-rK" if name.startswith("estimator-r") else name
+        assert f"{word}:" in footer or f"{word}," in footer or f" {word} " in footer, name
 
 
 def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -297,8 +297,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speedup", type=float, default=None, metavar="X",
                         help="fly each run paced at X times real time instead of in "
                              "lockstep (emplan-mav sim --speedup)")
-    parser.add_argument("--baselines", default="static")
-    parser.add_argument("--out", default="runs/campaign", metavar="DIR")
+    parser.add_argument("--baselines", default="static",
+                        help="comma-separated baselines each run flies besides the planner "
+                             "(static, greedy, floor; empty for none; default static)")
+    parser.add_argument("--out", default="runs/campaign", metavar="DIR",
+                        help="the campaign folder: campaign.json, the runs.jsonl journal and "
+                             "one folder per run (default runs/campaign)")
     parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",
                         help="every run's pack declared as measured to ±STD (see "
                              "emplan-mav sim --pack-measured)")
@@ -316,7 +320,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "knows the flight's power but not the pack, planning on FRACTION "
                              "of the label's capacity (e.g. 0.9); --mission is the mission "
                              "they flew")
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--json", action="store_true",
+                        help="print the table as one JSON object on stdout, without the "
+                             "progress lines on stderr")
 
 
 def _scenarios(pattern: str) -> Iterable[str]:

@@ -216,8 +216,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period", type=float, default=None, metavar="S",
                         help="pattern period in s (default: strongest periodogram peak in "
                              "30–300 s of the first 600 s after --start-s)")
-    parser.add_argument("--start-s", type=float, default=120.0)
-    parser.add_argument("--every-s", type=float, default=10.0)
+    parser.add_argument("--start-s", type=float, default=120.0, metavar="S",
+                        help="first prediction S seconds after the log's first sample, "
+                             "once the estimator has learnt (default 120)")
+    parser.add_argument("--every-s", type=float, default=10.0, metavar="S",
+                        help="predict every S seconds of log time from --start-s on "
+                             "(default 10)")
     parser.add_argument("--compare-orders", default="0",
                         help="comma-separated extra orders to run side by side ('' for none)")
 
@@ -267,4 +271,20 @@ def run(args: argparse.Namespace) -> int:
             f"  {by_h[h]['mape_pct']:9.2f}%  {by_h[h]['p95_ape_pct']:8.2f}%" for h in hs) + "\n")
     c = res["counters"]
     out.write("estimator counters: " + ", ".join(f"{k}={v}" for k, v in c.items()) + "\n")
+    out.write(_FOOTER.format(order=res["order"]))
     return 0
+
+
+#: what the printed table's names mean (issue 31: the output explains itself)
+_FOOTER = """\
+MAPE@Hs: mean absolute percentage error of the energy each method predicts for the next H s,
+  against the energy the log shows over them (trapezoidal integral of V*I); P95@Hs: the 95th
+  percentile of the same errors. estimator: the Fourier energy estimator at order {order}
+  (--order); estimator-rK: the same at order K (--compare-orders); last-sample,
+  px4-lowpass-50s, mean-last-60s: the baselines (emplan-mav replay --help, module docstring).
+counters: accepted: power samples the estimator used; readmitted: a level step admitted after
+  gate rejections lasting readmit_after_s; rejected_gate: samples refused as spikes (the
+  innovation beyond the chi-square gate); rejected_nan, rejected_range, rejected_out_of_order:
+  no value, outside the plausible power range, time not increasing; level_changes, gaps,
+  clock_resets: level steps detected, gaps in the samples, vehicle clock restarts.
+"""
