@@ -127,3 +127,53 @@ def test_real_flight_beats_every_baseline() -> None:
     # the harmonics explain only a few per cent of the variance on this flight
     assert res["harmonic_explained_frac"] < 0.1
     assert res["counters"]["rejected_nan"] == 0
+
+
+def _write_dataflash(path: Path, t_s: np.ndarray, volt: np.ndarray, curr: np.ndarray) -> None:
+    """A DataFlash .bin as ArduPilot writes it: FMT for FMT and for BAT, then BAT messages
+    (docs/ardupilot.md row: DataFlash BAT; the newer format, with RemPct)."""
+    import struct
+
+    def fmt(msg_id: int, length: int, name: str, form: str, cols: str) -> bytes:
+        return b"\xa3\x95\x80" + struct.pack("<BB4s16s64s", msg_id, length, name.encode(),
+                                             form.encode(), cols.encode())
+
+    body = "<QBfffffhfB"  # QBfffffcfB: 'c' is an int16 in hundredths
+    out = bytearray(fmt(0x80, 89, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns"))
+    out += fmt(147, 3 + struct.calcsize(body), "BAT", "QBfffffcfB",
+               "TimeUS,Instance,Volt,VoltR,Curr,CurrTot,EnrgTot,Temp,Res,RemPct")
+    for t, v, i in zip(t_s, volt, curr, strict=True):
+        for inst, scale in ((0, 1.0), (1, 0.1)):  # a second battery that must be ignored
+            out += b"\xa3\x95\x93" + struct.pack(body, int(t * 1e6), inst, v * scale,
+                                                 v * scale, i, 0.0, 0.0, 2500, 0.01, 90)
+    path.write_bytes(bytes(out))
+
+
+def test_an_ardupilot_dataflash_log_is_read(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 31: a .bin gave "'utf-8' codec can't decode byte 0xa4"."""
+    t = 30.0 + np.arange(500) * 1.0
+    volt = 16.0 - 0.002 * np.arange(500)
+    curr = 6.0 + 2.0 * np.sin(2.0 * np.pi * t / 90.0)
+    log = tmp_path / "00000042.BIN"
+    _write_dataflash(log, t, volt, curr)
+    tr = replay.load(str(log))
+    assert tr.source == "dataflash-bat"
+    assert np.allclose(tr.t_s, t - 30.0)
+    assert np.allclose(tr.voltage_v, volt, atol=1e-5)
+    assert np.allclose(tr.current_a, curr, atol=1e-5)
+    assert replay.run(_args(log, json=True, period=90.0)) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["source"] == "dataflash-bat"
+    assert doc["metrics"]["estimator"]["60"]["mape_pct"] < 2.0
+
+
+def test_a_binary_log_replay_cannot_read_says_so(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    ulg = tmp_path / "log.ulg"
+    ulg.write_bytes(b"ULog\x01\x12\x35\xa4\xff" * 20)
+    assert replay.run(_args(ulg)) == 1
+    assert capsys.readouterr().err == (
+        f"emplan-mav replay: {ulg}: not a log replay reads (a PX4 battery_status CSV, a "
+        "MAVLink .tlog or an ArduPilot DataFlash .bin); a PX4 .ulg must first be exported "
+        "with ulog2csv\n")

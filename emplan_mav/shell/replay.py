@@ -1,8 +1,9 @@
 """``emplan-mav replay LOG``: run the energy estimator over a recorded flight.
 
 Formats: a PX4 ``battery_status`` CSV exported from a ULog (``timestamp`` µs,
-``voltage_v``, ``current_a``, …) and a MAVLink telemetry log (``.tlog``: BATTERY_STATUS,
-fallback SYS_STATUS). Our own run logs: not yet (format to be agreed).
+``voltage_v``, ``current_a``, …), a MAVLink telemetry log (``.tlog``: BATTERY_STATUS,
+fallback SYS_STATUS) and an ArduPilot DataFlash log (``.bin``: BAT, battery instance 0).
+Our own run logs: not yet (format to be agreed).
 
 Every ``--every-s`` (10 s) from ``--start-s`` (120 s) after the first sample it predicts the
 energy over the next H = 60 s and 300 s and compares with the actual trapezoidal ∫V·I, next
@@ -105,11 +106,38 @@ def read_tlog(path: str) -> Trace:
     return Trace(a[:, 0] - a[0, 0], a[:, 1], a[:, 2], source)
 
 
+def read_dataflash(path: str) -> Trace:
+    """Battery samples (BAT, instance 0) from an ArduPilot DataFlash ``.bin`` log, on the
+    autopilot's boot clock (docs/ardupilot.md row "DataFlash BAT")."""
+    from emplan_mav.shell.link.dataflash import iter_battery
+
+    rows = [(r.t_s, math.nan if r.voltage_v is None else r.voltage_v,
+             math.nan if r.current_a is None else r.current_a)
+            for r in iter_battery(path) if r.battery_id == 0]
+    if not rows:
+        raise ValueError(f"{path}: no BAT messages (battery instance 0) in the DataFlash log")
+    a = np.array(rows)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    return Trace(a[:, 0] - a[0, 0], a[:, 1], a[:, 2], "dataflash-bat")
+
+
 def load(path: str) -> Trace:
+    """A trace from a PX4 battery_status CSV, a .tlog or an ArduPilot DataFlash .bin."""
+    from emplan_mav.shell.link.dataflash import is_dataflash
+
     p = Path(path)
     if p.suffix.lower() == ".tlog":
         return read_tlog(path)
-    return read_px4_csv(p.read_text())
+    if p.suffix.lower() == ".bin" or is_dataflash(p):
+        return read_dataflash(path)
+    data = p.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a log replay reads (a PX4 battery_status CSV, a "
+                         "MAVLink .tlog or an ArduPilot DataFlash .bin); a PX4 .ulg must "
+                         "first be exported with ulog2csv") from None
+    return read_px4_csv(text)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -208,7 +236,8 @@ def evaluate(trace: Trace, params: EstimatorParams, horizons_s: tuple[float, ...
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", metavar="LOG", help="PX4 battery_status CSV or .tlog")
+    parser.add_argument("log", metavar="LOG",
+                        help="PX4 battery_status CSV, MAVLink .tlog or ArduPilot DataFlash .bin")
     parser.add_argument("--predictions", metavar="OUT.csv",
                         help="write t_s,horizon_s,predicted_j")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
