@@ -658,3 +658,22 @@ def test_the_oracle_lands_at_what_the_landing_cost_and_surveys_at_the_survey_pow
     assert out[19] == pytest.approx(float(np.sum(flight_w[(tt >= 570) & (tt < 580)])) * 0.5
                                     + 20.0 * survey_mean_w, rel=0.02)
     assert out[20] == pytest.approx(20.0 * 15.0, rel=0.05)
+
+
+def test_report_md_defines_its_value_figures(tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 31: report.md printed mission_value, value_ratio and the oracle's value
+    without saying what they are. (No flight: the figures, drawn from flights, are off.)"""
+    from emplan_mav.shell import runreport
+
+    monkeypatch.setattr(runreport, "_figures", lambda *a: [])
+    write_report = runreport.write_report
+    mission = load_mission(MISSION)
+    summary = {"baselines": {"static": {"mission_value": 0.5}}, "mission_value": 0.6,
+               "oracle_value": 0.7, "value_ratio": 0.6 / 0.7}
+    text = write_report(mission, [], summary, tmp_path).read_text()
+    assert "| mission_value | value_ratio |" in text
+    for defined in ("mission_value: the time integral", "oracle value: the same for the "
+                    "planner's problem at mission start", "value_ratio: mission_value / "
+                    "oracle value"):
+        assert defined in text

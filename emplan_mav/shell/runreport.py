@@ -400,6 +400,13 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    lines += ["", "mission_value: the time integral, over the mission's planned duration, of "
+              "each QoS and path variable the policy set, scaled to 0 at its minimum and 1 at "
+              "its maximum (reversed for a negative weight), weighted by the mission's "
+              "objective weights; 1 is every variable at its best for the whole planned "
+              "time. oracle value: the same for the planner's problem at mission start "
+              "solved with the flight's true power (clairvoyant). value_ratio: "
+              "mission_value / oracle value."]
     clock = summary.get("clock")
     if clock == "lockstep":
         lapses = {k: v["timeouts"] for k, v in (summary.get("lockstep") or {}).items()
