@@ -407,6 +407,7 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
               "time. oracle value: the same for the planner's problem at mission start "
               "solved with the flight's true power (clairvoyant). value_ratio: "
               "mission_value / oracle value."]
+    lines += _baselines_ahead(summary)
     clock = summary.get("clock")
     if clock == "lockstep":
         lapses = {k: v["timeouts"] for k, v in (summary.get("lockstep") or {}).items()
@@ -442,6 +443,36 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def _baselines_ahead(summary: dict[str, Any]) -> list[str]:
+    """A paragraph for each baseline whose mission_value beat the planner's, and why."""
+    mine = summary.get("mission_value")
+    if mine is None:
+        return []
+    out: list[str] = []
+    for name, fig in summary["baselines"].items():
+        theirs = fig.get("mission_value")
+        if theirs is None or theirs <= mine:
+            continue
+        if fig.get("reserve_violated"):
+            why = (f"it broke the reserve (left {_fmt(fig.get('reserve_left_wh'))} Wh of "
+                   f"{_fmt(fig.get('reserve_required_wh'))}): its value was bought with "
+                   "the energy the planner keeps")
+        elif not fig.get("completed", True) and summary.get("completed"):
+            why = "it did not complete the mission"
+        elif (fig.get("reserve_left_wh") is not None
+              and summary.get("reserve_left_wh") is not None
+              and fig["reserve_left_wh"] < summary["reserve_left_wh"]):
+            why = (f"it kept no confidence margin: it landed with "
+                   f"{_fmt(fig['reserve_left_wh'])} Wh, the planner with "
+                   f"{_fmt(summary['reserve_left_wh'])} Wh, which it kept against the "
+                   "uncertainty of the pack and of the flight power")
+        else:
+            why = "with no less energy left: the planner gave value away here"
+        out += ["", f"**{name} beat the planner** on mission_value ({_fmt(theirs)} against "
+                f"{_fmt(mine)}): {why}."]
+    return out
 
 
 def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list[Path]:
@@ -480,7 +511,8 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
     ax.set_ylabel("north [m]")
     ax.set_aspect("equal")
     ax.legend()
-    ax.set_title("ground track (dashed: nominal paths)")
+    ax.set_title(f"{mission.name}: ground track of every policy flown (dashed: nominal "
+                 "paths)", fontsize=9)
     out.append(_save(fig, out_dir / "ground_track.png"))
     # power, energy, decisions, cross-track for the planner's flight
     main = flights[0]
@@ -489,6 +521,8 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
     if run and truth:
         t = floats(run, "t_s")
         fig, axs = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
+        fig.suptitle(f"{mission.name}: the {main.policy} flight (power, energy, decisions, "
+                     "cross-track)")
         measured = floats(truth, "power_w")
         axs[0].plot(floats(truth, "t_s"), measured, lw=0.4, label="measured")
         axs[0].plot(t, floats(run, "flight_power_w") + floats(run, "compute_power_w"),
