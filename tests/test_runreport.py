@@ -683,20 +683,28 @@ def test_report_md_defines_its_value_figures(tmp_path: Path,
     ({"reserve_violated": True, "reserve_left_wh": 3.1, "reserve_required_wh": 4.7},
      "it broke the reserve (left 3.1 Wh of 4.7): its value was bought with the energy the "
      "planner keeps."),
-    ({"reserve_violated": False, "reserve_left_wh": 4.9},
-     "it kept no confidence margin: it landed with 4.9 Wh, the planner with 6.2 Wh, which it "
-     "kept against the uncertainty of the pack and of the flight power."),
-    ({"reserve_violated": False, "reserve_left_wh": 6.5},
-     "with no less energy left: the planner gave value away here.")])
+    ({"reserve_left_wh": 4.9},
+     "it kept less margin: it ended with 4.9 Wh left, the planner with 6.2 Wh, kept "
+     "against the uncertainty of the pack and of the flight power."),
+    ({"reserve_left_wh": 6.1},
+     "it ended with no less energy left: the planner gave value away in this flight."),
+    ({"completed": False, "reserve_left_wh": 6.5}, "it did not complete the mission."),
+    ({"mine": {"completed": False}, "reserve_left_wh": 4.9},
+     "the planner's flight did not complete the mission (cut short, e.g. by --max-sim-s): "
+     "over the part flown the planner holds QoS back for the stages it plans for, so the "
+     "values compare unfinished flights.")])
 def test_report_md_says_why_a_baseline_beat_the_planner(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, greedy: dict[str, Any],
         why: str) -> None:
     from emplan_mav.shell import runreport
 
     monkeypatch.setattr(runreport, "_figures", lambda *a: [])
-    summary = {"mission_value": 0.6, "reserve_left_wh": 6.2, "completed": True,
+    greedy = dict(greedy)
+    mine = greedy.pop("mine", {})
+    summary = {"mission_value": 0.6, "reserve_left_wh": 6.2, "completed": True, **mine,
                "baselines": {"static": {"mission_value": 0.5},
-                             "greedy": {"mission_value": 0.8, "completed": True, **greedy}}}
+                             "greedy": {"mission_value": 0.8, "completed": True,
+                                        "reserve_violated": False, **greedy}}}
     text = runreport.write_report(load_mission(MISSION), [], summary, tmp_path).read_text()
     assert f"**greedy beat the planner** on mission_value (0.8 against 0.6): {why}" in text
     assert "static beat" not in text

@@ -445,6 +445,11 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     return path
 
 
+#: less energy left than the planner by more than this is a margin not kept, in the
+#: sentence on a baseline that beat the planner
+MARGIN_NOT_KEPT_WH = 0.25
+
+
 def _baselines_ahead(summary: dict[str, Any]) -> list[str]:
     """A paragraph for each baseline whose mission_value beat the planner's, and why."""
     mine = summary.get("mission_value")
@@ -455,21 +460,24 @@ def _baselines_ahead(summary: dict[str, Any]) -> list[str]:
         theirs = fig.get("mission_value")
         if theirs is None or theirs <= mine:
             continue
+        left, my_left = fig.get("reserve_left_wh"), summary.get("reserve_left_wh")
         if fig.get("reserve_violated"):
-            why = (f"it broke the reserve (left {_fmt(fig.get('reserve_left_wh'))} Wh of "
+            why = (f"it broke the reserve (left {_fmt(left)} Wh of "
                    f"{_fmt(fig.get('reserve_required_wh'))}): its value was bought with "
                    "the energy the planner keeps")
-        elif not fig.get("completed", True) and summary.get("completed"):
+        elif not summary.get("completed"):
+            why = ("the planner's flight did not complete the mission (cut short, e.g. by "
+                   "--max-sim-s): over the part flown the planner holds QoS back for the "
+                   "stages it plans for, so the values compare unfinished flights")
+        elif not fig.get("completed"):
             why = "it did not complete the mission"
-        elif (fig.get("reserve_left_wh") is not None
-              and summary.get("reserve_left_wh") is not None
-              and fig["reserve_left_wh"] < summary["reserve_left_wh"]):
-            why = (f"it kept no confidence margin: it landed with "
-                   f"{_fmt(fig['reserve_left_wh'])} Wh, the planner with "
-                   f"{_fmt(summary['reserve_left_wh'])} Wh, which it kept against the "
-                   "uncertainty of the pack and of the flight power")
+        elif left is not None and my_left is not None and left < my_left - MARGIN_NOT_KEPT_WH:
+            why = (f"it kept less margin: it ended with {_fmt(left)} Wh left, the planner "
+                   f"with {_fmt(my_left)} Wh, kept against the uncertainty of the pack and "
+                   "of the flight power")
         else:
-            why = "with no less energy left: the planner gave value away here"
+            why = ("it ended with no less energy left: the planner gave value away "
+                   "in this flight")
         out += ["", f"**{name} beat the planner** on mission_value ({_fmt(theirs)} against "
                 f"{_fmt(mine)}): {why}."]
     return out
