@@ -1,8 +1,9 @@
 """``emplan-mav replay LOG``: run the energy estimator over a recorded flight.
 
 Formats: a PX4 ``battery_status`` CSV exported from a ULog (``timestamp`` µs,
-``voltage_v``, ``current_a``, …) and a MAVLink telemetry log (``.tlog``: BATTERY_STATUS,
-fallback SYS_STATUS). Our own run logs: not yet (format to be agreed).
+``voltage_v``, ``current_a``, …), a MAVLink telemetry log (``.tlog``: BATTERY_STATUS,
+fallback SYS_STATUS) and an ArduPilot DataFlash log (``.bin``: BAT, battery instance 0).
+Our own run logs: not yet (format to be agreed).
 
 Every ``--every-s`` (10 s) from ``--start-s`` (120 s) after the first sample it predicts the
 energy over the next H = 60 s and 300 s and compares with the actual trapezoidal ∫V·I, next
@@ -105,11 +106,38 @@ def read_tlog(path: str) -> Trace:
     return Trace(a[:, 0] - a[0, 0], a[:, 1], a[:, 2], source)
 
 
+def read_dataflash(path: str) -> Trace:
+    """Battery samples (BAT, instance 0) from an ArduPilot DataFlash ``.bin`` log, on the
+    autopilot's boot clock (docs/ardupilot.md row "DataFlash BAT")."""
+    from emplan_mav.shell.link.dataflash import iter_battery
+
+    rows = [(r.t_s, math.nan if r.voltage_v is None else r.voltage_v,
+             math.nan if r.current_a is None else r.current_a)
+            for r in iter_battery(path) if r.battery_id == 0]
+    if not rows:
+        raise ValueError(f"{path}: no BAT messages (battery instance 0) in the DataFlash log")
+    a = np.array(rows)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    return Trace(a[:, 0] - a[0, 0], a[:, 1], a[:, 2], "dataflash-bat")
+
+
 def load(path: str) -> Trace:
+    """A trace from a PX4 battery_status CSV, a .tlog or an ArduPilot DataFlash .bin."""
+    from emplan_mav.shell.link.dataflash import is_dataflash
+
     p = Path(path)
     if p.suffix.lower() == ".tlog":
         return read_tlog(path)
-    return read_px4_csv(p.read_text())
+    if p.suffix.lower() == ".bin" or is_dataflash(p):
+        return read_dataflash(path)
+    data = p.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a log replay reads (a PX4 battery_status CSV, a "
+                         "MAVLink .tlog or an ArduPilot DataFlash .bin); a PX4 .ulg must "
+                         "first be exported with ulog2csv") from None
+    return read_px4_csv(text)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -208,7 +236,8 @@ def evaluate(trace: Trace, params: EstimatorParams, horizons_s: tuple[float, ...
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", metavar="LOG", help="PX4 battery_status CSV or .tlog")
+    parser.add_argument("log", metavar="LOG",
+                        help="PX4 battery_status CSV, MAVLink .tlog or ArduPilot DataFlash .bin")
     parser.add_argument("--predictions", metavar="OUT.csv",
                         help="write t_s,horizon_s,predicted_j")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -216,8 +245,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period", type=float, default=None, metavar="S",
                         help="pattern period in s (default: strongest periodogram peak in "
                              "30–300 s of the first 600 s after --start-s)")
-    parser.add_argument("--start-s", type=float, default=120.0)
-    parser.add_argument("--every-s", type=float, default=10.0)
+    parser.add_argument("--start-s", type=float, default=120.0, metavar="S",
+                        help="first prediction S seconds after the log's first sample, "
+                             "once the estimator has learnt (default 120)")
+    parser.add_argument("--every-s", type=float, default=10.0, metavar="S",
+                        help="predict every S seconds of log time from --start-s on "
+                             "(default 10)")
     parser.add_argument("--compare-orders", default="0",
                         help="comma-separated extra orders to run side by side ('' for none)")
 
@@ -267,4 +300,20 @@ def run(args: argparse.Namespace) -> int:
             f"  {by_h[h]['mape_pct']:9.2f}%  {by_h[h]['p95_ape_pct']:8.2f}%" for h in hs) + "\n")
     c = res["counters"]
     out.write("estimator counters: " + ", ".join(f"{k}={v}" for k, v in c.items()) + "\n")
+    out.write(_FOOTER.format(order=res["order"]))
     return 0
+
+
+#: what the printed table's names mean (issue 31: the output explains itself)
+_FOOTER = """\
+MAPE@Hs: mean absolute percentage error of the energy each method predicts for the next H s,
+  against the energy the log shows over them (trapezoidal integral of V*I); P95@Hs: the 95th
+  percentile of the same errors. estimator: the Fourier energy estimator at order {order}
+  (--order); estimator-rK: the same at order K (--compare-orders); last-sample,
+  px4-lowpass-50s, mean-last-60s: the baselines (emplan-mav replay --help, module docstring).
+counters: accepted: power samples the estimator used; readmitted: a level step admitted after
+  gate rejections lasting readmit_after_s; rejected_gate: samples refused as spikes (the
+  innovation beyond the chi-square gate); rejected_nan, rejected_range, rejected_out_of_order:
+  no value, outside the plausible power range, time not increasing; level_changes, gaps,
+  clock_resets: level steps detected, gaps in the samples, vehicle clock restarts.
+"""

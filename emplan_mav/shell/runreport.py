@@ -400,6 +400,14 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
              "|---" * (len(keys) + 1) + "|"]
     for name, fig in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(fig.get(k)) for k in keys) + " |")
+    lines += ["", "mission_value: the time integral, over the mission's planned duration, of "
+              "each QoS and path variable the policy set, scaled to 0 at its minimum and 1 at "
+              "its maximum (reversed for a negative weight), weighted by the mission's "
+              "objective weights; 1 is every variable at its best for the whole planned "
+              "time. oracle value: the same for the planner's problem at mission start "
+              "solved with the flight's true power (clairvoyant). value_ratio: "
+              "mission_value / oracle value."]
+    lines += _baselines_ahead(summary)
     clock = summary.get("clock")
     if clock == "lockstep":
         lapses = {k: v["timeouts"] for k, v in (summary.get("lockstep") or {}).items()
@@ -435,6 +443,44 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+#: less energy left than the planner by more than this is a margin not kept, in the
+#: sentence on a baseline that beat the planner
+MARGIN_NOT_KEPT_WH = 0.25
+
+
+def _baselines_ahead(summary: dict[str, Any]) -> list[str]:
+    """A paragraph for each baseline whose mission_value beat the planner's, and why."""
+    mine = summary.get("mission_value")
+    if mine is None:
+        return []
+    out: list[str] = []
+    for name, fig in summary["baselines"].items():
+        theirs = fig.get("mission_value")
+        if theirs is None or theirs <= mine:
+            continue
+        left, my_left = fig.get("reserve_left_wh"), summary.get("reserve_left_wh")
+        if fig.get("reserve_violated"):
+            why = (f"it broke the reserve (left {_fmt(left)} Wh of "
+                   f"{_fmt(fig.get('reserve_required_wh'))}): its value was bought with "
+                   "the energy the planner keeps")
+        elif not summary.get("completed"):
+            why = ("the planner's flight did not complete the mission (cut short, e.g. by "
+                   "--max-sim-s): over the part flown the planner holds QoS back for the "
+                   "stages it plans for, so the values compare unfinished flights")
+        elif not fig.get("completed"):
+            why = "it did not complete the mission"
+        elif left is not None and my_left is not None and left < my_left - MARGIN_NOT_KEPT_WH:
+            why = (f"it kept less margin: it ended with {_fmt(left)} Wh left, the planner "
+                   f"with {_fmt(my_left)} Wh, kept against the uncertainty of the pack and "
+                   "of the flight power")
+        else:
+            why = ("it ended with no less energy left: the planner gave value away "
+                   "in this flight")
+        out += ["", f"**{name} beat the planner** on mission_value ({_fmt(theirs)} against "
+                f"{_fmt(mine)}): {why}."]
+    return out
 
 
 def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list[Path]:
@@ -473,7 +519,8 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
     ax.set_ylabel("north [m]")
     ax.set_aspect("equal")
     ax.legend()
-    ax.set_title("ground track (dashed: nominal paths)")
+    ax.set_title(f"{mission.name}: ground track of every policy flown (dashed: nominal "
+                 "paths)", fontsize=9)
     out.append(_save(fig, out_dir / "ground_track.png"))
     # power, energy, decisions, cross-track for the planner's flight
     main = flights[0]
@@ -482,6 +529,8 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
     if run and truth:
         t = floats(run, "t_s")
         fig, axs = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
+        fig.suptitle(f"{mission.name}: the {main.policy} flight (power, energy, decisions, "
+                     "cross-track)")
         measured = floats(truth, "power_w")
         axs[0].plot(floats(truth, "t_s"), measured, lw=0.4, label="measured")
         axs[0].plot(t, floats(run, "flight_power_w") + floats(run, "compute_power_w"),

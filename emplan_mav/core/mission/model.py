@@ -46,6 +46,9 @@ class VehicleSpec:
     mass_kg: float | None = None
     airspeed_min_mps: float | None = None
     airspeed_max_mps: float | None = None
+    #: where the vehicle is based (optional): ``check`` warns when the mission's origin is
+    #: implausibly far from it (a latitude/longitude swap, another site's mission)
+    home: GeoPoint | None = None
 
     @property
     def bank_limit_rad(self) -> float:
@@ -217,6 +220,11 @@ class PathSpec:
             if t.name == name:
                 return t
         raise KeyError(name)
+
+
+#: a line's REACH end also counts as reached when passed within this cross-track distance
+#: of its point (the engine's rule; the parser refuses a point that no pass can come near)
+LINE_PASS_WIDTH_M = 100.0
 
 
 class EndKind(Enum):

@@ -19,11 +19,13 @@ from collections.abc import Callable, Iterator
 from itertools import pairwise
 from typing import NoReturn
 
+import numpy as np
 import yaml
 
 from emplan_mav.core.mission.errors import MissionError
 from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
+    LINE_PASS_WIDTH_M,
     SMART_CAPACITY_STD_FRACTION_RANGE,
     BatterySpec,
     Bound,
@@ -75,6 +77,8 @@ class _Node:
         self.path = path
         self.source = source
         self._used: set[str] = set()
+        #: every key looked for (read or not): the valid keys an unknown one is matched to
+        self._asked: set[str] = set()
 
     # -- errors -------------------------------------------------------------------------
     def fail(self, message: str) -> NoReturn:
@@ -178,12 +182,14 @@ class _Node:
         return [k for k, _, _ in self._pairs()]
 
     def has(self, key: str) -> bool:
+        self._asked.add(key)
         return key in self.keys()
 
     def _child_path(self, key: str) -> str:
         return f"{self.path}.{key}" if self.path else key
 
     def get(self, key: str) -> _Node | None:
+        self._asked.add(key)
         for k, _, v in self._pairs():
             if k == key:
                 self._used.add(key)
@@ -194,12 +200,19 @@ class _Node:
         child = self.get(key)
         if child is None:
             # a typo is more helpful pointed at where it is than reported as a missing key
-            for k, knode, _ in self._pairs():
-                if k not in self._used and difflib.get_close_matches(key, [k], 1, 0.75):
-                    _Node(knode, self._child_path(k), self.source).fail(
-                        f"unknown key {k!r} (did you mean {key!r}?)")
+            self.fail_on_typo(key)
             self.fail(f"missing required key {key!r}")
         return child
+
+    def fail_on_typo(self, *keys: str) -> None:
+        """Fail at an unread key that looks like a misspelling of one of ``keys``."""
+        for k, knode, _ in self._pairs():
+            if k in self._used or k in keys:
+                continue
+            close = difflib.get_close_matches(k, keys, 1, 0.75)
+            if close:
+                _Node(knode, self._child_path(k), self.source).fail(
+                    f"unknown key {k!r} (did you mean {close[0]!r}?)")
 
     def items(self) -> Iterator[tuple[str, _Node]]:
         for k, _, v in self._pairs():
@@ -207,12 +220,17 @@ class _Node:
             yield k, _Node(v, self._child_path(k), self.source)
 
     def done(self, allowed: tuple[str, ...] = ()) -> None:
-        """Fail on the first key that was neither read nor listed in ``allowed``."""
+        """Fail on the first key that was neither read nor listed in ``allowed``.
+
+        The message lists every valid key (each one the parser looked for, read or absent)
+        and names the closest as "did you mean" when the unknown key looks like a typo."""
+        valid = self._asked | self._used | set(allowed)
         for k, knode, _ in self._pairs():
             if k not in self._used and k not in allowed:
-                expected = sorted(self._used | set(allowed))
+                close = difflib.get_close_matches(k, sorted(valid - {k}), 1, 0.75)
+                hint = f"did you mean {close[0]!r}? " if close else ""
                 _Node(knode, self._child_path(k), self.source).fail(
-                    f"unknown key {k!r} (expected one of: {', '.join(expected)})")
+                    f"unknown key {k!r} ({hint}expected one of: {', '.join(sorted(valid))})")
 
 
 def _kind(node: yaml.Node) -> str:
@@ -324,6 +342,7 @@ def _local(n: _Node, origin: GeoPoint) -> LocalPoint:
         if math.hypot(north, east) > 1e5:
             n.fail("point is more than 100 km from the mission origin")
         return LocalPoint(north, east)
+    n.fail_on_typo("north_m", "east_m", "lat_deg", "lon_deg")
     n.fail("expected a point as {north_m, east_m} or {lat_deg, lon_deg}")
 
 
@@ -351,6 +370,7 @@ def _vehicle(n: _Node) -> VehicleSpec:
                           else n.req("airspeed_min_mps").float_(min=1.0, max=80.0)),
         airspeed_max_mps=(None if n.get("airspeed_max_mps") is None
                           else n.req("airspeed_max_mps").float_(min=1.0, max=100.0)),
+        home=None if n.get("home") is None else _geo(n.req("home")),
     )
     if v.altitude_min_m >= v.altitude_max_m:
         n.req("altitude_max_m").fail(
@@ -364,20 +384,94 @@ def _vehicle(n: _Node) -> VehicleSpec:
     return v
 
 
-def _battery(n: _Node) -> BatterySpec:
+#: Bounds on the pack's energy per kilogram of the whole vehicle (``vehicle.mass_kg``). A
+#: pack holds at most what its cells do: LiPo packs 100-200 Wh/kg, Li-ion (18650/21700)
+#: packs up to about 250, silicon-anode cells about 450 Wh/kg; and the pack weighs less
+#: than the vehicle: beyond 500 Wh/kg of vehicle mass no battery can be. At the other end
+#: a flight pack is rarely under 10 % of an electric aircraft's mass (20-40 % is usual) at
+#: 100 Wh/kg or more, about 10 Wh/kg of vehicle; below 2 Wh/kg it is no flight pack.
+SPECIFIC_ENERGY_WH_PER_KG = (2.0, 500.0)
+#: Bounds on the endurance at minimum QoS by the flight power guess: under a minute is no
+#: flight; over 24 h is beyond a battery-electric aircraft (at 300 Wh/kg, half the mass in
+#: pack, L/D 15 and 50 % efficiency a 15 m/s aircraft flies about 8 h).
+ENDURANCE_S = (60.0, 24 * 3600.0)
+#: the typical figures a slip is matched against: about 30 Wh/kg of vehicle, 1 h
+_TYPICAL_WH_PER_KG = 30.0
+_TYPICAL_ENDURANCE_S = 3600.0
+
+
+def _fig(x: float) -> str:
+    """A figure to three significant digits, without an exponent."""
+    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}" if abs(x) >= 0.01 else f"{x:.1e}"
+
+
+def _duration(t_s: float) -> str:
+    return (f"{t_s:.0f} s" if t_s < 120 else f"{t_s / 60:.1f} min" if t_s < 7200
+            else f"{t_s / 3600:.1f} h")
+
+
+def _capacity_slip(key: str, value: float, nominal_v: float,
+                   plausible: Callable[[float], float | None]) -> str:
+    """': is X the ... figure? ...' naming the likeliest unit slip of ``key: value``.
+
+    ``plausible(wh)`` is None for an implausible capacity, else how far (in log) it is from
+    a typical one; the closest reading of the figure in another unit wins."""
+    readings = ([("mAh", "capacity_mah", value), ("Ah", "capacity_mah", value * 1000.0)]
+                if key == "capacity_wh" else
+                [("Ah", "capacity_mah", value * 1000.0), ("Wh", "capacity_wh", value)])
+    scored = []
+    for unit, k, v in readings:
+        wh = v / 1000.0 * nominal_v if k == "capacity_mah" else v
+        d = plausible(wh)
+        if d is not None:
+            scored.append((d, unit, k, v, wh))
+    if not scored:
+        return ": check the figure and its unit"
+    _, unit, k, v, wh = min(scored)
+    return (f": is {value:g} the {unit} figure? {k}: {v:g} is {_fig(wh)} Wh"
+            + (f" at {nominal_v:g} V" if k == "capacity_mah" else ""))
+
+
+def _check_specific_energy(n: _Node, key: str, value: float, wh: float, *, nominal_v: float,
+                           mass_kg: float | None) -> None:
+    if mass_kg is None:
+        return
+    lo, hi = SPECIFIC_ENERGY_WH_PER_KG
+    se = wh / mass_kg
+    if lo <= se <= hi:
+        return
+
+    def plausible(wh: float) -> float | None:
+        x = wh / mass_kg
+        return abs(math.log(x / _TYPICAL_WH_PER_KG)) if lo <= x <= hi else None
+
+    given = (f"{value:g} Wh is" if key == "capacity_wh"
+             else f"{value:g} mAh at {nominal_v:g} V is {_fig(wh)} Wh,")
+    n.fail(f"{given} {_fig(se)} Wh per kg of the vehicle's {mass_kg:g} kg, "
+           f"{'more' if se > hi else 'less'} than any flight pack (bounds {lo:g} to {hi:g} "
+           f"Wh/kg, missions/README.md){_capacity_slip(key, value, nominal_v, plausible)}")
+
+
+def _battery(n: _Node, mass_kg: float | None = None) -> BatterySpec:
     cells = n.req("cell_count").int_(min=1, max=24)
     nominal_node = n.get("nominal_voltage_v")
     nominal = 3.7 * cells if nominal_node is None else nominal_node.float_(
         min=1.0 * cells, max=4.5 * cells)
     has_wh, has_mah = n.has("capacity_wh"), n.has("capacity_mah")
     if has_wh == has_mah:
+        if not has_wh:
+            n.fail_on_typo("capacity_wh", "capacity_mah")
         n.fail("expected exactly one of capacity_wh or capacity_mah (with nominal_voltage_v)")
     if has_wh:
         wh = n.req("capacity_wh").float_(min=0.0, min_open=True, max=100_000.0)
         mah = wh / nominal * 1000.0
+        _check_specific_energy(n.req("capacity_wh"), "capacity_wh", wh, wh, nominal_v=nominal,
+                               mass_kg=mass_kg)
     else:
         mah = n.req("capacity_mah").float_(min=0.0, min_open=True, max=10_000_000.0)
         wh = mah / 1000.0 * nominal
+        _check_specific_energy(n.req("capacity_mah"), "capacity_mah", mah, wh,
+                               nominal_v=nominal, mass_kg=mass_kg)
     cutoff_node = n.req("cutoff_v")
     cutoff = cutoff_node.float_(min=0.0, min_open=True)
     if not 2.5 * cells <= cutoff <= 4.2 * cells:
@@ -387,6 +481,8 @@ def _battery(n: _Node) -> BatterySpec:
         cutoff_node.fail(f"expected cutoff_v below the nominal voltage ({nominal:g} V)")
     has_frac, has_rwh = n.has("reserve_fraction"), n.has("reserve_wh")
     if has_frac == has_rwh:
+        if not has_frac:
+            n.fail_on_typo("reserve_fraction", "reserve_wh")
         n.fail("expected exactly one of reserve_fraction or reserve_wh")
     if has_frac:
         reserve_wh = wh * n.req("reserve_fraction").float_(min=0.0, max=0.9)
@@ -476,6 +572,7 @@ def _energy_model(n: _Node) -> EnergyModelSpec:
 def _publish(n: _Node) -> PublishSpec:
     keys = n.keys()
     if len(keys) != 1 or keys[0] not in ("mavlink", "udp_json"):
+        n.fail_on_typo("mavlink", "udp_json")
         n.fail("expected exactly one of 'mavlink: {component_id}' or 'udp_json: {host, port}'")
     if keys[0] == "mavlink":
         m = n.req("mavlink")
@@ -548,7 +645,8 @@ def _power_table(n: _Node, qos_names: tuple[str, ...], read_text: ReadText | Non
         try:
             text = read_text(rel)
         except OSError as exc:
-            csv_node.fail(f"cannot read {rel!r}: {exc.strerror or exc}")
+            where = f" (looked for {exc.filename})" if exc.filename else ""
+            csv_node.fail(f"cannot read {rel!r}{where}: {exc.strerror or exc}")
         from emplan_mav.core.energy.compute_power import from_powprofiler_csv
 
         try:
@@ -694,6 +792,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
     e = n.req("end")
     ekeys = e.keys()
     if len(ekeys) != 1 or ekeys[0] not in ("duration_s", "laps", "reach"):
+        e.fail_on_typo("duration_s", "laps", "reach")
         e.fail("expected exactly one of duration_s, laps or reach")
     if ekeys[0] == "duration_s":
         end = StageEnd(EndKind.DURATION, duration_s=e.req("duration_s").float_(
@@ -709,6 +808,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
         pt_node = r.req("point")
         end = StageEnd(EndKind.REACH, point=_local(pt_node, origin), radius_m=radius)
         r.done()
+        _check_reachable(pt_node, end, paths[path])
     e.done()
     bounds: dict[str, Bound] = {}
     b = n.get("bounds")
@@ -730,6 +830,55 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
             bounds[key] = Bound(lo, hi)
     n.done()
     return StageSpec(name=name, path=path, end=end, bounds=bounds)
+
+
+def _check_reachable(n: _Node, end: StageEnd, path: PathSpec) -> None:
+    """Refuse a reach point that the flown path never comes near: the stage would never end.
+
+    The engine ends a reach when the aircraft is within ``radius_m`` of the point or, on a
+    line, when it passes the point within ``LINE_PASS_WIDTH_M`` across the line (the line
+    is flown on past its length). A circle or an ellipse is taken at every size its
+    tunables allow; the ellipse is sampled, and refused only beyond the sampling's error."""
+    assert end.point is not None
+    pn, pe = end.point.north_m, end.point.east_m
+    dn, de = pn - path.centre.north_m, pe - path.centre.east_m
+    c, s = math.cos(math.radians(path.rotation_deg)), math.sin(math.radians(path.rotation_deg))
+    if path.kind is PathKind.LINE:
+        across = abs(-dn * s + de * c)
+        if across > max(LINE_PASS_WIDTH_M, end.radius_m):
+            n.fail(f"the reach point is {across:.0f} m off the line {path.name!r}, but a "
+                   f"line stage ends only within {LINE_PASS_WIDTH_M:g} m of its line "
+                   f"(LINE_PASS_WIDTH_M) or within radius_m = {end.radius_m:g} m of the "
+                   "point: this stage would never end")
+        return
+
+    def size(name: str, nominal: float) -> tuple[float, float]:
+        for t in path.tunables:
+            if t.name == name:
+                return t.min, t.max
+        return nominal, nominal
+
+    if path.kind is PathKind.CIRCLE:
+        lo, hi = size("radius_m", path.radius_m)
+        d = math.hypot(dn, de)
+        gap, tol = max(lo - d, d - hi, 0.0), 0.0
+        shape = (f"the circle {path.name!r} (radius {lo:g} m)" if lo == hi else
+                 f"the circle {path.name!r} at any radius from {lo:g} to {hi:g} m")
+    else:
+        (a_lo, a_hi), (b_lo, b_hi) = size("a_m", path.a_m), size("b_m", path.b_m)
+        th = np.linspace(0.0, 2.0 * math.pi, 721)[:, None, None]
+        a = np.linspace(a_lo, a_hi, 9)[None, :, None]
+        b = np.linspace(b_lo, b_hi, 9)[None, None, :]
+        x, y = a * np.cos(th), b * np.sin(th)
+        gap = float(np.min(np.hypot(c * x - s * y - dn, s * x + c * y - de)))
+        # a sampled curve is at most half a step further than the true one
+        tol = 0.5 * (2.0 * math.pi * max(a_hi, b_hi) / 720 + (a_hi - a_lo) / 8
+                     + (b_hi - b_lo) / 8)
+        shape = (f"the ellipse {path.name!r}" + ("" if (a_lo, b_lo) == (a_hi, b_hi)
+                                                 else " at any of its tunable sizes"))
+    if gap - tol > end.radius_m:
+        n.fail(f"the reach point is {gap:.0f} m from {shape}, but the stage ends only within "
+               f"radius_m = {end.radius_m:g} m of the point: this stage would never end")
 
 
 def _variable(n: _Node, key: str, variables: dict[str, Bound]) -> Bound:
@@ -782,7 +931,7 @@ def parse_mission(text: str, *, source: str = "<mission>",
     name = root.req("name").str_()
     origin = _geo(root.req("origin"))
     vehicle = _vehicle(root.req("vehicle"))
-    battery = _battery(root.req("battery"))
+    battery = _battery(root.req("battery"), vehicle.mass_kg)
     energy = _energy_model(root.req("energy_model"))
     payload = _payload(root.req("payload"), read_text)
     paths: dict[str, PathSpec] = {}
@@ -821,6 +970,37 @@ def parse_mission(text: str, *, source: str = "<mission>",
     end_node = root.get("end_action")
     end_action = "loiter" if end_node is None else end_node.choice(END_ACTIONS)
     root.done()
-    return Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
-                   battery=battery, energy_model=energy, payload=payload, paths=paths,
-                   stages=stages, objective=objective, planner=planner, end_action=end_action)
+    mission = Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
+                      battery=battery, energy_model=energy, payload=payload, paths=paths,
+                      stages=stages, objective=objective, planner=planner,
+                      end_action=end_action)
+    _check_endurance(root.req("battery"), mission)
+    return mission
+
+
+def _check_endurance(n: _Node, mission: Mission) -> None:
+    """Refuse an endurance at minimum QoS outside :data:`ENDURANCE_S` (a unit slip)."""
+    from emplan_mav.core.mission.derived import summarize
+
+    s = summarize(mission)
+    power_w = s.flight_power_w + s.compute_power_min_w
+    if not math.isfinite(power_w) or power_w <= 0:
+        return  # no flight power guess: nothing to judge by
+    lo, hi = ENDURANCE_S
+    if lo <= s.endurance_min_qos_s <= hi:
+        return
+    b = mission.battery
+    key = "capacity_wh" if n.has("capacity_wh") else "capacity_mah"
+    value = b.capacity_wh if key == "capacity_wh" else b.capacity_mah
+    usable = s.usable_energy_wh / b.capacity_wh
+
+    def plausible(wh: float) -> float | None:
+        t = wh * usable * 3600.0 / power_w
+        return abs(math.log(t / _TYPICAL_ENDURANCE_S)) if lo <= t <= hi else None
+
+    n.req(key).fail(
+        f"the pack lasts {_duration(s.endurance_min_qos_s)} at minimum QoS "
+        f"({_fig(s.usable_energy_wh)} Wh above the reserve at {power_w:.1f} W, the flight "
+        f"power guess and the least compute power), outside {lo / 60:g} min to "
+        f"{hi / 3600:g} h (missions/README.md)"
+        f"{_capacity_slip(key, value, b.nominal_voltage_v, plausible)}")
