@@ -664,46 +664,43 @@ class Daemon:
 
     def _restore_pending(self) -> None:
         """The flight resumes: a mission it had waiting for the end of the stage waits on."""
-        path = self.cfg.state_dir / PENDING_MISSION_NAME
-        if not path.exists():
-            return
-        try:
-            text = read_mission_text(path)
-            mission = parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent)
-        except MissionError as exc:
-            self._refuse_pending(path, str(exc), None)
-            return
-        if mission_digest(text) == mission_digest(self.mission_text):
-            path.unlink(missing_ok=True)
-            return
-        self._pending_swap = (mission, text)
-        self.engine.request_swap(mission)
-        log.info("pending mission restored", extra={"mission": mission.name})
+        if self._load_pending(None):
+            assert self._pending_swap is not None
+            mission = self._pending_swap[0]
+            self.engine.request_swap(mission)
+            log.info("pending mission restored", extra={"mission": mission.name})
 
     def _pending_at_rest(self, record: Path | None) -> None:
         """No mission is flying (a fresh start, or a flight just ended): a mission accepted
         for the end of the stage is swapped in now; one that cannot be is refused, with the
         reason in the log and the file kept beside the flight's record."""
-        if self._pending_swap is None:
-            path = self.cfg.state_dir / PENDING_MISSION_NAME
-            if not path.exists():
-                return
-            try:
-                text = read_mission_text(path)
-                mission = parse_uploaded(text, source=str(path),
-                                         base_dir=self.cfg.mission.parent)
-            except MissionError as exc:
-                self._refuse_pending(path, str(exc), record)
-                return
-            if mission_digest(text) == mission_digest(self.mission_text):
-                path.unlink(missing_ok=True)
-                return
-            self._pending_swap = (mission, text)
+        if self._pending_swap is None and not self._load_pending(record):
+            return
+        assert self._pending_swap is not None
         mission = self._pending_swap[0]
         self.engine.request_swap(mission)
         log.info("pending mission swapped in: the flight it waited for has ended",
                  extra={"mission": mission.name})
         self._events(self.engine.swap_if_idle(self.clock.t_s or 0.0))
+
+    def _load_pending(self, record: Path | None) -> bool:
+        """The pending mission file of the state directory, parsed into the pending swap:
+        True when there is one. One that no longer parses is
+        refused (kept beside ``record``); one that is the running mission is dropped."""
+        path = self.cfg.state_dir / PENDING_MISSION_NAME
+        if not path.exists():
+            return False
+        try:
+            text = read_mission_text(path)
+            mission = parse_uploaded(text, source=str(path), base_dir=self.cfg.mission.parent)
+        except MissionError as exc:
+            self._refuse_pending(path, str(exc), record)
+            return False
+        if mission_digest(text) == mission_digest(self.mission_text):
+            path.unlink(missing_ok=True)
+            return False
+        self._pending_swap = (mission, text)
+        return True
 
     def _refuse_pending(self, path: Path, reason: str, record: Path | None) -> None:
         dest = (record if record is not None else self.cfg.state_dir) / "pending-refused.yaml"
