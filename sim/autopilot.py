@@ -47,7 +47,12 @@ class AutopilotParams:
     pitch_kd_s: float = 0.10
     elevator_limit_rad: float = 0.40
     aileron_limit_rad: float = 0.40
+    #: ArduPlane's ``roll_limit_cd`` (parameter ROLL_LIMIT_DEG, default 45°): every roll demand
+    #: is clamped to it
     bank_limit_rad: float = math.radians(45.0)
+    #: ArduPlane's STALL_PREVENTION (default 1): the roll is also limited by the load factor
+    #: the smoothed airspeed allows over AIRSPEED_MIN (:func:`stall_roll_limit`)
+    stall_prevention: bool = True
     pitch_max_rad: float = math.radians(20.0)
     pitch_min_rad: float = math.radians(-20.0)
     throttle_trim: float = 0.45
@@ -101,6 +106,8 @@ class InnerState:
     tecs_pitch_i: float = 0.0
     airspeed_filt_mps: float = 0.0
     accel_filt_mps2: float = 0.0
+    #: ArduPlane's ``smoothed_airspeed`` (0.8 old + 0.2 new each 0.1 s), for the roll limit
+    airspeed_smoothed_mps: float = 0.0
     initialised: bool = False
 
 
@@ -121,21 +128,47 @@ def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+#: ArduPlane's floor on the load-factor roll limit, and the limit at or below AIRSPEED_MIN
+STALL_ROLL_FLOOR_RAD = math.radians(25.0)
+#: ``smoothed_airspeed = 0.8·smoothed + 0.2·estimate``, applied here every 0.1 s
+AIRSPEED_SMOOTHING_KEEP = 0.8
+AIRSPEED_SMOOTHING_PERIOD_S = 0.1
+
+
+def stall_roll_limit(airspeed_smoothed_mps: float, params: AutopilotParams) -> float:
+    """The bank ArduPlane allows (radians, positive), as ``Plane::update_load_factor``:
+    ROLL_LIMIT_DEG; with STALL_PREVENTION also at most acos((AIRSPEED_MIN/V)²) but never
+    below 25°, and 25° when V ≤ AIRSPEED_MIN (V the smoothed airspeed, AIRSPEED_MIN at
+    least 1 m/s). docs/ardupilot.md row: the forced roll's limits."""
+    limit = params.bank_limit_rad
+    if not params.stall_prevention:
+        return limit
+    max_load_factor = airspeed_smoothed_mps / max(params.airspeed_min_mps, 1.0)
+    if max_load_factor <= 1.0:
+        return min(limit, STALL_ROLL_FLOOR_RAD)
+    return min(limit, max(math.acos(1.0 / (max_load_factor * max_load_factor)),
+                          STALL_ROLL_FLOOR_RAD))
+
+
 def inner_step(dt_s: float, x: InnerState, meas: Measurement, target: InnerTarget,
                params: AutopilotParams) -> tuple[InnerState, Controls]:
     """One inner-loop step; returns the new state and the control surface/throttle demands."""
     p = params
     v = max(meas.airspeed_mps, 1.0)
     if not x.initialised:
-        x = replace(x, airspeed_filt_mps=v, initialised=True,
+        x = replace(x, airspeed_filt_mps=v, airspeed_smoothed_mps=v, initialised=True,
                     throttle_i=0.0, tecs_pitch_i=meas.pitch_rad)
     # airspeed rate, first-order filtered derivative
     a = dt_s / (p.speed_filter_tc_s + dt_s)
     v_f = x.airspeed_filt_mps + a * (v - x.airspeed_filt_mps)
     accel = x.accel_filt_mps2 + a * ((v_f - x.airspeed_filt_mps) / dt_s - x.accel_filt_mps2)
 
-    # --- roll ---
-    roll_t = _clip(target.roll_rad, -p.bank_limit_rad, p.bank_limit_rad)
+    keep = AIRSPEED_SMOOTHING_KEEP ** (dt_s / AIRSPEED_SMOOTHING_PERIOD_S)
+    v_s = keep * x.airspeed_smoothed_mps + (1.0 - keep) * meas.airspeed_mps
+
+    # --- roll ---  (ROLL_LIMIT_DEG and, with STALL_PREVENTION, the load-factor limit)
+    roll_limit = stall_roll_limit(v_s, p)
+    roll_t = _clip(target.roll_rad, -roll_limit, roll_limit)
     # stall protection: the minimum airspeed grows with sqrt(load factor) in a turn
     n_load = 1.0 / max(math.cos(roll_t), 0.3)
     v_min = max(p.airspeed_min_mps, p.stall_airspeed_mps * 1.25 * math.sqrt(n_load))
@@ -176,7 +209,8 @@ def inner_step(dt_s: float, x: InnerState, meas: Measurement, target: InnerTarge
     elevator = _clip(-(p.pitch_kp * e_pitch + pitch_i) + p.pitch_kd_s * (meas.q_radps - q_turn),
                      -p.elevator_limit_rad, p.elevator_limit_rad)
     x_new = InnerState(roll_i=roll_i, pitch_i=pitch_i, throttle_i=thr_i, tecs_pitch_i=tp_i,
-                       airspeed_filt_mps=v_f, accel_filt_mps2=accel, initialised=True)
+                       airspeed_filt_mps=v_f, accel_filt_mps2=accel,
+                       airspeed_smoothed_mps=v_s, initialised=True)
     return x_new, Controls(elevator, aileron, throttle, pitch_t, roll_t)
 
 

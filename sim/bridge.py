@@ -112,7 +112,8 @@ class Bridge:
         v = sc.vehicle
         self.params = ap.AutopilotParams(
             airspeed_cruise_mps=v.airspeed_cruise_mps, airspeed_min_mps=v.airspeed_min_mps,
-            airspeed_max_mps=v.airspeed_max_mps, bank_limit_rad=math.radians(v.bank_limit_deg),
+            airspeed_max_mps=v.airspeed_max_mps, bank_limit_rad=math.radians(v.ROLL_LIMIT_DEG),
+            stall_prevention=bool(v.STALL_PREVENTION),
             loiter_radius_m=v.loiter_radius_m)
         self.motor = motor_constants(model)
         self.fdm = JsbsimFdm(model, dt_s=1.0 / FDM_RATE_HZ, seed=sc.seed)

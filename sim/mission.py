@@ -97,7 +97,7 @@ def scenario_with_mission(sc: Scenario, m: Mission) -> Scenario:
                     airspeed_mps=m.vehicle.airspeed_mps)
     v = m.vehicle
     vehicle = replace(sc.vehicle, airspeed_cruise_mps=v.airspeed_mps,
-                      bank_limit_deg=v.bank_limit_deg,
+                      ROLL_LIMIT_DEG=v.bank_limit_deg,
                       airspeed_min_mps=v.airspeed_min_mps or sc.vehicle.airspeed_min_mps,
                       airspeed_max_mps=v.airspeed_max_mps or sc.vehicle.airspeed_max_mps)
     return replace(sc, battery=battery, start=start, vehicle=vehicle)

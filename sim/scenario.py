@@ -70,7 +70,11 @@ class VehicleParams:
     airspeed_cruise_mps: float = 16.0
     airspeed_min_mps: float = 12.0
     airspeed_max_mps: float = 25.0
-    bank_limit_deg: float = 45.0
+    #: ArduPlane's parameters of the same names and defaults: the bank every roll demand is
+    #: clamped to (degrees), and the load-factor roll limit near AIRSPEED_MIN (1 on, 0 off;
+    #: AIRSPEED_MIN is ``airspeed_min_mps``). docs/ardupilot.md row: the forced roll's limits
+    ROLL_LIMIT_DEG: float = 45.0
+    STALL_PREVENTION: int = 1
     #: ArduPlane-like battery failsafe (BATT_LOW_VOLT per cell, BATT_LOW_TIMER, action RTL);
     #: 0 disables it
     battery_low_cell_v: float = 3.4
@@ -174,6 +178,8 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("start: alt_agl_m >= 10, airspeed_mps in [10, 30]")
     if not 0 < s.vehicle.esc_efficiency <= 1:
         raise ScenarioError("vehicle.esc_efficiency: in (0, 1]")
+    if not 0 < s.vehicle.ROLL_LIMIT_DEG <= 90 or s.vehicle.STALL_PREVENTION not in (0, 1):
+        raise ScenarioError("vehicle: ROLL_LIMIT_DEG in (0, 90], STALL_PREVENTION 0 or 1")
     for i, r in enumerate(s.faults.reboots):
         if r.mode is not None and r.mode not in PlaneMode.__members__:
             raise ScenarioError(f"faults.reboots[{i}].mode: one of "

@@ -518,3 +518,39 @@ def test_setpoint_age_is_measured_on_the_vehicle_clock(client: Client) -> None:
                                              0, 0, 0, 0)
     client.advance(0.1)
     assert client.bridge.setpoint_age_s == age
+
+
+@pytest.mark.parametrize(("vehicle", "expect"), [
+    ({"ROLL_LIMIT_DEG": 30.0}, "roll_limit"),
+    ({"airspeed_min_mps": 14.0}, "load_factor"),
+    ({"airspeed_min_mps": 14.0, "STALL_PREVENTION": 0}, "roll_limit"),
+])
+def test_forced_roll_is_limited_like_arduplane(vehicle: dict[str, Any], expect: str) -> None:
+    """docs/ardupilot.md row: the forced roll's limits. A forced roll of 45° streamed over
+    MAVLink at cruise (16 m/s): with ROLL_LIMIT_DEG 30 the aircraft banks 30°; with
+    AIRSPEED_MIN 14 and STALL_PREVENTION on, at acos((14/V)²) of its airspeed V (40.0° at
+    16 m/s), under the 45° of ROLL_LIMIT_DEG; with STALL_PREVENTION 0, 45°."""
+    sc = load_scenario("calm")
+    client = Client("calm", vehicle=replace(sc.vehicle, **vehicle))
+    try:
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        rolls, speeds = [], []
+        for k in range(150):  # 15 s at 10 Hz; the last 5 s are measured
+            client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK,
+                                                     _q_roll(math.radians(45.0)), 0, 0, 0, 0)
+            client.advance(0.1)
+            if k >= 100:
+                rolls.append(math.degrees(client.bridge.state.roll_rad))
+                speeds.append(client.bridge.state.airspeed_mps)
+        roll, v = sum(rolls) / len(rolls), sum(speeds) / len(speeds)
+        assert client.bridge.nav_target_source() == "forced"
+        assert 14.5 < v < 17.0, v
+        if expect == "load_factor":
+            limit = math.degrees(math.acos((14.0 / v) ** 2))
+            assert 30.0 < limit < 44.0, limit
+            assert roll == pytest.approx(limit, abs=1.5), (roll, limit)
+        else:
+            limit = client.bridge.scenario.vehicle.ROLL_LIMIT_DEG
+            assert roll == pytest.approx(limit, abs=1.5), (roll, limit)
+    finally:
+        client.close()

@@ -50,7 +50,8 @@ vehicle:
   airspeed_cruise_mps: 16.0
   airspeed_min_mps: 12.0
   airspeed_max_mps: 25.0
-  bank_limit_deg: 45.0
+  ROLL_LIMIT_DEG: 45.0        # ArduPlane ROLL_LIMIT_DEG
+  STALL_PREVENTION: 1         # ArduPlane STALL_PREVENTION: the load-factor roll limit
   battery_low_cell_v: 3.4
   battery_low_timer_s: 10.0
 name: campaign-calm-cap090
