@@ -304,6 +304,25 @@ class _Sink:
         self.buf += data
 
 
+#: the custom modes whose HEARTBEAT carries GUIDED_ENABLED: AUTO, RTL, LOITER, GUIDED, CIRCLE
+_GUIDED_FLAG_MODES = (10, 11, 12, 15, 1)
+
+
+def heartbeat_base_mode(custom_mode: int, *, armed: bool) -> int:
+    """HEARTBEAT base_mode as ``GCS_MAVLINK_Plane::base_mode``: CUSTOM_MODE_ENABLED always;
+    STABILIZE_ENABLED (set in every mode but INITIALISING, TRAINING aside); GUIDED_ENABLED in
+    AUTO, RTL, LOITER, GUIDED and CIRCLE; MANUAL_INPUT_ENABLED (STICK_MIXING's default is on);
+    SAFETY_ARMED only when armed; never AUTO_ENABLED. docs/ardupilot.md row: HEARTBEAT
+    base_mode."""
+    base = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+    if custom_mode in _GUIDED_FLAG_MODES:
+        base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+    if armed:
+        base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+    return int(base)
+
+
 def _wrap360(deg: float) -> float:
     return deg % 360.0
 
@@ -415,10 +434,17 @@ class VehicleEndpoint:
             self._payload_param(msg, int(msg.target_component))
 
     def _set_mode(self, base_mode: int, custom_mode: int) -> int:
-        if not int(base_mode) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return int(mav.MAV_RESULT_UNSUPPORTED)
-        ok = self._vehicle.set_mode(int(custom_mode))
-        return int(mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED)
+        """As ``GCS_MAVLINK::_set_mode_common``: with the custom-mode flag, the custom mode
+        (ACCEPTED or FAILED); the safety-switch form (base_mode DECODE_POSITION_SAFETY alone,
+        custom 0 or 1) is ACCEPTED (the SITL has no safety switch); anything else DENIED.
+        docs/ardupilot.md row: DO_SET_MODE."""
+        if int(base_mode) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            ok = self._vehicle.set_mode(int(custom_mode))
+            return int(mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED)
+        if int(base_mode) == mav.MAV_MODE_FLAG_DECODE_POSITION_SAFETY \
+                and int(custom_mode) in (0, 1):
+            return int(mav.MAV_RESULT_ACCEPTED)
+        return int(mav.MAV_RESULT_DENIED)
 
     def _command(self, cmd: _Cmd, tel: Telemetry) -> int:
         command, p, x, y, z, frame = cmd.command, cmd.params, cmd.x, cmd.y, cmd.z, cmd.frame
@@ -667,12 +693,9 @@ class VehicleEndpoint:
     def _send(self, mid: int, t: Telemetry) -> None:
         ap = self._ap
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            base = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED
-                    | mav.MAV_MODE_FLAG_STABILIZE_ENABLED)
-            if t.custom_mode in (10, 11, 12, 15, 1):
-                base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
             ap.send(ap.heartbeat_encode(mav.MAV_TYPE_FIXED_WING, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                        base, t.custom_mode, mav.MAV_STATE_ACTIVE))
+                                        heartbeat_base_mode(t.custom_mode, armed=True),
+                                        t.custom_mode, mav.MAV_STATE_ACTIVE))
         elif mid == mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO:
             sb = self._smart
             assert sb is not None

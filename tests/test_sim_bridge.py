@@ -554,3 +554,50 @@ def test_forced_roll_is_limited_like_arduplane(vehicle: dict[str, Any], expect: 
             assert roll == pytest.approx(limit, abs=1.5), (roll, limit)
     finally:
         client.close()
+
+
+def test_set_mode_without_the_custom_mode_flag_is_denied(client: Client) -> None:
+    """docs/ardupilot.md row: DO_SET_MODE. As ``GCS_MAVLINK::_set_mode_common``: without
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED a mode change is DENIED (was UNSUPPORTED here) and the
+    mode stays; the safety-switch form (base_mode DECODE_POSITION_SAFETY alone, custom 0/1)
+    is ACCEPTED and changes no mode; with the flag the custom mode is taken."""
+    cmd = mav.MAV_CMD_DO_SET_MODE
+    client.conn.mav.command_long_send(1, 1, cmd, 0, 0, 15, 0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_GUIDED_ENABLED, 15,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    client.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_SAFETY_ARMED, 15)
+    assert client.ack(mav.MAVLINK_MSG_ID_SET_MODE) == mav.MAV_RESULT_DENIED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_DECODE_POSITION_SAFETY, 0,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_ACCEPTED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_DECODE_POSITION_SAFETY, 2,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    assert client.bridge.custom_mode == 12  # still LOITER
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.custom_mode == 15
+
+
+@pytest.mark.parametrize(("mode", "guided_flag"), [
+    (12, True), (15, True), (11, True), (10, True), (1, True), (5, False), (0, False)])
+def test_heartbeat_base_mode_as_arduplane(mode: int, guided_flag: bool) -> None:
+    """docs/ardupilot.md row: HEARTBEAT base_mode. As ``GCS_MAVLINK_Plane::base_mode``:
+    never AUTO_ENABLED; GUIDED_ENABLED in AUTO/RTL/LOITER/GUIDED/CIRCLE only; CUSTOM_MODE,
+    STABILIZE and MANUAL_INPUT (stick mixing on by default) set; SAFETY_ARMED as armed (the
+    SITL flies armed)."""
+    client = Client("calm")
+    try:
+        if mode != 12:
+            assert client.set_mode(mode) == mav.MAV_RESULT_ACCEPTED
+        msgs = client.advance(1.5)
+        hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1][-1]
+        assert hb.custom_mode == mode
+        expected = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+                    | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED
+                    | (mav.MAV_MODE_FLAG_GUIDED_ENABLED if guided_flag else 0))
+        assert hb.base_mode == expected, (bin(hb.base_mode), bin(expected))
+        assert not hb.base_mode & mav.MAV_MODE_FLAG_AUTO_ENABLED
+    finally:
+        client.close()
