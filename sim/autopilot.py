@@ -72,6 +72,9 @@ class AutopilotParams:
     course_gain_per_s: float = 0.35
     loiter_radius_m: float = 60.0
     loiter_field_length_m: float = 25.0
+    #: ArduPlane's GUIDED_TIMEOUT (s, default 3): the forced roll, pitch and throttle are
+    #: flown this long after the last SET_ATTITUDE_TARGET; a fixed 3000 ms in firmware before
+    #: ArduPilot pull request 31032 made it a parameter (docs/ardupilot.md row: GUIDED_TIMEOUT)
     guided_timeout_s: float = 3.0
     #: ArduPlane's guided heading PID (``g2.guidedHeading``, parameters GUIDED_*): P of 5000
     #: centidegrees of roll per radian of heading error, I = D = FF = 0 by default
@@ -292,6 +295,10 @@ class NavState:
     heading_target_rad: float | None = None
     heading_is_yaw: bool = False  # HEADING_TYPE_HEADING (1); else course over ground (0)
     heading_accel_limit_mps2: float = HEADING_ACCEL_FLOOR_MPS2
+    #: GUIDED_CHANGE_ALTITUDE's target (ArduPlane's ``guided_state.target_location`` altitude):
+    #: once set, GUIDED flies it instead of the guided point's altitude (a later DO_REPOSITION's
+    #: included) until a mode change clears it (docs/ardupilot.md row: GUIDED_CHANGE_ALTITUDE)
+    alt_target_m: float | None = None
 
 
 def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) -> InnerTarget:
@@ -308,7 +315,8 @@ def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) ->
         else:
             roll = loiter_roll(nav, x.guided_ne_m, x.loiter_radius_m, x.loiter_clockwise,
                                params)
-        return InnerTarget(roll, x.guided_alt_m, x.airspeed_target_mps, pitch, thr)
+        alt = x.guided_alt_m if x.alt_target_m is None else x.alt_target_m
+        return InnerTarget(roll, alt, x.airspeed_target_mps, pitch, thr)
     if x.mode in (PlaneMode.MANUAL, PlaneMode.FBWA):
         return InnerTarget(0.0, x.guided_alt_m, x.airspeed_target_mps)
     if x.mode == PlaneMode.CIRCLE:
@@ -330,5 +338,5 @@ def enter_mode(x: NavState, mode: PlaneMode, nav: NavInput) -> NavState:
                 PlaneMode.MANUAL):
         return replace(x, mode=mode, guided_ne_m=(nav.north_m, nav.east_m),
                        guided_alt_m=nav.alt_m, forced_roll_t_s=-1e9, forced_pitch_t_s=-1e9,
-                       forced_throttle_t_s=-1e9, heading_target_rad=None)
-    return replace(x, mode=mode, heading_target_rad=None)
+                       forced_throttle_t_s=-1e9, heading_target_rad=None, alt_target_m=None)
+    return replace(x, mode=mode, heading_target_rad=None, alt_target_m=None)

@@ -254,7 +254,9 @@ class Bridge:
         return True
 
     def change_altitude(self, alt_amsl_m: float) -> None:
-        self.nav = replace(self.nav, guided_alt_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
+        """GUIDED_CHANGE_ALTITUDE accepted: the target sticks until the next mode change and
+        overrides the altitude of a later DO_REPOSITION, as ArduPlane's."""
+        self.nav = replace(self.nav, alt_target_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
 
     def change_heading(self, heading_rad: float | None, *, heading_is_yaw: bool = False,
                        accel_param3: float = 0.0) -> None:

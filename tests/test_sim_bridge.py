@@ -117,6 +117,9 @@ def test_mode_change_to_guided_is_acknowledged(client: Client) -> None:
 
 
 def test_roll_only_attitude_target_then_loiter_after_timeout(client: Client) -> None:
+    """docs/ardupilot.md row: GUIDED_TIMEOUT. The forced roll is flown for GUIDED_TIMEOUT
+    (3 s, its default) after the last SET_ATTITUDE_TARGET, then the loiter at the guided
+    point."""
     assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
     entry = _last(client.msgs, "LOCAL_POSITION_NED")
     alt0 = _last(client.msgs, "GLOBAL_POSITION_INT").relative_alt / 1000.0
@@ -599,5 +602,50 @@ def test_heartbeat_base_mode_as_arduplane(mode: int, guided_flag: bool) -> None:
                     | (mav.MAV_MODE_FLAG_GUIDED_ENABLED if guided_flag else 0))
         assert hb.base_mode == expected, (bin(hb.base_mode), bin(expected))
         assert not hb.base_mode & mav.MAV_MODE_FLAG_AUTO_ENABLED
+    finally:
+        client.close()
+
+
+def test_change_altitude_sticks_until_a_mode_change_over_a_later_reposition() -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_ALTITUDE. As ArduPlane's: the target of
+    GUIDED_CHANGE_ALTITUDE (``guided_state.target_location``) is flown by
+    ``ModeGuided::update_target_altitude`` instead of the guided point's altitude, so a later
+    DO_REPOSITION moves the loiter but not the altitude; a mode change (``Mode::enter``)
+    clears it, and the next DO_REPOSITION's altitude is flown."""
+    client = Client("calm")
+    try:
+        c = client.conn.mav
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        lat, lon = 55.4700 + 200 / 111_320, 10.3300
+        alt_cmd, repo = mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, mav.MAV_CMD_DO_REPOSITION
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, alt_cmd, 0, 0, 0, 0, 0,
+                           0, 0, 0, 120.0)
+        assert client.ack(alt_cmd) == mav.MAV_RESULT_ACCEPTED
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1, 0, 80, 0,
+                           int(lat * 1e7), int(lon * 1e7), 90.0)
+        assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+        client.advance(40.0)
+        gpi = [m for m in client.advance(10.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert all(abs(m.relative_alt / 1000.0 - 120.0) < 3.0 for m in gpi), \
+            gpi[-1].relative_alt / 1000.0
+        # the reposition did move the loiter: about 80 m around the new point
+        d = [math.hypot((m.lat * 1e-7 - lat) * 111_320,
+                        (m.lon * 1e-7 - lon) * 111_320 * math.cos(math.radians(lat)))
+             for m in gpi]
+        assert max(d) < 150.0
+        # a SET_MODE to GUIDED while in GUIDED is no mode change: the target stays
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        assert client.bridge.nav.alt_target_m is not None
+        # a mode change clears it; back in GUIDED the reposition's altitude is flown
+        assert client.set_mode(12) == mav.MAV_RESULT_ACCEPTED
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        assert client.bridge.nav.alt_target_m is None
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1, 0, 80, 0,
+                           int(lat * 1e7), int(lon * 1e7), 90.0)
+        assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+        client.advance(40.0)
+        gpi = [m for m in client.advance(10.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert all(abs(m.relative_alt / 1000.0 - 90.0) < 3.0 for m in gpi), \
+            gpi[-1].relative_alt / 1000.0
     finally:
         client.close()
