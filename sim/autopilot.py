@@ -47,7 +47,12 @@ class AutopilotParams:
     pitch_kd_s: float = 0.10
     elevator_limit_rad: float = 0.40
     aileron_limit_rad: float = 0.40
+    #: ArduPlane's ``roll_limit_cd`` (parameter ROLL_LIMIT_DEG, default 45°): every roll demand
+    #: is clamped to it
     bank_limit_rad: float = math.radians(45.0)
+    #: ArduPlane's STALL_PREVENTION (default 1): the roll is also limited by the load factor
+    #: the smoothed airspeed allows over AIRSPEED_MIN (:func:`stall_roll_limit`)
+    stall_prevention: bool = True
     pitch_max_rad: float = math.radians(20.0)
     pitch_min_rad: float = math.radians(-20.0)
     throttle_trim: float = 0.45
@@ -67,6 +72,9 @@ class AutopilotParams:
     course_gain_per_s: float = 0.35
     loiter_radius_m: float = 60.0
     loiter_field_length_m: float = 25.0
+    #: ArduPlane's GUIDED_TIMEOUT (s, default 3): the forced roll, pitch and throttle are
+    #: flown this long after the last SET_ATTITUDE_TARGET; a fixed 3000 ms in firmware before
+    #: ArduPilot pull request 31032 made it a parameter (docs/ardupilot.md row: GUIDED_TIMEOUT)
     guided_timeout_s: float = 3.0
     #: ArduPlane's guided heading PID (``g2.guidedHeading``, parameters GUIDED_*): P of 5000
     #: centidegrees of roll per radian of heading error, I = D = FF = 0 by default
@@ -101,6 +109,8 @@ class InnerState:
     tecs_pitch_i: float = 0.0
     airspeed_filt_mps: float = 0.0
     accel_filt_mps2: float = 0.0
+    #: ArduPlane's ``smoothed_airspeed`` (0.8 old + 0.2 new each 0.1 s), for the roll limit
+    airspeed_smoothed_mps: float = 0.0
     initialised: bool = False
 
 
@@ -121,21 +131,47 @@ def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+#: ArduPlane's floor on the load-factor roll limit, and the limit at or below AIRSPEED_MIN
+STALL_ROLL_FLOOR_RAD = math.radians(25.0)
+#: ``smoothed_airspeed = 0.8·smoothed + 0.2·estimate``, applied here every 0.1 s
+AIRSPEED_SMOOTHING_KEEP = 0.8
+AIRSPEED_SMOOTHING_PERIOD_S = 0.1
+
+
+def stall_roll_limit(airspeed_smoothed_mps: float, params: AutopilotParams) -> float:
+    """The bank ArduPlane allows (radians, positive), as ``Plane::update_load_factor``:
+    ROLL_LIMIT_DEG; with STALL_PREVENTION also at most acos((AIRSPEED_MIN/V)²) but never
+    below 25°, and 25° when V ≤ AIRSPEED_MIN (V the smoothed airspeed, AIRSPEED_MIN at
+    least 1 m/s). docs/ardupilot.md row: the forced roll's limits."""
+    limit = params.bank_limit_rad
+    if not params.stall_prevention:
+        return limit
+    max_load_factor = airspeed_smoothed_mps / max(params.airspeed_min_mps, 1.0)
+    if max_load_factor <= 1.0:
+        return min(limit, STALL_ROLL_FLOOR_RAD)
+    return min(limit, max(math.acos(1.0 / (max_load_factor * max_load_factor)),
+                          STALL_ROLL_FLOOR_RAD))
+
+
 def inner_step(dt_s: float, x: InnerState, meas: Measurement, target: InnerTarget,
                params: AutopilotParams) -> tuple[InnerState, Controls]:
     """One inner-loop step; returns the new state and the control surface/throttle demands."""
     p = params
     v = max(meas.airspeed_mps, 1.0)
     if not x.initialised:
-        x = replace(x, airspeed_filt_mps=v, initialised=True,
+        x = replace(x, airspeed_filt_mps=v, airspeed_smoothed_mps=v, initialised=True,
                     throttle_i=0.0, tecs_pitch_i=meas.pitch_rad)
     # airspeed rate, first-order filtered derivative
     a = dt_s / (p.speed_filter_tc_s + dt_s)
     v_f = x.airspeed_filt_mps + a * (v - x.airspeed_filt_mps)
     accel = x.accel_filt_mps2 + a * ((v_f - x.airspeed_filt_mps) / dt_s - x.accel_filt_mps2)
 
-    # --- roll ---
-    roll_t = _clip(target.roll_rad, -p.bank_limit_rad, p.bank_limit_rad)
+    keep = AIRSPEED_SMOOTHING_KEEP ** (dt_s / AIRSPEED_SMOOTHING_PERIOD_S)
+    v_s = keep * x.airspeed_smoothed_mps + (1.0 - keep) * meas.airspeed_mps
+
+    # --- roll ---  (ROLL_LIMIT_DEG and, with STALL_PREVENTION, the load-factor limit)
+    roll_limit = stall_roll_limit(v_s, p)
+    roll_t = _clip(target.roll_rad, -roll_limit, roll_limit)
     # stall protection: the minimum airspeed grows with sqrt(load factor) in a turn
     n_load = 1.0 / max(math.cos(roll_t), 0.3)
     v_min = max(p.airspeed_min_mps, p.stall_airspeed_mps * 1.25 * math.sqrt(n_load))
@@ -176,7 +212,8 @@ def inner_step(dt_s: float, x: InnerState, meas: Measurement, target: InnerTarge
     elevator = _clip(-(p.pitch_kp * e_pitch + pitch_i) + p.pitch_kd_s * (meas.q_radps - q_turn),
                      -p.elevator_limit_rad, p.elevator_limit_rad)
     x_new = InnerState(roll_i=roll_i, pitch_i=pitch_i, throttle_i=thr_i, tecs_pitch_i=tp_i,
-                       airspeed_filt_mps=v_f, accel_filt_mps2=accel, initialised=True)
+                       airspeed_filt_mps=v_f, accel_filt_mps2=accel,
+                       airspeed_smoothed_mps=v_s, initialised=True)
     return x_new, Controls(elevator, aileron, throttle, pitch_t, roll_t)
 
 
@@ -258,6 +295,10 @@ class NavState:
     heading_target_rad: float | None = None
     heading_is_yaw: bool = False  # HEADING_TYPE_HEADING (1); else course over ground (0)
     heading_accel_limit_mps2: float = HEADING_ACCEL_FLOOR_MPS2
+    #: GUIDED_CHANGE_ALTITUDE's target (ArduPlane's ``guided_state.target_location`` altitude):
+    #: once set, GUIDED flies it instead of the guided point's altitude (a later DO_REPOSITION's
+    #: included) until a mode change clears it (docs/ardupilot.md row: GUIDED_CHANGE_ALTITUDE)
+    alt_target_m: float | None = None
 
 
 def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) -> InnerTarget:
@@ -274,7 +315,8 @@ def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) ->
         else:
             roll = loiter_roll(nav, x.guided_ne_m, x.loiter_radius_m, x.loiter_clockwise,
                                params)
-        return InnerTarget(roll, x.guided_alt_m, x.airspeed_target_mps, pitch, thr)
+        alt = x.guided_alt_m if x.alt_target_m is None else x.alt_target_m
+        return InnerTarget(roll, alt, x.airspeed_target_mps, pitch, thr)
     if x.mode in (PlaneMode.MANUAL, PlaneMode.FBWA):
         return InnerTarget(0.0, x.guided_alt_m, x.airspeed_target_mps)
     if x.mode == PlaneMode.CIRCLE:
@@ -296,5 +338,5 @@ def enter_mode(x: NavState, mode: PlaneMode, nav: NavInput) -> NavState:
                 PlaneMode.MANUAL):
         return replace(x, mode=mode, guided_ne_m=(nav.north_m, nav.east_m),
                        guided_alt_m=nav.alt_m, forced_roll_t_s=-1e9, forced_pitch_t_s=-1e9,
-                       forced_throttle_t_s=-1e9, heading_target_rad=None)
-    return replace(x, mode=mode, heading_target_rad=None)
+                       forced_throttle_t_s=-1e9, heading_target_rad=None, alt_target_m=None)
+    return replace(x, mode=mode, heading_target_rad=None, alt_target_m=None)

@@ -112,7 +112,8 @@ class Bridge:
         v = sc.vehicle
         self.params = ap.AutopilotParams(
             airspeed_cruise_mps=v.airspeed_cruise_mps, airspeed_min_mps=v.airspeed_min_mps,
-            airspeed_max_mps=v.airspeed_max_mps, bank_limit_rad=math.radians(v.bank_limit_deg),
+            airspeed_max_mps=v.airspeed_max_mps, bank_limit_rad=math.radians(v.ROLL_LIMIT_DEG),
+            stall_prevention=bool(v.STALL_PREVENTION),
             loiter_radius_m=v.loiter_radius_m)
         self.motor = motor_constants(model)
         self.fdm = JsbsimFdm(model, dt_s=1.0 / FDM_RATE_HZ, seed=sc.seed)
@@ -253,7 +254,9 @@ class Bridge:
         return True
 
     def change_altitude(self, alt_amsl_m: float) -> None:
-        self.nav = replace(self.nav, guided_alt_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
+        """GUIDED_CHANGE_ALTITUDE accepted: the target sticks until the next mode change and
+        overrides the altitude of a later DO_REPOSITION, as ArduPlane's."""
+        self.nav = replace(self.nav, alt_target_m=alt_amsl_m - self.scenario.start.ground_amsl_m)
 
     def change_heading(self, heading_rad: float | None, *, heading_is_yaw: bool = False,
                        accel_param3: float = 0.0) -> None:

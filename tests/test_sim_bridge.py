@@ -117,6 +117,9 @@ def test_mode_change_to_guided_is_acknowledged(client: Client) -> None:
 
 
 def test_roll_only_attitude_target_then_loiter_after_timeout(client: Client) -> None:
+    """docs/ardupilot.md row: GUIDED_TIMEOUT. The forced roll is flown for GUIDED_TIMEOUT
+    (3 s, its default) after the last SET_ATTITUDE_TARGET, then the loiter at the guided
+    point."""
     assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
     entry = _last(client.msgs, "LOCAL_POSITION_NED")
     alt0 = _last(client.msgs, "GLOBAL_POSITION_INT").relative_alt / 1000.0
@@ -518,3 +521,131 @@ def test_setpoint_age_is_measured_on_the_vehicle_clock(client: Client) -> None:
                                              0, 0, 0, 0)
     client.advance(0.1)
     assert client.bridge.setpoint_age_s == age
+
+
+@pytest.mark.parametrize(("vehicle", "expect"), [
+    ({"ROLL_LIMIT_DEG": 30.0}, "roll_limit"),
+    ({"airspeed_min_mps": 14.0}, "load_factor"),
+    ({"airspeed_min_mps": 14.0, "STALL_PREVENTION": 0}, "roll_limit"),
+])
+def test_forced_roll_is_limited_like_arduplane(vehicle: dict[str, Any], expect: str) -> None:
+    """docs/ardupilot.md row: the forced roll's limits. A forced roll of 45° streamed over
+    MAVLink at cruise (16 m/s): with ROLL_LIMIT_DEG 30 the aircraft banks 30°; with
+    AIRSPEED_MIN 14 and STALL_PREVENTION on, at acos((14/V)²) of its airspeed V (40.0° at
+    16 m/s), under the 45° of ROLL_LIMIT_DEG; with STALL_PREVENTION 0, 45°."""
+    sc = load_scenario("calm")
+    client = Client("calm", vehicle=replace(sc.vehicle, **vehicle))
+    try:
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        rolls, speeds = [], []
+        for k in range(150):  # 15 s at 10 Hz; the last 5 s are measured
+            client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK,
+                                                     _q_roll(math.radians(45.0)), 0, 0, 0, 0)
+            client.advance(0.1)
+            if k >= 100:
+                rolls.append(math.degrees(client.bridge.state.roll_rad))
+                speeds.append(client.bridge.state.airspeed_mps)
+        roll, v = sum(rolls) / len(rolls), sum(speeds) / len(speeds)
+        assert client.bridge.nav_target_source() == "forced"
+        assert 14.5 < v < 17.0, v
+        if expect == "load_factor":
+            limit = math.degrees(math.acos((14.0 / v) ** 2))
+            assert 30.0 < limit < 44.0, limit
+            assert roll == pytest.approx(limit, abs=1.5), (roll, limit)
+        else:
+            limit = client.bridge.scenario.vehicle.ROLL_LIMIT_DEG
+            assert roll == pytest.approx(limit, abs=1.5), (roll, limit)
+    finally:
+        client.close()
+
+
+def test_set_mode_without_the_custom_mode_flag_is_denied(client: Client) -> None:
+    """docs/ardupilot.md row: DO_SET_MODE. As ``GCS_MAVLINK::_set_mode_common``: without
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED a mode change is DENIED (was UNSUPPORTED here) and the
+    mode stays; the safety-switch form (base_mode DECODE_POSITION_SAFETY alone, custom 0/1)
+    is ACCEPTED and changes no mode; with the flag the custom mode is taken."""
+    cmd = mav.MAV_CMD_DO_SET_MODE
+    client.conn.mav.command_long_send(1, 1, cmd, 0, 0, 15, 0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_GUIDED_ENABLED, 15,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    client.conn.mav.set_mode_send(1, mav.MAV_MODE_FLAG_SAFETY_ARMED, 15)
+    assert client.ack(mav.MAVLINK_MSG_ID_SET_MODE) == mav.MAV_RESULT_DENIED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_DECODE_POSITION_SAFETY, 0,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_ACCEPTED
+    client.conn.mav.command_long_send(1, 1, cmd, 0, mav.MAV_MODE_FLAG_DECODE_POSITION_SAFETY, 2,
+                                      0, 0, 0, 0, 0)
+    assert client.ack(cmd) == mav.MAV_RESULT_DENIED
+    assert client.bridge.custom_mode == 12  # still LOITER
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.custom_mode == 15
+
+
+@pytest.mark.parametrize(("mode", "guided_flag"), [
+    (12, True), (15, True), (11, True), (10, True), (1, True), (5, False), (0, False)])
+def test_heartbeat_base_mode_as_arduplane(mode: int, guided_flag: bool) -> None:
+    """docs/ardupilot.md row: HEARTBEAT base_mode. As ``GCS_MAVLINK_Plane::base_mode``:
+    never AUTO_ENABLED; GUIDED_ENABLED in AUTO/RTL/LOITER/GUIDED/CIRCLE only; CUSTOM_MODE,
+    STABILIZE and MANUAL_INPUT (stick mixing on by default) set; SAFETY_ARMED as armed (the
+    SITL flies armed)."""
+    client = Client("calm")
+    try:
+        if mode != 12:
+            assert client.set_mode(mode) == mav.MAV_RESULT_ACCEPTED
+        msgs = client.advance(1.5)
+        hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1][-1]
+        assert hb.custom_mode == mode
+        expected = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+                    | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED
+                    | (mav.MAV_MODE_FLAG_GUIDED_ENABLED if guided_flag else 0))
+        assert hb.base_mode == expected, (bin(hb.base_mode), bin(expected))
+        assert not hb.base_mode & mav.MAV_MODE_FLAG_AUTO_ENABLED
+    finally:
+        client.close()
+
+
+def test_change_altitude_sticks_until_a_mode_change_over_a_later_reposition() -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_ALTITUDE. As ArduPlane's: the target of
+    GUIDED_CHANGE_ALTITUDE (``guided_state.target_location``) is flown by
+    ``ModeGuided::update_target_altitude`` instead of the guided point's altitude, so a later
+    DO_REPOSITION moves the loiter but not the altitude; a mode change (``Mode::enter``)
+    clears it, and the next DO_REPOSITION's altitude is flown."""
+    client = Client("calm")
+    try:
+        c = client.conn.mav
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        lat, lon = 55.4700 + 200 / 111_320, 10.3300
+        alt_cmd, repo = mav.MAV_CMD_GUIDED_CHANGE_ALTITUDE, mav.MAV_CMD_DO_REPOSITION
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, alt_cmd, 0, 0, 0, 0, 0,
+                           0, 0, 0, 120.0)
+        assert client.ack(alt_cmd) == mav.MAV_RESULT_ACCEPTED
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1, 0, 80, 0,
+                           int(lat * 1e7), int(lon * 1e7), 90.0)
+        assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+        client.advance(40.0)
+        gpi = [m for m in client.advance(10.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert all(abs(m.relative_alt / 1000.0 - 120.0) < 3.0 for m in gpi), \
+            gpi[-1].relative_alt / 1000.0
+        # the reposition did move the loiter: about 80 m around the new point
+        d = [math.hypot((m.lat * 1e-7 - lat) * 111_320,
+                        (m.lon * 1e-7 - lon) * 111_320 * math.cos(math.radians(lat)))
+             for m in gpi]
+        assert max(d) < 150.0
+        # a SET_MODE to GUIDED while in GUIDED is no mode change: the target stays
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        assert client.bridge.nav.alt_target_m is not None
+        # a mode change clears it; back in GUIDED the reposition's altitude is flown
+        assert client.set_mode(12) == mav.MAV_RESULT_ACCEPTED
+        assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        assert client.bridge.nav.alt_target_m is None
+        c.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, repo, 0, 0, -1, 0, 80, 0,
+                           int(lat * 1e7), int(lon * 1e7), 90.0)
+        assert client.ack(repo) == mav.MAV_RESULT_ACCEPTED
+        client.advance(40.0)
+        gpi = [m for m in client.advance(10.0) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert all(abs(m.relative_alt / 1000.0 - 90.0) < 3.0 for m in gpi), \
+            gpi[-1].relative_alt / 1000.0
+    finally:
+        client.close()
