@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from emplan_mav.core.energy.estimator import EstimatorParams
-from emplan_mav.shell import replay
+from emplan_mav.lab import replay
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 FLIGHT = (SHARED / "reference-data/energy-planning-paper/data/flightsw1/"
