@@ -20,10 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("emplan_mav.shell.daemon", "run the companion daemon against a vehicle"),
     "upload": ("emplan_mav.shell.control", "upload a mission to a running daemon"),
     "sitl": ("emplan_sim.cli", "start the JSBSim SITL bridge (an ArduPlane-like vehicle)"),
-    "sim": ("emplan_mav.shell.simrun", "fly a mission: SITL + daemon, with baselines and report"),
+    "sim": ("emplan_mav.lab.simrun", "fly a mission: SITL + daemon, with baselines and report"),
     "replay": ("emplan_mav.lab.replay", "run the energy estimator over a recorded flight"),
     "bench": ("emplan_mav.bench.cli", "run a benchmark and print figures against a baseline"),
-    "campaign": ("emplan_mav.shell.campaign", "run many simulated missions and tabulate them"),
+    "campaign": ("emplan_mav.lab.campaign", "run many simulated missions and tabulate them"),
 }
 
 

@@ -374,7 +374,7 @@ def test_endurance_flies_the_floor_from_the_start(policy: Policy) -> None:
 
 
 def test_endurance_gains_from_the_time_to_the_reserve() -> None:
-    from emplan_mav.shell.runreport import endurance_gains
+    from emplan_mav.lab.runreport import endurance_gains
 
     # 100 W against 95 W: the same energy lasts 100/95 as long, 3.16 min more per hour
     figs = {"mpc": {"first_stage_power_w": 95.5}, "static": {"first_stage_power_w": 100.0},

@@ -14,26 +14,60 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: what the pure core may never import
 FORBIDDEN_IN_CORE = ("asyncio", "socket", "time", "pymavlink", "emplan_mav.shell",
-                     "selectors", "threading", "subprocess", "emplan_sim")
+                     "emplan_mav.lab", "selectors", "threading", "subprocess", "emplan_sim")
 
 
 def _imports(path: Path) -> set[str]:
+    """Every module `path` imports: ``import``, ``from ... import`` (relative ones resolved
+    against the file's place under the repository) and ``importlib.import_module("...")``
+    with a literal name. Top-level and function-level imports alike."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    here = list(path.relative_to(REPO).parent.parts)
     out: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            base = here[:len(here) - node.level + 1] if node.level else []
+            module = ".".join([*base, *([node.module] if node.module else [])])
+            out.add(module)
+            out.update(f"{module}.{a.name}" for a in node.names)  # a name may be a module
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+              and node.func.attr == "import_module" and node.args
+              and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            out.add(node.args[0].value)
     return out
+
+
+def _under(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
 
 
 @pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "core").rglob("*.py")),
                          ids=lambda p: str(p.relative_to(REPO)))
 def test_core_is_pure(path: Path) -> None:
-    bad = {m for m in _imports(path)
-           if any(m == f or m.startswith(f + ".") for f in FORBIDDEN_IN_CORE)}
+    bad = {m for m in _imports(path) if _under(m, FORBIDDEN_IN_CORE)}
     assert not bad, f"{path} imports {sorted(bad)}; the core must stay free of I/O and clocks"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "shell").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_daemon_never_imports_the_lab(path: Path) -> None:
+    """The daemon's modules (`emplan_mav/shell/`) import nothing of the offline lab
+    (`emplan_mav/lab/`: sim, campaign, runreport, replay); the lab may use the daemon's."""
+    bad = {m for m in _imports(path) if _under(m, ("emplan_mav.lab",))}
+    assert not bad, f"{path} imports {sorted(bad)}; the daemon must not depend on the lab"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "sim").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_sitl_depends_on_the_core_at_most(path: Path) -> None:
+    """`sim/` (installed as `emplan_sim`, whatever that name) imports neither the daemon's
+    shell nor the lab: the files are parsed, the package name is not trusted."""
+    bad = {m for m in _imports(path) if _under(m, ("emplan_mav.shell", "emplan_mav.lab"))
+           or (_under(m, ("emplan_mav",)) and m != "emplan_mav"
+               and not _under(m, ("emplan_mav.core",)))}
+    assert not bad, f"{path} imports {sorted(bad)}; the SITL may import emplan_mav.core only"
 
 
 def test_no_print_in_library_code() -> None:

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from emplan_mav.core.mission.derived import summarize
-from emplan_mav.shell.campaign import configure, run_specs
+from emplan_mav.lab.campaign import configure, run_specs
+from emplan_mav.lab.runreport import FlightLogs, flight_figures, oracle_value
+from emplan_mav.lab.simrun import RunFolderError, claim_run_folder
 from emplan_mav.shell.missionfile import load_mission
-from emplan_mav.shell.runreport import FlightLogs, flight_figures, oracle_value
-from emplan_mav.shell.simrun import RunFolderError, claim_run_folder
 
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "agriculture-short.yaml"
@@ -112,7 +112,7 @@ def test_oracle_is_not_flattered_by_a_cut_flights_landing(tmp_path: Path) -> Non
 
 
 def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
-    from emplan_mav.shell.campaign import tabulate
+    from emplan_mav.lab.campaign import tabulate
 
     runs = [
         {"scenario": "x.yaml", "seed": 1, "crashed": False, "completed": True,
@@ -139,7 +139,7 @@ def test_campaign_table_counts_crashes_and_sets_infeasible_runs_apart() -> None:
 
 
 def test_campaign_table_gives_each_baseline_its_own_figures() -> None:
-    from emplan_mav.shell.campaign import tabulate
+    from emplan_mav.lab.campaign import tabulate
 
     def run(static: dict[str, Any], greedy: dict[str, Any] | None = None) -> dict[str, Any]:
         b = {"static": static} | ({} if greedy is None else {"greedy": greedy})
@@ -177,7 +177,7 @@ def _flown(scenario: str, seed: int, *, left_wh: float, ratio: float | None,
 def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
     """What every campaign's closing note needs: the planner's figures scenario by scenario,
     with how close each came to the reserve (negative: into it)."""
-    from emplan_mav.shell.campaign import tabulate
+    from emplan_mav.lab.campaign import tabulate
 
     t = tabulate([
         _flown("calm", 1, left_wh=6.4, ratio=0.46, completed=False),
@@ -200,7 +200,7 @@ def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
 
 def _part(folder: Path, runs: list[dict[str, Any]]) -> str:
     """A campaign folder as ``emplan-mav campaign`` leaves it."""
-    from emplan_mav.shell.campaign import tabulate
+    from emplan_mav.lab.campaign import tabulate
 
     folder.mkdir()
     (folder / "campaign.json").write_text(json.dumps({"table": tabulate(runs), "runs": runs}))
@@ -212,7 +212,7 @@ def test_a_campaign_flown_in_parts_tabulates_as_one(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """``--first-seed`` splits a campaign between machines or sessions; ``--tabulate`` gives
     the one table over its parts, flying nothing, and refuses parts that do not add up."""
-    from emplan_mav.shell.campaign import run, tabulate
+    from emplan_mav.lab.campaign import run, tabulate
 
     first = [_flown("calm", 1, left_wh=6.4, ratio=0.46), _flown("w8", 1, left_wh=4.5,
                                                                  ratio=1.1)]
@@ -249,8 +249,8 @@ def test_a_flown_campaign_is_rescored_against_the_pack_blind_oracle(
     """``--tabulate --oracle-pack F``: the oracle on the same flight power, planning on F of
     the label, is the oracle of the same flight on a pack with F / (true fraction) of its
     usable energy; at the true fraction it is the oracle itself."""
-    from emplan_mav.shell.campaign import run
-    from emplan_mav.shell.runreport import oracle
+    from emplan_mav.lab.campaign import run
+    from emplan_mav.lab.runreport import oracle
 
     mission = load_mission(MISSION)
     need_wh = summarize(mission).planned_duration_s * (FLIGHT_W + 8.0) / 3600.0
@@ -321,7 +321,7 @@ def test_an_interrupted_campaign_keeps_its_runs_and_resumes(
     import signal
     import time
 
-    from emplan_mav.shell import campaign
+    from emplan_mav.lab import campaign
 
     # as in a terminal (a shell starts background jobs, perhaps CI, with SIGINT ignored)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -401,7 +401,7 @@ def test_a_resumed_campaign_reads_a_damaged_journal_or_an_old_folder(
     resume is refused with the file and line, and the journal is left as it was. A
     campaign folder from before the journal (its runs in campaign.json, no table): resumed
     from those runs."""
-    from emplan_mav.shell import campaign
+    from emplan_mav.lab import campaign
 
     flown: list[tuple[str, int]] = []
 
@@ -499,7 +499,7 @@ def test_a_run_whose_worker_died_is_a_crash_in_the_table(tmp_path: Path) -> None
     start) becomes a crash record of that run; the campaign goes on and tabulates it."""
     from concurrent.futures import Future
 
-    from emplan_mav.shell.campaign import RunSpec, _outcome, tabulate
+    from emplan_mav.lab.campaign import RunSpec, _outcome, tabulate
 
     spec = RunSpec("m.yaml", "s.yaml", 7, 10.0, "", str(tmp_path / "s-seed7"))
     died: Future[dict[str, object]] = Future()
@@ -532,7 +532,7 @@ def test_a_run_whose_guidance_came_late_is_flagged(tmp_path: Path) -> None:
     """The SITL logs how old the state was that each roll setpoint came from. A daemon that
     fell behind (an overloaded machine at 10x) is flagged in the run and in the campaign
     table, so its figures are not taken for the planner's."""
-    from emplan_mav.shell.campaign import tabulate
+    from emplan_mav.lab.campaign import tabulate
 
     mission = load_mission(MISSION)
     reserve = mission.battery.reserve_wh
@@ -576,7 +576,7 @@ def test_a_measured_pack_is_declared_to_the_daemon_only(tmp_path: Path) -> None:
     """``--pack-measured``: the daemon's copy of the mission states the scenario's true
     capacity, off by the seed's draw and known to ±STD, and keeps the label's reserve in Wh;
     the draw is the seed's, so every policy and every rerun declares the same pack."""
-    from emplan_mav.shell.simrun import declared_mission
+    from emplan_mav.lab.simrun import declared_mission
 
     source = MISSION
     mission = load_mission(source)
@@ -605,7 +605,7 @@ def test_a_smart_battery_reports_the_same_measured_pack_and_the_mission_keeps_it
     """``--smart-battery``: the same seeded measurement as ``--pack-measured``, but the
     flight's scenario gets the gauge that reports it, and the daemon's mission keeps its
     label and reserve and only trusts the gauge to ±STD."""
-    from emplan_mav.shell.simrun import declared_mission
+    from emplan_mav.lab.simrun import declared_mission
     from emplan_sim.scenario import load_scenario
 
     mission = load_mission(MISSION)
@@ -634,7 +634,7 @@ def test_the_oracle_lands_at_what_the_landing_cost_and_surveys_at_the_survey_pow
     after it must not make the survey look cheap), and the landing, a stage that ends at a
     point, costs what it cost when flown (20 s at 15 W), not its planned duration at any
     mean power."""
-    from emplan_mav.shell.runreport import _true_flight_energy_j
+    from emplan_mav.lab.runreport import _true_flight_energy_j
 
     mission = load_mission(MISSION)
     survey_s, landing_s = summarize(mission).stage_durations_s

@@ -173,7 +173,7 @@ def test_scenario_is_strict() -> None:
 def test_a_malformed_scenario_file_is_refused_with_its_file_and_place(tmp_path: Path) -> None:
     """``emplan-mav sim`` refuses it before starting anything: the SITL's loader names the
     file, and the line (YAML) or the field (schema)."""
-    from emplan_mav.shell.simrun import flight_scenario
+    from emplan_mav.lab.simrun import flight_scenario
 
     broken = tmp_path / "broken.yaml"
     broken.write_text("seed: 1\nwind: {speed_mps: [\n")

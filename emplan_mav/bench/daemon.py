@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
-from emplan_mav.shell.simrun import free_udp_port, resolve_scenario
+from emplan_mav.lab.simrun import free_udp_port, resolve_scenario
 
 #: the example mission, relative to the repository root (run the bench from there)
 MISSION = Path("missions") / "agriculture.yaml"

@@ -4,7 +4,7 @@ The predictions' σ (``predicted_60s_std_j``, ``predicted_300s_std_j``) and the 
 slow component (``flight_slow_std_w``, docs/algorithm.md §1) are logged so that a flight's
 prediction NEES can be read from the log and the SITL's truth.
 
-Read by ``emplan-mav sim`` (``shell/runreport.py``) and ``emplan-mav replay``; columns
+Read by ``emplan-mav sim`` (``lab/runreport.py``) and ``emplan-mav replay``; columns
 ``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions.
 """
 

@@ -46,9 +46,9 @@ from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
     SMART_CAPACITY_STD_FRACTION_RANGE,
 )
+from emplan_mav.lab.runreport import FlightLogs, summarize_runs, write_report
 from emplan_mav.shell.config import GUIDANCE_MODES
 from emplan_mav.shell.missionfile import load_mission
-from emplan_mav.shell.runreport import FlightLogs, summarize_runs, write_report
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Scoring simulated flights from their logs: ``summary.json`` and ``report.md``.
 
-Inputs per flight (see :mod:`emplan_mav.shell.simrun`): ``truth.csv`` written by the SITL
+Inputs per flight (see :mod:`emplan_mav.lab.simrun`): ``truth.csv`` written by the SITL
 bridge (ground truth: position, true power, energy drawn, energy left in the pack) and
 ``run.csv`` written by the daemon (its estimates, predictions, plan and decisions).
 """

@@ -380,14 +380,14 @@ def pack_blind(runs: list[dict[str, Any]], mission_path: str,
     """Each run re-scored against the pack-blind oracle: clairvoyant on the flight's power,
     as the oracle is, but knowing of the pack only that it holds ``label_fraction`` of its
     label (e.g. 0.9, the default campaign's lowest pack), so it plans on that pack's usable
-    energy (:func:`~emplan_mav.shell.runreport.oracle`, ``usable_scale``). Adds
+    energy (:func:`~emplan_mav.lab.runreport.oracle`, ``usable_scale``). Adds
     ``pack_blind_oracle_value``, ``value_ratio_pack_blind`` (the flown value over it) and
     ``pack_blind_oracle_ratio`` (it over the oracle: what knowing the pack is worth to the
     oracle). Reads each run's folder (its ``scenario.yaml`` for the true capacity, and the
     planner's logs); refuses, naming it, a run of another mission or a folder it cannot read.
     """
+    from emplan_mav.lab.runreport import FlightLogs, oracle
     from emplan_mav.shell.missionfile import load_mission
-    from emplan_mav.shell.runreport import FlightLogs, oracle
     from emplan_sim.scenario import ScenarioError, load_scenario
 
     mission = load_mission(mission_path)
