@@ -613,3 +613,19 @@ def test_minimum_energy_plan_ignores_the_change_penalty() -> None:
     p = plan(prob)
     assert p.status is PlanStatus.INFEASIBLE_MIN_PLAN
     np.testing.assert_array_equal(p.qos[:, 0], np.full(n, 2.0))
+
+
+def test_the_solver_cache_belongs_to_its_engine_not_to_the_module() -> None:
+    """No PlanCache at module level in mpc.py (the solve runs in a worker thread: a shared
+    cache would be touched by two threads); each MissionEngine solves with its own."""
+    from pathlib import Path
+
+    from emplan_mav.core.engine import MissionEngine
+    from emplan_mav.shell.missionfile import load_mission
+
+    assert not [k for k, v in vars(mpc).items() if isinstance(v, PlanCache)]
+    mission = load_mission(Path(__file__).resolve().parents[1] / "missions"
+                           / "agriculture-short.yaml")
+    a, b = MissionEngine(mission), MissionEngine(mission)
+    assert isinstance(a.plan_cache, PlanCache)
+    assert a.plan_cache is not b.plan_cache

@@ -114,3 +114,17 @@ def test_mypy_strict_clean() -> None:
     r = subprocess.run([_tool("mypy"), "--strict", "emplan_mav"], cwd=REPO,
                        capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_daemon_reads_wall_clocks_only_through_the_clocks_it_is_given() -> None:
+    """`Daemon` takes its wall clocks as arguments (`monotonic`, `perf_counter`,
+    `unix_time`); daemon.py calls none of `time.monotonic/perf_counter/time` itself (a
+    default argument names the function, it does not call it)."""
+    path = REPO / "emplan_mav" / "shell" / "daemon.py"
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    calls = [f"{path.name}:{node.lineno} time.{node.func.attr}()" for node in ast.walk(tree)
+             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+             and isinstance(node.func.value, ast.Name) and node.func.value.id == "time"
+             and node.func.attr in ("monotonic", "perf_counter", "time", "monotonic_ns",
+                                    "perf_counter_ns", "time_ns")]
+    assert not calls, calls

@@ -43,7 +43,7 @@ from emplan_mav.core.mission.model import (
     StageSpec,
     TunableSpec,
 )
-from emplan_mav.core.planner.mpc import plan
+from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
     PlanMode,
@@ -358,6 +358,9 @@ class MissionEngine:
             raise ValueError(f"unknown policy {policy!r} (expected one of {POLICIES})")
         self.policy: Policy = policy
         self._plan: Plan | None = None
+        #: the solver's structures and convex covers, this engine's own: its solves run one
+        #: at a time (a worker thread's, or the loop's greedy step), never two engines' at once
+        self.plan_cache = PlanCache()
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
@@ -729,7 +732,7 @@ class MissionEngine:
             usable_energy_j=m.battery.reserve_j + share, reserve_j=m.battery.reserve_j,
             z_alpha=0.0, power_tables=full.power_tables, change_penalty=0.0,
             qos_now=full.qos_now, tee_now=tee_now, time_limit_s=m.planner.time_limit_s)
-        p = plan(short)
+        p = plan(short, self.plan_cache)
         for j, name in enumerate(self.qos_names):
             self._qos[name] = float(p.qos[0, j])
         return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
@@ -945,8 +948,9 @@ class MissionEngine:
         return self._usable_bounds(t_s)[0][0]
 
     def solve(self, problem: PlanningProblem) -> Plan:
-        """Pure; safe to run in a worker thread (one solve at a time per engine)."""
-        return plan(problem)
+        """Pure but for the engine's own :attr:`plan_cache`; safe to run in a worker thread
+        (one solve at a time per engine)."""
+        return plan(problem, self.plan_cache)
 
     def apply_plan(self, t_s: float, plan_: Plan | None) -> list[Event]:
         """Adopt ``plan_``; ``None`` means the solve was late or failed."""

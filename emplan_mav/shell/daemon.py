@@ -473,8 +473,17 @@ class Daemon:
     """The asyncio shell around one :class:`MissionEngine`."""
 
     def __init__(self, cfg: DaemonConfig, mission: Mission, mission_text: str, *,
-                 notifier: Notifier | None = None) -> None:
+                 notifier: Notifier | None = None,
+                 monotonic: Callable[[], float] = time.monotonic,
+                 perf_counter: Callable[[], float] = time.perf_counter,
+                 unix_time: Callable[[], float] = time.time) -> None:
+        """``monotonic`` (link silence, the stop's wait, the watchdog), ``perf_counter``
+        (setpoint latency) and ``unix_time`` (UTC stamps) are the daemon's only wall clocks,
+        injected; every schedule is on vehicle time (:class:`VehicleTimer`)."""
         self.cfg = cfg
+        self._monotonic = monotonic
+        self._perf_counter = perf_counter
+        self._unix_time = unix_time
         self.mission = mission
         self.mission_text = mission_text
         self.engine = MissionEngine(mission, policy=cfg.policy)
@@ -714,7 +723,7 @@ class Daemon:
         (why and when the flight ended, written once: the first end is the end)."""
         src = self.cfg.state_dir / CHECKPOINT_NAME
         flights = self.cfg.state_dir / FLIGHTS_DIR
-        name = flight_id or _new_flight_id(flights)
+        name = flight_id or _new_flight_id(flights, self._unix_time())
         dest = flights / name
         try:
             dest.mkdir(parents=True, exist_ok=True)
@@ -722,7 +731,8 @@ class Daemon:
             if not end.exists():
                 _atomic_write(end, (json.dumps({
                     "reason": reason, "mission": self.mission.name,
-                    "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                time.gmtime(self._unix_time())),
                     "vehicle_t_s": self.clock.t_s}, sort_keys=True) + "\n").encode())
             if src.exists():
                 os.replace(src, dest / CHECKPOINT_NAME)
@@ -778,7 +788,7 @@ class Daemon:
         return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                 "mission": self.mission.name,
                 "mission_sha256": mission_digest(self.mission_text),
-                "t_s": self.clock.t_s, "wall_unix_s": time.time(),
+                "t_s": self.clock.t_s, "wall_unix_s": self._unix_time(),
                 "flight_id": self.flight_id, "engine": self.engine.checkpoint()}
 
     async def write_checkpoint(self) -> None:
@@ -887,8 +897,8 @@ class Daemon:
         await self._stop.wait()
         self._stopping = True
         if self.release_heading():
-            deadline = time.monotonic() + RELEASE_WAIT_S
-            while self.commands.pending(CMD_DO_REPOSITION) and time.monotonic() < deadline:
+            deadline = self._monotonic() + RELEASE_WAIT_S
+            while self.commands.pending(CMD_DO_REPOSITION) and self._monotonic() < deadline:
                 await asyncio.sleep(0.05)
             log.info("heading target released: loitering at the guided point",
                      extra={"acknowledged": not self.commands.pending(CMD_DO_REPOSITION)})
@@ -912,7 +922,7 @@ class Daemon:
         n = 0
         while True:
             data = await self.link.recv()
-            wall = time.perf_counter()
+            wall = self._perf_counter()
             try:
                 woke = self.on_datagram(data, wall)
             except Exception:  # a bug must not take the link down
@@ -939,7 +949,7 @@ class Daemon:
             t = self.decoder.clock.t_s
             if not self.decided and t is not None and self._last_hb is not None:
                 hb = self._last_hb  # the vehicle heard: its boot, armed state, in the air
-                self.decide(t, hb.armed, hb.system_status, time.time())
+                self.decide(t, hb.armed, hb.system_status, self._unix_time())
             if t is not None and self.decoder.is_autopilot(msg):
                 slow = self.rates.count(msg.msg_id, t)
                 if slow:
@@ -1012,7 +1022,7 @@ class Daemon:
         assert self.link is not None
         self.link.accept_sender()
         first = self.mode is None
-        restored = self.monitor.heartbeat(time.monotonic())
+        restored = self.monitor.heartbeat(self._monotonic())
         prev_mode, self.mode = self.mode, hb.custom_mode
         prev_armed, self.armed = self.armed, hb.armed
         self._last_hb = hb
@@ -1098,7 +1108,8 @@ class Daemon:
         for ev in events:
             if isinstance(ev, MissionStarted):
                 if self.flight_id is None:
-                    self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR)
+                    self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR,
+                                                    self._unix_time())
                 log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
                                                    "flight_id": self.flight_id})
                 self.statustext(f"mission {ev.mission} started")
@@ -1280,7 +1291,7 @@ class Daemon:
                     lateral_accel_mps2=cmd.lateral_accel_limit_mps2))
                 self._sent_course = (cmd.course_rad, t_s)
         self.setpoints += 1
-        self.latency_ms.append((time.perf_counter() - self._nav_wall_s) * 1e3)
+        self.latency_ms.append((self._perf_counter() - self._nav_wall_s) * 1e3)
         self._last_cmd = cmd
         if self._sent_speed is None or abs(cmd.airspeed_mps - self._sent_speed) > 0.1:
             self._sent_speed = cmd.airspeed_mps
@@ -1424,7 +1435,7 @@ class Daemon:
         last_wd = 0.0
         while True:
             await asyncio.sleep(interval)
-            now = time.monotonic()
+            now = self._monotonic()
             lost = self.monitor.poll(now)
             if lost is not None:
                 self.link_up = False
@@ -1532,9 +1543,9 @@ def _flight_id(body: dict[str, Any]) -> str | None:
     return None
 
 
-def _new_flight_id(flights: Path) -> str:
-    """The UTC time now, made unique among the flights already in the history."""
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+def _new_flight_id(flights: Path, unix_s: float) -> str:
+    """The UTC time ``unix_s``, made unique among the flights already in the history."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(unix_s))
     name, n = stamp, 1
     while (flights / name).exists():
         n += 1

@@ -103,9 +103,6 @@ class PlanCache:
         return c
 
 
-DEFAULT_CACHE = PlanCache()
-
-
 @dataclass(frozen=True, slots=True)
 class _Assembled:
     n: int
@@ -521,7 +518,7 @@ def evaluate_plan(problem: PlanningProblem, qos: FloatArray, tee: FloatArray, *,
                   covers: tuple[ConvexCover, ...] | None = None,
                   cache: PlanCache | None = None) -> tuple[FloatArray, FloatArray, float, float]:
     """(energy_j, cumulative_j, margin_j, cover_excess_j) of a plan under ``problem``."""
-    cache = DEFAULT_CACHE if cache is None else cache
+    cache = PlanCache() if cache is None else cache
     cols = problem.table_columns()
     if covers is None:
         covers = _setup(problem, cache).covers
@@ -633,8 +630,11 @@ def _fix_integers(problem: PlanningProblem, levels: FloatArray, lo: FloatArray,
 
 
 def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
-    """Plan QoS and TEE parameters for the rest of the mission (see the module docstring)."""
-    cache = DEFAULT_CACHE if cache is None else cache
+    """Plan QoS and TEE parameters for the rest of the mission (see the module docstring).
+
+    ``cache``: the caller's own (a :class:`MissionEngine` holds one; there is no module-wide
+    cache to share between threads); None plans with a fresh one, reusing nothing."""
+    cache = PlanCache() if cache is None else cache
     st = _setup(problem, cache)
     qv = problem.qos
     if problem.mode is PlanMode.MAX_ENDURANCE:
