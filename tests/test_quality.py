@@ -128,3 +128,26 @@ def test_the_daemon_reads_wall_clocks_only_through_the_clocks_it_is_given() -> N
              and node.func.attr in ("monotonic", "perf_counter", "time", "monotonic_ns",
                                     "perf_counter_ns", "time_ns")]
     assert not calls, calls
+
+
+def test_policies_are_one_table_and_no_policy_name_is_compared_elsewhere() -> None:
+    """core/policies.py has one row per policy name, keyed by it; outside it, no module of
+    emplan_mav compares anything with a policy's name (``policy == "greedy"``,
+    ``policy in ("mpc", "greedy")``): what a policy does is a field of its row."""
+    from emplan_mav.core.policies import POLICIES, POLICY_RULES
+
+    assert tuple(POLICY_RULES) == POLICIES
+    assert all(rule.name == name for name, rule in POLICY_RULES.items())
+    names = set(POLICIES)
+    offenders = []
+    for path in sorted((REPO / "emplan_mav").rglob("*.py")):
+        if path.name == "policies.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.Compare):
+                continue
+            for side in (node.left, *node.comparators):
+                consts = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
+                if any(isinstance(c, ast.Constant) and c.value in names for c in consts):
+                    offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders

@@ -53,6 +53,14 @@ from emplan_mav.core.planner.problem import (
     TeeVariables,
     z_for_confidence,
 )
+from emplan_mav.core.policies import (
+    PRODUCT,
+    Planning,
+    Policy,
+    PolicyRule,
+    Settings,
+    policy_rule,
+)
 from emplan_mav.core.records import (
     AirDataRecord,
     AttitudeRecord,
@@ -217,15 +225,6 @@ class _Nav:
     alt_rel_m: float
 
 
-Policy = Literal["mpc", "static", "greedy", "floor"]
-#: ``mpc``: the robust MPC over the rest of the mission (the product);
-#: ``static``: maximum QoS and nominal path, no planning (today's state of practice);
-#: ``greedy``: the draft paper's scheme, QoS by a short-horizon MPC on a proportional
-#: share of the energy, path parameters stepped by a drain-time check (a baseline);
-#: ``floor``: every QoS at the mission's minimum value and every path parameter at its
-#: least-power bound from the start, no planning: the endurance bound the power tables
-#: allow (a yardstick for ``max_endurance``).
-POLICIES: tuple[str, ...] = ("mpc", "static", "greedy", "floor")
 #: the greedy baseline's MPC horizon (the draft planned QoS over 6 s)
 GREEDY_HORIZON_S = 6.0
 #: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
@@ -353,9 +352,9 @@ class _GapDraw:
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
-    def __init__(self, mission: Mission, *, policy: Policy = "mpc") -> None:
-        if policy not in POLICIES:
-            raise ValueError(f"unknown policy {policy!r} (expected one of {POLICIES})")
+    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT) -> None:
+        #: what the policy does, from the one table (core/policies.py)
+        self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
         self._plan: Plan | None = None
         #: the solver's structures and convex covers, this engine's own: its solves run one
@@ -657,7 +656,7 @@ class MissionEngine:
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
-        return (self.policy in ("mpc", "greedy") and self.active and not self.complete
+        return (self.rule.planning is not Planning.NONE and self.active and not self.complete
                 and t_s >= self._next_plan_t_s and self.estimator_ready(t_s))
 
     def estimator_ready(self, t_s: float) -> bool:
@@ -678,12 +677,14 @@ class MissionEngine:
         anyway): every QoS at the minimum value, tunables at their least-power bound.
         """
         m = self.mission
-        if self.policy == "static":
+        settings = self.rule.settings
+        if settings is Settings.MAXIMUM:
             for name in self.qos_names:
                 self._qos[name] = m.bound(stage, name).max
             return
-        if not (self.policy == "floor" or (self.policy == "mpc" and self._plan is None
-                                           and m.objective.mode is PlannerMode.MAX_ENDURANCE)):
+        if not (settings is Settings.FLOOR or (
+                settings is Settings.FLOOR_UNTIL_PLANNED_FOR_ENDURANCE and self._plan is None
+                and m.objective.mode is PlannerMode.MAX_ENDURANCE)):
             return
         for name in self.qos_names:
             b = m.bound(stage, name)
@@ -696,7 +697,7 @@ class MissionEngine:
                 self._tee_target[name] = b.min if t.energy_w_per_unit > 0 else b.max
 
     def greedy_step(self, t_s: float) -> list[Event]:
-        """The greedy baseline's planning step (the draft's scheme, see ``POLICIES``)."""
+        """The greedy baseline's planning step (the draft's scheme, see core/policies.py)."""
         m = self.mission
         self._next_plan_t_s = t_s + m.planner.period_s
         remaining = sum(d for _, d in self._remaining_stage_times_s(t_s))
@@ -995,7 +996,7 @@ class MissionEngine:
         when the battery will not last (docs/algorithm.md §4).
         """
         prob = self._problem
-        if (prob is None or self.policy != "mpc" or self.complete
+        if (prob is None or not self.rule.follows_plan or self.complete
                 or self.stage_index >= len(self.mission.stages) - 1
                 or len(self._problem_stage_of) != plan_.n_steps):
             return []
@@ -1030,7 +1031,7 @@ class MissionEngine:
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
         p = self._plan
-        if p is None or self.policy != "mpc":
+        if p is None or not self.rule.follows_plan:
             return
         k = min(int(np.searchsorted(self._plan_edges_s, t_s - self._plan_t0_s, side="right")),
                 p.n_steps - 1)

@@ -386,6 +386,7 @@ def pack_blind(runs: list[dict[str, Any]], mission_path: str,
     oracle). Reads each run's folder (its ``scenario.yaml`` for the true capacity, and the
     planner's logs); refuses, naming it, a run of another mission or a folder it cannot read.
     """
+    from emplan_mav.core.policies import PRODUCT
     from emplan_mav.lab.runreport import FlightLogs, oracle
     from emplan_mav.shell.missionfile import load_mission
     from emplan_sim.scenario import ScenarioError, load_scenario
@@ -403,7 +404,7 @@ def pack_blind(runs: list[dict[str, Any]], mission_path: str,
                              "the mission it flew with --mission")
         try:
             true_fraction = load_scenario(folder / "scenario.yaml").battery.capacity_factor
-            o = oracle(mission, FlightLogs("mpc", folder / "mpc", 0, 0),
+            o = oracle(mission, FlightLogs(PRODUCT, folder / PRODUCT, 0, 0),
                        usable_scale=label_fraction / true_fraction)
         except (OSError, ScenarioError, KeyError, ValueError) as exc:
             raise SystemExit(f"emplan-mav campaign --oracle-pack: {folder}: cannot re-score "

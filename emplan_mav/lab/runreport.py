@@ -22,6 +22,7 @@ from emplan_mav.core.mission.derived import summarize
 from emplan_mav.core.mission.model import Mission, PlannerMode
 from emplan_mav.core.planner.mpc import plan_oracle
 from emplan_mav.core.planner.problem import PlanningProblem, PlanStatus
+from emplan_mav.core.policies import PRODUCT
 from emplan_mav.core.records import NavRecord
 
 #: cross-track error is reported after the aircraft had this long to join the path
@@ -337,7 +338,7 @@ def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
 
 def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any]:
     figures = {f.policy: flight_figures(mission, f) for f in flights}
-    main = figures.get("mpc", {})
+    main = figures.get(PRODUCT, {})
     o = oracle(mission, flights[0]) if flights else None
     best = None if o is None else o.value
     out: dict[str, Any] = dict(main)
@@ -345,7 +346,7 @@ def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any
     out["oracle_completes"] = None if o is None else o.completes
     value = main.get("mission_value")
     out["value_ratio"] = (value / best if value is not None and best else None)
-    out["baselines"] = {k: v for k, v in figures.items() if k != "mpc"}
+    out["baselines"] = {k: v for k, v in figures.items() if k != PRODUCT}
     for v in out["baselines"].values():
         if v.get("mission_value") is not None and best:
             v["value_ratio"] = v["mission_value"] / best
@@ -371,7 +372,7 @@ def endurance_gains(figures: dict[str, dict[str, Any]]) -> dict[str, float | Non
         p0 = figures.get("static", {}).get("first_stage_power_w")
         return None if not p or not p0 else 60.0 * (p0 / p - 1.0)
 
-    mpc, bound = gain("mpc"), gain("floor")
+    mpc, bound = gain(PRODUCT), gain("floor")
     return {"gain_min_per_h": mpc, "bound_gain_min_per_h": bound,
             "fraction_of_bound": (mpc / bound if mpc is not None and bound else None)}
 

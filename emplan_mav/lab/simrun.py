@@ -46,6 +46,7 @@ from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
     SMART_CAPACITY_STD_FRACTION_RANGE,
 )
+from emplan_mav.core.policies import BASELINES, PRODUCT
 from emplan_mav.lab.runreport import FlightLogs, summarize_runs, write_report
 from emplan_mav.shell.config import GUIDANCE_MODES
 from emplan_mav.shell.missionfile import load_mission
@@ -54,7 +55,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_MISSION = Path("missions") / "agriculture.yaml"
 DEFAULT_SCENARIO = "default"
-POLICIES = ("mpc", "static", "greedy", "floor")
 #: a speed-up at which the daemon keeps up with the telemetry on a 2-core machine
 DEFAULT_SPEEDUP = 10.0  # the paced mode's, and the lockstep's pace while the daemon is silent
 #: wall-clock allowance per simulated second at the requested speed-up, plus start-up
@@ -437,11 +437,11 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
             return 2
     baselines = [b for b in args.baselines.split(",") if b]
     for b in baselines:
-        if b not in POLICIES[1:]:
+        if b not in BASELINES:
             sys.stderr.write(f"error: unknown baseline {b!r} (expected one of "
-                             f"{', '.join(POLICIES[1:])})\n")
+                             f"{', '.join(BASELINES)})\n")
             return 2
-    policies = ["mpc", *baselines]
+    policies = [PRODUCT, *baselines]
     jobs = flight_jobs(args.jobs, args.speedup, len(policies))
     sys.stderr.write(f"emplan-mav sim: flying {mission.name} with {', '.join(policies)} "
                      f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated, "

@@ -29,10 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
-from emplan_mav.core.engine import POLICIES, Policy
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.mission.model import PublishSpec
 from emplan_mav.core.mission.parse import _Node, _publish, compose_yaml
+from emplan_mav.core.policies import POLICIES, Policy
 from emplan_mav.shell.link.transport import LinkError, parse_url
 
 MAX_CONFIG_BYTES = 64 * 1024

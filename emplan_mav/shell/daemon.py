@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from emplan_mav.core.engine import (
+    MAX_PLAN_FAILURES,
     BatteryMonitorStuck,
     Event,
     GuidanceCommand,
@@ -84,6 +85,7 @@ from emplan_mav.core.lifecycle import (
 )
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.planner.problem import Plan, PlanningProblem
+from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
     AirDataRecord,
     AttitudeRecord,
@@ -543,6 +545,8 @@ class Daemon:
         self._reboot_unjudged = False
         self.measured_power_w: float | None = None
         self.run_log: RunLog | None = None
+        self._on_record = self._record_handlers()
+        self._on_event = self._event_handlers()
 
     # -------------------------------------------------------------- construction helpers
 
@@ -958,64 +962,103 @@ class Daemon:
         return woke
 
     def _dispatch(self, item: object, wall_s: float) -> bool:
-        e = self.engine
-        if isinstance(item, NavRecord):
-            self._nav_wall_s = wall_s
-            self._events(e.on_nav(item))
-            return self.nav_clock.advance(item.t_s)
-        if isinstance(item, AttitudeRecord):
-            e.on_attitude(item)
-        elif isinstance(item, BatteryRecord):
-            self.measured_power_w = item.power_w
-            self._events(e.on_battery(item))
-        elif isinstance(item, SmartBatteryRecord):
-            self._pack_info_seen = True
-            self._events(e.on_smart_battery(item))
-        elif isinstance(item, AirDataRecord):
-            e.on_air(item)
-        elif isinstance(item, WindRecord):
-            e.on_wind(item)
-        elif isinstance(item, HeartbeatRecord):
-            if (item.system_id == self.vehicle_system_id
-                    and item.component_id == MAV_COMP_ID_AUTOPILOT1):
-                self._vehicle_heartbeat(item)
-        elif isinstance(item, CommandAck):
-            self.commands.on_ack(item)
-            if (item.command == CMD_REQUEST_MESSAGE and item.refused
-                    and not self._pack_info_refused):
-                # it has no gauge to ask ("not now" and "in progress" are asked again)
-                self._pack_info_refused = True
-                log.warning("the vehicle has no smart battery report: the plan keeps the "
-                            "label's capacity", extra={"result": item.result})
-                self.statustext("no smart battery report: planning on the label",
-                                SEV_WARNING)
-        elif isinstance(item, ParamValue):
-            for r in self.publisher.on_param_value(item):
-                self._sink_report(r)
-        elif isinstance(item, MessageInterval):
-            log.debug("message interval", extra={"msg_id": item.msg_id,
-                                                 "rate_hz": item.rate_hz})
-        elif isinstance(item, StatusText):
-            log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
-                                            "component_id": item.component_id})
-        elif isinstance(item, TimesyncRequest):
-            self._timesync_due.append(item.ts1_ns)
-            self._timesync_asked.set()
-        elif isinstance(item, VehicleRebooted):
-            log.warning("vehicle rebooted", extra={"t_s": item.t_s,
-                                                   "previous_t_s": item.previous_t_s})
-            self._earlier_boots_s += item.previous_t_s
-            self.clock.reset(item.t_s)
-            self.nav_clock.reset(item.t_s)
-            self.rates.restart(item.t_s)
-            # a rebooted autopilot is back at its default stream intervals: ask again, with
-            # a fresh budget of re-requests for the new boot
-            self._rate_requests = 0
-            self._pack_info_requests = 0
-            self._pack_info_seen = self._pack_info_refused = False
-            self._reboot_unjudged = self.decided
-            if self.link is not None:
-                self.request_streams()
+        """Hand a decoded record to its handler in :meth:`_record_handlers` (by its type);
+        True when it woke a vehicle-time waiter. A record of no known type is ignored."""
+        handler = self._on_record.get(type(item))
+        return False if handler is None else handler(item, wall_s)
+
+    def _record_handlers(self) -> dict[type, Callable[[Any, float], bool]]:
+        """Record type → handler(record, wall_s) -> woke."""
+        return {
+            NavRecord: self._on_nav, AttitudeRecord: self._on_attitude,
+            BatteryRecord: self._on_battery, SmartBatteryRecord: self._on_smart_battery,
+            AirDataRecord: self._on_air, WindRecord: self._on_wind,
+            HeartbeatRecord: self._on_heartbeat, CommandAck: self._on_command_ack,
+            ParamValue: self._on_param_value, MessageInterval: self._on_message_interval,
+            StatusText: self._on_status_text, TimesyncRequest: self._on_timesync_request,
+            VehicleRebooted: self._on_vehicle_rebooted,
+        }
+
+    def _on_nav(self, item: NavRecord, wall_s: float) -> bool:
+        self._nav_wall_s = wall_s
+        self._events(self.engine.on_nav(item))
+        return self.nav_clock.advance(item.t_s)
+
+    def _on_attitude(self, item: AttitudeRecord, _wall_s: float) -> bool:
+        self.engine.on_attitude(item)
+        return False
+
+    def _on_battery(self, item: BatteryRecord, _wall_s: float) -> bool:
+        self.measured_power_w = item.power_w
+        self._events(self.engine.on_battery(item))
+        return False
+
+    def _on_smart_battery(self, item: SmartBatteryRecord, _wall_s: float) -> bool:
+        self._pack_info_seen = True
+        self._events(self.engine.on_smart_battery(item))
+        return False
+
+    def _on_air(self, item: AirDataRecord, _wall_s: float) -> bool:
+        self.engine.on_air(item)
+        return False
+
+    def _on_wind(self, item: WindRecord, _wall_s: float) -> bool:
+        self.engine.on_wind(item)
+        return False
+
+    def _on_heartbeat(self, item: HeartbeatRecord, _wall_s: float) -> bool:
+        if (item.system_id == self.vehicle_system_id
+                and item.component_id == MAV_COMP_ID_AUTOPILOT1):
+            self._vehicle_heartbeat(item)
+        return False
+
+    def _on_command_ack(self, item: CommandAck, _wall_s: float) -> bool:
+        self.commands.on_ack(item)
+        if (item.command == CMD_REQUEST_MESSAGE and item.refused
+                and not self._pack_info_refused):
+            # it has no gauge to ask ("not now" and "in progress" are asked again)
+            self._pack_info_refused = True
+            log.warning("the vehicle has no smart battery report: the plan keeps the "
+                        "label's capacity", extra={"result": item.result})
+            self.statustext("no smart battery report: planning on the label",
+                            SEV_WARNING)
+        return False
+
+    def _on_param_value(self, item: ParamValue, _wall_s: float) -> bool:
+        for r in self.publisher.on_param_value(item):
+            self._sink_report(r)
+        return False
+
+    def _on_message_interval(self, item: MessageInterval, _wall_s: float) -> bool:
+        log.debug("message interval", extra={"msg_id": item.msg_id,
+                                             "rate_hz": item.rate_hz})
+        return False
+
+    def _on_status_text(self, item: StatusText, _wall_s: float) -> bool:
+        log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
+                                        "component_id": item.component_id})
+        return False
+
+    def _on_timesync_request(self, item: TimesyncRequest, _wall_s: float) -> bool:
+        self._timesync_due.append(item.ts1_ns)
+        self._timesync_asked.set()
+        return False
+
+    def _on_vehicle_rebooted(self, item: VehicleRebooted, _wall_s: float) -> bool:
+        log.warning("vehicle rebooted", extra={"t_s": item.t_s,
+                                               "previous_t_s": item.previous_t_s})
+        self._earlier_boots_s += item.previous_t_s
+        self.clock.reset(item.t_s)
+        self.nav_clock.reset(item.t_s)
+        self.rates.restart(item.t_s)
+        # a rebooted autopilot is back at its default stream intervals: ask again, with
+        # a fresh budget of re-requests for the new boot
+        self._rate_requests = 0
+        self._pack_info_requests = 0
+        self._pack_info_seen = self._pack_info_refused = False
+        self._reboot_unjudged = self.decided
+        if self.link is not None:
+            self.request_streams()
         return False
 
     def _vehicle_heartbeat(self, hb: HeartbeatRecord) -> None:
@@ -1105,78 +1148,99 @@ class Daemon:
     # -------------------------------------------------------------- events and QoS
 
     def _events(self, events: list[Event]) -> None:
+        """Hand each engine event to its handler in :meth:`_event_handlers` (by its type);
+        then publish the QoS, which events may have changed."""
         for ev in events:
-            if isinstance(ev, MissionStarted):
-                if self.flight_id is None:
-                    self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR,
-                                                    self._unix_time())
-                log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
-                                                   "flight_id": self.flight_id})
-                self.statustext(f"mission {ev.mission} started")
-                self.notifier.status(f"flying {ev.mission}")
-            elif isinstance(ev, StageChanged):
-                log.info("stage changed", extra={"previous": ev.previous,
-                                                 "stage": ev.current, "t_s": ev.t_s})
-                self.statustext(f"stage {ev.previous} -> {ev.current}")
-                self.checkpoint_now()
-                if self._guided:
-                    self.send_guided_point()
-            elif isinstance(ev, MissionComplete):
-                log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
-                self.statustext(f"mission {ev.mission} complete")
-                if self.run_log is not None:
-                    self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
-                # the mission's record goes to the history now; a checkpoint of the complete
-                # state stays behind, so that a restart on this boot, in the air, does not
-                # fly the mission again (the flight ends at the disarm or a reboot)
-                self.checkpoint_now()
-                self._archive(self.flight_id, "mission complete")
-                self.checkpoint_now()
-                self._end_action()
-                if self.cfg.exit_on_complete:
-                    self.stop()
-            elif isinstance(ev, PlanInfeasible):
-                log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
-                                                      "t_s": ev.t_s})
-                self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
-                                SEV_WARNING)
-            elif isinstance(ev, PlanFallback):
-                log.warning("planner fallback", extra={
-                    "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
-                if ev.consecutive_failures >= 3:
-                    self.statustext(f"planner failing ({ev.consecutive_failures}x): "
-                                    "minimum-energy QoS", SEV_WARNING)
-            elif isinstance(ev, StageCut):
-                log.warning("stage cut short to keep the reserve", extra={
-                    "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
-                self.statustext(f"{ev.stage} cut short: reserve kept "
-                                f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
-            elif isinstance(ev, MissionSwapped):
-                self._swapped(ev)
-            elif isinstance(ev, PackReported):
-                extra = {"capacity_full_mah": ev.capacity_full_mah, "used": ev.used,
-                         "capacity_factor": (None if ev.capacity_factor is None
-                                             else round(ev.capacity_factor, 4))}
-                if ev.used:
-                    log.info("smart battery capacity used", extra=extra)
-                    self.statustext(f"pack {ev.capacity_full_mah:.0f} mAh (smart battery)")
-                else:
-                    log.warning("smart battery report not used",
-                                extra={**extra, "reason": ev.reason})
-                    self.statustext(f"smart battery report not used: {ev.reason}",
-                                    SEV_WARNING)
-            elif isinstance(ev, BatteryMonitorStuck):
-                if ev.stuck:
-                    log.warning("battery monitor stuck: its samples are dropped",
-                                extra={"t_s": ev.t_s, "dropped": ev.dropped})
-                    self.statustext("battery monitor stuck: planning on the model",
-                                    SEV_WARNING)
-                else:
-                    log.info("battery monitor reads again",
-                             extra={"t_s": ev.t_s, "dropped": ev.dropped})
-                    self.statustext("battery monitor reads again")
+            handler = self._on_event.get(type(ev))
+            if handler is not None:
+                handler(ev)
         if events:
             self._publish_qos(events[-1].t_s)
+
+    def _event_handlers(self) -> dict[type, Callable[[Any], None]]:
+        """Engine event type → handler(event)."""
+        return {
+            MissionStarted: self._on_mission_started, StageChanged: self._on_stage_changed,
+            MissionComplete: self._on_mission_complete, PlanInfeasible: self._on_plan_infeasible,
+            PlanFallback: self._on_plan_fallback, StageCut: self._on_stage_cut,
+            MissionSwapped: self._swapped, PackReported: self._on_pack_reported,
+            BatteryMonitorStuck: self._on_battery_monitor_stuck,
+        }
+
+    def _on_mission_started(self, ev: MissionStarted) -> None:
+        if self.flight_id is None:
+            self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR,
+                                            self._unix_time())
+        log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
+                                           "flight_id": self.flight_id})
+        self.statustext(f"mission {ev.mission} started")
+        self.notifier.status(f"flying {ev.mission}")
+
+    def _on_stage_changed(self, ev: StageChanged) -> None:
+        log.info("stage changed", extra={"previous": ev.previous,
+                                         "stage": ev.current, "t_s": ev.t_s})
+        self.statustext(f"stage {ev.previous} -> {ev.current}")
+        self.checkpoint_now()
+        if self._guided:
+            self.send_guided_point()
+
+    def _on_mission_complete(self, ev: MissionComplete) -> None:
+        log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
+        self.statustext(f"mission {ev.mission} complete")
+        if self.run_log is not None:
+            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+        # the mission's record goes to the history now; a checkpoint of the complete
+        # state stays behind, so that a restart on this boot, in the air, does not
+        # fly the mission again (the flight ends at the disarm or a reboot)
+        self.checkpoint_now()
+        self._archive(self.flight_id, "mission complete")
+        self.checkpoint_now()
+        self._end_action()
+        if self.cfg.exit_on_complete:
+            self.stop()
+
+    def _on_plan_infeasible(self, ev: PlanInfeasible) -> None:
+        log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
+                                              "t_s": ev.t_s})
+        self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
+                        SEV_WARNING)
+
+    def _on_plan_fallback(self, ev: PlanFallback) -> None:
+        log.warning("planner fallback", extra={
+            "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
+        if ev.consecutive_failures >= MAX_PLAN_FAILURES:
+            self.statustext(f"planner failing ({ev.consecutive_failures}x): "
+                            "minimum-energy QoS", SEV_WARNING)
+
+    def _on_stage_cut(self, ev: StageCut) -> None:
+        log.warning("stage cut short to keep the reserve", extra={
+            "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
+        self.statustext(f"{ev.stage} cut short: reserve kept "
+                        f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
+
+    def _on_pack_reported(self, ev: PackReported) -> None:
+        extra = {"capacity_full_mah": ev.capacity_full_mah, "used": ev.used,
+                 "capacity_factor": (None if ev.capacity_factor is None
+                                     else round(ev.capacity_factor, 4))}
+        if ev.used:
+            log.info("smart battery capacity used", extra=extra)
+            self.statustext(f"pack {ev.capacity_full_mah:.0f} mAh (smart battery)")
+        else:
+            log.warning("smart battery report not used",
+                        extra={**extra, "reason": ev.reason})
+            self.statustext(f"smart battery report not used: {ev.reason}",
+                            SEV_WARNING)
+
+    def _on_battery_monitor_stuck(self, ev: BatteryMonitorStuck) -> None:
+        if ev.stuck:
+            log.warning("battery monitor stuck: its samples are dropped",
+                        extra={"t_s": ev.t_s, "dropped": ev.dropped})
+            self.statustext("battery monitor stuck: planning on the model",
+                            SEV_WARNING)
+        else:
+            log.info("battery monitor reads again",
+                     extra={"t_s": ev.t_s, "dropped": ev.dropped})
+            self.statustext("battery monitor reads again")
 
     def _swapped(self, ev: MissionSwapped) -> None:
         pending = self._pending_swap
@@ -1318,7 +1382,7 @@ class Daemon:
                 continue  # a late solve is still running: one at a time
             if not self.engine.planning_due(t):
                 continue
-            if self.engine.policy == "greedy":  # the baseline's one-step plan: in the loop
+            if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
                 self._events(self.engine.greedy_step(t))
                 self._publish_qos(t)
                 continue
