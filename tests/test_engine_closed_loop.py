@@ -104,7 +104,8 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
             if policy == "greedy":
                 events += engine.greedy_step(t)
             else:
-                events += engine.apply_plan(t, engine.solve(engine.make_problem(t)))
+                request = engine.plan_request(t)
+                events += engine.apply_plan(t, request, engine.solve(request.problem))
         cmd = engine.guidance(t)
         if cmd is not None:
             roll_cmd = cmd.roll_rad
@@ -289,8 +290,9 @@ def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
     def landing(wind_ne: tuple[float, float]) -> tuple[float, float, float]:
         e = _engine_at(m, 80.0, wind_ne)
         times = e._remaining_stage_times_s(0.0)
-        prob = e.make_problem(0.0)
-        k = next(k for k, st in enumerate(e._problem_stage_of) if st.name == "landing")
+        request = e.plan_request(0.0)
+        prob = request.problem
+        k = next(k for k, st in enumerate(request.stage_of) if st.name == "landing")
         base = e.estimator.estimate(0.0).predict_cumulative(np.cumsum(prob.step_s))[0]
         return times[1][1], prob.flight_energy_j[k], base[k] - (base[k - 1] if k else 0.0)
 

@@ -295,7 +295,7 @@ def _rebooted_engine() -> tuple[MissionEngine, float]:
         v, i = truth.step(t)
         e.on_battery(_record(t, v, i, truth.energy_j, truth.mah))
         if e.planning_due(t):
-            e.apply_plan(t, None)
+            e.plan_failed(t)
     base = (truth.energy_j, truth.mah)
     tb = 0.0
     for k in range(1, 301):

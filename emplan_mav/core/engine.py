@@ -7,9 +7,13 @@ planning problems) and events (frozen dataclasses). It never touches sockets, fi
 clocks. Planning is split so the shell can solve in a worker thread:
 
     if engine.planning_due(t_s):
-        problem = engine.make_problem(t_s)        # loop thread, cheap
-        plan = engine.solve(problem)              # worker thread, pure
-        events = engine.apply_plan(t_s, plan)     # loop thread (None: late/failed solve)
+        request = engine.plan_request(t_s)                # loop thread, cheap
+        plan = engine.solve(request.problem)              # worker thread, pure
+        events = engine.apply_plan(t_s, request, plan)    # loop thread (None: late/failed)
+
+The request is a value (:mod:`emplan_mav.core.planning`): built by a pure function from the
+mission and the engine's frozen :class:`~emplan_mav.core.planning.PlanInputs`, and handed
+back with its plan; the engine keeps only the plan it adopts.
 """
 
 from __future__ import annotations
@@ -41,18 +45,15 @@ from emplan_mav.core.mission.model import (
     PathSpec,
     PlannerMode,
     StageSpec,
-    TunableSpec,
 )
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
-    PlanMode,
     PlanningProblem,
     PlanStatus,
-    QosVariables,
-    TeeVariables,
     z_for_confidence,
 )
+from emplan_mav.core.planning import PlanInputs, PlanRequest, altitude_m, build_request
 from emplan_mav.core.policies import (
     PRODUCT,
     Planning,
@@ -230,17 +231,12 @@ GREEDY_HORIZON_S = 6.0
 #: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
 GREEDY_NOTCH = 0.1
 
-#: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
-#: they save)
-CLIMB_EFFICIENCY = 0.45
 #: a smart battery's full-charge capacity further than this many of the label's σ
 #: (``capacity_std_fraction``) from the label is not believed: another pack's gauge, or a
 #: figure the gauge has not learnt
 SMART_CAPACITY_SIGMAS = 4.0
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
-#: horizon cap (steps) so one solve stays within the companion board's budget
-MAX_STEPS = 480
 #: a line's REACH end also counts as reached when passed within this cross-track distance
 LINE_PASS_WIDTH_M = 100.0
 #: consecutive plans that must find the shortfall before the reserve guard ends a stage
@@ -274,35 +270,6 @@ def estimator_params(mission: Mission) -> EstimatorParams:
         gate_chi2=em.gate_sigma ** 2,
         learn_window_s=em.learn_window_s,
     )
-
-
-def _stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
-                         ) -> tuple[np.ndarray, list[StageSpec]]:
-    """Horizon steps of ``step_s`` that never straddle a stage boundary.
-
-    Each remaining stage gets whole steps and one partial last step, so every step has one
-    stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
-    stages (``max_endurance``) extends the last stage.
-    """
-    durations = [d for _, d in stages]
-    extra = max(total_s - sum(durations), 0.0)
-    if extra > 0:
-        durations[-1] += extra
-    n_needed = sum(max(1, math.ceil(d / step_s - 1e-9)) for d in durations if d > 0)
-    if n_needed > MAX_STEPS:
-        step_s *= n_needed / MAX_STEPS * 1.05
-    lengths: list[float] = []
-    owner: list[StageSpec] = []
-    for (st, _), d in zip(stages, durations, strict=True):
-        if d <= 0:
-            continue
-        k = max(1, math.ceil(d / step_s - 1e-9))
-        part = [step_s] * (k - 1) + [max(d - step_s * (k - 1), 1.0)]
-        lengths += part
-        owner += [st] * k
-    if not lengths:  # nothing left to fly: one short step in the current stage
-        lengths, owner = [1.0], [stages[0][0]]
-    return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
 
 
 def battery_params(spec: BatterySpec) -> BatteryParams:
@@ -371,8 +338,6 @@ class MissionEngine:
         self._cut_requested = False
         self._guard_strikes = 0
         self._activated_t_s = 0.0
-        self._problem: PlanningProblem | None = None
-        self._problem_stage_of: list[StageSpec] = []
         self.active = False
         self.complete = False
         self.stage_index = 0
@@ -385,9 +350,9 @@ class MissionEngine:
         self._last_t_s = 0.0
         self._plan_t0_s = 0.0
         self._plan_edges_s = np.zeros(0)
-        self._problem_edges_s = np.zeros(0)
         self._plan_failures = 0
-        self._problem_t_s = 0.0
+        #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
+        self._epoch_s = 0.0
         self._next_plan_t_s = -math.inf
         self._pending: Mission | None = None
         self._pending_now = False
@@ -431,7 +396,7 @@ class MissionEngine:
                         dtype=np.float64)
 
     def _altitude_m(self, path: PathSpec) -> float:
-        return self._tee_now.get(f"{path.name}.altitude_m", path.altitude_m)
+        return altitude_m(path, self._tee_now)
 
     def compute_power_w(self) -> float:
         """g(QoS) of the QoS in use now, from the mission's table."""
@@ -536,7 +501,7 @@ class MissionEngine:
         self._next_plan_t_s += delta_s
         self._activated_t_s += delta_s
         self._plan_t0_s += delta_s
-        self._problem_t_s += delta_s
+        self._epoch_s += delta_s
         if self._guidance_t_s is not None:
             self._guidance_t_s += delta_s
         self._last_t_s += delta_s
@@ -718,7 +683,7 @@ class MissionEngine:
             self._tee_target[name] = float(np.clip(
                 self._tee_target[name] + direction * cheaper * notch, b.min, b.max))
         # QoS: a one-step MPC over the next few seconds on the proportional energy share
-        full = self.make_problem(t_s)
+        full = self.plan_request(t_s).problem
         share = available * GREEDY_HORIZON_S / max(remaining, GREEDY_HORIZON_S)
         energy, _ = est.predict_steps(GREEDY_HORIZON_S, 1)
         tee_now = full.tee_now
@@ -774,141 +739,27 @@ class MissionEngine:
                 pos = (st.end.point.north_m, st.end.point.east_m)
         return out
 
+    def plan_inputs(self, t_s: float) -> PlanInputs:
+        """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
+        (usable_j, usable_std_j), floor = self._usable_bounds(t_s)
+        return PlanInputs(
+            t_s=t_s, stages=tuple(self._remaining_stage_times_s(t_s)),
+            flown_path=self.stage.path,
+            alt_rel_m=None if self._nav is None else self._nav.alt_rel_m,
+            qos_now=tuple(self._qos[nm] for nm in self.qos_names),
+            tee_now=dict(self._tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
+            usable_floor=floor, estimate=self.estimator.estimate(t_s),
+            previous_plan=self._plan)
+
+    def plan_request(self, t_s: float) -> PlanRequest:
+        """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and
+        hand back with its plan to :meth:`apply_plan`. Nothing of it is kept here."""
+        request = build_request(self.mission, self.table, self.plan_inputs(t_s))
+        return dataclasses.replace(request, epoch_s=self._epoch_s)
+
     def make_problem(self, t_s: float) -> PlanningProblem:
-        m = self.mission
-        step = m.planner.horizon_step_s
-        stages = self._remaining_stage_times_s(t_s)
-        total = sum(d for _, d in stages)
-        if m.objective.mode is PlannerMode.MAX_ENDURANCE:
-            # horizon: as long as the usable energy could last at the lowest power
-            est = self.estimator.estimate(t_s)
-            usable = self._usable_j(t_s) - m.battery.reserve_j
-            total = max(total, usable / max(est.flight_power_w, 1.0))
-        step_s, stage_of = _stage_aligned_steps(stages, step, total)
-        n = step_s.size
-
-        # QoS variables
-        q_specs = m.payload.qos_specs()
-        nq = len(q_specs)
-        q_lo = np.empty((n, nq))
-        q_hi = np.empty((n, nq))
-        for k, st in enumerate(stage_of):
-            for j, name in enumerate(self.qos_names):
-                b = m.bound(st, name)
-                q_lo[k, j], q_hi[k, j] = b.min, b.max
-        qos = QosVariables(
-            names=self.qos_names,
-            node_names=tuple(n_.name for n_ in m.payload.nodes for _ in n_.qos),
-            lower=q_lo, upper=q_hi,
-            weights=np.array([m.objective.weights.get(name, 1.0) for name in self.qos_names]),
-            integer=tuple(q.integer for q in q_specs),
-            level_step=np.array([q.step if q.step is not None else 1.0 for q in q_specs]),
-        )
-        # TEE variables: the tunables of every path still to be flown
-        tee_names: list[str] = []
-        tee_specs: list[TunableSpec] = []
-        for st, _ in stages:
-            for t in m.paths[st.path].tunables:
-                name = f"{st.path}.{t.name}"
-                if name not in tee_names:
-                    tee_names.append(name)
-                    tee_specs.append(t)
-        nt = len(tee_names)
-        t_lo = np.empty((n, nt))
-        t_hi = np.empty((n, nt))
-        crosses = np.zeros(nt, dtype=bool)
-        for k, st in enumerate(stage_of):
-            for j, (name, t) in enumerate(zip(tee_names, tee_specs, strict=True)):
-                if name.partition(".")[0] == st.path:
-                    b = m.bound(st, name)
-                    t_lo[k, j], t_hi[k, j] = b.min, b.max
-                else:  # not flown in this step: pinned at nominal, no energy effect
-                    t_lo[k, j] = t_hi[k, j] = t.nominal
-                    crosses[j] = True
-        max_change = np.array([t.max_rate_per_s * step for t in tee_specs])
-        max_change[crosses] = np.inf  # guidance slews across the stage change anyway
-        tee = TeeVariables(
-            names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
-            weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
-            sensitivity_w_per_unit=np.array([
-                0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
-            nominal=np.array([t.nominal for t in tee_specs]),
-        )
-        # flight energy: the estimator's prediction (at the tunables' nominal values, the
-        # planner adds the sensitivities), plus the known cost of commanded climbs
-        est = self.estimator.estimate(t_s)
-        cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
-        energy = np.diff(np.concatenate(([0.0], cum)))
-        energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
-        energy = energy + self._climb_energy_j(stage_of)
-        (usable_j, battery_std), floor = self._usable_bounds(t_s)
-        self._problem_t_s = t_s
-        self._problem_edges_s = np.cumsum(step_s)
-        self._problem_stage_of = stage_of
-        self._problem = PlanningProblem(
-            step_s=step_s, qos=qos, tee=tee,
-            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
-            usable_energy_j=usable_j, reserve_j=m.battery.reserve_j,
-            z_alpha=self._z_alpha, power_tables=(self.table,),
-            mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
-            battery_std_j=battery_std,
-            usable_floor_j=None if floor is None else floor[0],
-            battery_floor_std_j=0.0 if floor is None else floor[1],
-            qos_now=np.array([self._qos[nm] for nm in self.qos_names]),
-            tee_now=np.array([self._tee_now[nm] for nm in tee_names]) if nt else None,
-            previous_plan=self._plan_if_compatible(nq, nt),
-            time_limit_s=m.planner.time_limit_s,
-        )
-        return self._problem
-
-    def _plan_if_compatible(self, nq: int, nt: int) -> Plan | None:
-        p = self._plan
-        if p is None or p.qos.shape[1] != nq or p.tee.shape[1] != nt:
-            return None
-        return p
-
-    def _nominal_shift_j(self, names: list[str], specs: list[TunableSpec], step_s: np.ndarray,
-                         stage_of: list[StageSpec]) -> np.ndarray:
-        """The estimator learnt the power at the *current* tunable values; refer it to nominal.
-
-        The planner adds ``sensitivity·(x − nominal)``; the measured level already contains
-        ``sensitivity·(x_now − nominal)`` for the path flown now, so subtract it there.
-        """
-        out = np.zeros(step_s.size)
-        flown = self.stage.path
-        for name, t in zip(names, specs, strict=True):
-            if t.energy_w_per_unit is None or name.partition(".")[0] != flown:
-                continue
-            shift_w = t.energy_w_per_unit * (self._tee_now[name] - t.nominal)
-            for k, st in enumerate(stage_of):
-                if st.path == flown:
-                    out[k] -= shift_w * step_s[k]
-        return out
-
-    def _climb_energy_j(self, stage_of: list[StageSpec]) -> np.ndarray:
-        """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
-        m·g·Δh credited to the first step of every stage that descends.
-
-        The credit is the least a descent saves: the descent supplies m·g·Δh of the
-        propeller's work, which costs m·g·Δh/η of electrical energy in level flight (and
-        when the throttle idles, gliding at ~1/10 the sink rate, the whole flight power for
-        the time it takes). A step's energy never goes below zero."""
-        out = np.zeros(len(stage_of))
-        mass = self.mission.vehicle.mass_kg
-        if mass is None:
-            return out
-        alt = self._nav.alt_rel_m if self._nav is not None else self._altitude_m(self._path())
-        previous: StageSpec | None = None
-        for k, st in enumerate(stage_of):
-            if previous is None or st is not previous:
-                target = self._altitude_m(self.mission.paths[st.path])
-                if target > alt:
-                    out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
-                else:
-                    out[k] -= mass * G_MPS2 * (alt - target)
-                alt = target
-            previous = st
-        return out
+        """``plan_request(t_s).problem``."""
+        return self.plan_request(t_s).problem
 
     def _usable_bounds(self, t_s: float
                        ) -> tuple[tuple[float, float], tuple[float, float] | None]:
@@ -953,34 +804,42 @@ class MissionEngine:
         (one solve at a time per engine)."""
         return plan(problem, self.plan_cache)
 
-    def apply_plan(self, t_s: float, plan_: Plan | None) -> list[Event]:
-        """Adopt ``plan_``; ``None`` means the solve was late or failed."""
+    def plan_failed(self, t_s: float) -> list[Event]:
+        """No plan this period (a late or failed solve, or no problem): the previous plan
+        shifted, or after ``MAX_PLAN_FAILURES`` in a row the minimum-energy QoS."""
+        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        self._plan_failures += 1
+        if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
+            reason = "late or failed solve: previous plan shifted"
+        else:
+            self._plan = None
+            reason = "repeated planner failure: minimum-energy QoS"
+            for name in self.qos_names:
+                self._qos[name] = self.mission.bound(self.stage, name).min
+        return [PlanFallback(t_s, self._plan_failures, reason)]
+
+    def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
+                   ) -> list[Event]:
+        """Adopt ``plan_``, solved for ``request``; ``None`` means the solve was late or
+        failed (:meth:`plan_failed`)."""
+        if plan_ is None:
+            return self.plan_failed(t_s)
         events: list[Event] = []
         self._next_plan_t_s = t_s + self.mission.planner.period_s
-        if plan_ is None:
-            self._plan_failures += 1
-            if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
-                reason = "late or failed solve: previous plan shifted"
-            else:
-                self._plan = None
-                reason = "repeated planner failure: minimum-energy QoS"
-                for name in self.qos_names:
-                    self._qos[name] = self.mission.bound(self.stage, name).min
-            events.append(PlanFallback(t_s, self._plan_failures, reason))
-            return events
         self._plan_failures = 0
         self._plan = plan_
-        self._plan_t0_s = self._problem_t_s
-        self._plan_edges_s = self._problem_edges_s
+        # the request's times, shifted by any clock restart since it was built
+        self._plan_t0_s = request.t_s + (self._epoch_s - request.epoch_s)
+        self._plan_edges_s = request.edges_s
         self._plan_tee_names = self._current_tee_names()
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
-            events += self._reserve_guard(t_s, plan_)
+            events += self._reserve_guard(t_s, request, plan_)
         elif (self.mission.objective.mode is PlannerMode.MAX_ENDURANCE
               and plan_.status is PlanStatus.OPTIMAL):
             # Endurance: stay in the stage while one more step of it and the later stages
             # (the landing) still fit the budget; then go on with the reserve intact.
-            events += self._reserve_guard(t_s, plan_)
+            events += self._reserve_guard(t_s, request, plan_)
         else:
             self._guard_strikes = 0
             if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
@@ -988,20 +847,20 @@ class MissionEngine:
         self._follow_plan(t_s)
         return events
 
-    def _reserve_guard(self, t_s: float, plan_: Plan) -> list[Event]:
+    def _reserve_guard(self, t_s: float, request: PlanRequest, plan_: Plan) -> list[Event]:
         """End the current stage now if even the minimum-energy plan cannot fly one more step
         of it and still fly the later stages (the landing) with the reserve intact.
 
         The mission is then not completed, but the reserve is kept: what a pilot would do
         when the battery will not last (docs/algorithm.md §4).
         """
-        prob = self._problem
-        if (prob is None or not self.rule.follows_plan or self.complete
+        prob = request.problem
+        if (not self.rule.follows_plan or self.complete
                 or self.stage_index >= len(self.mission.stages) - 1
-                or len(self._problem_stage_of) != plan_.n_steps):
+                or len(request.stage_of) != plan_.n_steps):
             return []
         current = self.stage
-        later = np.array([st is not current for st in self._problem_stage_of])
+        later = np.array([st is not current for st in request.stage_of])
         e_later = float(np.sum(plan_.energy_j[later]))
         need = float(plan_.energy_j[0]) + e_later
         # the budget as tightened for that much flying: one step, then the later stages

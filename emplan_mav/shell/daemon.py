@@ -13,9 +13,10 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   and on stage changes; in course mode also at mission complete and on a clean stop (the
   heading target has no timeout on ArduPlane; the DO_REPOSITION clears it). Outside GUIDED
   the vehicle is never commanded.
-* **planner**: every planning period of vehicle time, ``make_problem`` in the loop,
-  ``solve`` in a worker thread with a vehicle-time deadline; late or failed →
-  ``apply_plan(t, None)``. QoS changes go to the sinks.
+* **planner**: every planning period of vehicle time, ``plan_request`` in the loop,
+  ``solve`` of its problem in a worker thread until the request's vehicle-time deadline;
+  ``apply_plan(t, request, plan)``, a late or failed solve's plan None. QoS changes go to
+  the sinks.
 * **telemetry** (1 Hz vehicle time): NAMED_VALUE_FLOAT energy figures and QoS; systemd
   STATUS.
 * **checkpoint**: every ``checkpoint_period_s`` of vehicle time, an atomic write (tmp +
@@ -1387,14 +1388,15 @@ class Daemon:
                 self._publish_qos(t)
                 continue
             try:
-                problem = self.engine.make_problem(t)
+                request = self.engine.plan_request(t)
             except Exception:
                 log.exception("planning problem could not be built")
-                self._events(self.engine.apply_plan(t, None))
+                self._events(self.engine.plan_failed(t))
                 continue
-            deadline = self.cfg.planner_deadline_s or self.engine.mission.planner.period_s
-            solving = self._tg.create_task(self._solve(problem), name="solve")
-            timeout: asyncio.Future[Any] = self.clock.at(t + deadline)
+            due_t_s = (t + self.cfg.planner_deadline_s if self.cfg.planner_deadline_s
+                       else request.deadline_t_s)
+            solving = self._tg.create_task(self._solve(request.problem), name="solve")
+            timeout: asyncio.Future[Any] = self.clock.at(due_t_s)
             try:
                 await asyncio.wait({solving, timeout}, return_when=asyncio.FIRST_COMPLETED)
             finally:
@@ -1402,8 +1404,8 @@ class Daemon:
             now = self.clock.t_s or t
             plan = solving.result() if solving.done() else None
             if not solving.done():
-                log.warning("planner late", extra={"deadline_s": deadline, "t_s": now})
-            self._events(self.engine.apply_plan(now, plan))
+                log.warning("planner late", extra={"deadline_s": due_t_s - t, "t_s": now})
+            self._events(self.engine.apply_plan(now, request, plan))
             self._publish_qos(now)
             if plan is not None:
                 log.info("plan", extra={"status": plan.status.value,

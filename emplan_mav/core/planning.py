@@ -1,0 +1,260 @@
+"""Planning as a value: what the engine knows at a planning instant, and the problem built
+from it.
+
+:class:`~emplan_mav.core.engine.MissionEngine` emits a frozen :class:`PlanInputs`;
+:func:`build_request` (pure) turns the mission and those inputs into a :class:`PlanRequest`
+(the numeric problem, the stage each horizon step belongs to, the step edges and the
+vehicle-time deadline); the solver plans ``request.problem``; the engine adopts the plan with
+``apply_plan(t_s, request, plan)``. Nothing of a request is kept on the engine but the plan
+it adopts.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.energy.estimator import EnergyEstimate
+from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
+from emplan_mav.core.planner.problem import (
+    Plan,
+    PlanMode,
+    PlanningProblem,
+    QosVariables,
+    TeeVariables,
+    z_for_confidence,
+)
+
+#: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
+#: they save)
+CLIMB_EFFICIENCY = 0.45
+#: horizon cap (steps) so one solve stays within the companion board's budget
+MAX_STEPS = 480
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PlanInputs:
+    """What the engine knows at vehicle time ``t_s``, all a problem is built from."""
+
+    t_s: float
+    #: (stage, remaining duration) for the current and every later stage
+    stages: tuple[tuple[StageSpec, float], ...]
+    #: the path flown now (its tunables' learnt power is referred to nominal)
+    flown_path: str
+    #: the vehicle's height above home now; None before the first position
+    alt_rel_m: float | None
+    #: the QoS in use, in the order of ``mission.payload.qos_names()``
+    qos_now: tuple[float, ...]
+    #: the current (slewed) value of every tunable, by dotted name
+    tee_now: Mapping[str, float]
+    #: (mean, std) of the usable energy now, and the same at the pack's capacity floor
+    usable_j: float
+    usable_std_j: float
+    usable_floor: tuple[float, float] | None
+    #: the energy estimator's estimate at ``t_s``
+    estimate: EnergyEstimate
+    #: the plan in force (None: none); the warm start when its shape fits the problem
+    previous_plan: Plan | None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class PlanRequest:
+    """A problem to solve, with what adopting its plan needs back."""
+
+    t_s: float
+    problem: PlanningProblem
+    #: the stage each horizon step belongs to
+    stage_of: tuple[StageSpec, ...]
+    #: the end of each step, in seconds after ``t_s``
+    edges_s: np.ndarray
+    #: the tunables of the problem's TEE columns, by dotted name
+    tee_names: tuple[str, ...]
+    #: vehicle time by which a plan is wanted (one planning period after ``t_s``)
+    deadline_t_s: float
+    #: the engine's clock shift by restarts when the request was built (a restart while it
+    #: is solved shifts its times on adoption)
+    epoch_s: float = 0.0
+
+
+def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
+                        ) -> tuple[np.ndarray, list[StageSpec]]:
+    """Horizon steps of ``step_s`` that never straddle a stage boundary.
+
+    Each remaining stage gets whole steps and one partial last step, so every step has one
+    stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
+    stages (``max_endurance``) extends the last stage.
+    """
+    durations = [d for _, d in stages]
+    extra = max(total_s - sum(durations), 0.0)
+    if extra > 0:
+        durations[-1] += extra
+    n_needed = sum(max(1, math.ceil(d / step_s - 1e-9)) for d in durations if d > 0)
+    if n_needed > MAX_STEPS:
+        step_s *= n_needed / MAX_STEPS * 1.05
+    lengths: list[float] = []
+    owner: list[StageSpec] = []
+    for (st, _), d in zip(stages, durations, strict=True):
+        if d <= 0:
+            continue
+        k = max(1, math.ceil(d / step_s - 1e-9))
+        part = [step_s] * (k - 1) + [max(d - step_s * (k - 1), 1.0)]
+        lengths += part
+        owner += [st] * k
+    if not lengths:  # nothing left to fly: one short step in the current stage
+        lengths, owner = [1.0], [stages[0][0]]
+    return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
+
+
+def altitude_m(path: PathSpec, tee_now: Mapping[str, float]) -> float:
+    """The altitude flown on ``path``: its tunable altitude if it has one, else its own."""
+    return tee_now.get(f"{path.name}.altitude_m", path.altitude_m)
+
+
+def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
+                  ) -> PlanRequest:
+    """The planning problem for the rest of ``mission`` as ``inputs`` see it (pure).
+
+    The horizon covers the remaining stages (in ``max_endurance``, as long as the usable
+    energy could last at the lowest flight power), in steps that never straddle a stage;
+    each step has its stage's QoS and tunable bounds. The flight energy is the estimator's
+    prediction referred to the tunables' nominal values, plus the known cost of commanded
+    climbs; the budget is the usable energy with its uncertainty.
+    """
+    m = mission
+    t_s = inputs.t_s
+    step = m.planner.horizon_step_s
+    stages = list(inputs.stages)
+    total = sum(d for _, d in stages)
+    est = inputs.estimate
+    if m.objective.mode is PlannerMode.MAX_ENDURANCE:
+        usable = inputs.usable_j - m.battery.reserve_j
+        total = max(total, usable / max(est.flight_power_w, 1.0))
+    step_s, stage_of = stage_aligned_steps(stages, step, total)
+    n = step_s.size
+    qos_names = m.payload.qos_names()
+
+    # QoS variables
+    q_specs = m.payload.qos_specs()
+    nq = len(q_specs)
+    q_lo = np.empty((n, nq))
+    q_hi = np.empty((n, nq))
+    for k, st in enumerate(stage_of):
+        for j, name in enumerate(qos_names):
+            b = m.bound(st, name)
+            q_lo[k, j], q_hi[k, j] = b.min, b.max
+    qos = QosVariables(
+        names=qos_names,
+        node_names=tuple(n_.name for n_ in m.payload.nodes for _ in n_.qos),
+        lower=q_lo, upper=q_hi,
+        weights=np.array([m.objective.weights.get(name, 1.0) for name in qos_names]),
+        integer=tuple(q.integer for q in q_specs),
+        level_step=np.array([q.step if q.step is not None else 1.0 for q in q_specs]),
+    )
+    # TEE variables: the tunables of every path still to be flown
+    tee_names: list[str] = []
+    tee_specs: list[TunableSpec] = []
+    for st, _ in stages:
+        for t in m.paths[st.path].tunables:
+            name = f"{st.path}.{t.name}"
+            if name not in tee_names:
+                tee_names.append(name)
+                tee_specs.append(t)
+    nt = len(tee_names)
+    t_lo = np.empty((n, nt))
+    t_hi = np.empty((n, nt))
+    crosses = np.zeros(nt, dtype=bool)
+    for k, st in enumerate(stage_of):
+        for j, (name, t) in enumerate(zip(tee_names, tee_specs, strict=True)):
+            if name.partition(".")[0] == st.path:
+                b = m.bound(st, name)
+                t_lo[k, j], t_hi[k, j] = b.min, b.max
+            else:  # not flown in this step: pinned at nominal, no energy effect
+                t_lo[k, j] = t_hi[k, j] = t.nominal
+                crosses[j] = True
+    max_change = np.array([t.max_rate_per_s * step for t in tee_specs])
+    max_change[crosses] = np.inf  # guidance slews across the stage change anyway
+    tee = TeeVariables(
+        names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
+        weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
+        sensitivity_w_per_unit=np.array([
+            0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
+        nominal=np.array([t.nominal for t in tee_specs]),
+    )
+    # flight energy: the estimator's prediction (at the tunables' nominal values, the
+    # planner adds the sensitivities), plus the known cost of commanded climbs
+    cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
+    energy = np.diff(np.concatenate(([0.0], cum)))
+    energy = energy + nominal_shift_j(inputs, tee_names, tee_specs, step_s, stage_of)
+    energy = energy + climb_energy_j(m, inputs, stage_of)
+    floor = inputs.usable_floor
+    prev = inputs.previous_plan
+    problem = PlanningProblem(
+        step_s=step_s, qos=qos, tee=tee,
+        flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
+        usable_energy_j=inputs.usable_j, reserve_j=m.battery.reserve_j,
+        z_alpha=z_for_confidence(m.planner.confidence), power_tables=(table,),
+        mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
+        battery_std_j=inputs.usable_std_j,
+        usable_floor_j=None if floor is None else floor[0],
+        battery_floor_std_j=0.0 if floor is None else floor[1],
+        qos_now=np.array(inputs.qos_now),
+        tee_now=np.array([inputs.tee_now[nm] for nm in tee_names]) if nt else None,
+        previous_plan=(prev if prev is not None and prev.qos.shape[1] == nq
+                       and prev.tee.shape[1] == nt else None),
+        time_limit_s=m.planner.time_limit_s,
+    )
+    return PlanRequest(t_s=t_s, problem=problem, stage_of=tuple(stage_of),
+                       edges_s=np.cumsum(step_s), tee_names=tuple(tee_names),
+                       deadline_t_s=t_s + m.planner.period_s)
+
+
+def nominal_shift_j(inputs: PlanInputs, names: list[str], specs: list[TunableSpec],
+                    step_s: np.ndarray, stage_of: list[StageSpec]) -> np.ndarray:
+    """The estimator learnt the power at the *current* tunable values; refer it to nominal.
+
+    The planner adds ``sensitivity·(x − nominal)``; the measured level already contains
+    ``sensitivity·(x_now − nominal)`` for the path flown now, so subtract it there.
+    """
+    out = np.zeros(step_s.size)
+    flown = inputs.flown_path
+    for name, t in zip(names, specs, strict=True):
+        if t.energy_w_per_unit is None or name.partition(".")[0] != flown:
+            continue
+        shift_w = t.energy_w_per_unit * (inputs.tee_now[name] - t.nominal)
+        for k, st in enumerate(stage_of):
+            if st.path == flown:
+                out[k] -= shift_w * step_s[k]
+    return out
+
+
+def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpec]
+                   ) -> np.ndarray:
+    """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
+    m·g·Δh credited to the first step of every stage that descends.
+
+    The credit is the least a descent saves: the descent supplies m·g·Δh of the
+    propeller's work, which costs m·g·Δh/η of electrical energy in level flight (and
+    when the throttle idles, gliding at ~1/10 the sink rate, the whole flight power for
+    the time it takes). A step's energy never goes below zero."""
+    out = np.zeros(len(stage_of))
+    mass = mission.vehicle.mass_kg
+    if mass is None:
+        return out
+    alt = (inputs.alt_rel_m if inputs.alt_rel_m is not None
+           else altitude_m(mission.paths[inputs.flown_path], inputs.tee_now))
+    previous: StageSpec | None = None
+    for k, st in enumerate(stage_of):
+        if previous is None or st is not previous:
+            target = altitude_m(mission.paths[st.path], inputs.tee_now)
+            if target > alt:
+                out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
+            else:
+                out[k] -= mass * G_MPS2 * (alt - target)
+            alt = target
+        previous = st
+    return out
