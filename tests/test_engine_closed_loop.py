@@ -12,19 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from emplan_mav.core.engine import (
-    MissionComplete,
-    MissionEngine,
-    Policy,
-    StageChanged,
-    StageCut,
-    battery_params,
-)
+from emplan_mav.core.assembly import battery_params
+from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.evaluation import score, variable_weights
+from emplan_mav.core.events import MissionComplete, StageChanged, StageCut
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
 from emplan_mav.core.mission import Mission, parse_mission
 from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.policies import Policy
 from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
 
 REPO = Path(__file__).resolve().parents[1]
@@ -418,7 +414,7 @@ def test_a_smart_battery_report_is_used_once_if_it_fits_the_pack() -> None:
     """The engine fuses a smart battery's full-charge capacity only when the mission trusts
     the gauge and the report fits the mission's pack (its cells, within 4 σ of the label,
     the first battery); each outcome is one event, not one per repeat."""
-    from emplan_mav.core.engine import PackReported
+    from emplan_mav.core.events import PackReported
     from emplan_mav.core.records import SmartBatteryRecord
 
     def report(t: float, mah: float | None = 4550.0, **kw: int) -> SmartBatteryRecord:

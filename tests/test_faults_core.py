@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from emplan_mav.core.assembly import battery_params
 from emplan_mav.core.energy.battery import BatteryEstimator
 from emplan_mav.core.energy.estimator import UpdateOutcome
-from emplan_mav.core.engine import MissionEngine, battery_params
+from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.mission import Mission, parse_mission
 from emplan_mav.core.planner.problem import PlanningProblem
 from emplan_mav.core.records import BatteryRecord

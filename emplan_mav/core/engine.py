@@ -21,24 +21,38 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.assembly import battery_params, build_tee, estimator_params
 from emplan_mav.core.energy.battery import (
     BatteryEstimator,
-    BatteryParams,
     BatteryState,
     FrozenReadingGate,
 )
 from emplan_mav.core.energy.compute_power import ComputePowerTable
-from emplan_mav.core.energy.estimator import EnergyEstimator, EstimatorParams
+from emplan_mav.core.energy.estimator import EnergyEstimator
+from emplan_mav.core.events import (
+    BatteryMonitorStuck,
+    EngineStatus,
+    Event,
+    GuidanceCommand,
+    GuidedPoint,
+    MissionComplete,
+    MissionStarted,
+    MissionSwapped,
+    PackReported,
+    PlanFallback,
+    PlanInfeasible,
+    StageChanged,
+    StageCut,
+)
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
-from emplan_mav.core.guidance.paths import Circle, Ellipse, Line, Tee
+from emplan_mav.core.guidance.paths import Tee
 from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
 from emplan_mav.core.mission.model import (
-    BatterySpec,
     EndKind,
     Mission,
     PathKind,
@@ -71,152 +85,6 @@ from emplan_mav.core.records import (
     WindRecord,
 )
 
-# ----------------------------------------------------------------------------------------
-# events
-# ----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, slots=True)
-class MissionStarted:
-    t_s: float
-    mission: str
-
-
-@dataclass(frozen=True, slots=True)
-class StageChanged:
-    t_s: float
-    previous: str
-    current: str
-
-
-@dataclass(frozen=True, slots=True)
-class MissionComplete:
-    t_s: float
-    mission: str
-
-
-@dataclass(frozen=True, slots=True)
-class PlanInfeasible:
-    t_s: float
-    shortfall_j: float
-
-
-@dataclass(frozen=True, slots=True)
-class PlanFallback:
-    """A late or failed solve: the previous plan was shifted (or the minimum plan used)."""
-
-    t_s: float
-    consecutive_failures: int
-    reason: str
-
-
-@dataclass(frozen=True, slots=True)
-class MissionSwapped:
-    t_s: float
-    previous: str
-    current: str
-
-
-@dataclass(frozen=True, slots=True)
-class StageCut:
-    """The current stage was ended early: finishing it would have eaten into the reserve."""
-
-    t_s: float
-    stage: str
-    shortfall_j: float
-
-
-@dataclass(frozen=True, slots=True)
-class BatteryMonitorStuck:
-    """The battery monitor repeats one reading (stuck: its samples are now dropped), or,
-    with ``stuck=False``, it reads again."""
-
-    t_s: float
-    stuck: bool
-    dropped: int
-
-
-@dataclass(frozen=True, slots=True)
-class PackReported:
-    """A smart battery reported its full-charge capacity: fused into the battery filter
-    (``used``), or not, and ``reason`` says why not. Emitted when the outcome changes, not
-    for every repeat of the same report."""
-
-    t_s: float
-    capacity_full_mah: float | None
-    capacity_factor: float | None  # over the mission's label
-    used: bool
-    reason: str
-
-
-Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
-         | StageCut | MissionSwapped | BatteryMonitorStuck | PackReported)
-
-
-# ----------------------------------------------------------------------------------------
-# decisions
-# ----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, slots=True)
-class GuidanceCommand:
-    """What the autopilot should fly now (``t_s`` is the vehicle time it refers to)."""
-
-    t_s: float
-    roll_rad: float
-    course_rad: float
-    altitude_m: float  # above the mission origin (relative altitude, as GUIDED uses)
-    airspeed_mps: float
-    stage: str
-    status: str  # guidance status (ok, saturated, wind_too_strong, ...)
-    crosstrack_m: float
-    #: the lateral acceleration of the mission's bank limit, g·tan(φ_max): course mode sends
-    #: it as GUIDED_CHANGE_HEADING's param3, which ArduPlane turns back into its bank limit
-    #: atan(param3/g) (docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3)
-    lateral_accel_limit_mps2: float
-
-
-@dataclass(frozen=True, slots=True)
-class GuidedPoint:
-    """Where the autopilot's own fallback should loiter (DO_REPOSITION)."""
-
-    lat_deg: float
-    lon_deg: float
-    altitude_m: float  # relative to the mission origin
-    radius_m: float
-    clockwise: bool
-
-
-@dataclass(frozen=True, slots=True)
-class EngineStatus:
-    t_s: float
-    mission: str
-    active: bool
-    complete: bool
-    stage: str
-    stage_index: int
-    usable_energy_j: float
-    usable_std_j: float
-    predicted_to_end_j: float
-    margin_j: float
-    flight_power_w: float
-    period_s: float
-    plan_status: str
-    qos: dict[str, float]
-    tee: dict[str, float]
-    stages_cut: int = 0  # stages ended early to keep the reserve
-    battery_stuck_events: int = 0  # times the battery monitor froze
-    battery_dropped: int = 0  # its repeated samples dropped
-    battery_current_gated: int = 0  # current / voltage spikes held out
-    battery_voltage_gated: int = 0
-    battery_records_empty: int = 0  # samples with every field unknown
-    capacity_factor: float = 1.0  # pack capacity / declared, as learnt in flight
-    capacity_factor_std: float = 0.0
-    battery_consumed_j: float = 0.0  # energy drawn from the pack, as counted
-    flight_slow_std_w: float = 0.0  # the estimator's slow component, as matched
-    #: the usable energy if the pack is at the mission's capacity floor, and its std
-    #: (None: no floor, or the learnt capacity is below it)
-    usable_floor_j: float | None = None
-    usable_floor_std_j: float | None = None
-
 
 @dataclass(slots=True)
 class _Nav:
@@ -245,65 +113,6 @@ GUARD_CONFIRMATIONS = 3
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
 PERIOD_CHANGE = 0.03
-
-
-def estimator_params(mission: Mission) -> EstimatorParams:
-    """The estimator's settings from the mission's ``energy_model`` section."""
-    em = mission.energy_model
-    q0: tuple[float, ...] | None = None
-    if em.initial_bias_w is not None:
-        n_h = em.fourier_order
-        missing = n_h - len(em.initial_harmonics_w)
-        harmonics = list(em.initial_harmonics_w) + [(0.0, 0.0)] * missing
-        q = [em.initial_bias_w]
-        for a, b in harmonics:
-            q.extend((a, b))
-        base = EstimatorParams(order=em.fourier_order)
-        n_state = len(base.initial_covariance())
-        q0 = tuple(q + [0.0] * (n_state - len(q)))
-    return EstimatorParams(
-        order=em.fourier_order,
-        q0=q0,
-        bias_psd_w2ps=em.bias_walk_w_per_sqrt_s ** 2,
-        harmonic_psd_w2ps=em.harmonic_walk_w_per_sqrt_s ** 2,
-        measurement_var_w2=em.measurement_std_w ** 2,
-        gate_chi2=em.gate_sigma ** 2,
-        learn_window_s=em.learn_window_s,
-    )
-
-
-def battery_params(spec: BatterySpec) -> BatteryParams:
-    """The battery estimator's settings from the mission's ``battery`` section.
-
-    The energy capacity is the charge times the OCV table's mean voltage, not the nominal
-    voltage on the label: the estimator's s is a fraction of open-circuit energy
-    (docs/algorithm.md §1, "Battery").
-    """
-    c = spec.circuit
-    table: dict[str, Any] = {}
-    r = None
-    if c is not None:
-        r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
-        if c.ocv_soc:
-            table = {"ocv_soc": c.ocv_soc, "ocv_v_per_cell": c.ocv_cell_v}
-    capacity_j = BatteryParams.energy_of_charge_j(spec.capacity_mah * 3.6, spec.cell_count,
-                                                  **table)
-    base = BatteryParams(capacity_j=capacity_j, cell_count=spec.cell_count,
-                         cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction,
-                         capacity_min_frac=spec.capacity_min_fraction, **table)
-    return base if r is None else dataclasses.replace(base, r_internal_ohm=r)
-
-
-def build_tee(path: PathSpec) -> Tee:
-    """The guidance TEE for a mission path (nominal geometry; tunables are inputs)."""
-    direction: Literal["cw", "ccw"] = "cw" if path.direction == "cw" else "ccw"
-    if path.kind is PathKind.ELLIPSE:
-        return Ellipse(path.centre.north_m, path.centre.east_m, path.a_m, path.b_m,
-                       math.radians(path.rotation_deg), direction)
-    if path.kind is PathKind.CIRCLE:
-        return Circle(path.centre.north_m, path.centre.east_m, path.radius_m, direction)
-    return Line(path.centre.north_m, path.centre.east_m, math.radians(path.rotation_deg),
-                path.length_m)
 
 
 @dataclass(slots=True)

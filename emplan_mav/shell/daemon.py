@@ -61,13 +61,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from emplan_mav.core.engine import (
-    MAX_PLAN_FAILURES,
+from emplan_mav.core.engine import MAX_PLAN_FAILURES, MissionEngine
+from emplan_mav.core.events import (
     BatteryMonitorStuck,
     Event,
     GuidanceCommand,
     MissionComplete,
-    MissionEngine,
     MissionStarted,
     MissionSwapped,
     PackReported,

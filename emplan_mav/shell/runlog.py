@@ -17,7 +17,8 @@ from typing import IO
 
 import numpy as np
 
-from emplan_mav.core.engine import GuidanceCommand, MissionEngine
+from emplan_mav.core.engine import MissionEngine
+from emplan_mav.core.events import GuidanceCommand
 
 FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flight_power_w",
                  "compute_power_w", "predicted_60s_j", "predicted_300s_j", "usable_energy_j",
