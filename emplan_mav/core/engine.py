@@ -51,6 +51,7 @@ from emplan_mav.core.events import (
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
 from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.horizon import remaining_stage_times_s, tee_params
 from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
 from emplan_mav.core.mission.model import (
     EndKind,
@@ -199,10 +200,7 @@ class MissionEngine:
         return self.mission.paths[self.stage.path]
 
     def _tee_params(self, path: PathSpec) -> np.ndarray:
-        tee = self.tees[path.name]
-        return np.array([self._tee_now.get(f"{path.name}.{n}", float(v))
-                         for n, v in zip(tee.param_names, tee.nominal_params(), strict=True)],
-                        dtype=np.float64)
+        return tee_params(self.tees[path.name], path.name, self._tee_now)
 
     def _altitude_m(self, path: PathSpec) -> float:
         return altitude_m(path, self._tee_now)
@@ -515,38 +513,12 @@ class MissionEngine:
 
     def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
         """(stage, remaining duration) for the current and every later stage."""
-        out: list[tuple[StageSpec, float]] = []
-        v_ground = self._airspeed()
         pos = (0.0, 0.0) if self._nav is None else (float(self._nav.pos_ne_m[0]),
                                                       float(self._nav.pos_ne_m[1]))
-        for i in range(self.stage_index, len(self.mission.stages)):
-            st = self.mission.stages[i]
-            path = self.mission.paths[st.path]
-            if st.end.kind is EndKind.DURATION:
-                dur = st.end.duration_s
-            elif st.end.kind is EndKind.LAPS:
-                tee = self.tees[path.name]
-                try:
-                    lap = tee.lap_period_s(self._tee_params(path), self._airspeed(),
-                                           self._wind_ne_mps)
-                except ValueError:
-                    lap = tee.length_m(self._tee_params(path)) / v_ground
-                dur = st.end.laps * lap
-            else:
-                assert st.end.point is not None
-                start = pos if i == self.stage_index else (
-                    (path.centre.north_m, path.centre.east_m) if path.kind is PathKind.LINE
-                    else pos)
-                dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
-                                          st.end.point.east_m - start[1])
-                          - st.end.radius_m) / max(v_ground - float(np.hypot(
-                              *self._wind_ne_mps)), 0.3 * v_ground)
-            if i == self.stage_index and st.end.kind is not EndKind.REACH:
-                dur -= t_s - self.stage_start_t_s
-            out.append((st, max(dur, 0.0)))
-            if st.end.point is not None:
-                pos = (st.end.point.north_m, st.end.point.east_m)
-        return out
+        return remaining_stage_times_s(
+            self.mission, self.tees, stage_index=self.stage_index,
+            elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
+            wind_ne_mps=self._wind_ne_mps)
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""

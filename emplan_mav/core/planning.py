@@ -11,7 +11,6 @@ it adopts.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -19,6 +18,7 @@ import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimate
+from emplan_mav.core.horizon import stage_aligned_steps
 from emplan_mav.core.mission.derived import G_MPS2
 from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
 from emplan_mav.core.planner.problem import (
@@ -33,8 +33,6 @@ from emplan_mav.core.planner.problem import (
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
 #: they save)
 CLIMB_EFFICIENCY = 0.45
-#: horizon cap (steps) so one solve stays within the companion board's budget
-MAX_STEPS = 480
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -79,35 +77,6 @@ class PlanRequest:
     #: the engine's clock shift by restarts when the request was built (a restart while it
     #: is solved shifts its times on adoption)
     epoch_s: float = 0.0
-
-
-def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
-                        ) -> tuple[np.ndarray, list[StageSpec]]:
-    """Horizon steps of ``step_s`` that never straddle a stage boundary.
-
-    Each remaining stage gets whole steps and one partial last step, so every step has one
-    stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
-    stages (``max_endurance``) extends the last stage.
-    """
-    durations = [d for _, d in stages]
-    extra = max(total_s - sum(durations), 0.0)
-    if extra > 0:
-        durations[-1] += extra
-    n_needed = sum(max(1, math.ceil(d / step_s - 1e-9)) for d in durations if d > 0)
-    if n_needed > MAX_STEPS:
-        step_s *= n_needed / MAX_STEPS * 1.05
-    lengths: list[float] = []
-    owner: list[StageSpec] = []
-    for (st, _), d in zip(stages, durations, strict=True):
-        if d <= 0:
-            continue
-        k = max(1, math.ceil(d / step_s - 1e-9))
-        part = [step_s] * (k - 1) + [max(d - step_s * (k - 1), 1.0)]
-        lengths += part
-        owner += [st] * k
-    if not lengths:  # nothing left to fly: one short step in the current stage
-        lengths, owner = [1.0], [stages[0][0]]
-    return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
 
 
 def altitude_m(path: PathSpec, tee_now: Mapping[str, float]) -> float:

@@ -8,6 +8,7 @@ bridge (ground truth: position, true power, energy drawn, energy left in the pac
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +19,13 @@ import numpy as np
 from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.evaluation import score
 from emplan_mav.core.guidance.frames import LocalFrame
+from emplan_mav.core.horizon import remaining_stage_times_s
 from emplan_mav.core.mission.derived import summarize
 from emplan_mav.core.mission.model import Mission, PlannerMode
 from emplan_mav.core.planner.mpc import plan_oracle
 from emplan_mav.core.planner.problem import PlanningProblem, PlanStatus
+from emplan_mav.core.planning import build_request
 from emplan_mav.core.policies import PRODUCT
-from emplan_mav.core.records import NavRecord
 
 #: cross-track error is reported after the aircraft had this long to join the path
 CONVERGENCE_S = 120.0
@@ -225,8 +227,16 @@ def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> 
     lat, lon = floats(truth, "lat_deg")[i0], floats(truth, "lon_deg")[i0]
     alt = floats(truth, "alt_m")[i0]
     rel = floats(truth, "rel_alt_m")[i0]
-    engine.on_nav(NavRecord(t0, float(lat), float(lon), float(alt), float(rel), 0.0, 0.0, 0.0))
-    problem = engine.make_problem(t0)
+    # the plan the engine would make at activation, with the vehicle where the truth has it
+    # (the same functions as the engine's own plans, on its inputs then)
+    ned = engine.frame.to_ned(float(lat), float(lon), float(alt))
+    at_start = engine.plan_inputs(t0)
+    stages = remaining_stage_times_s(
+        mission, engine.tees, stage_index=engine.stage_index, elapsed_s=0.0,
+        pos_ne_m=(float(ned[0]), float(ned[1])), tee_now=at_start.tee_now,
+        wind_ne_mps=np.zeros(2))
+    problem = build_request(mission, engine.table, dataclasses.replace(
+        at_start, stages=tuple(stages), alt_rel_m=float(rel))).problem
     edges = t0 + np.concatenate(([0.0], np.cumsum(problem.step_s)))
     # the planner's flight energy is at the tunables' nominal values (it adds their
     # sensitivities itself): refer the flown power to nominal the same way
