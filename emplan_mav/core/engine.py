@@ -74,8 +74,9 @@ from emplan_mav.core.policies import (
     Planning,
     Policy,
     PolicyRule,
-    Settings,
+    greedy_step,
     policy_rule,
+    stage_start_settings,
 )
 from emplan_mav.core.records import (
     AirDataRecord,
@@ -95,10 +96,6 @@ class _Nav:
     alt_rel_m: float
 
 
-#: the greedy baseline's MPC horizon (the draft planned QoS over 6 s)
-GREEDY_HORIZON_S = 6.0
-#: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
-GREEDY_NOTCH = 0.1
 
 #: a smart battery's full-charge capacity further than this many of the label's σ
 #: (``capacity_std_fraction``) from the label is not believed: another pack's gauge, or a
@@ -442,72 +439,23 @@ class MissionEngine:
                 or t_s - self._activated_t_s >= em.learn_window_s)
 
     def _apply_fixed(self, stage: StageSpec) -> None:
-        """The settings of the policies that do not plan, at the start of ``stage``.
-
-        ``static``: every QoS at the stage's maximum, tunables at nominal. ``floor``, and
-        ``mpc`` in ``max_endurance`` mode until its first plan (whose QoS and path it is
-        anyway): every QoS at the minimum value, tunables at their least-power bound.
-        """
-        m = self.mission
-        settings = self.rule.settings
-        if settings is Settings.MAXIMUM:
-            for name in self.qos_names:
-                self._qos[name] = m.bound(stage, name).max
-            return
-        if not (settings is Settings.FLOOR or (
-                settings is Settings.FLOOR_UNTIL_PLANNED_FOR_ENDURANCE and self._plan is None
-                and m.objective.mode is PlannerMode.MAX_ENDURANCE)):
-            return
-        for name in self.qos_names:
-            b = m.bound(stage, name)
-            self._qos[name] = b.min if m.objective.weights.get(name, 1.0) >= 0 else b.max
-        path = m.paths[stage.path]
-        for t in path.tunables:
-            name = f"{path.name}.{t.name}"
-            b = m.bound(stage, name)
-            if t.energy_w_per_unit:
-                self._tee_target[name] = b.min if t.energy_w_per_unit > 0 else b.max
+        """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""
+        qos, tee = stage_start_settings(self.rule, self.mission, stage,
+                                        planned=self._plan is not None)
+        self._qos.update(qos)
+        self._tee_target.update(tee)
 
     def greedy_step(self, t_s: float) -> list[Event]:
-        """The greedy baseline's planning step (the draft's scheme, see core/policies.py)."""
-        m = self.mission
-        self._next_plan_t_s = t_s + m.planner.period_s
-        remaining = sum(d for _, d in self._remaining_stage_times_s(t_s))
-        est = self.estimator.estimate(t_s)
-        available = self._usable_j(t_s) - m.battery.reserve_j
-        power = est.flight_power_w + self.compute_power_w()
-        drain_s = available / max(power, 1.0)
-        # path parameters: one notch towards less (or more) power by the drain-time check
-        direction = -1.0 if drain_s < remaining else (1.0 if drain_s > 1.1 * remaining else 0.0)
-        path = self._path()
-        for t in path.tunables:
-            if not t.energy_w_per_unit:
-                continue
-            name = f"{path.name}.{t.name}"
-            b = m.bound(self.stage, name)
-            notch = GREEDY_NOTCH * (b.max - b.min)
-            cheaper = -math.copysign(1.0, t.energy_w_per_unit)
-            self._tee_target[name] = float(np.clip(
-                self._tee_target[name] + direction * cheaper * notch, b.min, b.max))
-        # QoS: a one-step MPC over the next few seconds on the proportional energy share
-        full = self.plan_request(t_s).problem
-        share = available * GREEDY_HORIZON_S / max(remaining, GREEDY_HORIZON_S)
-        energy, _ = est.predict_steps(GREEDY_HORIZON_S, 1)
-        tee_now = full.tee_now
-        short = PlanningProblem(
-            step_s=np.array([GREEDY_HORIZON_S]),
-            qos=dataclasses.replace(full.qos, lower=full.qos.lower[:1], upper=full.qos.upper[:1]),
-            tee=dataclasses.replace(full.tee, lower=full.tee.lower[:1] * 0 + (
-                tee_now if tee_now is not None else full.tee.nominal),
-                upper=full.tee.upper[:1] * 0 + (
-                    tee_now if tee_now is not None else full.tee.nominal)),
-            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=np.zeros(1),
-            usable_energy_j=m.battery.reserve_j + share, reserve_j=m.battery.reserve_j,
-            z_alpha=0.0, power_tables=full.power_tables, change_penalty=0.0,
-            qos_now=full.qos_now, tee_now=tee_now, time_limit_s=m.planner.time_limit_s)
-        p = plan(short, self.plan_cache)
-        for j, name in enumerate(self.qos_names):
-            self._qos[name] = float(p.qos[0, j])
+        """The greedy baseline's planning step (:func:`emplan_mav.core.policies.greedy_step`)."""
+        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        inputs = self.plan_inputs(t_s)
+        step = greedy_step(self.mission, self.stage, inputs,
+                           request=build_request(self.mission, self.table, inputs),
+                           tee_target=self._tee_target, compute_power_w=self.compute_power_w(),
+                           cache=self.plan_cache)
+        self._tee_target.update(step.tee_target)
+        self._qos.update(step.qos)
+        p = step.plan
         return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
             else []
 
