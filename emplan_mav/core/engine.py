@@ -68,7 +68,13 @@ from emplan_mav.core.planner.problem import (
     PlanStatus,
     z_for_confidence,
 )
-from emplan_mav.core.planning import PlanInputs, PlanRequest, altitude_m, build_request
+from emplan_mav.core.planning import (
+    AdoptedPlan,
+    PlanInputs,
+    PlanRequest,
+    altitude_m,
+    build_request,
+)
 from emplan_mav.core.policies import (
     PRODUCT,
     Planning,
@@ -130,7 +136,8 @@ class MissionEngine:
         #: what the policy does, from the one table (core/policies.py)
         self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
-        self._plan: Plan | None = None
+        #: the plan in force (None: none)
+        self._adopted: AdoptedPlan | None = None
         #: the solver's structures and convex covers, this engine's own: its solves run one
         #: at a time (a worker thread's, or the loop's greedy step), never two engines' at once
         self.plan_cache = PlanCache()
@@ -155,8 +162,6 @@ class MissionEngine:
         self._airspeed_mps: float | None = None
         self._wind_ne_mps = np.zeros(2)
         self._last_t_s = 0.0
-        self._plan_t0_s = 0.0
-        self._plan_edges_s = np.zeros(0)
         self._plan_failures = 0
         #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
         self._epoch_s = 0.0
@@ -188,6 +193,11 @@ class MissionEngine:
         self._tee_target = dict(self._tee_now)
         self._apply_fixed(mission.stages[0])
         self._z_alpha = z_for_confidence(mission.planner.confidence)
+
+    @property
+    def _plan(self) -> Plan | None:
+        """The plan in force (None: none)."""
+        return None if self._adopted is None else self._adopted.plan
 
     @property
     def stage(self) -> StageSpec:
@@ -304,7 +314,8 @@ class MissionEngine:
         self.stage_start_t_s += delta_s
         self._next_plan_t_s += delta_s
         self._activated_t_s += delta_s
-        self._plan_t0_s += delta_s
+        if self._adopted is not None:
+            self._adopted = self._adopted.shifted(delta_s)
         self._epoch_s += delta_s
         if self._guidance_t_s is not None:
             self._guidance_t_s += delta_s
@@ -352,7 +363,7 @@ class MissionEngine:
         self.stage_index = 0
         self.stage_start_t_s = t_s
         self.complete = False
-        self._plan = None
+        self._adopted = None
         self._next_plan_t_s = t_s
         self._update_period(t_s)
         return [MissionSwapped(t_s, previous, self.mission.name)]
@@ -541,7 +552,7 @@ class MissionEngine:
         if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
             reason = "late or failed solve: previous plan shifted"
         else:
-            self._plan = None
+            self._adopted = None
             reason = "repeated planner failure: minimum-energy QoS"
             for name in self.qos_names:
                 self._qos[name] = self.mission.bound(self.stage, name).min
@@ -556,11 +567,9 @@ class MissionEngine:
         events: list[Event] = []
         self._next_plan_t_s = t_s + self.mission.planner.period_s
         self._plan_failures = 0
-        self._plan = plan_
         # the request's times, shifted by any clock restart since it was built
-        self._plan_t0_s = request.t_s + (self._epoch_s - request.epoch_s)
-        self._plan_edges_s = request.edges_s
-        self._plan_tee_names = self._current_tee_names()
+        self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
+                                    request.edges_s, self._current_tee_names())
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
             events += self._reserve_guard(t_s, request, plan_)
@@ -618,15 +627,15 @@ class MissionEngine:
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
-        p = self._plan
-        if p is None or not self.rule.follows_plan:
+        adopted = self._adopted
+        if adopted is None or not self.rule.follows_plan:
             return
-        k = min(int(np.searchsorted(self._plan_edges_s, t_s - self._plan_t0_s, side="right")),
-                p.n_steps - 1)
+        p = adopted.plan
+        k = adopted.step_at(t_s)
         for j, name in enumerate(self.qos_names):
             b = self.mission.bound(self.stage, name)
             self._qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
-        for j, name in enumerate(self._plan_tee_names):
+        for j, name in enumerate(adopted.tee_names):
             if j < p.tee.shape[1]:
                 self._tee_target[name] = float(p.tee[k, j])
 
@@ -724,7 +733,6 @@ class MissionEngine:
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
         """JSON-serialisable state (estimators, stage, plan, QoS and tunables)."""
-        p = self._plan
         return {
             "mission": self.mission.name,
             "estimator": self.estimator.to_checkpoint(),
@@ -734,13 +742,7 @@ class MissionEngine:
             "stages_cut": self.stages_cut,
             "qos": dict(self._qos), "tee_now": dict(self._tee_now),
             "tee_target": dict(self._tee_target),
-            "plan": None if p is None else {
-                "t0_s": self._plan_t0_s, "edges_s": self._plan_edges_s.tolist(),
-                "qos": p.qos.tolist(), "tee": p.tee.tolist(),
-                "tee_names": list(self._plan_tee_names), "status": p.status.value,
-                "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
-                "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
-                "objective": p.objective},
+            "plan": None if self._adopted is None else self._adopted.to_checkpoint(),
         }
 
     def restore(self, data: dict[str, Any]) -> None:
@@ -775,16 +777,5 @@ class MissionEngine:
                     dst[k] = float(v)
         p = data.get("plan")
         if p is not None:
-            self._plan = Plan(
-                status=PlanStatus(p["status"]), qos=np.array(p["qos"], dtype=float),
-                tee=np.array(p["tee"], dtype=float).reshape(len(p["qos"]), -1),
-                energy_j=np.array(p["energy_j"], dtype=float),
-                cumulative_j=np.array(p["cumulative_j"], dtype=float),
-                margin_j=float(p["margin_j"]), shortfall_j=float(p["shortfall_j"]),
-                objective=float(p["objective"]), solve_time_s=0.0, message="restored")
-            self._plan_t0_s = float(p["t0_s"])
-            self._plan_edges_s = np.array(p["edges_s"], dtype=float)
-            if self._plan_edges_s.size != self._plan.n_steps:
-                raise ValueError("checkpoint plan steps do not match its edges")
-            self._plan_tee_names = tuple(p["tee_names"])
+            self._adopted = AdoptedPlan.from_checkpoint(p)
         self._next_plan_t_s = -math.inf

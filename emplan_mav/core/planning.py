@@ -11,8 +11,10 @@ it adopts.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -25,6 +27,7 @@ from emplan_mav.core.planner.problem import (
     Plan,
     PlanMode,
     PlanningProblem,
+    PlanStatus,
     QosVariables,
     TeeVariables,
     z_for_confidence,
@@ -77,6 +80,50 @@ class PlanRequest:
     #: the engine's clock shift by restarts when the request was built (a restart while it
     #: is solved shifts its times on adoption)
     epoch_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class AdoptedPlan:
+    """The plan in force: its steps end ``edges_s`` after vehicle time ``t0_s``; its TEE
+    columns are the tunables ``tee_names``."""
+
+    plan: Plan
+    t0_s: float
+    edges_s: np.ndarray
+    tee_names: tuple[str, ...]
+
+    def step_at(self, t_s: float) -> int:
+        """The plan's step that covers ``t_s`` (its last beyond the horizon)."""
+        return min(int(np.searchsorted(self.edges_s, t_s - self.t0_s, side="right")),
+                   self.plan.n_steps - 1)
+
+    def shifted(self, delta_s: float) -> AdoptedPlan:
+        return dataclasses.replace(self, t0_s=self.t0_s + delta_s)
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        p = self.plan
+        return {
+            "t0_s": self.t0_s, "edges_s": self.edges_s.tolist(),
+            "qos": p.qos.tolist(), "tee": p.tee.tolist(),
+            "tee_names": list(self.tee_names), "status": p.status.value,
+            "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
+            "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
+            "objective": p.objective}
+
+    @staticmethod
+    def from_checkpoint(p: dict[str, Any]) -> AdoptedPlan:
+        """The plan of :meth:`to_checkpoint` (``ValueError`` if its steps and edges differ)."""
+        plan = Plan(
+            status=PlanStatus(p["status"]), qos=np.array(p["qos"], dtype=float),
+            tee=np.array(p["tee"], dtype=float).reshape(len(p["qos"]), -1),
+            energy_j=np.array(p["energy_j"], dtype=float),
+            cumulative_j=np.array(p["cumulative_j"], dtype=float),
+            margin_j=float(p["margin_j"]), shortfall_j=float(p["shortfall_j"]),
+            objective=float(p["objective"]), solve_time_s=0.0, message="restored")
+        edges = np.array(p["edges_s"], dtype=float)
+        if edges.size != plan.n_steps:
+            raise ValueError("checkpoint plan steps do not match its edges")
+        return AdoptedPlan(plan, float(p["t0_s"]), edges, tuple(p["tee_names"]))
 
 
 def altitude_m(path: PathSpec, tee_now: Mapping[str, float]) -> float:
