@@ -49,10 +49,9 @@ from emplan_mav.core.events import (
     StageCut,
 )
 from emplan_mav.core.guidance.frames import LocalFrame
-from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
 from emplan_mav.core.guidance.paths import Tee
 from emplan_mav.core.horizon import remaining_stage_times_s, tee_params
-from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
+from emplan_mav.core.mission.derived import power_table, qos_vector
 from emplan_mav.core.mission.model import (
     EndKind,
     Mission,
@@ -92,6 +91,7 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
+from emplan_mav.core.steering import guidance_command, guided_point, slewed_tunables
 
 
 @dataclass(slots=True)
@@ -641,52 +641,29 @@ class MissionEngine:
 
     # -- decisions out ----------------------------------------------------------------------
     def guidance(self, t_s: float) -> GuidanceCommand | None:
+        """The guidance command now (:mod:`emplan_mav.core.steering`), the flown path's
+        tunables first slewed towards the plan's targets; None before a position or a
+        start."""
         if self._nav is None or not self.active:
             return None
         self._follow_plan(t_s)
         path = self._path()
-        # slew the tunables of the flown path towards the plan's targets
         last = t_s if self._guidance_t_s is None else self._guidance_t_s
-        for t in path.tunables:
-            name = f"{path.name}.{t.name}"
-            self._tee_now[name] = float(slew_params(
-                t_s, last, np.array([self._tee_now[name]]),
-                np.array([self._tee_target[name]]), t.max_rate_per_s)[0])
+        self._tee_now.update(slewed_tunables(path, self._tee_now, self._tee_target, t_s, last))
         self._guidance_t_s = t_s
-        tee = self.tees[path.name]
-        params = self._tee_params(path)
-        v = self.mission.vehicle
-        sp = guidance_step(t_s, self._nav.pos_ne_m, self._nav.vel_ne_mps, self._pitch_rad, tee,
-                           params, GuidanceGains(v.guidance.k_e, v.guidance.k_d),
-                           self._airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
-                           yaw_rad=self._yaw_rad,
-                           wind_ne_mps=self._wind_ne_mps if np.any(self._wind_ne_mps) else None)
+        cmd = guidance_command(
+            self.mission, self.stage, self.tees[path.name], self._tee_params(path), t_s=t_s,
+            pos_ne_m=self._nav.pos_ne_m, vel_ne_mps=self._nav.vel_ne_mps,
+            pitch_rad=self._pitch_rad, yaw_rad=self._yaw_rad, airspeed_mps=self._airspeed_mps,
+            wind_ne_mps=self._wind_ne_mps, altitude_m=self._altitude_m(path))
         self._update_period(t_s)
-        return GuidanceCommand(
-            t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,
-            altitude_m=self._altitude_m(path), airspeed_mps=v.airspeed_mps,
-            stage=self.stage.name, status=sp.status.value,
-            crosstrack_m=float(tee.distance_m(self._nav.pos_ne_m, params)),
-            lateral_accel_limit_mps2=G_MPS2 * math.tan(v.bank_limit_rad))
+        return cmd
 
     def guided_point(self) -> GuidedPoint:
-        """The centre of the active ellipse/circle, or the end of a line, as a loiter point."""
+        """The loiter point of the stage flown (:func:`~emplan_mav.core.steering.guided_point`)."""
         path = self._path()
-        if path.kind is PathKind.LINE:
-            if self.stage.end.point is not None:
-                n, e = self.stage.end.point.north_m, self.stage.end.point.east_m
-            else:
-                c = math.radians(path.rotation_deg)
-                n = path.centre.north_m + path.length_m * math.cos(c)
-                e = path.centre.east_m + path.length_m * math.sin(c)
-            radius = 60.0
-        else:
-            n, e = path.centre.north_m, path.centre.east_m
-            params = self._tee_params(path)
-            radius = float(np.min(params)) if params.size else 60.0
-        alt = self._altitude_m(path)
-        lat, lon, _ = self.frame.to_geodetic(np.array([n, e, -alt]))
-        return GuidedPoint(lat, lon, alt, radius, path.direction == "cw")
+        return guided_point(self.frame, self.stage, path, self._tee_params(path),
+                            self._altitude_m(path))
 
     def predict_energy_j(self, t_s: float, horizons_s: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:

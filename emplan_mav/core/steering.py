@@ -1,0 +1,72 @@
+"""Guidance from the engine's state: the tunables slewed towards their targets, the
+guidance command for the flown path, and the loiter point of the stage flown.
+
+Pure functions; :class:`~emplan_mav.core.engine.MissionEngine` calls them with its state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from emplan_mav.core.events import GuidanceCommand, GuidedPoint
+from emplan_mav.core.guidance.frames import LocalFrame
+from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
+from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.mission.model import Mission, PathKind, PathSpec, StageSpec
+
+
+def slewed_tunables(path: PathSpec, tee_now: Mapping[str, float],
+                    tee_target: Mapping[str, float], t_s: float, last_t_s: float
+                    ) -> dict[str, float]:
+    """The flown path's tunables moved from their values now towards their targets, at
+    their rate limits, over ``last_t_s`` → ``t_s``; by dotted name."""
+    out: dict[str, float] = {}
+    for t in path.tunables:
+        name = f"{path.name}.{t.name}"
+        out[name] = float(slew_params(
+            t_s, last_t_s, np.array([tee_now[name]]),
+            np.array([tee_target[name]]), t.max_rate_per_s)[0])
+    return out
+
+
+def guidance_command(mission: Mission, stage: StageSpec, tee: Tee, params: np.ndarray, *,
+                     t_s: float, pos_ne_m: np.ndarray, vel_ne_mps: np.ndarray,
+                     pitch_rad: float, yaw_rad: float | None, airspeed_mps: float | None,
+                     wind_ne_mps: np.ndarray, altitude_m: float) -> GuidanceCommand:
+    """The guiding vector field's command on ``tee`` (tuned ``params``) for the vehicle's
+    state, with the stage's altitude and the cruise airspeed."""
+    v = mission.vehicle
+    sp = guidance_step(t_s, pos_ne_m, vel_ne_mps, pitch_rad, tee,
+                       params, GuidanceGains(v.guidance.k_e, v.guidance.k_d),
+                       airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
+                       yaw_rad=yaw_rad,
+                       wind_ne_mps=wind_ne_mps if np.any(wind_ne_mps) else None)
+    return GuidanceCommand(
+        t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,
+        altitude_m=altitude_m, airspeed_mps=v.airspeed_mps,
+        stage=stage.name, status=sp.status.value,
+        crosstrack_m=float(tee.distance_m(pos_ne_m, params)),
+        lateral_accel_limit_mps2=G_MPS2 * math.tan(v.bank_limit_rad))
+
+
+def guided_point(frame: LocalFrame, stage: StageSpec, path: PathSpec, params: np.ndarray,
+                 altitude_m: float) -> GuidedPoint:
+    """The centre of the stage's ellipse/circle (tuned ``params``), or the end of its line,
+    as a loiter point."""
+    if path.kind is PathKind.LINE:
+        if stage.end.point is not None:
+            n, e = stage.end.point.north_m, stage.end.point.east_m
+        else:
+            c = math.radians(path.rotation_deg)
+            n = path.centre.north_m + path.length_m * math.cos(c)
+            e = path.centre.east_m + path.length_m * math.sin(c)
+        radius = 60.0
+    else:
+        n, e = path.centre.north_m, path.centre.east_m
+        radius = float(np.min(params)) if params.size else 60.0
+    lat, lon, _ = frame.to_geodetic(np.array([n, e, -altitude_m]))
+    return GuidedPoint(lat, lon, altitude_m, radius, path.direction == "cw")
