@@ -73,6 +73,7 @@ from emplan_mav.core.planning import (
     PlanRequest,
     altitude_m,
     build_request,
+    stage_shortfall_j,
 )
 from emplan_mav.core.policies import (
     PRODUCT,
@@ -592,19 +593,12 @@ class MissionEngine:
         The mission is then not completed, but the reserve is kept: what a pilot would do
         when the battery will not last (docs/algorithm.md §4).
         """
-        prob = request.problem
         if (not self.rule.follows_plan or self.complete
                 or self.stage_index >= len(self.mission.stages) - 1
                 or len(request.stage_of) != plan_.n_steps):
             return []
-        current = self.stage
-        later = np.array([st is not current for st in request.stage_of])
-        e_later = float(np.sum(plan_.energy_j[later]))
-        need = float(plan_.energy_j[0]) + e_later
-        # the budget as tightened for that much flying: one step, then the later stages
-        # (not the horizon's end, which in max_endurance lies far beyond the landing)
-        budget = float(prob.budget_j[min(int(later.sum()) + 1, plan_.n_steps) - 1])
-        if later[0] or need <= budget:
+        short_j = stage_shortfall_j(request, plan_, self.stage)
+        if short_j is None:
             self._guard_strikes = 0
             return []
         # a shortfall must persist over several plans before the stage is given up
@@ -614,7 +608,7 @@ class MissionEngine:
         self._guard_strikes = 0
         self._cut_requested = True
         self.stages_cut += 1
-        return [StageCut(t_s, current.name, need - budget)]
+        return [StageCut(t_s, self.stage.name, short_j)]
 
     def _current_tee_names(self) -> tuple[str, ...]:
         names: list[str] = []

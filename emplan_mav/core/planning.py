@@ -274,3 +274,19 @@ def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpe
             alt = target
         previous = st
     return out
+
+
+def stage_shortfall_j(request: PlanRequest, plan: Plan, current: StageSpec) -> float | None:
+    """How far one more step of stage ``current`` and then the later stages (the landing)
+    overrun the budget under ``plan`` (solved for ``request``), the budget as tightened
+    for that much flying; None when they fit, when the plan's first step is already in a
+    later stage, or when the plan does not match the request's steps."""
+    if len(request.stage_of) != plan.n_steps:
+        return None
+    later = np.array([st is not current for st in request.stage_of])
+    need = float(plan.energy_j[0]) + float(np.sum(plan.energy_j[later]))
+    # (not the horizon's end, which in max_endurance lies far beyond the landing)
+    budget = float(request.problem.budget_j[min(int(later.sum()) + 1, plan.n_steps) - 1])
+    if later[0] or need <= budget:
+        return None
+    return need - budget
