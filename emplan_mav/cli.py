@@ -21,10 +21,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "upload": ("emplan_mav.shell.control", "upload a mission to a running daemon"),
     "status": ("emplan_mav.shell.status", "show a running daemon's status on one screen"),
     "sitl": ("emplan_sim.cli", "start the JSBSim SITL bridge (an ArduPlane-like vehicle)"),
-    "sim": ("emplan_mav.shell.simrun", "fly a mission: SITL + daemon, with baselines and report"),
-    "replay": ("emplan_mav.shell.replay", "run the energy estimator over a recorded flight"),
+    "sim": ("emplan_mav.lab.simrun", "fly a mission: SITL + daemon, with baselines and report"),
+    "replay": ("emplan_mav.lab.replay", "run the energy estimator over a recorded flight"),
     "bench": ("emplan_mav.bench.cli", "run a benchmark and print figures against a baseline"),
-    "campaign": ("emplan_mav.shell.campaign", "run many simulated missions and tabulate them"),
+    "campaign": ("emplan_mav.lab.campaign", "run many simulated missions and tabulate them"),
 }
 
 

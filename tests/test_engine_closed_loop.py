@@ -12,19 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from emplan_mav.core.engine import (
-    MissionComplete,
-    MissionEngine,
-    Policy,
-    StageChanged,
-    StageCut,
-    battery_params,
-)
+from emplan_mav.core.assembly import battery_params
+from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.evaluation import score, variable_weights
+from emplan_mav.core.events import MissionComplete, StageChanged, StageCut
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
 from emplan_mav.core.mission import Mission, parse_mission
 from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.policies import Policy
 from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
 
 REPO = Path(__file__).resolve().parents[1]
@@ -104,7 +100,8 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
             if policy == "greedy":
                 events += engine.greedy_step(t)
             else:
-                events += engine.apply_plan(t, engine.solve(engine.make_problem(t)))
+                request = engine.plan_request(t)
+                events += engine.apply_plan(t, request, engine.solve(request.problem))
         cmd = engine.guidance(t)
         if cmd is not None:
             roll_cmd = cmd.roll_rad
@@ -289,8 +286,9 @@ def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
     def landing(wind_ne: tuple[float, float]) -> tuple[float, float, float]:
         e = _engine_at(m, 80.0, wind_ne)
         times = e._remaining_stage_times_s(0.0)
-        prob = e.make_problem(0.0)
-        k = next(k for k, st in enumerate(e._problem_stage_of) if st.name == "landing")
+        request = e.plan_request(0.0)
+        prob = request.problem
+        k = next(k for k, st in enumerate(request.stage_of) if st.name == "landing")
         base = e.estimator.estimate(0.0).predict_cumulative(np.cumsum(prob.step_s))[0]
         return times[1][1], prob.flight_energy_j[k], base[k] - (base[k - 1] if k else 0.0)
 
@@ -374,7 +372,7 @@ def test_endurance_flies_the_floor_from_the_start(policy: Policy) -> None:
 
 
 def test_endurance_gains_from_the_time_to_the_reserve() -> None:
-    from emplan_mav.shell.runreport import endurance_gains
+    from emplan_mav.lab.runreport import endurance_gains
 
     # 100 W against 95 W: the same energy lasts 100/95 as long, 3.16 min more per hour
     figs = {"mpc": {"first_stage_power_w": 95.5}, "static": {"first_stage_power_w": 100.0},
@@ -416,7 +414,7 @@ def test_a_smart_battery_report_is_used_once_if_it_fits_the_pack() -> None:
     """The engine fuses a smart battery's full-charge capacity only when the mission trusts
     the gauge and the report fits the mission's pack (its cells, within 4 σ of the label,
     the first battery); each outcome is one event, not one per repeat."""
-    from emplan_mav.core.engine import PackReported
+    from emplan_mav.core.events import PackReported
     from emplan_mav.core.records import SmartBatteryRecord
 
     def report(t: float, mah: float | None = 4550.0, **kw: int) -> SmartBatteryRecord:

@@ -14,26 +14,60 @@ REPO = Path(__file__).resolve().parents[1]
 
 #: what the pure core may never import
 FORBIDDEN_IN_CORE = ("asyncio", "socket", "time", "pymavlink", "emplan_mav.shell",
-                     "selectors", "threading", "subprocess", "emplan_sim")
+                     "emplan_mav.lab", "selectors", "threading", "subprocess", "emplan_sim")
 
 
 def _imports(path: Path) -> set[str]:
+    """Every module `path` imports: ``import``, ``from ... import`` (relative ones resolved
+    against the file's place under the repository) and ``importlib.import_module("...")``
+    with a literal name. Top-level and function-level imports alike."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    here = list(path.relative_to(REPO).parent.parts)
     out: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            base = here[:len(here) - node.level + 1] if node.level else []
+            module = ".".join([*base, *([node.module] if node.module else [])])
+            out.add(module)
+            out.update(f"{module}.{a.name}" for a in node.names)  # a name may be a module
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+              and node.func.attr == "import_module" and node.args
+              and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            out.add(node.args[0].value)
     return out
+
+
+def _under(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
 
 
 @pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "core").rglob("*.py")),
                          ids=lambda p: str(p.relative_to(REPO)))
 def test_core_is_pure(path: Path) -> None:
-    bad = {m for m in _imports(path)
-           if any(m == f or m.startswith(f + ".") for f in FORBIDDEN_IN_CORE)}
+    bad = {m for m in _imports(path) if _under(m, FORBIDDEN_IN_CORE)}
     assert not bad, f"{path} imports {sorted(bad)}; the core must stay free of I/O and clocks"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "shell").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_daemon_never_imports_the_lab(path: Path) -> None:
+    """The daemon's modules (`emplan_mav/shell/`) import nothing of the offline lab
+    (`emplan_mav/lab/`: sim, campaign, runreport, replay); the lab may use the daemon's."""
+    bad = {m for m in _imports(path) if _under(m, ("emplan_mav.lab",))}
+    assert not bad, f"{path} imports {sorted(bad)}; the daemon must not depend on the lab"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "sim").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_sitl_depends_on_the_core_at_most(path: Path) -> None:
+    """`sim/` (installed as `emplan_sim`, whatever that name) imports neither the daemon's
+    shell nor the lab: the files are parsed, the package name is not trusted."""
+    bad = {m for m in _imports(path) if _under(m, ("emplan_mav.shell", "emplan_mav.lab"))
+           or (_under(m, ("emplan_mav",)) and m != "emplan_mav"
+               and not _under(m, ("emplan_mav.core",)))}
+    assert not bad, f"{path} imports {sorted(bad)}; the SITL may import emplan_mav.core only"
 
 
 def test_no_print_in_library_code() -> None:
@@ -80,3 +114,40 @@ def test_mypy_strict_clean() -> None:
     r = subprocess.run([_tool("mypy"), "--strict", "emplan_mav"], cwd=REPO,
                        capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_daemon_reads_wall_clocks_only_through_the_clocks_it_is_given() -> None:
+    """`Daemon` takes its wall clocks as arguments (`monotonic`, `perf_counter`,
+    `unix_time`); daemon.py calls none of `time.monotonic/perf_counter/time` itself (a
+    default argument names the function, it does not call it)."""
+    path = REPO / "emplan_mav" / "shell" / "daemon.py"
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    calls = [f"{path.name}:{node.lineno} time.{node.func.attr}()" for node in ast.walk(tree)
+             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+             and isinstance(node.func.value, ast.Name) and node.func.value.id == "time"
+             and node.func.attr in ("monotonic", "perf_counter", "time", "monotonic_ns",
+                                    "perf_counter_ns", "time_ns")]
+    assert not calls, calls
+
+
+def test_policies_are_one_table_and_no_policy_name_is_compared_elsewhere() -> None:
+    """core/policies.py has one row per policy name, keyed by it; outside it, no module of
+    emplan_mav compares anything with a policy's name (``policy == "greedy"``,
+    ``policy in ("mpc", "greedy")``): what a policy does is a field of its row."""
+    from emplan_mav.core.policies import POLICIES, POLICY_RULES
+
+    assert tuple(POLICY_RULES) == POLICIES
+    assert all(rule.name == name for name, rule in POLICY_RULES.items())
+    names = set(POLICIES)
+    offenders = []
+    for path in sorted((REPO / "emplan_mav").rglob("*.py")):
+        if path.name == "policies.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.Compare):
+                continue
+            for side in (node.left, *node.comparators):
+                consts = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
+                if any(isinstance(c, ast.Constant) and c.value in names for c in consts):
+                    offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders

@@ -7,9 +7,13 @@ planning problems) and events (frozen dataclasses). It never touches sockets, fi
 clocks. Planning is split so the shell can solve in a worker thread:
 
     if engine.planning_due(t_s):
-        problem = engine.make_problem(t_s)        # loop thread, cheap
-        plan = engine.solve(problem)              # worker thread, pure
-        events = engine.apply_plan(t_s, plan)     # loop thread (None: late/failed solve)
+        request = engine.plan_request(t_s)                # loop thread, cheap
+        plan = engine.solve(request.problem)              # worker thread, pure
+        events = engine.apply_plan(t_s, request, plan)    # loop thread (None: late/failed)
+
+The request is a value (:mod:`emplan_mav.core.planning`): built by a pure function from the
+mission and the engine's frozen :class:`~emplan_mav.core.planning.PlanInputs`, and handed
+back with its plan; the engine keeps only the plan it adopts.
 """
 
 from __future__ import annotations
@@ -17,42 +21,69 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.assembly import battery_params, build_tee, estimator_params
 from emplan_mav.core.energy.battery import (
     BatteryEstimator,
-    BatteryParams,
     BatteryState,
     FrozenReadingGate,
 )
 from emplan_mav.core.energy.compute_power import ComputePowerTable
-from emplan_mav.core.energy.estimator import EnergyEstimator, EstimatorParams
+from emplan_mav.core.energy.estimator import EnergyEstimator
+from emplan_mav.core.events import (
+    BatteryMonitorStuck,
+    EngineStatus,
+    Event,
+    GuidanceCommand,
+    GuidedPoint,
+    MissionComplete,
+    MissionStarted,
+    MissionSwapped,
+    PackReported,
+    PlanFallback,
+    PlanInfeasible,
+    StageChanged,
+    StageCut,
+)
 from emplan_mav.core.guidance.frames import LocalFrame
-from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
-from emplan_mav.core.guidance.paths import Circle, Ellipse, Line, Tee
-from emplan_mav.core.mission.derived import G_MPS2, power_table, qos_vector
+from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.horizon import remaining_stage_times_s, tee_params
+from emplan_mav.core.mission.derived import power_table, qos_vector
 from emplan_mav.core.mission.model import (
     LINE_PASS_WIDTH_M,
-    BatterySpec,
     EndKind,
     Mission,
     PathKind,
     PathSpec,
     PlannerMode,
     StageSpec,
-    TunableSpec,
 )
-from emplan_mav.core.planner.mpc import plan
+from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
-    PlanMode,
     PlanningProblem,
     PlanStatus,
-    QosVariables,
-    TeeVariables,
     z_for_confidence,
+)
+from emplan_mav.core.planning import (
+    AdoptedPlan,
+    PlanInputs,
+    PlanRequest,
+    altitude_m,
+    build_request,
+    stage_shortfall_j,
+)
+from emplan_mav.core.policies import (
+    PRODUCT,
+    Planning,
+    Policy,
+    PolicyRule,
+    greedy_step,
+    policy_rule,
+    stage_start_settings,
 )
 from emplan_mav.core.records import (
     AirDataRecord,
@@ -62,152 +93,7 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
-
-# ----------------------------------------------------------------------------------------
-# events
-# ----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, slots=True)
-class MissionStarted:
-    t_s: float
-    mission: str
-
-
-@dataclass(frozen=True, slots=True)
-class StageChanged:
-    t_s: float
-    previous: str
-    current: str
-
-
-@dataclass(frozen=True, slots=True)
-class MissionComplete:
-    t_s: float
-    mission: str
-
-
-@dataclass(frozen=True, slots=True)
-class PlanInfeasible:
-    t_s: float
-    shortfall_j: float
-
-
-@dataclass(frozen=True, slots=True)
-class PlanFallback:
-    """A late or failed solve: the previous plan was shifted (or the minimum plan used)."""
-
-    t_s: float
-    consecutive_failures: int
-    reason: str
-
-
-@dataclass(frozen=True, slots=True)
-class MissionSwapped:
-    t_s: float
-    previous: str
-    current: str
-
-
-@dataclass(frozen=True, slots=True)
-class StageCut:
-    """The current stage was ended early: finishing it would have eaten into the reserve."""
-
-    t_s: float
-    stage: str
-    shortfall_j: float
-
-
-@dataclass(frozen=True, slots=True)
-class BatteryMonitorStuck:
-    """The battery monitor repeats one reading (stuck: its samples are now dropped), or,
-    with ``stuck=False``, it reads again."""
-
-    t_s: float
-    stuck: bool
-    dropped: int
-
-
-@dataclass(frozen=True, slots=True)
-class PackReported:
-    """A smart battery reported its full-charge capacity: fused into the battery filter
-    (``used``), or not, and ``reason`` says why not. Emitted when the outcome changes, not
-    for every repeat of the same report."""
-
-    t_s: float
-    capacity_full_mah: float | None
-    capacity_factor: float | None  # over the mission's label
-    used: bool
-    reason: str
-
-
-Event = (MissionStarted | StageChanged | MissionComplete | PlanInfeasible | PlanFallback
-         | StageCut | MissionSwapped | BatteryMonitorStuck | PackReported)
-
-
-# ----------------------------------------------------------------------------------------
-# decisions
-# ----------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, slots=True)
-class GuidanceCommand:
-    """What the autopilot should fly now (``t_s`` is the vehicle time it refers to)."""
-
-    t_s: float
-    roll_rad: float
-    course_rad: float
-    altitude_m: float  # above the mission origin (relative altitude, as GUIDED uses)
-    airspeed_mps: float
-    stage: str
-    status: str  # guidance status (ok, saturated, wind_too_strong, ...)
-    crosstrack_m: float
-    #: the lateral acceleration of the mission's bank limit, g·tan(φ_max): course mode sends
-    #: it as GUIDED_CHANGE_HEADING's param3, which ArduPlane turns back into its bank limit
-    #: atan(param3/g) (docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3)
-    lateral_accel_limit_mps2: float
-
-
-@dataclass(frozen=True, slots=True)
-class GuidedPoint:
-    """Where the autopilot's own fallback should loiter (DO_REPOSITION)."""
-
-    lat_deg: float
-    lon_deg: float
-    altitude_m: float  # relative to the mission origin
-    radius_m: float
-    clockwise: bool
-
-
-@dataclass(frozen=True, slots=True)
-class EngineStatus:
-    t_s: float
-    mission: str
-    active: bool
-    complete: bool
-    stage: str
-    stage_index: int
-    usable_energy_j: float
-    usable_std_j: float
-    predicted_to_end_j: float
-    margin_j: float
-    flight_power_w: float
-    period_s: float
-    plan_status: str
-    qos: dict[str, float]
-    tee: dict[str, float]
-    stages_cut: int = 0  # stages ended early to keep the reserve
-    battery_stuck_events: int = 0  # times the battery monitor froze
-    battery_dropped: int = 0  # its repeated samples dropped
-    battery_current_gated: int = 0  # current / voltage spikes held out
-    battery_voltage_gated: int = 0
-    battery_records_empty: int = 0  # samples with every field unknown
-    capacity_factor: float = 1.0  # pack capacity / declared, as learnt in flight
-    capacity_factor_std: float = 0.0
-    battery_consumed_j: float = 0.0  # energy drawn from the pack, as counted
-    flight_slow_std_w: float = 0.0  # the estimator's slow component, as matched
-    #: the usable energy if the pack is at the mission's capacity floor, and its std
-    #: (None: no floor, or the learnt capacity is below it)
-    usable_floor_j: float | None = None
-    usable_floor_std_j: float | None = None
+from emplan_mav.core.steering import guidance_command, guided_point, slewed_tunables
 
 
 @dataclass(slots=True)
@@ -218,125 +104,19 @@ class _Nav:
     alt_rel_m: float
 
 
-Policy = Literal["mpc", "static", "greedy", "floor"]
-#: ``mpc``: the robust MPC over the rest of the mission (the product);
-#: ``static``: maximum QoS and nominal path, no planning (today's state of practice);
-#: ``greedy``: the draft paper's scheme, QoS by a short-horizon MPC on a proportional
-#: share of the energy, path parameters stepped by a drain-time check (a baseline);
-#: ``floor``: every QoS at the mission's minimum value and every path parameter at its
-#: least-power bound from the start, no planning: the endurance bound the power tables
-#: allow (a yardstick for ``max_endurance``).
-POLICIES: tuple[str, ...] = ("mpc", "static", "greedy", "floor")
-#: the greedy baseline's MPC horizon (the draft planned QoS over 6 s)
-GREEDY_HORIZON_S = 6.0
-#: the greedy baseline's path-parameter notch, as a fraction of each tunable's range
-GREEDY_NOTCH = 0.1
 
-#: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
-#: they save)
-CLIMB_EFFICIENCY = 0.45
 #: a smart battery's full-charge capacity further than this many of the label's σ
 #: (``capacity_std_fraction``) from the label is not believed: another pack's gauge, or a
 #: figure the gauge has not learnt
 SMART_CAPACITY_SIGMAS = 4.0
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
-#: horizon cap (steps) so one solve stays within the companion board's budget
-MAX_STEPS = 480
 #: consecutive plans that must find the shortfall before the reserve guard ends a stage
 GUARD_CONFIRMATIONS = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
 PERIOD_CHANGE = 0.03
-
-
-def estimator_params(mission: Mission) -> EstimatorParams:
-    """The estimator's settings from the mission's ``energy_model`` section."""
-    em = mission.energy_model
-    q0: tuple[float, ...] | None = None
-    if em.initial_bias_w is not None:
-        n_h = em.fourier_order
-        missing = n_h - len(em.initial_harmonics_w)
-        harmonics = list(em.initial_harmonics_w) + [(0.0, 0.0)] * missing
-        q = [em.initial_bias_w]
-        for a, b in harmonics:
-            q.extend((a, b))
-        base = EstimatorParams(order=em.fourier_order)
-        n_state = len(base.initial_covariance())
-        q0 = tuple(q + [0.0] * (n_state - len(q)))
-    return EstimatorParams(
-        order=em.fourier_order,
-        q0=q0,
-        bias_psd_w2ps=em.bias_walk_w_per_sqrt_s ** 2,
-        harmonic_psd_w2ps=em.harmonic_walk_w_per_sqrt_s ** 2,
-        measurement_var_w2=em.measurement_std_w ** 2,
-        gate_chi2=em.gate_sigma ** 2,
-        learn_window_s=em.learn_window_s,
-    )
-
-
-def _stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
-                         ) -> tuple[np.ndarray, list[StageSpec]]:
-    """Horizon steps of ``step_s`` that never straddle a stage boundary.
-
-    Each remaining stage gets whole steps and one partial last step, so every step has one
-    stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
-    stages (``max_endurance``) extends the last stage.
-    """
-    durations = [d for _, d in stages]
-    extra = max(total_s - sum(durations), 0.0)
-    if extra > 0:
-        durations[-1] += extra
-    n_needed = sum(max(1, math.ceil(d / step_s - 1e-9)) for d in durations if d > 0)
-    if n_needed > MAX_STEPS:
-        step_s *= n_needed / MAX_STEPS * 1.05
-    lengths: list[float] = []
-    owner: list[StageSpec] = []
-    for (st, _), d in zip(stages, durations, strict=True):
-        if d <= 0:
-            continue
-        k = max(1, math.ceil(d / step_s - 1e-9))
-        part = [step_s] * (k - 1) + [max(d - step_s * (k - 1), 1.0)]
-        lengths += part
-        owner += [st] * k
-    if not lengths:  # nothing left to fly: one short step in the current stage
-        lengths, owner = [1.0], [stages[0][0]]
-    return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
-
-
-def battery_params(spec: BatterySpec) -> BatteryParams:
-    """The battery estimator's settings from the mission's ``battery`` section.
-
-    The energy capacity is the charge times the OCV table's mean voltage, not the nominal
-    voltage on the label: the estimator's s is a fraction of open-circuit energy
-    (docs/algorithm.md §1, "Battery").
-    """
-    c = spec.circuit
-    table: dict[str, Any] = {}
-    r = None
-    if c is not None:
-        r = c.r_internal_ohm + sum(p.r_ohm for p in c.rc_pairs)  # steady-state resistance
-        if c.ocv_soc:
-            table = {"ocv_soc": c.ocv_soc, "ocv_v_per_cell": c.ocv_cell_v}
-    capacity_j = BatteryParams.energy_of_charge_j(spec.capacity_mah * 3.6, spec.cell_count,
-                                                  **table)
-    base = BatteryParams(capacity_j=capacity_j, cell_count=spec.cell_count,
-                         cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction,
-                         capacity_min_frac=spec.capacity_min_fraction, **table)
-    return base if r is None else dataclasses.replace(base, r_internal_ohm=r)
-
-
-def build_tee(path: PathSpec) -> Tee:
-    """The guidance TEE for a mission path (nominal geometry; tunables are inputs)."""
-    direction: Literal["cw", "ccw"] = "cw" if path.direction == "cw" else "ccw"
-    if path.kind is PathKind.ELLIPSE:
-        return Ellipse(path.centre.north_m, path.centre.east_m, path.a_m, path.b_m,
-                       math.radians(path.rotation_deg), direction)
-    if path.kind is PathKind.CIRCLE:
-        return Circle(path.centre.north_m, path.centre.east_m, path.radius_m, direction)
-    return Line(path.centre.north_m, path.centre.east_m, math.radians(path.rotation_deg),
-                path.length_m)
 
 
 @dataclass(slots=True)
@@ -352,11 +132,15 @@ class _GapDraw:
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
-    def __init__(self, mission: Mission, *, policy: Policy = "mpc") -> None:
-        if policy not in POLICIES:
-            raise ValueError(f"unknown policy {policy!r} (expected one of {POLICIES})")
+    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT) -> None:
+        #: what the policy does, from the one table (core/policies.py)
+        self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
-        self._plan: Plan | None = None
+        #: the plan in force (None: none)
+        self._adopted: AdoptedPlan | None = None
+        #: the solver's structures and convex covers, this engine's own: its solves run one
+        #: at a time (a worker thread's, or the loop's greedy step), never two engines' at once
+        self.plan_cache = PlanCache()
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
@@ -368,8 +152,6 @@ class MissionEngine:
         self._cut_requested = False
         self._guard_strikes = 0
         self._activated_t_s = 0.0
-        self._problem: PlanningProblem | None = None
-        self._problem_stage_of: list[StageSpec] = []
         self.active = False
         self.complete = False
         self.stage_index = 0
@@ -380,11 +162,9 @@ class MissionEngine:
         self._airspeed_mps: float | None = None
         self._wind_ne_mps = np.zeros(2)
         self._last_t_s = 0.0
-        self._plan_t0_s = 0.0
-        self._plan_edges_s = np.zeros(0)
-        self._problem_edges_s = np.zeros(0)
         self._plan_failures = 0
-        self._problem_t_s = 0.0
+        #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
+        self._epoch_s = 0.0
         self._next_plan_t_s = -math.inf
         self._pending: Mission | None = None
         self._pending_now = False
@@ -415,6 +195,11 @@ class MissionEngine:
         self._z_alpha = z_for_confidence(mission.planner.confidence)
 
     @property
+    def _plan(self) -> Plan | None:
+        """The plan in force (None: none)."""
+        return None if self._adopted is None else self._adopted.plan
+
+    @property
     def stage(self) -> StageSpec:
         return self.mission.stages[min(self.stage_index, len(self.mission.stages) - 1)]
 
@@ -422,13 +207,10 @@ class MissionEngine:
         return self.mission.paths[self.stage.path]
 
     def _tee_params(self, path: PathSpec) -> np.ndarray:
-        tee = self.tees[path.name]
-        return np.array([self._tee_now.get(f"{path.name}.{n}", float(v))
-                         for n, v in zip(tee.param_names, tee.nominal_params(), strict=True)],
-                        dtype=np.float64)
+        return tee_params(self.tees[path.name], path.name, self._tee_now)
 
     def _altitude_m(self, path: PathSpec) -> float:
-        return self._tee_now.get(f"{path.name}.altitude_m", path.altitude_m)
+        return altitude_m(path, self._tee_now)
 
     def compute_power_w(self) -> float:
         """g(QoS) of the QoS in use now, from the mission's table."""
@@ -532,8 +314,9 @@ class MissionEngine:
         self.stage_start_t_s += delta_s
         self._next_plan_t_s += delta_s
         self._activated_t_s += delta_s
-        self._plan_t0_s += delta_s
-        self._problem_t_s += delta_s
+        if self._adopted is not None:
+            self._adopted = self._adopted.shifted(delta_s)
+        self._epoch_s += delta_s
         if self._guidance_t_s is not None:
             self._guidance_t_s += delta_s
         self._last_t_s += delta_s
@@ -580,7 +363,7 @@ class MissionEngine:
         self.stage_index = 0
         self.stage_start_t_s = t_s
         self.complete = False
-        self._plan = None
+        self._adopted = None
         self._next_plan_t_s = t_s
         self._update_period(t_s)
         return [MissionSwapped(t_s, previous, self.mission.name)]
@@ -653,7 +436,7 @@ class MissionEngine:
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
-        return (self.policy in ("mpc", "greedy") and self.active and not self.complete
+        return (self.rule.planning is not Planning.NONE and self.active and not self.complete
                 and t_s >= self._next_plan_t_s and self.estimator_ready(t_s))
 
     def estimator_ready(self, t_s: float) -> bool:
@@ -667,243 +450,56 @@ class MissionEngine:
                 or t_s - self._activated_t_s >= em.learn_window_s)
 
     def _apply_fixed(self, stage: StageSpec) -> None:
-        """The settings of the policies that do not plan, at the start of ``stage``.
-
-        ``static``: every QoS at the stage's maximum, tunables at nominal. ``floor``, and
-        ``mpc`` in ``max_endurance`` mode until its first plan (whose QoS and path it is
-        anyway): every QoS at the minimum value, tunables at their least-power bound.
-        """
-        m = self.mission
-        if self.policy == "static":
-            for name in self.qos_names:
-                self._qos[name] = m.bound(stage, name).max
-            return
-        if not (self.policy == "floor" or (self.policy == "mpc" and self._plan is None
-                                           and m.objective.mode is PlannerMode.MAX_ENDURANCE)):
-            return
-        for name in self.qos_names:
-            b = m.bound(stage, name)
-            self._qos[name] = b.min if m.objective.weights.get(name, 1.0) >= 0 else b.max
-        path = m.paths[stage.path]
-        for t in path.tunables:
-            name = f"{path.name}.{t.name}"
-            b = m.bound(stage, name)
-            if t.energy_w_per_unit:
-                self._tee_target[name] = b.min if t.energy_w_per_unit > 0 else b.max
+        """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""
+        qos, tee = stage_start_settings(self.rule, self.mission, stage,
+                                        planned=self._plan is not None)
+        self._qos.update(qos)
+        self._tee_target.update(tee)
 
     def greedy_step(self, t_s: float) -> list[Event]:
-        """The greedy baseline's planning step (the draft's scheme, see ``POLICIES``)."""
-        m = self.mission
-        self._next_plan_t_s = t_s + m.planner.period_s
-        remaining = sum(d for _, d in self._remaining_stage_times_s(t_s))
-        est = self.estimator.estimate(t_s)
-        available = self._usable_j(t_s) - m.battery.reserve_j
-        power = est.flight_power_w + self.compute_power_w()
-        drain_s = available / max(power, 1.0)
-        # path parameters: one notch towards less (or more) power by the drain-time check
-        direction = -1.0 if drain_s < remaining else (1.0 if drain_s > 1.1 * remaining else 0.0)
-        path = self._path()
-        for t in path.tunables:
-            if not t.energy_w_per_unit:
-                continue
-            name = f"{path.name}.{t.name}"
-            b = m.bound(self.stage, name)
-            notch = GREEDY_NOTCH * (b.max - b.min)
-            cheaper = -math.copysign(1.0, t.energy_w_per_unit)
-            self._tee_target[name] = float(np.clip(
-                self._tee_target[name] + direction * cheaper * notch, b.min, b.max))
-        # QoS: a one-step MPC over the next few seconds on the proportional energy share
-        full = self.make_problem(t_s)
-        share = available * GREEDY_HORIZON_S / max(remaining, GREEDY_HORIZON_S)
-        energy, _ = est.predict_steps(GREEDY_HORIZON_S, 1)
-        tee_now = full.tee_now
-        short = PlanningProblem(
-            step_s=np.array([GREEDY_HORIZON_S]),
-            qos=dataclasses.replace(full.qos, lower=full.qos.lower[:1], upper=full.qos.upper[:1]),
-            tee=dataclasses.replace(full.tee, lower=full.tee.lower[:1] * 0 + (
-                tee_now if tee_now is not None else full.tee.nominal),
-                upper=full.tee.upper[:1] * 0 + (
-                    tee_now if tee_now is not None else full.tee.nominal)),
-            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=np.zeros(1),
-            usable_energy_j=m.battery.reserve_j + share, reserve_j=m.battery.reserve_j,
-            z_alpha=0.0, power_tables=full.power_tables, change_penalty=0.0,
-            qos_now=full.qos_now, tee_now=tee_now, time_limit_s=m.planner.time_limit_s)
-        p = plan(short)
-        for j, name in enumerate(self.qos_names):
-            self._qos[name] = float(p.qos[0, j])
+        """The greedy baseline's planning step (:func:`emplan_mav.core.policies.greedy_step`)."""
+        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        inputs = self.plan_inputs(t_s)
+        step = greedy_step(self.mission, self.stage, inputs,
+                           request=build_request(self.mission, self.table, inputs),
+                           tee_target=self._tee_target, compute_power_w=self.compute_power_w(),
+                           cache=self.plan_cache)
+        self._tee_target.update(step.tee_target)
+        self._qos.update(step.qos)
+        p = step.plan
         return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
             else []
 
     def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
         """(stage, remaining duration) for the current and every later stage."""
-        out: list[tuple[StageSpec, float]] = []
-        v_ground = self._airspeed()
         pos = (0.0, 0.0) if self._nav is None else (float(self._nav.pos_ne_m[0]),
                                                       float(self._nav.pos_ne_m[1]))
-        for i in range(self.stage_index, len(self.mission.stages)):
-            st = self.mission.stages[i]
-            path = self.mission.paths[st.path]
-            if st.end.kind is EndKind.DURATION:
-                dur = st.end.duration_s
-            elif st.end.kind is EndKind.LAPS:
-                tee = self.tees[path.name]
-                try:
-                    lap = tee.lap_period_s(self._tee_params(path), self._airspeed(),
-                                           self._wind_ne_mps)
-                except ValueError:
-                    lap = tee.length_m(self._tee_params(path)) / v_ground
-                dur = st.end.laps * lap
-            else:
-                assert st.end.point is not None
-                start = pos if i == self.stage_index else (
-                    (path.centre.north_m, path.centre.east_m) if path.kind is PathKind.LINE
-                    else pos)
-                dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
-                                          st.end.point.east_m - start[1])
-                          - st.end.radius_m) / max(v_ground - float(np.hypot(
-                              *self._wind_ne_mps)), 0.3 * v_ground)
-            if i == self.stage_index and st.end.kind is not EndKind.REACH:
-                dur -= t_s - self.stage_start_t_s
-            out.append((st, max(dur, 0.0)))
-            if st.end.point is not None:
-                pos = (st.end.point.north_m, st.end.point.east_m)
-        return out
+        return remaining_stage_times_s(
+            self.mission, self.tees, stage_index=self.stage_index,
+            elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
+            wind_ne_mps=self._wind_ne_mps)
+
+    def plan_inputs(self, t_s: float) -> PlanInputs:
+        """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
+        (usable_j, usable_std_j), floor = self._usable_bounds(t_s)
+        return PlanInputs(
+            t_s=t_s, stages=tuple(self._remaining_stage_times_s(t_s)),
+            flown_path=self.stage.path,
+            alt_rel_m=None if self._nav is None else self._nav.alt_rel_m,
+            qos_now=tuple(self._qos[nm] for nm in self.qos_names),
+            tee_now=dict(self._tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
+            usable_floor=floor, estimate=self.estimator.estimate(t_s),
+            previous_plan=self._plan)
+
+    def plan_request(self, t_s: float) -> PlanRequest:
+        """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and
+        hand back with its plan to :meth:`apply_plan`. Nothing of it is kept here."""
+        request = build_request(self.mission, self.table, self.plan_inputs(t_s))
+        return dataclasses.replace(request, epoch_s=self._epoch_s)
 
     def make_problem(self, t_s: float) -> PlanningProblem:
-        m = self.mission
-        step = m.planner.horizon_step_s
-        stages = self._remaining_stage_times_s(t_s)
-        total = sum(d for _, d in stages)
-        if m.objective.mode is PlannerMode.MAX_ENDURANCE:
-            # horizon: as long as the usable energy could last at the lowest power
-            est = self.estimator.estimate(t_s)
-            usable = self._usable_j(t_s) - m.battery.reserve_j
-            total = max(total, usable / max(est.flight_power_w, 1.0))
-        step_s, stage_of = _stage_aligned_steps(stages, step, total)
-        n = step_s.size
-
-        # QoS variables
-        q_specs = m.payload.qos_specs()
-        nq = len(q_specs)
-        q_lo = np.empty((n, nq))
-        q_hi = np.empty((n, nq))
-        for k, st in enumerate(stage_of):
-            for j, name in enumerate(self.qos_names):
-                b = m.bound(st, name)
-                q_lo[k, j], q_hi[k, j] = b.min, b.max
-        qos = QosVariables(
-            names=self.qos_names,
-            node_names=tuple(n_.name for n_ in m.payload.nodes for _ in n_.qos),
-            lower=q_lo, upper=q_hi,
-            weights=np.array([m.objective.weights.get(name, 1.0) for name in self.qos_names]),
-            integer=tuple(q.integer for q in q_specs),
-            level_step=np.array([q.step if q.step is not None else 1.0 for q in q_specs]),
-        )
-        # TEE variables: the tunables of every path still to be flown
-        tee_names: list[str] = []
-        tee_specs: list[TunableSpec] = []
-        for st, _ in stages:
-            for t in m.paths[st.path].tunables:
-                name = f"{st.path}.{t.name}"
-                if name not in tee_names:
-                    tee_names.append(name)
-                    tee_specs.append(t)
-        nt = len(tee_names)
-        t_lo = np.empty((n, nt))
-        t_hi = np.empty((n, nt))
-        crosses = np.zeros(nt, dtype=bool)
-        for k, st in enumerate(stage_of):
-            for j, (name, t) in enumerate(zip(tee_names, tee_specs, strict=True)):
-                if name.partition(".")[0] == st.path:
-                    b = m.bound(st, name)
-                    t_lo[k, j], t_hi[k, j] = b.min, b.max
-                else:  # not flown in this step: pinned at nominal, no energy effect
-                    t_lo[k, j] = t_hi[k, j] = t.nominal
-                    crosses[j] = True
-        max_change = np.array([t.max_rate_per_s * step for t in tee_specs])
-        max_change[crosses] = np.inf  # guidance slews across the stage change anyway
-        tee = TeeVariables(
-            names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
-            weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
-            sensitivity_w_per_unit=np.array([
-                0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
-            nominal=np.array([t.nominal for t in tee_specs]),
-        )
-        # flight energy: the estimator's prediction (at the tunables' nominal values, the
-        # planner adds the sensitivities), plus the known cost of commanded climbs
-        est = self.estimator.estimate(t_s)
-        cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
-        energy = np.diff(np.concatenate(([0.0], cum)))
-        energy = energy + self._nominal_shift_j(tee_names, tee_specs, step_s, stage_of)
-        energy = energy + self._climb_energy_j(stage_of)
-        (usable_j, battery_std), floor = self._usable_bounds(t_s)
-        self._problem_t_s = t_s
-        self._problem_edges_s = np.cumsum(step_s)
-        self._problem_stage_of = stage_of
-        self._problem = PlanningProblem(
-            step_s=step_s, qos=qos, tee=tee,
-            flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=cum_std,
-            usable_energy_j=usable_j, reserve_j=m.battery.reserve_j,
-            z_alpha=self._z_alpha, power_tables=(self.table,),
-            mode=PlanMode(m.objective.mode.value), change_penalty=m.planner.change_penalty,
-            battery_std_j=battery_std,
-            usable_floor_j=None if floor is None else floor[0],
-            battery_floor_std_j=0.0 if floor is None else floor[1],
-            qos_now=np.array([self._qos[nm] for nm in self.qos_names]),
-            tee_now=np.array([self._tee_now[nm] for nm in tee_names]) if nt else None,
-            previous_plan=self._plan_if_compatible(nq, nt),
-            time_limit_s=m.planner.time_limit_s,
-        )
-        return self._problem
-
-    def _plan_if_compatible(self, nq: int, nt: int) -> Plan | None:
-        p = self._plan
-        if p is None or p.qos.shape[1] != nq or p.tee.shape[1] != nt:
-            return None
-        return p
-
-    def _nominal_shift_j(self, names: list[str], specs: list[TunableSpec], step_s: np.ndarray,
-                         stage_of: list[StageSpec]) -> np.ndarray:
-        """The estimator learnt the power at the *current* tunable values; refer it to nominal.
-
-        The planner adds ``sensitivity·(x − nominal)``; the measured level already contains
-        ``sensitivity·(x_now − nominal)`` for the path flown now, so subtract it there.
-        """
-        out = np.zeros(step_s.size)
-        flown = self.stage.path
-        for name, t in zip(names, specs, strict=True):
-            if t.energy_w_per_unit is None or name.partition(".")[0] != flown:
-                continue
-            shift_w = t.energy_w_per_unit * (self._tee_now[name] - t.nominal)
-            for k, st in enumerate(stage_of):
-                if st.path == flown:
-                    out[k] -= shift_w * step_s[k]
-        return out
-
-    def _climb_energy_j(self, stage_of: list[StageSpec]) -> np.ndarray:
-        """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
-        m·g·Δh credited to the first step of every stage that descends.
-
-        The credit is the least a descent saves: the descent supplies m·g·Δh of the
-        propeller's work, which costs m·g·Δh/η of electrical energy in level flight (and
-        when the throttle idles, gliding at ~1/10 the sink rate, the whole flight power for
-        the time it takes). A step's energy never goes below zero."""
-        out = np.zeros(len(stage_of))
-        mass = self.mission.vehicle.mass_kg
-        if mass is None:
-            return out
-        alt = self._nav.alt_rel_m if self._nav is not None else self._altitude_m(self._path())
-        previous: StageSpec | None = None
-        for k, st in enumerate(stage_of):
-            if previous is None or st is not previous:
-                target = self._altitude_m(self.mission.paths[st.path])
-                if target > alt:
-                    out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
-                else:
-                    out[k] -= mass * G_MPS2 * (alt - target)
-                alt = target
-            previous = st
-        return out
+        """``plan_request(t_s).problem``."""
+        return self.plan_request(t_s).problem
 
     def _usable_bounds(self, t_s: float
                        ) -> tuple[tuple[float, float], tuple[float, float] | None]:
@@ -944,37 +540,44 @@ class MissionEngine:
         return self._usable_bounds(t_s)[0][0]
 
     def solve(self, problem: PlanningProblem) -> Plan:
-        """Pure; safe to run in a worker thread (one solve at a time per engine)."""
-        return plan(problem)
+        """Pure but for the engine's own :attr:`plan_cache`; safe to run in a worker thread
+        (one solve at a time per engine)."""
+        return plan(problem, self.plan_cache)
 
-    def apply_plan(self, t_s: float, plan_: Plan | None) -> list[Event]:
-        """Adopt ``plan_``; ``None`` means the solve was late or failed."""
+    def plan_failed(self, t_s: float) -> list[Event]:
+        """No plan this period (a late or failed solve, or no problem): the previous plan
+        shifted, or after ``MAX_PLAN_FAILURES`` in a row the minimum-energy QoS."""
+        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        self._plan_failures += 1
+        if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
+            reason = "late or failed solve: previous plan shifted"
+        else:
+            self._adopted = None
+            reason = "repeated planner failure: minimum-energy QoS"
+            for name in self.qos_names:
+                self._qos[name] = self.mission.bound(self.stage, name).min
+        return [PlanFallback(t_s, self._plan_failures, reason)]
+
+    def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
+                   ) -> list[Event]:
+        """Adopt ``plan_``, solved for ``request``; ``None`` means the solve was late or
+        failed (:meth:`plan_failed`)."""
+        if plan_ is None:
+            return self.plan_failed(t_s)
         events: list[Event] = []
         self._next_plan_t_s = t_s + self.mission.planner.period_s
-        if plan_ is None:
-            self._plan_failures += 1
-            if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
-                reason = "late or failed solve: previous plan shifted"
-            else:
-                self._plan = None
-                reason = "repeated planner failure: minimum-energy QoS"
-                for name in self.qos_names:
-                    self._qos[name] = self.mission.bound(self.stage, name).min
-            events.append(PlanFallback(t_s, self._plan_failures, reason))
-            return events
         self._plan_failures = 0
-        self._plan = plan_
-        self._plan_t0_s = self._problem_t_s
-        self._plan_edges_s = self._problem_edges_s
-        self._plan_tee_names = self._current_tee_names()
+        # the request's times, shifted by any clock restart since it was built
+        self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
+                                    request.edges_s, self._current_tee_names())
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
-            events += self._reserve_guard(t_s, plan_)
+            events += self._reserve_guard(t_s, request, plan_)
         elif (self.mission.objective.mode is PlannerMode.MAX_ENDURANCE
               and plan_.status is PlanStatus.OPTIMAL):
             # Endurance: stay in the stage while one more step of it and the later stages
             # (the landing) still fit the budget; then go on with the reserve intact.
-            events += self._reserve_guard(t_s, plan_)
+            events += self._reserve_guard(t_s, request, plan_)
         else:
             self._guard_strikes = 0
             if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
@@ -982,26 +585,19 @@ class MissionEngine:
         self._follow_plan(t_s)
         return events
 
-    def _reserve_guard(self, t_s: float, plan_: Plan) -> list[Event]:
+    def _reserve_guard(self, t_s: float, request: PlanRequest, plan_: Plan) -> list[Event]:
         """End the current stage now if even the minimum-energy plan cannot fly one more step
         of it and still fly the later stages (the landing) with the reserve intact.
 
         The mission is then not completed, but the reserve is kept: what a pilot would do
         when the battery will not last (docs/algorithm.md §4).
         """
-        prob = self._problem
-        if (prob is None or self.policy != "mpc" or self.complete
+        if (not self.rule.follows_plan or self.complete
                 or self.stage_index >= len(self.mission.stages) - 1
-                or len(self._problem_stage_of) != plan_.n_steps):
+                or len(request.stage_of) != plan_.n_steps):
             return []
-        current = self.stage
-        later = np.array([st is not current for st in self._problem_stage_of])
-        e_later = float(np.sum(plan_.energy_j[later]))
-        need = float(plan_.energy_j[0]) + e_later
-        # the budget as tightened for that much flying: one step, then the later stages
-        # (not the horizon's end, which in max_endurance lies far beyond the landing)
-        budget = float(prob.budget_j[min(int(later.sum()) + 1, plan_.n_steps) - 1])
-        if later[0] or need <= budget:
+        short_j = stage_shortfall_j(request, plan_, self.stage)
+        if short_j is None:
             self._guard_strikes = 0
             return []
         # a shortfall must persist over several plans before the stage is given up
@@ -1011,7 +607,7 @@ class MissionEngine:
         self._guard_strikes = 0
         self._cut_requested = True
         self.stages_cut += 1
-        return [StageCut(t_s, current.name, need - budget)]
+        return [StageCut(t_s, self.stage.name, short_j)]
 
     def _current_tee_names(self) -> tuple[str, ...]:
         names: list[str] = []
@@ -1024,66 +620,43 @@ class MissionEngine:
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
-        p = self._plan
-        if p is None or self.policy != "mpc":
+        adopted = self._adopted
+        if adopted is None or not self.rule.follows_plan:
             return
-        k = min(int(np.searchsorted(self._plan_edges_s, t_s - self._plan_t0_s, side="right")),
-                p.n_steps - 1)
+        p = adopted.plan
+        k = adopted.step_at(t_s)
         for j, name in enumerate(self.qos_names):
             b = self.mission.bound(self.stage, name)
             self._qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
-        for j, name in enumerate(self._plan_tee_names):
+        for j, name in enumerate(adopted.tee_names):
             if j < p.tee.shape[1]:
                 self._tee_target[name] = float(p.tee[k, j])
 
     # -- decisions out ----------------------------------------------------------------------
     def guidance(self, t_s: float) -> GuidanceCommand | None:
+        """The guidance command now (:mod:`emplan_mav.core.steering`), the flown path's
+        tunables first slewed towards the plan's targets; None before a position or a
+        start."""
         if self._nav is None or not self.active:
             return None
         self._follow_plan(t_s)
         path = self._path()
-        # slew the tunables of the flown path towards the plan's targets
         last = t_s if self._guidance_t_s is None else self._guidance_t_s
-        for t in path.tunables:
-            name = f"{path.name}.{t.name}"
-            self._tee_now[name] = float(slew_params(
-                t_s, last, np.array([self._tee_now[name]]),
-                np.array([self._tee_target[name]]), t.max_rate_per_s)[0])
+        self._tee_now.update(slewed_tunables(path, self._tee_now, self._tee_target, t_s, last))
         self._guidance_t_s = t_s
-        tee = self.tees[path.name]
-        params = self._tee_params(path)
-        v = self.mission.vehicle
-        sp = guidance_step(t_s, self._nav.pos_ne_m, self._nav.vel_ne_mps, self._pitch_rad, tee,
-                           params, GuidanceGains(v.guidance.k_e, v.guidance.k_d),
-                           self._airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
-                           yaw_rad=self._yaw_rad,
-                           wind_ne_mps=self._wind_ne_mps if np.any(self._wind_ne_mps) else None)
+        cmd = guidance_command(
+            self.mission, self.stage, self.tees[path.name], self._tee_params(path), t_s=t_s,
+            pos_ne_m=self._nav.pos_ne_m, vel_ne_mps=self._nav.vel_ne_mps,
+            pitch_rad=self._pitch_rad, yaw_rad=self._yaw_rad, airspeed_mps=self._airspeed_mps,
+            wind_ne_mps=self._wind_ne_mps, altitude_m=self._altitude_m(path))
         self._update_period(t_s)
-        return GuidanceCommand(
-            t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,
-            altitude_m=self._altitude_m(path), airspeed_mps=v.airspeed_mps,
-            stage=self.stage.name, status=sp.status.value,
-            crosstrack_m=float(tee.distance_m(self._nav.pos_ne_m, params)),
-            lateral_accel_limit_mps2=G_MPS2 * math.tan(v.bank_limit_rad))
+        return cmd
 
     def guided_point(self) -> GuidedPoint:
-        """The centre of the active ellipse/circle, or the end of a line, as a loiter point."""
+        """The loiter point of the stage flown (:func:`~emplan_mav.core.steering.guided_point`)."""
         path = self._path()
-        if path.kind is PathKind.LINE:
-            if self.stage.end.point is not None:
-                n, e = self.stage.end.point.north_m, self.stage.end.point.east_m
-            else:
-                c = math.radians(path.rotation_deg)
-                n = path.centre.north_m + path.length_m * math.cos(c)
-                e = path.centre.east_m + path.length_m * math.sin(c)
-            radius = 60.0
-        else:
-            n, e = path.centre.north_m, path.centre.east_m
-            params = self._tee_params(path)
-            radius = float(np.min(params)) if params.size else 60.0
-        alt = self._altitude_m(path)
-        lat, lon, _ = self.frame.to_geodetic(np.array([n, e, -alt]))
-        return GuidedPoint(lat, lon, alt, radius, path.direction == "cw")
+        return guided_point(self.frame, self.stage, path, self._tee_params(path),
+                            self._altitude_m(path))
 
     def predict_energy_j(self, t_s: float, horizons_s: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -1130,7 +703,6 @@ class MissionEngine:
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
         """JSON-serialisable state (estimators, stage, plan, QoS and tunables)."""
-        p = self._plan
         return {
             "mission": self.mission.name,
             "estimator": self.estimator.to_checkpoint(),
@@ -1140,13 +712,7 @@ class MissionEngine:
             "stages_cut": self.stages_cut,
             "qos": dict(self._qos), "tee_now": dict(self._tee_now),
             "tee_target": dict(self._tee_target),
-            "plan": None if p is None else {
-                "t0_s": self._plan_t0_s, "edges_s": self._plan_edges_s.tolist(),
-                "qos": p.qos.tolist(), "tee": p.tee.tolist(),
-                "tee_names": list(self._plan_tee_names), "status": p.status.value,
-                "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
-                "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
-                "objective": p.objective},
+            "plan": None if self._adopted is None else self._adopted.to_checkpoint(),
         }
 
     def restore(self, data: dict[str, Any]) -> None:
@@ -1181,16 +747,5 @@ class MissionEngine:
                     dst[k] = float(v)
         p = data.get("plan")
         if p is not None:
-            self._plan = Plan(
-                status=PlanStatus(p["status"]), qos=np.array(p["qos"], dtype=float),
-                tee=np.array(p["tee"], dtype=float).reshape(len(p["qos"]), -1),
-                energy_j=np.array(p["energy_j"], dtype=float),
-                cumulative_j=np.array(p["cumulative_j"], dtype=float),
-                margin_j=float(p["margin_j"]), shortfall_j=float(p["shortfall_j"]),
-                objective=float(p["objective"]), solve_time_s=0.0, message="restored")
-            self._plan_t0_s = float(p["t0_s"])
-            self._plan_edges_s = np.array(p["edges_s"], dtype=float)
-            if self._plan_edges_s.size != self._plan.n_steps:
-                raise ValueError("checkpoint plan steps do not match its edges")
-            self._plan_tee_names = tuple(p["tee_names"])
+            self._adopted = AdoptedPlan.from_checkpoint(p)
         self._next_plan_t_s = -math.inf

@@ -13,9 +13,10 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   and on stage changes; in course mode also at mission complete and on a clean stop (the
   heading target has no timeout on ArduPlane; the DO_REPOSITION clears it). Outside GUIDED
   the vehicle is never commanded.
-* **planner**: every planning period of vehicle time, ``make_problem`` in the loop,
-  ``solve`` in a worker thread with a vehicle-time deadline; late or failed →
-  ``apply_plan(t, None)``. QoS changes go to the sinks.
+* **planner**: every planning period of vehicle time, ``plan_request`` in the loop,
+  ``solve`` of its problem in a worker thread until the request's vehicle-time deadline;
+  ``apply_plan(t, request, plan)``, a late or failed solve's plan None. QoS changes go to
+  the sinks.
 * **telemetry** (1 Hz vehicle time): NAMED_VALUE_FLOAT energy figures and QoS; systemd
   STATUS.
 * **checkpoint**: every ``checkpoint_period_s`` of vehicle time, an atomic write (tmp +
@@ -60,12 +61,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from emplan_mav.core.engine import (
+from emplan_mav.core.engine import MAX_PLAN_FAILURES, MissionEngine
+from emplan_mav.core.events import (
     BatteryMonitorStuck,
     Event,
     GuidanceCommand,
     MissionComplete,
-    MissionEngine,
     MissionStarted,
     MissionSwapped,
     PackReported,
@@ -84,6 +85,7 @@ from emplan_mav.core.lifecycle import (
 )
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.planner.problem import Plan, PlanningProblem
+from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
     AirDataRecord,
     AttitudeRecord,
@@ -477,8 +479,17 @@ class Daemon:
     """The asyncio shell around one :class:`MissionEngine`."""
 
     def __init__(self, cfg: DaemonConfig, mission: Mission, mission_text: str, *,
-                 notifier: Notifier | None = None) -> None:
+                 notifier: Notifier | None = None,
+                 monotonic: Callable[[], float] = time.monotonic,
+                 perf_counter: Callable[[], float] = time.perf_counter,
+                 unix_time: Callable[[], float] = time.time) -> None:
+        """``monotonic`` (link silence, the stop's wait, the watchdog), ``perf_counter``
+        (setpoint latency) and ``unix_time`` (UTC stamps) are the daemon's only wall clocks,
+        injected; every schedule is on vehicle time (:class:`VehicleTimer`)."""
         self.cfg = cfg
+        self._monotonic = monotonic
+        self._perf_counter = perf_counter
+        self._unix_time = unix_time
         self.mission = mission
         self.mission_text = mission_text
         self.engine = MissionEngine(mission, policy=cfg.policy)
@@ -540,6 +551,8 @@ class Daemon:
         self._reboot_unjudged = False
         self.measured_power_w: float | None = None
         self.run_log: RunLog | None = None
+        self._on_record = self._record_handlers()
+        self._on_event = self._event_handlers()
 
     # -------------------------------------------------------------- construction helpers
 
@@ -719,7 +732,7 @@ class Daemon:
         (why and when the flight ended, written once: the first end is the end)."""
         src = self.cfg.state_dir / CHECKPOINT_NAME
         flights = self.cfg.state_dir / FLIGHTS_DIR
-        name = flight_id or _new_flight_id(flights)
+        name = flight_id or _new_flight_id(flights, self._unix_time())
         dest = flights / name
         try:
             dest.mkdir(parents=True, exist_ok=True)
@@ -727,7 +740,8 @@ class Daemon:
             if not end.exists():
                 _atomic_write(end, (json.dumps({
                     "reason": reason, "mission": self.mission.name,
-                    "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                time.gmtime(self._unix_time())),
                     "vehicle_t_s": self.clock.t_s}, sort_keys=True) + "\n").encode())
             if src.exists():
                 os.replace(src, dest / CHECKPOINT_NAME)
@@ -783,7 +797,7 @@ class Daemon:
         return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                 "mission": self.mission.name,
                 "mission_sha256": mission_digest(self.mission_text),
-                "t_s": self.clock.t_s, "wall_unix_s": time.time(),
+                "t_s": self.clock.t_s, "wall_unix_s": self._unix_time(),
                 "flight_id": self.flight_id, "engine": self.engine.checkpoint()}
 
     async def write_checkpoint(self) -> None:
@@ -899,7 +913,7 @@ class Daemon:
                                 loop.add_signal_handler(sig, self._stop.set)
                                 installed.append(sig)
                         self.notifier.ready(f"waiting for {u.device}")
-                    now = time.monotonic()
+                    now = self._monotonic()
                     if now - logged >= WAITING_LOG_S:
                         logged = now
                         log.warning("waiting for the serial device",
@@ -933,8 +947,8 @@ class Daemon:
         await self._stop.wait()
         self._stopping = True
         if self.release_heading():
-            deadline = time.monotonic() + RELEASE_WAIT_S
-            while self.commands.pending(CMD_DO_REPOSITION) and time.monotonic() < deadline:
+            deadline = self._monotonic() + RELEASE_WAIT_S
+            while self.commands.pending(CMD_DO_REPOSITION) and self._monotonic() < deadline:
                 await asyncio.sleep(0.05)
             log.info("heading target released: loitering at the guided point",
                      extra={"acknowledged": not self.commands.pending(CMD_DO_REPOSITION)})
@@ -958,7 +972,7 @@ class Daemon:
         n = 0
         while True:
             data = await self.link.recv()
-            wall = time.perf_counter()
+            wall = self._perf_counter()
             try:
                 woke = self.on_datagram(data, wall)
             except Exception:  # a bug must not take the link down
@@ -985,7 +999,7 @@ class Daemon:
             t = self.decoder.clock.t_s
             if not self.decided and t is not None and self._last_hb is not None:
                 hb = self._last_hb  # the vehicle heard: its boot, armed state, in the air
-                self.decide(t, hb.armed, hb.system_status, time.time())
+                self.decide(t, hb.armed, hb.system_status, self._unix_time())
             if t is not None and self.decoder.is_autopilot(msg):
                 slow = self.rates.count(msg.msg_id, t)
                 if slow:
@@ -994,71 +1008,110 @@ class Daemon:
         return woke
 
     def _dispatch(self, item: object, wall_s: float) -> bool:
-        e = self.engine
-        if isinstance(item, NavRecord):
-            self._nav_wall_s = wall_s
-            self._events(e.on_nav(item))
-            return self.nav_clock.advance(item.t_s)
-        if isinstance(item, AttitudeRecord):
-            e.on_attitude(item)
-        elif isinstance(item, BatteryRecord):
-            self.measured_power_w = item.power_w
-            self._events(e.on_battery(item))
-        elif isinstance(item, SmartBatteryRecord):
-            self._pack_info_seen = True
-            self._events(e.on_smart_battery(item))
-        elif isinstance(item, AirDataRecord):
-            e.on_air(item)
-        elif isinstance(item, WindRecord):
-            e.on_wind(item)
-        elif isinstance(item, HeartbeatRecord):
-            if (item.system_id == self.vehicle_system_id
-                    and item.component_id == MAV_COMP_ID_AUTOPILOT1):
-                self._vehicle_heartbeat(item)
-        elif isinstance(item, CommandAck):
-            self.commands.on_ack(item)
-            if (item.command == CMD_REQUEST_MESSAGE and item.refused
-                    and not self._pack_info_refused):
-                # it has no gauge to ask ("not now" and "in progress" are asked again)
-                self._pack_info_refused = True
-                log.warning("the vehicle has no smart battery report: the plan keeps the "
-                            "label's capacity", extra={"result": item.result})
-                self.statustext("no smart battery report: planning on the label",
-                                SEV_WARNING)
-        elif isinstance(item, ParamValue):
-            for r in self.publisher.on_param_value(item):
-                self._sink_report(r)
-        elif isinstance(item, MessageInterval):
-            log.debug("message interval", extra={"msg_id": item.msg_id,
-                                                 "rate_hz": item.rate_hz})
-        elif isinstance(item, StatusText):
-            log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
-                                            "component_id": item.component_id})
-        elif isinstance(item, TimesyncRequest):
-            self._timesync_due.append(item.ts1_ns)
-            self._timesync_asked.set()
-        elif isinstance(item, VehicleRebooted):
-            log.warning("vehicle rebooted", extra={"t_s": item.t_s,
-                                                   "previous_t_s": item.previous_t_s})
-            self._earlier_boots_s += item.previous_t_s
-            self.clock.reset(item.t_s)
-            self.nav_clock.reset(item.t_s)
-            self.rates.restart(item.t_s)
-            # a rebooted autopilot is back at its default stream intervals: ask again, with
-            # a fresh budget of re-requests for the new boot
-            self._rate_requests = 0
-            self._pack_info_requests = 0
-            self._pack_info_seen = self._pack_info_refused = False
-            self._reboot_unjudged = self.decided
-            if self.link is not None:
-                self.request_streams()
+        """Hand a decoded record to its handler in :meth:`_record_handlers` (by its type);
+        True when it woke a vehicle-time waiter. A record of no known type is ignored."""
+        handler = self._on_record.get(type(item))
+        return False if handler is None else handler(item, wall_s)
+
+    def _record_handlers(self) -> dict[type, Callable[[Any, float], bool]]:
+        """Record type → handler(record, wall_s) -> woke."""
+        return {
+            NavRecord: self._on_nav, AttitudeRecord: self._on_attitude,
+            BatteryRecord: self._on_battery, SmartBatteryRecord: self._on_smart_battery,
+            AirDataRecord: self._on_air, WindRecord: self._on_wind,
+            HeartbeatRecord: self._on_heartbeat, CommandAck: self._on_command_ack,
+            ParamValue: self._on_param_value, MessageInterval: self._on_message_interval,
+            StatusText: self._on_status_text, TimesyncRequest: self._on_timesync_request,
+            VehicleRebooted: self._on_vehicle_rebooted,
+        }
+
+    def _on_nav(self, item: NavRecord, wall_s: float) -> bool:
+        self._nav_wall_s = wall_s
+        self._events(self.engine.on_nav(item))
+        return self.nav_clock.advance(item.t_s)
+
+    def _on_attitude(self, item: AttitudeRecord, _wall_s: float) -> bool:
+        self.engine.on_attitude(item)
+        return False
+
+    def _on_battery(self, item: BatteryRecord, _wall_s: float) -> bool:
+        self.measured_power_w = item.power_w
+        self._events(self.engine.on_battery(item))
+        return False
+
+    def _on_smart_battery(self, item: SmartBatteryRecord, _wall_s: float) -> bool:
+        self._pack_info_seen = True
+        self._events(self.engine.on_smart_battery(item))
+        return False
+
+    def _on_air(self, item: AirDataRecord, _wall_s: float) -> bool:
+        self.engine.on_air(item)
+        return False
+
+    def _on_wind(self, item: WindRecord, _wall_s: float) -> bool:
+        self.engine.on_wind(item)
+        return False
+
+    def _on_heartbeat(self, item: HeartbeatRecord, _wall_s: float) -> bool:
+        if (item.system_id == self.vehicle_system_id
+                and item.component_id == MAV_COMP_ID_AUTOPILOT1):
+            self._vehicle_heartbeat(item)
+        return False
+
+    def _on_command_ack(self, item: CommandAck, _wall_s: float) -> bool:
+        self.commands.on_ack(item)
+        if (item.command == CMD_REQUEST_MESSAGE and item.refused
+                and not self._pack_info_refused):
+            # it has no gauge to ask ("not now" and "in progress" are asked again)
+            self._pack_info_refused = True
+            log.warning("the vehicle has no smart battery report: the plan keeps the "
+                        "label's capacity", extra={"result": item.result})
+            self.statustext("no smart battery report: planning on the label",
+                            SEV_WARNING)
+        return False
+
+    def _on_param_value(self, item: ParamValue, _wall_s: float) -> bool:
+        for r in self.publisher.on_param_value(item):
+            self._sink_report(r)
+        return False
+
+    def _on_message_interval(self, item: MessageInterval, _wall_s: float) -> bool:
+        log.debug("message interval", extra={"msg_id": item.msg_id,
+                                             "rate_hz": item.rate_hz})
+        return False
+
+    def _on_status_text(self, item: StatusText, _wall_s: float) -> bool:
+        log.info("vehicle says", extra={"text": item.text, "severity": item.severity,
+                                        "component_id": item.component_id})
+        return False
+
+    def _on_timesync_request(self, item: TimesyncRequest, _wall_s: float) -> bool:
+        self._timesync_due.append(item.ts1_ns)
+        self._timesync_asked.set()
+        return False
+
+    def _on_vehicle_rebooted(self, item: VehicleRebooted, _wall_s: float) -> bool:
+        log.warning("vehicle rebooted", extra={"t_s": item.t_s,
+                                               "previous_t_s": item.previous_t_s})
+        self._earlier_boots_s += item.previous_t_s
+        self.clock.reset(item.t_s)
+        self.nav_clock.reset(item.t_s)
+        self.rates.restart(item.t_s)
+        # a rebooted autopilot is back at its default stream intervals: ask again, with
+        # a fresh budget of re-requests for the new boot
+        self._rate_requests = 0
+        self._pack_info_requests = 0
+        self._pack_info_seen = self._pack_info_refused = False
+        self._reboot_unjudged = self.decided
+        if self.link is not None:
+            self.request_streams()
         return False
 
     def _vehicle_heartbeat(self, hb: HeartbeatRecord) -> None:
         assert self.link is not None
         self.link.accept_sender()
         first = self.mode is None
-        restored = self.monitor.heartbeat(time.monotonic())
+        restored = self.monitor.heartbeat(self._monotonic())
         prev_mode, self.mode = self.mode, hb.custom_mode
         prev_armed, self.armed = self.armed, hb.armed
         self._last_hb = hb
@@ -1141,77 +1194,99 @@ class Daemon:
     # -------------------------------------------------------------- events and QoS
 
     def _events(self, events: list[Event]) -> None:
+        """Hand each engine event to its handler in :meth:`_event_handlers` (by its type);
+        then publish the QoS, which events may have changed."""
         for ev in events:
-            if isinstance(ev, MissionStarted):
-                if self.flight_id is None:
-                    self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR)
-                log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
-                                                   "flight_id": self.flight_id})
-                self.statustext(f"mission {ev.mission} started")
-                self.notifier.status(f"flying {ev.mission}")
-            elif isinstance(ev, StageChanged):
-                log.info("stage changed", extra={"previous": ev.previous,
-                                                 "stage": ev.current, "t_s": ev.t_s})
-                self.statustext(f"stage {ev.previous} -> {ev.current}")
-                self.checkpoint_now()
-                if self._guided:
-                    self.send_guided_point()
-            elif isinstance(ev, MissionComplete):
-                log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
-                self.statustext(f"mission {ev.mission} complete")
-                if self.run_log is not None:
-                    self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
-                # the mission's record goes to the history now; a checkpoint of the complete
-                # state stays behind, so that a restart on this boot, in the air, does not
-                # fly the mission again (the flight ends at the disarm or a reboot)
-                self.checkpoint_now()
-                self._archive(self.flight_id, "mission complete")
-                self.checkpoint_now()
-                self._end_action()
-                if self.cfg.exit_on_complete:
-                    self.stop()
-            elif isinstance(ev, PlanInfeasible):
-                log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
-                                                      "t_s": ev.t_s})
-                self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
-                                SEV_WARNING)
-            elif isinstance(ev, PlanFallback):
-                log.warning("planner fallback", extra={
-                    "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
-                if ev.consecutive_failures >= 3:
-                    self.statustext(f"planner failing ({ev.consecutive_failures}x): "
-                                    "minimum-energy QoS", SEV_WARNING)
-            elif isinstance(ev, StageCut):
-                log.warning("stage cut short to keep the reserve", extra={
-                    "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
-                self.statustext(f"{ev.stage} cut short: reserve kept "
-                                f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
-            elif isinstance(ev, MissionSwapped):
-                self._swapped(ev)
-            elif isinstance(ev, PackReported):
-                extra = {"capacity_full_mah": ev.capacity_full_mah, "used": ev.used,
-                         "capacity_factor": (None if ev.capacity_factor is None
-                                             else round(ev.capacity_factor, 4))}
-                if ev.used:
-                    log.info("smart battery capacity used", extra=extra)
-                    self.statustext(f"pack {ev.capacity_full_mah:.0f} mAh (smart battery)")
-                else:
-                    log.warning("smart battery report not used",
-                                extra={**extra, "reason": ev.reason})
-                    self.statustext(f"smart battery report not used: {ev.reason}",
-                                    SEV_WARNING)
-            elif isinstance(ev, BatteryMonitorStuck):
-                if ev.stuck:
-                    log.warning("battery monitor stuck: its samples are dropped",
-                                extra={"t_s": ev.t_s, "dropped": ev.dropped})
-                    self.statustext("battery monitor stuck: planning on the model",
-                                    SEV_WARNING)
-                else:
-                    log.info("battery monitor reads again",
-                             extra={"t_s": ev.t_s, "dropped": ev.dropped})
-                    self.statustext("battery monitor reads again")
+            handler = self._on_event.get(type(ev))
+            if handler is not None:
+                handler(ev)
         if events:
             self._publish_qos(events[-1].t_s)
+
+    def _event_handlers(self) -> dict[type, Callable[[Any], None]]:
+        """Engine event type → handler(event)."""
+        return {
+            MissionStarted: self._on_mission_started, StageChanged: self._on_stage_changed,
+            MissionComplete: self._on_mission_complete, PlanInfeasible: self._on_plan_infeasible,
+            PlanFallback: self._on_plan_fallback, StageCut: self._on_stage_cut,
+            MissionSwapped: self._swapped, PackReported: self._on_pack_reported,
+            BatteryMonitorStuck: self._on_battery_monitor_stuck,
+        }
+
+    def _on_mission_started(self, ev: MissionStarted) -> None:
+        if self.flight_id is None:
+            self.flight_id = _new_flight_id(self.cfg.state_dir / FLIGHTS_DIR,
+                                            self._unix_time())
+        log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
+                                           "flight_id": self.flight_id})
+        self.statustext(f"mission {ev.mission} started")
+        self.notifier.status(f"flying {ev.mission}")
+
+    def _on_stage_changed(self, ev: StageChanged) -> None:
+        log.info("stage changed", extra={"previous": ev.previous,
+                                         "stage": ev.current, "t_s": ev.t_s})
+        self.statustext(f"stage {ev.previous} -> {ev.current}")
+        self.checkpoint_now()
+        if self._guided:
+            self.send_guided_point()
+
+    def _on_mission_complete(self, ev: MissionComplete) -> None:
+        log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
+        self.statustext(f"mission {ev.mission} complete")
+        if self.run_log is not None:
+            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+        # the mission's record goes to the history now; a checkpoint of the complete
+        # state stays behind, so that a restart on this boot, in the air, does not
+        # fly the mission again (the flight ends at the disarm or a reboot)
+        self.checkpoint_now()
+        self._archive(self.flight_id, "mission complete")
+        self.checkpoint_now()
+        self._end_action()
+        if self.cfg.exit_on_complete:
+            self.stop()
+
+    def _on_plan_infeasible(self, ev: PlanInfeasible) -> None:
+        log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
+                                              "t_s": ev.t_s})
+        self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
+                        SEV_WARNING)
+
+    def _on_plan_fallback(self, ev: PlanFallback) -> None:
+        log.warning("planner fallback", extra={
+            "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
+        if ev.consecutive_failures >= MAX_PLAN_FAILURES:
+            self.statustext(f"planner failing ({ev.consecutive_failures}x): "
+                            "minimum-energy QoS", SEV_WARNING)
+
+    def _on_stage_cut(self, ev: StageCut) -> None:
+        log.warning("stage cut short to keep the reserve", extra={
+            "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
+        self.statustext(f"{ev.stage} cut short: reserve kept "
+                        f"(short {ev.shortfall_j / 3600.0:.1f} Wh)", SEV_WARNING)
+
+    def _on_pack_reported(self, ev: PackReported) -> None:
+        extra = {"capacity_full_mah": ev.capacity_full_mah, "used": ev.used,
+                 "capacity_factor": (None if ev.capacity_factor is None
+                                     else round(ev.capacity_factor, 4))}
+        if ev.used:
+            log.info("smart battery capacity used", extra=extra)
+            self.statustext(f"pack {ev.capacity_full_mah:.0f} mAh (smart battery)")
+        else:
+            log.warning("smart battery report not used",
+                        extra={**extra, "reason": ev.reason})
+            self.statustext(f"smart battery report not used: {ev.reason}",
+                            SEV_WARNING)
+
+    def _on_battery_monitor_stuck(self, ev: BatteryMonitorStuck) -> None:
+        if ev.stuck:
+            log.warning("battery monitor stuck: its samples are dropped",
+                        extra={"t_s": ev.t_s, "dropped": ev.dropped})
+            self.statustext("battery monitor stuck: planning on the model",
+                            SEV_WARNING)
+        else:
+            log.info("battery monitor reads again",
+                     extra={"t_s": ev.t_s, "dropped": ev.dropped})
+            self.statustext("battery monitor reads again")
 
     def _swapped(self, ev: MissionSwapped) -> None:
         pending = self._pending_swap
@@ -1326,7 +1401,7 @@ class Daemon:
                     lateral_accel_mps2=cmd.lateral_accel_limit_mps2))
                 self._sent_course = (cmd.course_rad, t_s)
         self.setpoints += 1
-        self.latency_ms.append((time.perf_counter() - self._nav_wall_s) * 1e3)
+        self.latency_ms.append((self._perf_counter() - self._nav_wall_s) * 1e3)
         self._last_cmd = cmd
         if self._sent_speed is None or abs(cmd.airspeed_mps - self._sent_speed) > 0.1:
             self._sent_speed = cmd.airspeed_mps
@@ -1353,19 +1428,20 @@ class Daemon:
                 continue  # a late solve is still running: one at a time
             if not self.engine.planning_due(t):
                 continue
-            if self.engine.policy == "greedy":  # the baseline's one-step plan: in the loop
+            if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
                 self._events(self.engine.greedy_step(t))
                 self._publish_qos(t)
                 continue
             try:
-                problem = self.engine.make_problem(t)
+                request = self.engine.plan_request(t)
             except Exception:
                 log.exception("planning problem could not be built")
-                self._events(self.engine.apply_plan(t, None))
+                self._events(self.engine.plan_failed(t))
                 continue
-            deadline = self.cfg.planner_deadline_s or self.engine.mission.planner.period_s
-            solving = self._tg.create_task(self._solve(problem), name="solve")
-            timeout: asyncio.Future[Any] = self.clock.at(t + deadline)
+            due_t_s = (t + self.cfg.planner_deadline_s if self.cfg.planner_deadline_s
+                       else request.deadline_t_s)
+            solving = self._tg.create_task(self._solve(request.problem), name="solve")
+            timeout: asyncio.Future[Any] = self.clock.at(due_t_s)
             try:
                 await asyncio.wait({solving, timeout}, return_when=asyncio.FIRST_COMPLETED)
             finally:
@@ -1373,8 +1449,8 @@ class Daemon:
             now = self.clock.t_s or t
             plan = solving.result() if solving.done() else None
             if not solving.done():
-                log.warning("planner late", extra={"deadline_s": deadline, "t_s": now})
-            self._events(self.engine.apply_plan(now, plan))
+                log.warning("planner late", extra={"deadline_s": due_t_s - t, "t_s": now})
+            self._events(self.engine.apply_plan(now, request, plan))
             self._publish_qos(now)
             if plan is not None:
                 log.info("plan", extra={"status": plan.status.value,
@@ -1471,7 +1547,7 @@ class Daemon:
         waiting_logged = -math.inf
         while True:
             await asyncio.sleep(interval)
-            now = time.monotonic()
+            now = self._monotonic()
             if self.link_up:
                 waiting_logged = -math.inf
             elif now - waiting_logged >= WAITING_LOG_S:  # once, then every minute
@@ -1589,9 +1665,9 @@ def _flight_id(body: dict[str, Any]) -> str | None:
     return None
 
 
-def _new_flight_id(flights: Path) -> str:
-    """The UTC time now, made unique among the flights already in the history."""
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+def _new_flight_id(flights: Path, unix_s: float) -> str:
+    """The UTC time ``unix_s``, made unique among the flights already in the history."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(unix_s))
     name, n = stamp, 1
     while (flights / name).exists():
         n += 1

@@ -4,7 +4,7 @@ The predictions' σ (``predicted_60s_std_j``, ``predicted_300s_std_j``) and the 
 slow component (``flight_slow_std_w``, docs/algorithm.md §1) are logged so that a flight's
 prediction NEES can be read from the log and the SITL's truth.
 
-Read by ``emplan-mav sim`` (``shell/runreport.py``) and ``emplan-mav replay``; columns
+Read by ``emplan-mav sim`` (``lab/runreport.py``) and ``emplan-mav replay``; columns
 ``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions.
 """
 
@@ -17,7 +17,8 @@ from typing import IO
 
 import numpy as np
 
-from emplan_mav.core.engine import GuidanceCommand, MissionEngine
+from emplan_mav.core.engine import MissionEngine
+from emplan_mav.core.events import GuidanceCommand
 
 FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flight_power_w",
                  "compute_power_w", "predicted_60s_j", "predicted_300s_j", "usable_energy_j",

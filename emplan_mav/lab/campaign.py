@@ -386,14 +386,15 @@ def pack_blind(runs: list[dict[str, Any]], mission_path: str,
     """Each run re-scored against the pack-blind oracle: clairvoyant on the flight's power,
     as the oracle is, but knowing of the pack only that it holds ``label_fraction`` of its
     label (e.g. 0.9, the default campaign's lowest pack), so it plans on that pack's usable
-    energy (:func:`~emplan_mav.shell.runreport.oracle`, ``usable_scale``). Adds
+    energy (:func:`~emplan_mav.lab.runreport.oracle`, ``usable_scale``). Adds
     ``pack_blind_oracle_value``, ``value_ratio_pack_blind`` (the flown value over it) and
     ``pack_blind_oracle_ratio`` (it over the oracle: what knowing the pack is worth to the
     oracle). Reads each run's folder (its ``scenario.yaml`` for the true capacity, and the
     planner's logs); refuses, naming it, a run of another mission or a folder it cannot read.
     """
+    from emplan_mav.core.policies import PRODUCT
+    from emplan_mav.lab.runreport import FlightLogs, oracle
     from emplan_mav.shell.missionfile import load_mission
-    from emplan_mav.shell.runreport import FlightLogs, oracle
     from emplan_sim.scenario import ScenarioError, load_scenario
 
     mission = load_mission(mission_path)
@@ -409,7 +410,7 @@ def pack_blind(runs: list[dict[str, Any]], mission_path: str,
                              "the mission it flew with --mission")
         try:
             true_fraction = load_scenario(folder / "scenario.yaml").battery.capacity_factor
-            o = oracle(mission, FlightLogs("mpc", folder / "mpc", 0, 0),
+            o = oracle(mission, FlightLogs(PRODUCT, folder / PRODUCT, 0, 0),
                        usable_scale=label_fraction / true_fraction)
         except (OSError, ScenarioError, KeyError, ValueError) as exc:
             raise SystemExit(f"emplan-mav campaign --oracle-pack: {folder}: cannot re-score "
