@@ -664,7 +664,7 @@ def test_report_md_defines_its_value_figures(tmp_path: Path,
                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """Issue 31: report.md printed mission_value, value_ratio and the oracle's value
     without saying what they are. (No flight: the figures, drawn from flights, are off.)"""
-    from emplan_mav.shell import runreport
+    from emplan_mav.lab import runreport
 
     monkeypatch.setattr(runreport, "_figures", lambda *a: [])
     write_report = runreport.write_report
@@ -696,7 +696,7 @@ def test_report_md_defines_its_value_figures(tmp_path: Path,
 def test_report_md_says_why_a_baseline_beat_the_planner(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, greedy: dict[str, Any],
         why: str) -> None:
-    from emplan_mav.shell import runreport
+    from emplan_mav.lab import runreport
 
     monkeypatch.setattr(runreport, "_figures", lambda *a: [])
     greedy = dict(greedy)
