@@ -184,13 +184,13 @@ class Bridge:
         self._transport = transport
 
     def use_lockstep(self, *, timeout_s: float = 5.0, handshake_timeout_s: float = 60.0,
-                     free_speedup: float = 10.0) -> Lockstep:
+                     free_speedup: float = 10.0, max_speedup: float | None = None) -> Lockstep:
         """Step in lockstep with the companion from now on (:mod:`emplan_sim.lockstep`)."""
         if self._transport is None:
             raise ValueError("lockstep needs a transport")
         self.lockstep = Lockstep(self.endpoint, self._transport, timeout_s=timeout_s,
                                  handshake_timeout_s=handshake_timeout_s,
-                                 free_speedup=free_speedup)
+                                 free_speedup=free_speedup, max_speedup=max_speedup)
         return self.lockstep
 
     # ---------------------------------------------------------------- Vehicle protocol
@@ -486,7 +486,7 @@ class Bridge:
                 every_s[1](self)
             self.step()
             rate = speedup if lockstep is None else (
-                lockstep.free_speedup if lockstep.free else 0.0)
+                lockstep.free_speedup if lockstep.free else lockstep.max_speedup or 0.0)
             if rate <= 0:
                 paced_from = None
                 continue

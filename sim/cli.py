@@ -130,6 +130,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                         help="wall seconds of a silent companion before running free "
                              "(default 5)")
+    parser.add_argument("--lockstep-max-speedup", type=float, default=None, metavar="X",
+                        help="in lockstep, step at most X times real time (default: as fast "
+                             "as the SITL and its companion allow)")
     parser.add_argument("--lockstep-stats", type=Path, metavar="JSON",
                         help="write the lockstep's counters (syncs, timeouts, ...) here")
     parser.add_argument("--duration", type=float, metavar="S",
@@ -231,7 +234,8 @@ def run(args: argparse.Namespace) -> int:
     if args.speedup < 0:
         sys.stderr.write("emplan-mav sitl: --speedup must be >= 0\n")
         return 2
-    if args.lockstep and not (args.speedup > 0 and args.lockstep_timeout > 0):
+    if args.lockstep and not (args.speedup > 0 and args.lockstep_timeout > 0
+                              and (args.lockstep_max_speedup or 1.0) > 0):
         sys.stderr.write("emplan-mav sitl: --lockstep needs --speedup > 0 (the pace while "
                          "the companion is silent) and --lockstep-timeout > 0\n")
         return 2
@@ -260,7 +264,8 @@ def run(args: argparse.Namespace) -> int:
                         cutoff_v=cutoff_v)
         made.append(bridge)
         if args.lockstep:
-            bridge.use_lockstep(timeout_s=args.lockstep_timeout, free_speedup=args.speedup)
+            bridge.use_lockstep(timeout_s=args.lockstep_timeout, free_speedup=args.speedup,
+                                max_speedup=args.lockstep_max_speedup)
         clock = "lockstep" if args.lockstep else f"speed-up {args.speedup:g}"
         log.info("sitl_started", extra={"link": where, "scenario": scenario.name,
                                            "seed": scenario.seed, "speedup": args.speedup,

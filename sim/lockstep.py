@@ -55,14 +55,19 @@ class Lockstep:
 
     def __init__(self, endpoint: VehicleEndpoint, transport: Transport, *,
                  timeout_s: float = 5.0, handshake_timeout_s: float = 60.0,
-                 free_speedup: float = 10.0) -> None:
+                 free_speedup: float = 10.0, max_speedup: float | None = None) -> None:
         if not timeout_s > 0 or not handshake_timeout_s > 0 or not free_speedup > 0:
             raise ValueError("lockstep timeouts and free_speedup must be > 0")
+        if max_speedup is not None and not max_speedup > 0:
+            raise ValueError("max_speedup must be > 0")
         self.endpoint = endpoint
         self.transport = transport
         self.timeout_s = timeout_s
         self.handshake_timeout_s = handshake_timeout_s
         self.free_speedup = free_speedup
+        #: in step, at most this many times real time (None: as fast as the two allow),
+        #: as ArduPilot's SITL keeps its speed-up in lockstep
+        self.max_speedup = max_speedup
         #: running free: the companion missed an answer and has not answered since
         self.free = False
         #: the handshake is done (it is done once, before the first tick)

@@ -70,12 +70,14 @@ class Flight(DaemonRun):
 def _start_sitl(root: Path, port: int, n: int = 0) -> subprocess.Popen[bytes]:
     """A SITL process: a new autopilot boot (time_boot_ms from 0) on a full pack, in
     lockstep with the daemon (docs/architecture.md, "Lockstep": a busy machine cannot
-    starve the guidance) and at SPEEDUP once the daemon has been silent for 1 s (killed,
-    restarting)."""
+    starve the guidance) at SPEEDUP at most (the module's tests follow one flight in wall
+    time: unbounded, it ended its mission before the last of them), and at SPEEDUP once
+    the daemon has been silent for 1 s (killed, restarting)."""
     with (root / f"sitl{n}.log").open("wb") as sitl_log:
         return subprocess.Popen(
             [sys.executable, "-c", SITL, "--scenario", str(root / "scenario.yaml"),
-             "--lockstep", "--lockstep-timeout", "1", "--speedup", str(SPEEDUP),
+             "--lockstep", "--lockstep-timeout", "1", "--lockstep-max-speedup", str(SPEEDUP),
+             "--speedup", str(SPEEDUP),
              "--duration", "3000", "--out",
              f"udp:127.0.0.1:{port}"],
             stdout=sitl_log, stderr=subprocess.STDOUT, env=ENV, cwd=root)

@@ -178,6 +178,24 @@ def test_the_sitl_waits_for_its_companion_runs_free_when_it_is_silent_and_relock
         transport.close()
 
 
+def test_in_lockstep_the_sitl_keeps_its_maximum_speed_up(companion: Companion) -> None:
+    """As ArduPilot's SITL keeps its speed-up in lockstep: ``max_speedup`` bounds the pace
+    while every tick is still answered."""
+    transport = UdpOut("127.0.0.1", companion.port)
+    bridge = Bridge(load_scenario("calm"), transport)
+    ls = bridge.use_lockstep(handshake_timeout_s=10.0, max_speedup=4.0)
+    try:
+        bridge.run(0.2, 0.0)  # the handshake and a first tick
+        t0 = time.monotonic()
+        bridge.run(2.0, 0.0)
+        wall_s = time.monotonic() - t0
+    finally:
+        transport.close()
+    assert wall_s >= 2.0 / 4.0 - 0.05, wall_s
+    assert ls.stats.timeouts == 0
+    assert not ls.free
+
+
 def test_the_sitl_answers_a_timesync_request_as_ardupilot_does(companion: Companion) -> None:
     """``GCS_MAVLINK::handle_timesync``: tc1 our time in ns, ts1 echoed."""
     transport = UdpOut("127.0.0.1", companion.port)
