@@ -64,7 +64,8 @@ _NEW_STREAM_MAX_AGE = 60 * 100_000  # one minute in 10 µs units (MAVLink signin
 # are never used. Roll only = ATTITUDE_IGNORE | THROTTLE_IGNORE | PITCH_RATE_IGNORE |
 # YAW_RATE_IGNORE = 0xC6: the roll angle (Euler roll of q) replaces the navigation roll,
 # TECS keeps pitch and throttle. Accepted only in GUIDED; ArduPlane drops the forced roll
-# 3 s (GUID_TIMEOUT on newer firmware) after the last message, so it must be streamed.
+# 3 s after the last message (the parameter GUIDED_TIMEOUT on master since ArduPilot pull
+# request 31032, fixed at 3000 ms before it), so it must be streamed.
 ROLL_ONLY_TYPE_MASK = (
     _mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
     | _mav.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
@@ -74,7 +75,8 @@ ROLL_ONLY_TYPE_MASK = (
 
 AltFrame = Literal["relative", "amsl"]
 _ALT_FRAMES: dict[str, int] = {
-    # ArduPlane's GUIDED_CHANGE_ALTITUDE accepts only these two (not the *_INT variants).
+    # The two frames every ArduPlane with GUIDED_CHANGE_ALTITUDE accepts (older firmware
+    # refuses the *_INT variants, which newer firmware takes too).
     "relative": _mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
     "amsl": _mav.MAV_FRAME_GLOBAL,
 }
