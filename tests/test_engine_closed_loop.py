@@ -20,6 +20,8 @@ from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
 from emplan_mav.core.mission import Mission, parse_mission
 from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
+from emplan_mav.core.planning import guard_window_s
 from emplan_mav.core.policies import Policy
 from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
 
@@ -54,10 +56,12 @@ class Flight:
     crosstrack: list[tuple[float, str, float]]
     energy_used_j: float
     t_end_s: float
+    #: (t, the reserve guard's recourse shortfall) at each planning instant
+    recourse: list[tuple[float, float]] = dataclasses.field(default_factory=list)
 
 
 def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
-         seed: int = 1, policy: Policy = "mpc") -> Flight:
+         seed: int = 1, policy: Policy = "mpc", solver_fails: bool = False) -> Flight:
     """10 Hz lockstep: kinematic aircraft, battery power = flight(turn) + g(QoS) + noise."""
     rng = np.random.default_rng(seed)
     engine = MissionEngine(mission, policy=policy)
@@ -75,6 +79,7 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
     roll_cmd = 0.0
     wind_from = math.atan2(-wind_ne[1], -wind_ne[0])
     events += engine.activate(t)
+    recourse: list[tuple[float, float]] = []
     k = 0
     while t < max_t_s and not engine.complete:
         vel = ground_velocity(x, kp)
@@ -101,7 +106,10 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
                 events += engine.greedy_step(t)
             else:
                 request = engine.plan_request(t)
-                events += engine.apply_plan(t, request, engine.solve(request.problem))
+                recourse.append((t, recourse_shortfall_j(request.problem)))
+                # a solver that times out on every plan hands back nothing
+                plan_ = None if solver_fails else engine.solve(request.problem)
+                events += engine.apply_plan(t, request, plan_)
         cmd = engine.guidance(t)
         if cmd is not None:
             roll_cmd = cmd.roll_rad
@@ -111,7 +119,7 @@ def _fly(mission: Mission, *, wind_ne: tuple[float, float], max_t_s: float,
         x = _rk4_kinematic(x, roll_cmd, dt, kp)
         t += dt
         k += 1
-    return Flight(engine, events, qos_log, xtrack, used, t)
+    return Flight(engine, events, qos_log, xtrack, used, t, recourse)
 
 
 def test_mission_flies_all_stages_and_converges() -> None:
@@ -351,6 +359,28 @@ def test_reserve_guard_cuts_the_survey_short() -> None:
     assert isinstance(planned.events[-1], MissionComplete)
     assert planned.engine.stages_cut == 1
     assert m.battery.capacity_j - planned.energy_used_j >= m.battery.reserve_j
+
+
+def test_reserve_guard_cuts_within_its_window_when_every_solve_times_out() -> None:
+    """The guard needs no solver: with every plan late (the previous plan, then minimum
+    QoS), it still ends the survey, within its window of the first instant at which flying
+    the window at least energy and then landing stopped fitting, and the reserve holds."""
+    survey_s = 900.0
+    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                 max_t_s=2000.0, policy="static")
+    capacity_mah = 0.75 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
+    m = _mission(survey_s, capacity_mah, bias_walk=0.1)
+    f = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0, solver_fails=True)
+    cuts = [e for e in f.events if isinstance(e, StageCut)]
+    assert len(cuts) == 1
+    assert not cuts[0].planned
+    assert cuts[0].stage == "survey"
+    first_short = next(t for t, short in f.recourse if short > 0)
+    # the last passing check, one period before, covered the window from then on
+    covered_until = first_short - m.planner.period_s + guard_window_s(m)
+    assert first_short <= cuts[0].t_s <= covered_until + 1e-6
+    assert isinstance(f.events[-1], MissionComplete)
+    assert m.battery.capacity_j - f.energy_used_j >= m.battery.reserve_j
 
 
 @pytest.mark.parametrize("policy", ["floor", "mpc"])

@@ -158,7 +158,8 @@ def test_campaign_table_gives_each_baseline_its_own_figures() -> None:
     assert t["reserve_violations"] == 0
     assert t["baselines"]["static"] == pytest.approx({
         "runs": 2, "completion_rate": 1.0, "reserve_violations": 1, "value_ratio_median": 0.85,
-        "value_ratio_worst": 0.8})
+        "value_ratio_worst": 0.8, "value_ratio_matched_median": None,
+        "value_ratio_matched_worst": None})
     assert t["baselines"]["greedy"]["runs"] == 1
     assert t["baselines"]["greedy"]["reserve_violations"] == 0
     assert t["extension_vs_static_min_median"] == pytest.approx(-1.5)
@@ -171,7 +172,8 @@ def _flown(scenario: str, seed: int, *, left_wh: float, ratio: float | None,
             "out_dir": f"/abs/runs/{scenario}-seed{seed}", "crashed": False, "exit": 0,
             "mission": mission, "completed": completed, "reserve_left_wh": left_wh,
             "reserve_required_wh": 4.74, "reserve_violated": left_wh < 4.74,
-            "value_ratio": ratio, "oracle_completes": True, "crosstrack_rms_m": 0.5}
+            "value_ratio": ratio, "value_ratio_matched": None if ratio is None else ratio + 0.1,
+            "oracle_completes": True, "crosstrack_rms_m": 0.5}
 
 
 def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
@@ -191,7 +193,9 @@ def test_campaign_table_gives_each_scenario_its_own_figures() -> None:
     assert calm == pytest.approx({
         "runs": 2, "crashed": 0, "completion_rate": 0.5, "reserve_violations": 0,
         "value_ratio_median": 0.48, "value_ratio_worst": 0.46,
-        "reserve_margin_min_wh": 6.0 - 4.74, "crosstrack_rms_m_median": 0.5})
+        "value_ratio_matched_median": 0.58, "value_ratio_matched_worst": 0.56,
+        "reserve_margin_min_wh": 6.0 - 4.74, "reserve_margin_median_wh": 6.2 - 4.74,
+        "crosstrack_rms_m_median": 0.5})
     assert (w8["runs"], w8["crashed"], w8["completion_rate"]) == (2, 1, 0.5)
     assert w8["reserve_violations"] == 1
     assert w8["reserve_margin_min_wh"] == pytest.approx(4.5 - 4.74)

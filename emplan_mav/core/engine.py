@@ -58,9 +58,9 @@ from emplan_mav.core.mission.model import (
     Mission,
     PathKind,
     PathSpec,
-    PlannerMode,
     StageSpec,
 )
+from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -69,12 +69,13 @@ from emplan_mav.core.planner.problem import (
     z_for_confidence,
 )
 from emplan_mav.core.planning import (
+    GUARD_CONFIRMATIONS,
     AdoptedPlan,
     PlanInputs,
     PlanRequest,
     altitude_m,
     build_request,
-    stage_shortfall_j,
+    planned_cut_s,
 )
 from emplan_mav.core.policies import (
     PRODUCT,
@@ -111,8 +112,6 @@ class _Nav:
 SMART_CAPACITY_SIGMAS = 4.0
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
-#: consecutive plans that must find the shortfall before the reserve guard ends a stage
-GUARD_CONFIRMATIONS = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
@@ -374,6 +373,11 @@ class MissionEngine:
             events += self._swap(t_s)
         if not self.active or self.complete:
             return events
+        if (not self._cut_requested and self._planned_cut_due(t_s)
+                and self.stage_index < len(self.mission.stages) - 1):
+            self._cut_requested = True
+            self.stages_cut += 1
+            events.append(StageCut(t_s, self.stage.name, 0.0, planned=True))
         if self._stage_done(t_s) or self._cut_requested:
             self._cut_requested = False
             previous = self.stage.name
@@ -561,46 +565,42 @@ class MissionEngine:
     def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
                    ) -> list[Event]:
         """Adopt ``plan_``, solved for ``request``; ``None`` means the solve was late or
-        failed (:meth:`plan_failed`)."""
+        failed (:meth:`plan_failed`). The reserve guard acts on the request either way."""
+        events = self._reserve_guard(t_s, request)
         if plan_ is None:
-            return self.plan_failed(t_s)
-        events: list[Event] = []
+            return events + self.plan_failed(t_s)
         self._next_plan_t_s = t_s + self.mission.planner.period_s
         self._plan_failures = 0
+        cut_s = planned_cut_s(request, plan_)
         # the request's times, shifted by any clock restart since it was built
         self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
-                                    request.edges_s, self._current_tee_names())
+                                    request.edges_s, request.tee_names, cut_s,
+                                    None if cut_s is None else request.stage_of[0].name)
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
-            events += self._reserve_guard(t_s, request, plan_)
-        elif (self.mission.objective.mode is PlannerMode.MAX_ENDURANCE
-              and plan_.status is PlanStatus.OPTIMAL):
-            # Endurance: stay in the stage while one more step of it and the later stages
-            # (the landing) still fit the budget; then go on with the reserve intact.
-            events += self._reserve_guard(t_s, request, plan_)
-        else:
-            self._guard_strikes = 0
-            if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
-                events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
+        elif plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
+            events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
         self._follow_plan(t_s)
         return events
 
-    def _reserve_guard(self, t_s: float, request: PlanRequest, plan_: Plan) -> list[Event]:
-        """End the current stage now if even the minimum-energy plan cannot fly one more step
-        of it and still fly the later stages (the landing) with the reserve intact.
+    def _reserve_guard(self, t_s: float, request: PlanRequest) -> list[Event]:
+        """End the current stage now if flying its recourse window at least energy and then
+        the stages that cannot be cut (the landing) no longer keeps the reserve at the
+        mission's confidence, on ``GUARD_CONFIRMATIONS`` planning instants in a row.
 
-        The mission is then not completed, but the reserve is kept: what a pilot would do
-        when the battery will not last (docs/algorithm.md §4).
+        Solver-free (:func:`recourse_shortfall_j` on the request), so it acts whatever the
+        solver does; its window is ``GUARD_CONFIRMATIONS`` planning periods, so the cut
+        comes before the window the last passing check covered has been flown. The mission
+        is then not completed, but the reserve is kept (docs/algorithm.md §3).
         """
         if (not self.rule.follows_plan or self.complete
                 or self.stage_index >= len(self.mission.stages) - 1
-                or len(request.stage_of) != plan_.n_steps):
+                or request.stage_of[0] is not self.stage):
             return []
-        short_j = stage_shortfall_j(request, plan_, self.stage)
-        if short_j is None:
+        short_j = recourse_shortfall_j(request.problem)
+        if not short_j > 0.0:
             self._guard_strikes = 0
             return []
-        # a shortfall must persist over several plans before the stage is given up
         self._guard_strikes += 1
         if self._guard_strikes < GUARD_CONFIRMATIONS:
             return []
@@ -609,14 +609,11 @@ class MissionEngine:
         self.stages_cut += 1
         return [StageCut(t_s, self.stage.name, short_j)]
 
-    def _current_tee_names(self) -> tuple[str, ...]:
-        names: list[str] = []
-        for st in self.mission.stages[self.stage_index:]:
-            for t in self.mission.paths[st.path].tunables:
-                name = f"{st.path}.{t.name}"
-                if name not in names:
-                    names.append(name)
-        return tuple(names)
+    def _planned_cut_due(self, t_s: float) -> bool:
+        """Whether the plan in force ends the current stage by ``t_s``."""
+        a = self._adopted
+        return (a is not None and a.cut_after_s is not None and self.rule.follows_plan
+                and a.cut_stage == self.stage.name and t_s >= a.t0_s + a.cut_after_s)
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""

@@ -53,11 +53,14 @@ class MissionSwapped:
 
 @dataclass(frozen=True, slots=True)
 class StageCut:
-    """The current stage was ended early: finishing it would have eaten into the reserve."""
+    """The current stage was ended early: by the plan (``planned``: the energy is worth
+    more as QoS than as more of the stage), or by the reserve guard (flying on would eat
+    into the reserve; ``shortfall_j`` by how much)."""
 
     t_s: float
     stage: str
     shortfall_j: float
+    planned: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -71,14 +71,22 @@ def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_
     return out
 
 
-def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float
+def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float,
+                        first_step_s: float | None = None
                         ) -> tuple[np.ndarray, list[StageSpec]]:
     """Horizon steps of ``step_s`` that never straddle a stage boundary.
 
     Each remaining stage gets whole steps and one partial last step, so every step has one
     stage's bounds. Beyond ``MAX_STEPS`` the step is lengthened; a horizon longer than the
-    stages (``max_endurance``) extends the last stage.
+    stages (``max_endurance``) extends the last stage. ``first_step_s``: the current
+    stage's first step is that long (the reserve guard's window), if the stage lasts longer.
     """
+    if first_step_s is not None and stages and stages[0][1] > first_step_s + 1.0:
+        head, d0 = stages[0]
+        rest, rest_owner = stage_aligned_steps([(head, d0 - first_step_s), *stages[1:]],
+                                               step_s, total_s - first_step_s)
+        return (np.concatenate(([first_step_s], rest))[:MAX_STEPS],
+                [head, *rest_owner][:MAX_STEPS])
     durations = [d for _, d in stages]
     extra = max(total_s - sum(durations), 0.0)
     if extra > 0:

@@ -23,6 +23,7 @@ from emplan_mav.core.energy.estimator import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
 from emplan_mav.core.mission.derived import G_MPS2
 from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
+from emplan_mav.core.planner.convex_power import table_power_w
 from emplan_mav.core.planner.problem import (
     Plan,
     PlanMode,
@@ -36,6 +37,21 @@ from emplan_mav.core.planner.problem import (
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
 #: they save)
 CLIMB_EFFICIENCY = 0.45
+#: consecutive planning instants that must find the recourse short before the reserve
+#: guard ends a stage; the guard's window (and the plan's recourse window) is this many
+#: planning periods, so a cut confirmed at the last instant is still within the window
+#: the previous, passing check covered (docs/algorithm.md §3)
+GUARD_CONFIRMATIONS = 2
+
+
+def guard_window_s(mission: Mission) -> float:
+    """The recourse window: the flight committed before a cut can still be made."""
+    return GUARD_CONFIRMATIONS * mission.planner.period_s
+
+
+def cuttable(mission: Mission, stage: StageSpec) -> bool:
+    """Whether ``stage`` may be ended early: every stage but the last (the landing)."""
+    return stage is not mission.stages[-1]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -91,6 +107,9 @@ class AdoptedPlan:
     t0_s: float
     edges_s: np.ndarray
     tee_names: tuple[str, ...]
+    #: the plan ends stage ``cut_stage`` this long after ``t0_s`` (None: it flies it all)
+    cut_after_s: float | None = None
+    cut_stage: str | None = None
 
     def step_at(self, t_s: float) -> int:
         """The plan's step that covers ``t_s`` (its last beyond the horizon)."""
@@ -108,7 +127,8 @@ class AdoptedPlan:
             "tee_names": list(self.tee_names), "status": p.status.value,
             "margin_j": p.margin_j, "shortfall_j": p.shortfall_j,
             "energy_j": p.energy_j.tolist(), "cumulative_j": p.cumulative_j.tolist(),
-            "objective": p.objective}
+            "objective": p.objective, "cut_after_s": self.cut_after_s,
+            "cut_stage": self.cut_stage}
 
     @staticmethod
     def from_checkpoint(p: dict[str, Any]) -> AdoptedPlan:
@@ -123,7 +143,9 @@ class AdoptedPlan:
         edges = np.array(p["edges_s"], dtype=float)
         if edges.size != plan.n_steps:
             raise ValueError("checkpoint plan steps do not match its edges")
-        return AdoptedPlan(plan, float(p["t0_s"]), edges, tuple(p["tee_names"]))
+        cut = p.get("cut_after_s")
+        return AdoptedPlan(plan, float(p["t0_s"]), edges, tuple(p["tee_names"]),
+                           None if cut is None else float(cut), p.get("cut_stage"))
 
 
 def altitude_m(path: PathSpec, tee_now: Mapping[str, float]) -> float:
@@ -150,8 +172,12 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
     if m.objective.mode is PlannerMode.MAX_ENDURANCE:
         usable = inputs.usable_j - m.battery.reserve_j
         total = max(total, usable / max(est.flight_power_w, 1.0))
-    step_s, stage_of = stage_aligned_steps(stages, step, total)
+    window_s = guard_window_s(m) if cuttable(m, stages[0][0]) else None
+    step_s, stage_of = stage_aligned_steps(stages, step, total, first_step_s=window_s)
     n = step_s.size
+    cut = np.array([cuttable(m, st) for st in stage_of])
+    first_cut = np.flatnonzero(cut)
+    recourse_steps = 1 if cut[0] else (int(first_cut[0]) if first_cut.size else n)
     qos_names = m.payload.qos_names()
 
     # QoS variables
@@ -194,12 +220,15 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
                 crosses[j] = True
     max_change = np.array([t.max_rate_per_s * step for t in tee_specs])
     max_change[crosses] = np.inf  # guidance slews across the stage change anyway
+    flown = np.array([[name.partition(".")[0] == st.path for name in tee_names]
+                      for st in stage_of], dtype=np.float64).reshape(n, nt)
     tee = TeeVariables(
         names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
         weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
         sensitivity_w_per_unit=np.array([
             0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
         nominal=np.array([t.nominal for t in tee_specs]),
+        flown=flown,
     )
     # flight energy: the estimator's prediction (at the tunables' nominal values, the
     # planner adds the sensitivities), plus the known cost of commanded climbs
@@ -207,6 +236,7 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
     energy = np.diff(np.concatenate(([0.0], cum)))
     energy = energy + nominal_shift_j(inputs, tee_names, tee_specs, step_s, stage_of)
     energy = energy + climb_energy_j(m, inputs, stage_of)
+    recourse = recourse_terms(m, table, inputs, float(step_s[:recourse_steps].sum()))
     floor = inputs.usable_floor
     prev = inputs.previous_plan
     problem = PlanningProblem(
@@ -223,10 +253,64 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
         previous_plan=(prev if prev is not None and prev.qos.shape[1] == nq
                        and prev.tee.shape[1] == nt else None),
         time_limit_s=m.planner.time_limit_s,
+        cuttable=cut, recourse_steps=recourse_steps, continuation_j=recourse.continuation_j,
+        recourse_std_j=recourse.recourse_std_j, tail_std_j=recourse.tail_std_j,
     )
     return PlanRequest(t_s=t_s, problem=problem, stage_of=tuple(stage_of),
                        edges_s=np.cumsum(step_s), tee_names=tuple(tee_names),
                        deadline_t_s=t_s + m.planner.period_s)
+
+
+@dataclass(frozen=True, slots=True)
+class Recourse:
+    """The least-energy continuation after the recourse window, and the flight energy's
+    std over window and continuation and over the continuation alone (J)."""
+
+    continuation_j: float
+    recourse_std_j: float
+    tail_std_j: float
+
+
+def recourse_terms(mission: Mission, table: ComputePowerTable, inputs: PlanInputs,
+                   window_s: float) -> Recourse:
+    """What flying ``window_s`` more and then only the stages that cannot be cut costs.
+
+    The continuation is every later stage that cannot be cut (the landing), at its real
+    duration (not the horizon's, which in max_endurance extends the last stage), at the
+    estimator's predicted flight power after the window, with its climbs and descents, the
+    table's power at the stage's minimum-value QoS and each tunable at its least-power
+    bound."""
+    m = mission
+    stages = list(inputs.stages)
+    first = 1 if cuttable(m, stages[0][0]) else next(
+        (i for i, (st, _) in enumerate(stages) if cuttable(m, st)), len(stages))
+    cont = [(st, d) for st, d in stages[first:] if not cuttable(m, st) and d > 0]
+    d_cont = sum(d for _, d in cont)
+    est = inputs.estimate
+    cum, std = est.predict_cumulative(np.array([window_s, window_s + d_cont]))
+    tail_std = float(est.predict_cumulative(np.array([d_cont]))[1][0])
+    energy = float(cum[1] - cum[0])
+    climbs = climb_energy_j(m, inputs, [stages[0][0], *(st for st, _ in cont)])
+    energy += float(climbs[1:].sum())
+    names = m.payload.qos_names()
+    weights = [m.objective.weights.get(nm, 1.0) for nm in names]
+    col = {nm: i for i, nm in enumerate(names)}
+    for st, d in cont:
+        bounds = [m.bound(st, nm) for nm in names]
+        qmin = np.array([b.min if w >= 0 else b.max
+                         for b, w in zip(bounds, weights, strict=True)])
+        energy += d * float(table_power_w(table, qmin[[col[a] for a in table.axis_names]]))
+        for t in m.paths[st.path].tunables:
+            if t.energy_w_per_unit is None:
+                continue
+            name = f"{st.path}.{t.name}"
+            b = m.bound(st, name)
+            s_ = t.energy_w_per_unit
+            w_min = min(s_ * (b.min - t.nominal), s_ * (b.max - t.nominal))
+            if st.path == inputs.flown_path:  # the level learnt holds x_now's offset
+                w_min -= s_ * (inputs.tee_now[name] - t.nominal)
+            energy += d * w_min
+    return Recourse(max(energy, 0.0), float(std[1]), tail_std)
 
 
 def nominal_shift_j(inputs: PlanInputs, names: list[str], specs: list[TunableSpec],
@@ -276,17 +360,17 @@ def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpe
     return out
 
 
-def stage_shortfall_j(request: PlanRequest, plan: Plan, current: StageSpec) -> float | None:
-    """How far one more step of stage ``current`` and then the later stages (the landing)
-    overrun the budget under ``plan`` (solved for ``request``), the budget as tightened
-    for that much flying; None when they fit, when the plan's first step is already in a
-    later stage, or when the plan does not match the request's steps."""
-    if len(request.stage_of) != plan.n_steps:
+def planned_cut_s(request: PlanRequest, plan: Plan) -> float | None:
+    """When ``plan`` ends the current stage, in seconds after the request's time: the
+    flown fractions of its steps in that stage; None when it flies the stage to its end,
+    has no fly fractions, or is not an optimal plan for ``request`` (a least-energy plan
+    says only that nothing fits: the reserve guard, not the plan, then ends the stage)."""
+    phi = plan.fly_fraction
+    if (phi is None or plan.status is not PlanStatus.OPTIMAL
+            or phi.size != len(request.stage_of)):
         return None
-    later = np.array([st is not current for st in request.stage_of])
-    need = float(plan.energy_j[0]) + float(np.sum(plan.energy_j[later]))
-    # (not the horizon's end, which in max_endurance lies far beyond the landing)
-    budget = float(request.problem.budget_j[min(int(later.sum()) + 1, plan.n_steps) - 1])
-    if later[0] or need <= budget:
+    current = request.stage_of[0]
+    idx = np.array([st is current for st in request.stage_of])
+    if np.all(phi[idx] >= 1.0):
         return None
-    return need - budget
+    return float(np.sum(phi[idx] * request.problem.step_s[idx]))

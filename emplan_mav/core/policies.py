@@ -178,7 +178,8 @@ def greedy_step(mission: Mission, stage: StageSpec, inputs: PlanInputs, *,
         tee=dataclasses.replace(full.tee, lower=full.tee.lower[:1] * 0 + (
             tee_now if tee_now is not None else full.tee.nominal),
             upper=full.tee.upper[:1] * 0 + (
-                tee_now if tee_now is not None else full.tee.nominal)),
+                tee_now if tee_now is not None else full.tee.nominal),
+            flown=None if full.tee.flown is None else full.tee.flown[:1]),
         flight_energy_j=np.maximum(energy, 0.0), cumulative_std_j=np.zeros(1),
         usable_energy_j=m.battery.reserve_j + share, reserve_j=m.battery.reserve_j,
         z_alpha=0.0, power_tables=full.power_tables, change_penalty=0.0,

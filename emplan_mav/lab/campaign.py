@@ -146,7 +146,11 @@ def _figures(flown: list[dict[str, Any]]) -> dict[str, Any]:
     """Completion, reserve violations and value ratio of some flights of one policy (a
     crash record counts as a flight that did not complete)."""
     ratios = [r["value_ratio"] for r in flown if r.get("value_ratio") is not None]
+    matched = [r["value_ratio_matched"] for r in flown
+               if r.get("value_ratio_matched") is not None]
     return {
+        "value_ratio_matched_median": _median(matched),
+        "value_ratio_matched_worst": min(matched) if matched else None,
         "runs": len(flown),
         "completion_rate": sum(1 for r in flown if r.get("completed")) / len(flown)
         if flown else None,
@@ -183,6 +187,7 @@ def _by_scenario(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         xt = [r["crosstrack_rms_m"] for r in ok if r.get("crosstrack_rms_m") is not None]
         out[name] = {**_figures(mine), "crashed": len(mine) - len(ok),
                      "reserve_margin_min_wh": min(margins) if margins else None,
+                     "reserve_margin_median_wh": _median(margins),
                      "crosstrack_rms_m_median": _median(xt)}
     return out
 
@@ -209,6 +214,8 @@ def tabulate(results: list[dict[str, Any]]) -> dict[str, Any]:
         "reserve_violations": mine["reserve_violations"],
         "value_ratio_median": mine["value_ratio_median"],
         "value_ratio_worst": mine["value_ratio_worst"],
+        "value_ratio_matched_median": mine["value_ratio_matched_median"],
+        "value_ratio_matched_worst": mine["value_ratio_matched_worst"],
         "oracle_completes": len(feasible),
         "value_ratio_median_where_oracle_completes": _median(feasible),
         "value_ratio_worst_where_oracle_completes": min(feasible) if feasible else None,

@@ -197,14 +197,22 @@ def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:
 @dataclass(frozen=True, slots=True)
 class Oracle:
     value: float
-    #: whether the clairvoyant plan flies the whole mission with the reserve kept; when it
-    #: cannot, it flies the least-energy plan until the reserve is reached, which is not
-    #: an upper bound on the value (a planner may trade survey time for QoS)
+    #: whether the plan keeps the reserve, the landing paid (with a cut where it chose
+    #: one); when not even cutting at once does, the value is that least-energy plan's
     completes: bool
+    #: the plan ended a stage before its end (a decision: the energy bought more QoS)
+    cuts: bool = False
 
 
-def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> Oracle | None:
-    """:func:`oracle_value` with whether the clairvoyant plan completes the mission.
+def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0,
+           information_matched: bool = False) -> Oracle | None:
+    """The planner's problem at mission start, solved with the true flight power and wind.
+
+    Clairvoyant (the default) on the pack too: its true usable energy at activation.
+    ``information_matched``: it knows the pack only as the daemon is told it (the declared
+    capacity, its σ and floor, the same reserve at the same confidence), so the gap to the
+    clairvoyant one is the price of not knowing the pack. Either is free to end a stage
+    early, as the planner is, and pays the landing in every case.
 
     ``usable_scale`` scales the pack's true usable energy at activation: the same
     clairvoyant plan on the same flight power, on another pack (the reserve, in Wh, stays).
@@ -227,6 +235,9 @@ def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> 
     lat, lon = floats(truth, "lat_deg")[i0], floats(truth, "lon_deg")[i0]
     alt = floats(truth, "alt_m")[i0]
     rel = floats(truth, "rel_alt_m")[i0]
+    # the true mean wind over the flight, for the stage times (a clairvoyant oracle knows it)
+    wind = np.array([_mean_or_zero(floats(truth, "wind_n_mps")),
+                     _mean_or_zero(floats(truth, "wind_e_mps"))])
     # the plan the engine would make at activation, with the vehicle where the truth has it
     # (the same functions as the engine's own plans, on its inputs then)
     ned = engine.frame.to_ned(float(lat), float(lon), float(alt))
@@ -234,9 +245,10 @@ def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> 
     stages = remaining_stage_times_s(
         mission, engine.tees, stage_index=engine.stage_index, elapsed_s=0.0,
         pos_ne_m=(float(ned[0]), float(ned[1])), tee_now=at_start.tee_now,
-        wind_ne_mps=np.zeros(2))
-    problem = build_request(mission, engine.table, dataclasses.replace(
-        at_start, stages=tuple(stages), alt_rel_m=float(rel))).problem
+        wind_ne_mps=wind)
+    request = build_request(mission, engine.table, dataclasses.replace(
+        at_start, stages=tuple(stages), alt_rel_m=float(rel)))
+    problem = request.problem
     edges = t0 + np.concatenate(([0.0], np.cumsum(problem.step_s)))
     # the planner's flight energy is at the tunables' nominal values (it adds their
     # sensitivities itself): refer the flown power to nominal the same way
@@ -248,26 +260,39 @@ def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0) -> 
     energy_j = floats(truth, "energy_j")
     usable_j = usable_scale * (float(floats(truth, "usable_wh")[i_ref]) * 3600.0 + float(
         energy_j[i_ref] - energy_j[i0]))
-    p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j)
-    times = np.concatenate(([0.0], np.cumsum(problem.step_s)))
+    p = plan_oracle(problem, true_flight, true_usable_energy_j=usable_j,
+                    information_matched=information_matched)
+    fly = p.fly_fraction if p.fly_fraction is not None else np.ones(p.n_steps)
     n = problem.n_steps
-    if p.status is PlanStatus.INFEASIBLE_MIN_PLAN:
-        # not even the least-energy plan keeps the reserve: the oracle flies it until the
-        # reserve is reached and then stops (a stage cut), scoring only the time flown
+    if p.fly_fraction is None and p.status is PlanStatus.INFEASIBLE_MIN_PLAN:
+        # (no stage may be cut: max_endurance) not even the least-energy plan keeps the
+        # reserve: the oracle flies it until the reserve is reached, scoring the time flown
         over = np.flatnonzero(p.cumulative_j > usable_j - problem.reserve_j)
         n = int(over[0]) if over.size else n
         if n == 0:
             return Oracle(0.0, completes=False)
+    # the timeline flown: each step for its flown fraction, in order
+    keep = np.flatnonzero(fly[:n] > 0)
+    if keep.size == 0:
+        return Oracle(0.0, completes=False)
+    times = np.concatenate(([0.0], np.cumsum(fly[keep] * problem.step_s[keep])))
     values: dict[str, list[float]] = {}
     for j, name in enumerate(problem.qos.names):
-        values[name] = [*p.qos[:n, j].tolist(), float(p.qos[n - 1, j])]
+        values[name] = [*p.qos[keep, j].tolist(), float(p.qos[keep[-1], j])]
     for j, name in enumerate(problem.tee.names):
-        values[name] = [*p.tee[:n, j].tolist(), float(p.tee[n - 1, j])]
-    stage_of = _stage_paths(mission, problem.step_s)[:n]
+        values[name] = [*p.tee[keep, j].tolist(), float(p.tee[keep[-1], j])]
+    paths = [request.stage_of[k].path for k in keep]
     planned_s = summarize(mission).planned_duration_s
-    return Oracle(score(mission, times[:n + 1].tolist(), values, planned_s,
-                        [*stage_of, stage_of[-1]]).value,
-                  completes=n == problem.n_steps)
+    return Oracle(score(mission, times.tolist(), values, planned_s, [*paths, paths[-1]]).value,
+                  completes=(n == problem.n_steps
+                             and p.status is not PlanStatus.INFEASIBLE_MIN_PLAN),
+                  cuts=bool(np.any(fly < 1.0)))
+
+
+def _mean_or_zero(x: np.ndarray) -> float:
+    """The mean of the finite values of ``x`` (0 when there are none: an older truth log)."""
+    ok = x[np.isfinite(x)]
+    return float(ok.mean()) if ok.size else 0.0
 
 
 def _tee_offset_w(mission: Mission, run: dict[str, list[str]],
@@ -338,28 +363,27 @@ def _true_flight_energy_j(mission: Mission, run: dict[str, list[str]], tt: np.nd
     return out
 
 
-def _stage_paths(mission: Mission, step_s: np.ndarray) -> list[str]:
-    s = summarize(mission)
-    ends = np.cumsum(s.stage_durations_s)
-    mids = np.cumsum(step_s) - 0.5 * step_s
-    return [mission.stages[min(int(np.searchsorted(ends, x)), len(mission.stages) - 1)].path
-            for x in mids]
-
-
 def summarize_runs(mission: Mission, flights: list[FlightLogs]) -> dict[str, Any]:
     figures = {f.policy: flight_figures(mission, f) for f in flights}
     main = figures.get(PRODUCT, {})
     o = oracle(mission, flights[0]) if flights else None
+    matched = oracle(mission, flights[0], information_matched=True) if flights else None
     best = None if o is None else o.value
     out: dict[str, Any] = dict(main)
     out["oracle_value"] = best
     out["oracle_completes"] = None if o is None else o.completes
+    out["oracle_cuts"] = None if o is None else o.cuts
+    fair = None if matched is None else matched.value
+    out["matched_oracle_value"] = fair
     value = main.get("mission_value")
     out["value_ratio"] = (value / best if value is not None and best else None)
+    out["value_ratio_matched"] = (value / fair if value is not None and fair else None)
     out["baselines"] = {k: v for k, v in figures.items() if k != PRODUCT}
     for v in out["baselines"].values():
         if v.get("mission_value") is not None and best:
             v["value_ratio"] = v["mission_value"] / best
+        if v.get("mission_value") is not None and fair:
+            v["value_ratio_matched"] = v["mission_value"] / fair
     out["mission"] = mission.name
     if mission.objective.mode is PlannerMode.MAX_ENDURANCE:
         out["endurance"] = endurance_gains(figures)
@@ -401,11 +425,14 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     rows = [("planner (mpc)", summary)] + [(k, v) for k, v in summary["baselines"].items()]
     keys = ["completed", "flight_time_s", "energy_used_wh", "reserve_left_wh",
             "reserve_required_wh", "reserve_violated", "mission_value", "value_ratio",
-            "crosstrack_rms_m", "prediction_mape_60s", "setpoint_age_max_s"]
+            "value_ratio_matched", "crosstrack_rms_m", "prediction_mape_60s",
+            "setpoint_age_max_s"]
     lines = [f"# emplan-mav simulated flight: {mission.name}", "",
              f"oracle value: {_fmt(summary.get('oracle_value'))}"
              + ("" if summary.get("oracle_completes", True)
-                else " (even the oracle cannot fly the whole mission with the reserve)"),
+                else " (even the oracle cannot keep the reserve: no upper bound)")
+             + (" (it ends the survey early)" if summary.get("oracle_cuts") else ""),
+             f"information-matched oracle value: {_fmt(summary.get('matched_oracle_value'))}",
              "",
              "| policy | " + " | ".join(keys) + " |",
              "|---" * (len(keys) + 1) + "|"]
@@ -416,8 +443,12 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
               "its maximum (reversed for a negative weight), weighted by the mission's "
               "objective weights; 1 is every variable at its best for the whole planned "
               "time. oracle value: the same for the planner's problem at mission start "
-              "solved with the flight's true power (clairvoyant). value_ratio: "
-              "mission_value / oracle value."]
+              "solved with the flight's true power and wind and the pack's true energy "
+              "(clairvoyant), free to end a stage early and paying the landing. "
+              "information-matched oracle: the same, but knowing the pack only as the "
+              "daemon is told it (declared capacity, its σ and floor, the same reserve at "
+              "the same confidence). value_ratio: mission_value / oracle value; "
+              "value_ratio_matched: mission_value / information-matched oracle value."]
     lines += _baselines_ahead(summary)
     clock = summary.get("clock")
     if clock == "lockstep":

@@ -1259,6 +1259,11 @@ class Daemon:
                             "minimum-energy QoS", SEV_WARNING)
 
     def _on_stage_cut(self, ev: StageCut) -> None:
+        if ev.planned:
+            log.info("stage ended by the plan: the energy left is worth more as QoS",
+                     extra={"stage": ev.stage, "t_s": ev.t_s})
+            self.statustext(f"{ev.stage} ended by plan: energy kept for QoS and reserve")
+            return
         log.warning("stage cut short to keep the reserve", extra={
             "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
         self.statustext(f"{ev.stage} cut short: reserve kept "

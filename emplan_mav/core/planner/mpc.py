@@ -25,82 +25,52 @@ in use now, when given). Mode ``max_endurance`` and the minimum-energy plan inst
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
-import math
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from emplan_mav.core.planner.clarabel_adapter import QpStructure, SolveResult, SolveStatus
-from emplan_mav.core.planner.convex_power import ConvexCover, fit_convex_cover, table_power_w
+from emplan_mav.core.planner import fly_fraction
+from emplan_mav.core.planner.clarabel_adapter import SolveResult, SolveStatus
+from emplan_mav.core.planner.convex_power import ConvexCover, table_power_w
 from emplan_mav.core.planner.problem import (
     Plan,
     PlanMode,
     PlanningProblem,
     PlanStatus,
-    PowerTable,
 )
+from emplan_mav.core.planner.qp_common import (
+    STEP_BUCKET,
+    PlanCache,
+    padded_steps,
+)
+from emplan_mav.core.planner.qp_common import Setup as _Setup
+from emplan_mav.core.planner.qp_common import fallback_greedy as _fallback_greedy
+from emplan_mav.core.planner.qp_common import fix_integers as _fix_integers
+from emplan_mav.core.planner.qp_common import round_down_levels as _round_down_levels
+from emplan_mav.core.planner.qp_common import setup as _setup
+from emplan_mav.core.planner.qp_common import snap as _snap
+from emplan_mav.core.planner.qp_common import value_bounds as _value_bounds
 
-__all__ = ["Plan", "PlanCache", "PlanStatus", "evaluate_plan", "oracle_problem", "plan",
-           "plan_oracle", "shift_plan"]
+__all__ = [
+    "STEP_BUCKET",
+    "Plan",
+    "PlanCache",
+    "PlanStatus",
+    "evaluate_plan",
+    "oracle_problem",
+    "padded_steps",
+    "plan",
+    "plan_oracle",
+    "shift_plan",
+]
 
 log = logging.getLogger(__name__)
-STEP_BUCKET = 8
-_SNAP = 1e-6  # of a variable's range: interior-point answers this close to a bound are on it
 _BUDGET_GUARD = 1e-7  # of the energy scale E_s (about 0.1 J on a 1 MJ budget)
 _RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
           SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
 FloatArray = np.ndarray
-
-
-class PlanCache:
-    """Cached Clarabel structures (per problem shape) and convex covers (per table and box)."""
-
-    def __init__(self, max_entries: int = 16) -> None:
-        self._max = max_entries
-        self._structures: OrderedDict[tuple[object, ...], QpStructure] = OrderedDict()
-        self._covers: OrderedDict[bytes, ConvexCover] = OrderedDict()
-
-    def lookup(self, key: tuple[object, ...], robust: bool = False) -> QpStructure | None:
-        s = self._structures.get((*key, robust))
-        if s is not None:
-            self._structures.move_to_end((*key, robust))
-        return s
-
-    def structure(self, key: tuple[object, ...], build: _Assembled,
-                  time_limit_s: float, robust: bool = False) -> QpStructure:
-        key = (*key, robust)
-        s = self._structures.get(key)
-        if s is None:
-            s = QpStructure(build.n, build.p_rows, build.p_cols, build.a_rows, build.a_cols,
-                            build.n_rows, build.n_eq, time_limit_s=time_limit_s,
-                            robust=robust)
-            self._structures[key] = s
-            while len(self._structures) > self._max:
-                self._structures.popitem(last=False)
-        else:
-            self._structures.move_to_end(key)
-        return s
-
-    def cover(self, table: PowerTable, lower: FloatArray, upper: FloatArray) -> ConvexCover:
-        h = hashlib.blake2b(digest_size=16)
-        for ax in table.axes:
-            h.update(np.ascontiguousarray(ax, dtype=np.float64).tobytes())
-            h.update(b"|")
-        h.update(np.ascontiguousarray(table.values_w, dtype=np.float64).tobytes())
-        h.update(np.asarray(lower, np.float64).tobytes() + np.asarray(upper, np.float64).tobytes())
-        h.update("|".join(table.axis_names).encode())
-        key = h.digest()
-        c = self._covers.get(key)
-        if c is None:
-            c = fit_convex_cover(table, lower, upper)
-            self._covers[key] = c
-            while len(self._covers) > self._max:
-                self._covers.popitem(last=False)
-        return c
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,66 +86,6 @@ class _Assembled:
     a_cols: np.ndarray
     a_vals: FloatArray
     b: FloatArray
-
-
-@dataclass(frozen=True, slots=True)
-class _Setup:
-    """Per-call numbers derived from the problem (bounds after rate-limit reconciliation)."""
-
-    covers: tuple[ConvexCover, ...]
-    cols: tuple[tuple[int, ...], ...]
-    rate: FloatArray  # (N, n_tee) effective max change into step k (row 0 unused)
-    tee_lo: FloatArray
-    tee_hi: FloatArray
-    e_scale: float
-    ranges: FloatArray  # (n_qos + n_tee,) global range for the change penalty
-
-
-def _setup(problem: PlanningProblem, cache: PlanCache) -> _Setup:
-    qv, tv = problem.qos, problem.tee
-    cols = tuple(tuple(c) for c in problem.table_columns())
-    covers = tuple(cache.cover(t, qv.lower[:, list(c)].min(axis=0),
-                               qv.upper[:, list(c)].max(axis=0))
-                   for t, c in zip(problem.power_tables, cols, strict=True))
-    n_steps, nt = problem.n_steps, tv.n
-    tee_range = tv.upper.max(axis=0) - tv.lower.min(axis=0) if nt else np.zeros(0)
-    base_rate = np.where(np.isfinite(tv.max_change_per_step), tv.max_change_per_step,
-                         tee_range + 1.0)
-    rate = np.tile(base_rate, (n_steps, 1))
-    lo, hi = tv.lower.copy(), tv.upper.copy()
-    if nt and problem.tee_now is not None:
-        now = problem.tee_now
-        lo0, hi0 = np.maximum(lo[0], now - base_rate), np.minimum(hi[0], now + base_rate)
-        ok = lo0 <= hi0  # otherwise the stage's bounds force a jump: bounds only
-        lo[0], hi[0] = np.where(ok, lo0, lo[0]), np.where(ok, hi0, hi[0])
-    if nt and n_steps > 1 and not (np.all(lo[1:] == lo[1]) and np.all(hi[1:] == hi[1])
-                                   and np.all(lo[1] <= hi[0] + base_rate)
-                                   and np.all(hi[1] >= lo[0] - base_rate)):
-        # Reconcile rate limits with changing bounds (stage changes): forward reachable sets;
-        # where a stage's bounds cannot be reached at the rate limit, allow the needed jump.
-        r_lo, r_hi = lo[0].copy(), hi[0].copy()
-        for k in range(1, n_steps):
-            gap = np.maximum(lo[k] - (r_hi + rate[k]), (r_lo - rate[k]) - hi[k])
-            rate[k] = np.where(gap > 0, rate[k] + gap, rate[k])
-            r_lo = np.maximum(lo[k], r_lo - rate[k])
-            r_hi = np.minimum(hi[k], r_hi + rate[k])
-    span = max(abs(problem.usable_energy_j - problem.reserve_j),
-               float(np.abs(problem.flight_energy_j).sum()), 1.0)
-    # A power of two: exact scaling, and the same from one period to the next, so the
-    # constraint matrix (hence Clarabel's equilibration) does not change within a stage.
-    span = float(2.0 ** math.ceil(math.log2(span)))
-    ranges = np.concatenate([qv.upper.max(axis=0) - qv.lower.min(axis=0), tee_range])
-    return _Setup(covers, cols, rate, lo, hi, span, ranges)
-
-
-def padded_steps(n_steps: int) -> int:
-    """Steps in the QP: N rounded up to a multiple of ``STEP_BUCKET``.
-
-    The extra ghost steps have zero length (no energy, no value) and copy the last step's
-    bounds, so they do not change the optimum; they let one Clarabel structure serve while
-    the shrinking horizon loses up to ``STEP_BUCKET - 1`` steps.
-    """
-    return -(-n_steps // STEP_BUCKET) * STEP_BUCKET
 
 
 def _t_index(st: _Setup) -> list[int | None]:
@@ -431,28 +341,6 @@ def _solve(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: Float
     return res, qos, tee
 
 
-def _snap(x: FloatArray, lo: FloatArray, hi: FloatArray, ranges: FloatArray) -> FloatArray:
-    """Clip to the bounds and snap values within the solver's tolerance onto them."""
-    tol = _SNAP * np.maximum(ranges, 1e-12)[None, :]
-    out = np.clip(x, lo, hi)
-    out = np.where(out - lo <= tol, lo, out)
-    out = np.where(hi - out <= tol, hi, out)
-    return np.asarray(out, dtype=np.float64)
-
-
-def _round_down_levels(problem: PlanningProblem, qos: FloatArray) -> FloatArray:
-    out = qos.copy()
-    qv = problem.qos
-    for i, is_int in enumerate(qv.integer):
-        if not is_int:
-            continue
-        s = qv.level_step[i]
-        down = np.floor(qos[:, i] / s + 1e-7) * s
-        first = np.ceil(qv.lower[:, i] / s - 1e-9) * s
-        out[:, i] = np.minimum(np.maximum(down, first), qv.upper[:, i])
-    return out
-
-
 def _fill_up(problem: PlanningProblem, st: _Setup, levels: FloatArray, relaxed: FloatArray,
              tee: FloatArray) -> FloatArray:
     """After rounding down: raise integer QoS back by one level where the slack allows.
@@ -484,13 +372,6 @@ def _fill_up(problem: PlanningProblem, st: _Setup, levels: FloatArray, relaxed: 
                 out[k, i] = up
                 slack[k:] -= d_e
     return out
-
-
-def _value_bounds(problem: PlanningProblem) -> tuple[FloatArray, FloatArray]:
-    """QoS fixed at the mission's minimum value (lower bound, upper for negative weight)."""
-    qv = problem.qos
-    at = np.where(qv.weights[None, :] >= 0, qv.lower, qv.upper)
-    return _round_down_levels(problem, at), _round_down_levels(problem, at)
 
 
 def _objective(problem: PlanningProblem, qos: FloatArray, tee: FloatArray,
@@ -581,28 +462,17 @@ def shift_plan(plan_: Plan, n: int = 1) -> Plan:
     qos, tee = plan_.qos[idx], plan_.tee[idx]
     energy = plan_.energy_j[idx]
     cum = np.cumsum(energy)
-    for a in (qos, tee, energy, cum):
+    phi = None if plan_.fly_fraction is None else plan_.fly_fraction[idx]
+    for a in (qos, tee, energy, cum, *(() if phi is None else (phi,))):
         a.setflags(write=False)
     return dataclasses.replace(plan_, status=PlanStatus.PREVIOUS_SHIFTED, qos=qos, tee=tee,
-                               energy_j=energy, cumulative_j=cum)
+                               energy_j=energy, cumulative_j=cum, fly_fraction=phi)
 
 
 def _fit_rows(a: FloatArray, n_steps: int) -> FloatArray:
     idx = np.minimum(np.arange(n_steps), a.shape[0] - 1)
     out: FloatArray = a[idx].copy()
     return out
-
-
-def _fallback_greedy(problem: PlanningProblem, st: _Setup) -> tuple[FloatArray, FloatArray]:
-    """Minimum-energy plan without a solver: QoS at minimum value, TEE at least power."""
-    qos = _value_bounds(problem)[0]
-    sens = problem.tee.sensitivity_w_per_unit
-    target = np.where(sens[None, :] > 0, st.tee_lo, st.tee_hi)
-    tee = target.copy()
-    for k in range(1, problem.n_steps):
-        tee[k] = np.clip(target[k], tee[k - 1] - st.rate[k], tee[k - 1] + st.rate[k])
-        tee[k] = np.clip(tee[k], st.tee_lo[k], st.tee_hi[k])
-    return qos, tee
 
 
 def _min_energy(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: FloatArray,
@@ -623,12 +493,6 @@ def _min_energy(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: 
     return True, qos, tee, t, it
 
 
-def _fix_integers(problem: PlanningProblem, levels: FloatArray, lo: FloatArray,
-                  hi: FloatArray) -> tuple[FloatArray, FloatArray]:
-    mask = np.array(problem.qos.integer, dtype=bool)[None, :]
-    return np.where(mask, levels, lo), np.where(mask, levels, hi)
-
-
 def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
     """Plan QoS and TEE parameters for the rest of the mission (see the module docstring).
 
@@ -646,6 +510,15 @@ def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
                               message="solver failed; greedy minimum plan", endurance=True)
         return _make_plan(problem, PlanStatus.OPTIMAL, qos, tee, st, t, it, endurance=True)
 
+    if problem.cut_form:
+        out = fly_fraction.plan_cut(problem, st, cache)
+        if isinstance(out, Plan):
+            if out.status is PlanStatus.INFEASIBLE_MIN_PLAN:
+                log.debug("planner: infeasible, least-energy plan",
+                          extra={"shortfall_j": out.shortfall_j})
+            return out
+        return _solver_failed(problem, st, out.status.value, out.solve_time_s,
+                              out.iterations)
     res, qos, tee = _solve(problem, st, cache, qv.lower, qv.upper, budget=True,
                            energy_objective=False)
     t, it = res.solve_time_s, res.iterations
@@ -685,39 +558,72 @@ def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
                    if rounding_failed else "the budget fits only the minimum plan")
             return dataclasses.replace(p, status=PlanStatus.OPTIMAL, shortfall_j=0.0,
                                        message=msg)
-        log.warning("planner: infeasible, minimum-energy plan",
-                    extra={"shortfall_j": p.shortfall_j})
+        log.debug("planner: infeasible, minimum-energy plan",
+                  extra={"shortfall_j": p.shortfall_j})
         return p
-    log.warning("planner: solver failed", extra={"solver_status": res.status.value})
+    return _solver_failed(problem, st, res.status.value, t, it)
+
+
+def _solver_failed(problem: PlanningProblem, st: _Setup, why: str, t: float, it: int
+                   ) -> Plan:
+    """The previous plan shifted by one step (clipped to the new bounds), or without one
+    the minimum-energy plan of :func:`_fallback_greedy` (flying every step in full)."""
+    log.warning("planner: solver failed", extra={"solver_status": why})
+    qv = problem.qos
     prev = problem.previous_plan
+    status, message = PlanStatus.FAILED_MIN_PLAN, f"solver {why}; no previous plan"
     if prev is not None and prev.qos.shape[1] == qv.n and prev.tee.shape[1] == problem.tee.n:
         shifted = shift_plan(prev, 1)
         qos = np.clip(_fit_rows(shifted.qos, problem.n_steps), qv.lower, qv.upper)
         tee = np.clip(_fit_rows(shifted.tee, problem.n_steps), st.tee_lo, st.tee_hi)
-        return _make_plan(problem, PlanStatus.PREVIOUS_SHIFTED, qos, tee, st, t, it,
-                          message=f"solver {res.status.value}; previous plan shifted")
-    qos, tee = _fallback_greedy(problem, st)
-    return _make_plan(problem, PlanStatus.FAILED_MIN_PLAN, qos, tee, st, t, it,
-                      message=f"solver {res.status.value}; no previous plan")
+        phi = (None if shifted.fly_fraction is None
+               else _fit_rows(shifted.fly_fraction[:, None], problem.n_steps)[:, 0])
+        status, message = PlanStatus.PREVIOUS_SHIFTED, f"solver {why}; previous plan shifted"
+    else:
+        qos, tee = _fallback_greedy(problem, st)
+        phi = None
+    if problem.cut_form:
+        lo, hi = fly_fraction.phi_bounds(problem)
+        phi = np.ones(problem.n_steps) if phi is None else np.clip(phi, lo, hi)
+        return fly_fraction.make_plan(problem, st.covers, status, qos, tee, phi, t, it,
+                                      message=message)
+    return _make_plan(problem, status, qos, tee, st, t, it, message=message)
 
 
 def oracle_problem(problem: PlanningProblem, true_flight_energy_j: FloatArray, *,
-                   true_usable_energy_j: float | None = None) -> PlanningProblem:
-    """The same problem with the true future flight energy (simulation) and no uncertainty
-    (so no capacity floor either: the usable energy is known)."""
+                   true_usable_energy_j: float | None = None,
+                   information_matched: bool = False) -> PlanningProblem:
+    """The same problem with the true future flight energy (simulation) and no flight
+    uncertainty; the continuation after the recourse window is the true one too.
+
+    Clairvoyant (the default): the usable energy is known too (``true_usable_energy_j``),
+    so there is no capacity floor. ``information_matched``: the pack is known only as the
+    daemon is told it (the problem's usable energy, its std and floor, at the same
+    confidence); ``true_usable_energy_j`` is then ignored."""
+    flight = np.asarray(true_flight_energy_j, dtype=np.float64)
+    zero = np.zeros(problem.n_steps)
+    if information_matched:
+        out = dataclasses.replace(problem, flight_energy_j=flight, cumulative_std_j=zero,
+                                  recourse_std_j=0.0, tail_std_j=0.0, previous_plan=None)
+    else:
+        out = dataclasses.replace(
+            problem, flight_energy_j=flight, cumulative_std_j=zero, battery_std_j=0.0,
+            usable_floor_j=None, battery_floor_std_j=0.0, recourse_std_j=0.0, tail_std_j=0.0,
+            usable_energy_j=(problem.usable_energy_j if true_usable_energy_j is None
+                             else float(true_usable_energy_j)),
+            previous_plan=None)
+    if out.cuttable is None:
+        return out
+    later = np.flatnonzero(~np.asarray(out.cuttable, dtype=bool)
+                           & (np.arange(out.n_steps) >= out.recourse_steps))
     return dataclasses.replace(
-        problem, flight_energy_j=np.asarray(true_flight_energy_j, dtype=np.float64),
-        cumulative_std_j=np.zeros(problem.n_steps), battery_std_j=0.0,
-        usable_floor_j=None, battery_floor_std_j=0.0,
-        usable_energy_j=(problem.usable_energy_j if true_usable_energy_j is None
-                         else float(true_usable_energy_j)),
-        previous_plan=None)
+        out, continuation_j=fly_fraction.continuation_min_j(out, later))
 
 
 def plan_oracle(problem: PlanningProblem, true_flight_energy_j: FloatArray, *,
-                true_usable_energy_j: float | None = None,
+                true_usable_energy_j: float | None = None, information_matched: bool = False,
                 cache: PlanCache | None = None) -> Plan:
     """Evaluation yardstick: :func:`plan` on :func:`oracle_problem`."""
     return plan(oracle_problem(problem, true_flight_energy_j,
-                               true_usable_energy_j=true_usable_energy_j), cache)
-
+                               true_usable_energy_j=true_usable_energy_j,
+                               information_matched=information_matched), cache)

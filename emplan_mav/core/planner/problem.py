@@ -32,6 +32,22 @@ A capacity floor (no pack below a declared fraction of its label) gives a second
 ``usable_floor_j``, the usable energy if the pack is at the floor, with its own std
 ``battery_floor_std_j``. Both bounds hold at the confidence z_alpha, so the budget is the
 larger of the two (:attr:`PlanningProblem.budget_j`).
+
+Cutting (``cuttable``, docs/algorithm.md §3 "The survey's end as a decision"): a step marked
+cuttable may be flown only in part, the fraction ``phi_k`` in [0, 1] of it, non-increasing
+along the steps of a stage (a stage that ends early does not resume). Its energy and value
+are then ``phi_k`` times the step's. With cuttable steps the budget has two rows instead of
+one per step, each tightened only by what replanning cannot correct:
+
+* the **recourse** row: the plan's energy over the first ``recourse_steps`` steps (the
+  window until the next point at which a cut can still be made), plus
+  ``continuation_j`` (the least-energy continuation from there: the stages that cannot be
+  cut, at minimum QoS), within :attr:`PlanningProblem.recourse_budget_j`, tightened by
+  z_alpha times ``recourse_std_j`` (the flight energy's std over window and continuation)
+  root-sum-square with the usable energy's;
+* the **mean** row: the whole plan's energy within :attr:`PlanningProblem.mean_budget_j`,
+  tightened only by ``tail_std_j`` (the continuation's own std) and the usable energy's;
+  the rest of the plan's uncertainty resolves in flight and is corrected by replanning.
 """
 
 from __future__ import annotations
@@ -124,6 +140,9 @@ class TeeVariables:
     weights: FloatArray  # (n_tee,) (negative: smaller values are worth more)
     sensitivity_w_per_unit: FloatArray  # (n_tee,) flight power change per unit from nominal
     nominal: FloatArray  # (n_tee,) value at which flight_energy_j was predicted
+    #: (N, n_tee) whether parameter j's path is flown in step k (it scores only then);
+    #: None: always
+    flown: FloatArray | None = None
 
     @property
     def n(self) -> int:
@@ -150,6 +169,8 @@ class Plan:
     endurance_s: float | None = None  # max_endurance: time the budget lasts
     cover_excess_j: float = 0.0  # how much the convex cover over-states the table's energy
     message: str = ""
+    #: (N,) the fraction of each step flown (1 where the problem has no cuttable step)
+    fly_fraction: FloatArray | None = None
 
     @property
     def n_steps(self) -> int:
@@ -178,10 +199,19 @@ class PlanningProblem:
     tee_now: FloatArray | None = None
     previous_plan: Plan | None = None
     time_limit_s: float = 0.05
+    #: (N,) steps that may be flown only in part (module docstring); None: none
+    cuttable: FloatArray | None = None
+    recourse_steps: int = 1
+    continuation_j: float = 0.0
+    recourse_std_j: float = 0.0
+    tail_std_j: float = 0.0
     sigma_j: FloatArray = field(init=False)
     #: the tightened cumulative budget (J), (N,): ``usable - reserve - z_alpha * sigma_k``,
     #: or the same at the capacity floor when that is larger
     budget_j: FloatArray = field(init=False)
+    #: the recourse row's and the mean row's budgets (J; NaN without cuttable steps)
+    recourse_budget_j: float = field(init=False)
+    mean_budget_j: float = field(init=False)
 
     def __post_init__(self) -> None:
         step = np.array(self.step_s, dtype=np.float64)
@@ -235,6 +265,42 @@ class PlanningProblem:
             budget = np.maximum(budget, at_floor)
         budget.setflags(write=False)
         object.__setattr__(self, "budget_j", budget)
+        for name in ("continuation_j", "recourse_std_j", "tail_std_j"):
+            v = float(getattr(self, name))
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be finite and >= 0")
+            object.__setattr__(self, name, v)
+        recourse = mean = math.nan
+        if self.cuttable is not None:
+            cut = np.array(self.cuttable, dtype=bool).reshape(-1)
+            if cut.shape != (n_steps,):
+                raise ValueError(f"cuttable: expected shape ({n_steps},), got {cut.shape}")
+            cut.setflags(write=False)
+            object.__setattr__(self, "cuttable", cut)
+            if not 1 <= int(self.recourse_steps) <= n_steps:
+                raise ValueError("recourse_steps must be within 1..N")
+            object.__setattr__(self, "recourse_steps", int(self.recourse_steps))
+            recourse = self.budget_at_std(self.recourse_std_j)
+            mean = self.budget_at_std(self.tail_std_j)
+        object.__setattr__(self, "recourse_budget_j", recourse)
+        object.__setattr__(self, "mean_budget_j", mean)
+
+    @property
+    def cut_form(self) -> bool:
+        """Whether the plan may leave steps unflown (finish_mission with cuttable steps)."""
+        return (self.cuttable is not None and self.mode is PlanMode.FINISH_MISSION
+                and bool(np.any(self.cuttable)))
+
+    def budget_at_std(self, flight_std_j: float) -> float:
+        """The energy that may be spent (J), the flight's part of the uncertainty being
+        ``flight_std_j``: usable − reserve − z·√(σ_flight² + σ_usable²), or the same at the
+        capacity floor when that is larger."""
+        b = self.usable_energy_j - self.reserve_j - self.z_alpha * math.hypot(
+            flight_std_j, self.battery_std_j)
+        if self.usable_floor_j is not None:
+            b = max(b, self.usable_floor_j - self.reserve_j - self.z_alpha * math.hypot(
+                flight_std_j, self.battery_floor_std_j))
+        return float(b)
 
     @property
     def n_steps(self) -> int:
@@ -284,10 +350,12 @@ def _check_tee(t: TeeVariables, n_steps: int) -> TeeVariables:
     if rate.shape != (n,) or np.any(np.isnan(rate)) or np.any(rate <= 0):
         raise ValueError("tee.max_change_per_step: one value > 0 (or inf) per parameter")
     rate.setflags(write=False)
+    flown = None if t.flown is None else _frozen(
+        np.asarray(t.flown, dtype=np.float64), (n_steps, n), "tee.flown")
     return TeeVariables(tuple(t.names), lower, upper, rate,
                         _frozen(t.weights, (n,), "tee.weights"),
                         _frozen(t.sensitivity_w_per_unit, (n,), "tee.sensitivity_w_per_unit"),
-                        _frozen(t.nominal, (n,), "tee.nominal"))
+                        _frozen(t.nominal, (n,), "tee.nominal"), flown)
 
 
 def _check_tables(tables: tuple[PowerTable, ...], qos: QosVariables) -> None:
