@@ -344,9 +344,10 @@ def test_checkpoint_resumes_the_filter() -> None:
         a, b = steady.update(r), after_gap.update(r)
         stds.append(b.usable_std_j)
         assert b.consumed_j == pytest.approx(a.consumed_j, rel=1e-12)
-        # its mean load missed the 30 s: within 1 % at once, 0.2 % two minutes on
+        # its mean load missed the 30 s, and the voltage samples that teach it the ratio
+        # of the sensor's scale to the capacity: within 1 % at once, 0.3 % two minutes on
         assert b.usable_energy_j == pytest.approx(a.usable_energy_j,
-                                                  rel=1e-2 if k < 120 else 2e-3)
+                                                  rel=1e-2 if k < 120 else 3e-3)
         assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=0.05)
         assert b.capacity_factor == pytest.approx(a.capacity_factor, abs=2e-3)
     # what a restart without the checkpoint costs: a fresh filter is less sure of the pack
@@ -379,10 +380,13 @@ def _fly_sitl_pack(health: float, seconds: float = 700.0) -> list[tuple[float, f
 def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
                           capacity_min_frac: float | None = None,
                           capacity_std_frac: float = 0.05,
-                          report: tuple[float, float, float] | None = None
+                          report: tuple[float, float, float] | None = None,
+                          sensor_scale: float = 1.0,
                           ) -> list[tuple[BatteryState, float]]:
     """:func:`_fly_sitl_pack`'s flight: every 20 s the estimator's state and the truth;
-    ``report`` (t_s, capacity factor, std): a smart battery's report of the pack then."""
+    ``report`` (t_s, capacity factor, std): a smart battery's report of the pack then;
+    ``sensor_scale``: the current sensor reads this times the true current, and the truth
+    is given in its units (what the planner's predictions of the sensor's power spend)."""
     from emplan_sim import battery as sim_bat
 
     declared = BatteryParams(capacity_j=BatteryParams.energy_of_charge_j(1600 * 3.6, 4),
@@ -399,7 +403,8 @@ def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
         power_w = 95.0 + 12.0 * math.sin(2 * math.pi * t / 75.0)  # turns of an ellipse
         x = sim_bat.step(t, 0.1, x, power_w, pack)
         t = (k + 1) * 0.1
-        v, i = x.voltage_v + rng.normal(0, 0.01), x.current_a + rng.normal(0, 0.05)
+        v, i = (x.voltage_v + rng.normal(0, 0.01),
+                sensor_scale * x.current_a + rng.normal(0, 0.05))
         sensed_j += v * i * 0.1
         mean_w += (power_w - mean_w) * 0.1 / 60.0
         if report is not None and k == round(report[0] / 0.1):
@@ -408,8 +413,50 @@ def _fly_sitl_pack_states(health: float, seconds: float = 700.0,
             s = est.update(BatteryRecord(t, v, i, None, float(int(sensed_j / 100) * 100)))
             if (k + 1) % 200 == 0:
                 truth = sim_bat.deliverable_energy_j(pack, x, mean_w, declared.cutoff_v)
-                out.append((s, truth))
+                out.append((s, truth * sensor_scale))
     return out
+
+
+@pytest.mark.parametrize("sensor_scale", [0.97, 1.03])
+def test_a_current_sensor_scale_error_is_covered_with_the_energy_drawn(
+        sensor_scale: float) -> None:
+    """A current sensor 3 % off (its prior σ): the scale error is one constant state, so the
+    usable energy (in the sensor's units) stays within 2σ of the truth from take-off to
+    landing; a white error per sample, as the filter had it before, grows like √N (77 J
+    over 66.5 kJ drawn, against 2 kJ for this error). Its σ keeps the scale's share of the
+    energy left: never below 2 % of it on this 3 % prior, since only (1 + k)/g is
+    observed."""
+    rows = _fly_sitl_pack_states(1.0, sensor_scale=sensor_scale)
+    for s, truth in rows:
+        assert abs(s.usable_energy_j - truth) <= 2.0 * s.usable_std_j, (s.t_s, truth)
+        assert s.usable_std_j >= 0.02 * s.usable_energy_j
+    # the same flight with a true sensor is estimated much closer
+    exact = _fly_sitl_pack_states(1.0)
+    err_exact = max(abs(s.usable_energy_j - t) / s.usable_std_j for s, t in exact)
+    err_off = max(abs(s.usable_energy_j - t) / s.usable_std_j for s, t in rows)
+    assert err_exact < err_off
+
+
+def test_the_counting_error_grows_with_the_energy_drawn() -> None:
+    """Counting alone (no voltage: a monitor that reports only current and energy): the
+    state of charge's variance grows with the square of the energy drawn, the sensor's
+    scale error being one constant, not with the number of samples (a white error per
+    sample, as the filter had it before, gives a variance linear in the energy)."""
+    b = BatteryEstimator(PACK)
+    b.update(rec(0.0, PACK.ocv_v(0.95), 0.0, 0.0))
+    var0 = b.state().soc_std ** 2  # type: ignore[union-attr]
+    grown = []
+    power_w, drawn = 90.0, 0.0
+    for k in range(1, 1201):  # 600 s at 2 Hz, 90 W
+        drawn += power_w * 0.5
+        s = b.update(BatteryRecord(0.5 * k, None, 6.0, None, drawn))
+        if k in (600, 1200):
+            grown.append(s.soc_std**2 - var0)
+    assert grown[1] / grown[0] == pytest.approx(4.0, rel=0.05)
+    # and it is the capacity's and the sensor scale's prior share of the energy drawn
+    # (both act on s as (1 + k)/g·ΔE/C)
+    frac = math.hypot(PACK.capacity_std_frac, PACK.counting_error_frac) * drawn / PACK.capacity_j
+    assert math.sqrt(grown[1]) == pytest.approx(frac, rel=0.1)
 
 
 @pytest.mark.parametrize(("health", "max_z"), [(0.9, 3.0), (1.0, 1.5), (1.1, 3.0)])
@@ -446,11 +493,15 @@ def test_a_capacity_floor_bounds_the_usable_energy_and_tightens_the_quantile(
         gauss_q = s.usable_energy_j - z * s.usable_std_j
         assert max(floor_q, gauss_q) <= truth, (floor_q, gauss_q, truth)
         assert s.usable_floor_j < s.usable_energy_j
-    # the floor is the tighter bound on the pack at the floor, and on every pack until the
-    # voltage has taught the filter a capacity well above it (at the end, 1.05 ± 0.06)
+    # the floor is the tighter bound on the pack at the floor for most of the flight, and
+    # on every pack until the voltage has taught the filter a capacity well above it (at
+    # the end, 1.05 ± 0.06); near the end the Gaussian bound is the tighter even at the
+    # floor, because the floor's bound keeps the current sensor's scale error (±3 %, not
+    # fixed by knowing g) on the energy left while the voltage has narrowed the Gaussian's
     tighter = [s.usable_floor_j - z * s.usable_floor_std_j > s.usable_energy_j
                - z * s.usable_std_j for s, _ in floored]
-    assert all(tighter if health == 0.9 else tighter[: len(tighter) // 2])
+    assert all(tighter[: 3 * len(tighter) // 4] if health == 0.9
+               else tighter[: len(tighter) // 4])
     # on a pack at the floor, the conditioned estimate is the truth within its own σ
     if health == 0.9:
         errs = [abs(s.usable_floor_j - truth) / s.usable_floor_std_j for s, truth in floored]
@@ -466,9 +517,11 @@ def test_a_capacity_floor_the_filter_contradicts_is_not_used() -> None:
 
 
 def test_a_smart_battery_report_is_one_measurement_of_the_capacity() -> None:
-    """The gauge's full-charge capacity is a measurement of g: before the first voltage it
-    waits, then g's posterior is the product of the prior N(1, 0.08²) and the report
-    N(0.91, 0.02²), exactly (g is uncorrelated with the rest at initialisation). A second
+    """The gauge's full-charge capacity is a measurement of g/(1 + k), the capacity in the
+    units of its own current sensor: before the first voltage it waits, then g's posterior
+    is the Kalman update of the prior N(1, 0.08²), with k ~ N(0, 0.03²), on the report
+    N(0.91, 0.02²), exactly (g and k are uncorrelated with the rest at initialisation, and
+    g − k is g/(1 + k) at g = 1, k = 0, where it is linearised). A second
     report is not fused (the gauge repeats one figure); a re-initialisation of s keeps the
     report; the checkpoint carries it, and nothing is fused twice after a restore."""
     params = dataclasses.replace(PACK, capacity_std_frac=0.08)
@@ -477,9 +530,9 @@ def test_a_smart_battery_report_is_one_measurement_of_the_capacity() -> None:
         assert not b.measure_capacity(*bad)
     assert b.measure_capacity(0.91, 0.02)
     assert b.state() is None  # nothing to fuse into yet
-    w_prior, w_meas = 1 / 0.08**2, 1 / 0.02**2
-    mean = (w_prior * 1.0 + w_meas * 0.91) / (w_prior + w_meas)
-    std = (w_prior + w_meas) ** -0.5
+    p_gg, p_kk, r = 0.08**2, params.counting_error_frac**2, 0.02**2
+    mean = 1.0 + p_gg / (p_gg + p_kk + r) * (0.91 - 1.0)
+    std = (p_gg - p_gg**2 / (p_gg + p_kk + r)) ** 0.5
     s = b.update(rec(0.0, PACK.ocv_v(0.8) - 30.0 * PACK.r_internal_ohm, 30.0))  # take-off
     assert (s.capacity_factor, s.capacity_factor_std) == (pytest.approx(mean, abs=1e-12),
                                                            pytest.approx(std, rel=1e-9))
@@ -502,7 +555,7 @@ def test_a_smart_battery_report_is_one_measurement_of_the_capacity() -> None:
     assert fresh.measure_capacity(0.97, 0.02)
     s = fresh.update(rec(0.0, PACK.ocv_v(1.0), 0.0, 0.0))
     assert s.capacity_factor == pytest.approx(
-        (w_prior * 1.0 + w_meas * 0.97) / (w_prior + w_meas), abs=1e-12)
+        1.0 + p_gg / (p_gg + p_kk + r) * (0.97 - 1.0), abs=1e-12)
 
 
 @pytest.mark.parametrize(("health", "gauge_error"), [(0.9, 0.015), (1.1, -0.02)])

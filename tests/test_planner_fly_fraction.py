@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
-from emplan_mav.core.planner.mpc import PlanCache, plan, shift_plan
+from emplan_mav.core.planner.mpc import PlanCache, plan, plan_oracle, shift_plan
 from emplan_mav.core.planner.problem import (
     PlanningProblem,
     PlanStatus,
@@ -163,3 +163,25 @@ def test_shift_keeps_the_fly_fractions_aligned() -> None:
     assert s.fly_fraction is not None
     assert out.fly_fraction is not None
     np.testing.assert_array_equal(s.fly_fraction[:-2], out.fly_fraction[2:])
+
+
+def test_the_oracle_pays_the_landing_when_it_cuts() -> None:
+    """Clairvoyant or information-matched, the oracle may end the survey early, and then
+    flies the landing in full within the budget (it never stops at the reserve unlanded)."""
+    p = survey_problem(1000.0 + LANDING_J, time_weight=0.5, z=2.0, recourse_std_j=80.0)
+    true_flight = np.asarray(p.flight_energy_j) * 1.05  # the flight drew 5 % more
+    for matched in (False, True):
+        out = plan_oracle(p, true_flight, true_usable_energy_j=p.usable_energy_j,
+                          information_matched=matched)
+        assert out.status is PlanStatus.OPTIMAL
+        assert out.fly_fraction is not None
+        assert flown_s(p, out.fly_fraction) < 100.0  # it cut the survey
+        np.testing.assert_allclose(out.fly_fraction[10:], 1.0)  # and landed
+        landing_j = float(out.energy_j[10:].sum())
+        assert landing_j == pytest.approx(1.05 * 200.0 + 2 * 10.0 * 2.0, rel=1e-6)
+        assert float(out.cumulative_j[-1]) <= p.usable_energy_j - p.reserve_j + 1e-3
+    # the information-matched oracle keeps no margin for the flight (it knows it), so
+    # without a battery σ it spends all the clairvoyant one does
+    clair = plan_oracle(p, true_flight, true_usable_energy_j=p.usable_energy_j)
+    matched = plan_oracle(p, true_flight, information_matched=True)
+    assert matched.objective == pytest.approx(clair.objective, rel=1e-3)

@@ -6,16 +6,21 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
 
 * Counting: the delivered energy ΔE comes from ``energy_consumed_j`` when the autopilot
   reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt (trapezoid); the
-  cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by that
-  over g·``capacity_j``. Counting error grows as ``counting_error_frac``·ΔE (current-sensor
-  scale error).
+  cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by
+  (1 + k) times that over g·``capacity_j``: k is the current sensor's scale error, a
+  constant state of prior ±``counting_error_frac`` (not white noise per sample, which
+  would grow like √N instead of with the energy drawn).
 * Voltage: V = N·OCV(s) − I·(R + r) + b + noise, b the model's slowly varying error (a
   state, so it is not averaged away) and r the error of the declared resistance. The filter
-  is an EKF on [s, g, b, r] (:class:`BatteryEstimator`). The first sample initialises s
+  is an EKF on [s, g, b, r, k] (:class:`BatteryEstimator`). Only (1 + k)/g is observed
+  through the voltage against the counted energy: the two are nearly collinear, and the
+  filter keeps their correlation. The first sample initialises s
   from the voltage (again within ``init_window_s`` if the load becomes lighter).
 * Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
   learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV)),
-  i.e. minus the I²R loss, at the mean load Ī (current averaged over ``load_mean_tc_s``),
+  i.e. minus the I²R loss, expressed in the sensor's units (over 1 + k, because the
+  flight power the planner predicts is the sensor's V·I), at the mean load Ī (current
+  averaged over ``load_mean_tc_s``),
   or at the present current when it is higher: the rest of the mission draws the mean, and
   the present current swings with every climb, turn and gust (by ±40 W on a survey, which
   moved the estimate by several kJ from one plan to the next); taking the higher of the two
@@ -57,6 +62,11 @@ LIPO_OCV_V_PER_CELL: tuple[float, ...] = (3.30, 3.50, 3.60, 3.68, 3.73, 3.77, 3.
                                           3.90, 3.97, 4.06, 4.20)
 
 
+#: the filter's states: state of charge s, capacity factor g, voltage-model error b (V),
+#: resistance error r (Ω), current-sensor scale error k
+N_STATES = 5
+
+
 @dataclass(frozen=True, slots=True)
 class BatteryParams:
     capacity_j: float
@@ -67,7 +77,7 @@ class BatteryParams:
     ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL
     capacity_std_frac: float = 0.05       # capacity known to ±5 %
     capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
-    counting_error_frac: float = 0.03     # current-sensor scale error
+    counting_error_frac: float = 0.03     # current-sensor scale error k, 1 σ (a constant)
     voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
     voltage_error_tc_s: float = 120.0     # … and its correlation time
     voltage_noise_v: float = 0.06         # white noise of one voltage sample (set so that
@@ -200,8 +210,8 @@ class BatteryEstimator:
     def _reset(self) -> None:
         """Every state as before the first record."""
         params = self.params
-        self._x = np.array([math.nan, 1.0, 0.0, 0.0])
-        self._p = np.zeros((4, 4))
+        self._x = np.array([math.nan, 1.0, 0.0, 0.0, 0.0])
+        self._p = np.zeros((N_STATES, N_STATES))
         self._t: float | None = None
         self._last_counter_j: float | None = None
         self._consumed_j = 0.0
@@ -255,13 +265,14 @@ class BatteryEstimator:
         soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
         slope = max(p.ocv_slope_v(soc), 1e-3)
         vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
-        self._x = np.array([soc, 1.0, 0.0, 0.0])
+        self._x = np.array([soc, 1.0, 0.0, 0.0, 0.0])
         self._p = np.array([
             [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
-             i_now * vr / slope],
-            [0.0, p.capacity_std_frac**2, 0.0, 0.0],
-            [-vb / slope, 0.0, vb, 0.0],
-            [i_now * vr / slope, 0.0, 0.0, vr]])
+             i_now * vr / slope, 0.0],
+            [0.0, p.capacity_std_frac**2, 0.0, 0.0, 0.0],
+            [-vb / slope, 0.0, vb, 0.0, 0.0],
+            [i_now * vr / slope, 0.0, 0.0, vr, 0.0],
+            [0.0, 0.0, 0.0, 0.0, p.counting_error_frac**2]])
         # g is back at its prior: a report of the pack is fused into it (again, if this is
         # a re-initialisation, which forgets what the earlier fusion did)
         self._capacity_fused = False
@@ -269,8 +280,9 @@ class BatteryEstimator:
 
     def measure_capacity(self, capacity_factor: float, std_frac: float) -> bool:
         """Take an independent measurement of g, the pack's capacity over the label (a
-        smart battery's full-charge capacity, ±``std_frac``): a scalar Kalman update with
-        H = [0, 1, 0, 0] (docs/algorithm.md §1, "Battery", a smart battery's capacity).
+        smart battery's full-charge capacity, ±``std_frac``): a scalar Kalman update of
+        g/(1 + k), the capacity in the units of the gauge's own current sensor
+        (docs/algorithm.md §1, "Battery", a smart battery's capacity).
 
         Once per flight: the gauge repeats the same learnt figure, and fusing it again would
         count one measurement as many. False (nothing done) for a second report, or for a
@@ -290,9 +302,14 @@ class BatteryEstimator:
     def _fuse_capacity(self) -> None:
         if self._capacity_report is None or self._capacity_fused:
             return
+        # the gauge counts its full charge with its own current sensor, the one whose
+        # readings are counted here: it reports the capacity in the sensor's units,
+        # g/(1 + k), linearised
         g_meas, std = self._capacity_report
-        self._scalar_update(np.array([0.0, 1.0, 0.0, 0.0]), g_meas - float(self._x[1]),
-                            float(self._p[1, 1]) + std * std, std * std)
+        g, sensor = float(self._x[1]), 1.0 + float(self._x[4])
+        h = np.array([0.0, 1.0 / sensor, 0.0, 0.0, -g / sensor**2])
+        self._scalar_update(h, g_meas - g / sensor, float(h @ self._p @ h) + std * std,
+                            std * std)
         self._capacity_fused = True
 
     def _r_std_ohm(self) -> float:
@@ -300,19 +317,21 @@ class BatteryEstimator:
         return max(p.resistance_std_frac * p.r_internal_ohm, 0.01)
 
     def _predict(self, d_cells_j: float, dt_s: float) -> None:
-        """Counting step: s −= ΔE/(g·C); b decays towards 0 (Gauss–Markov); r walks."""
+        """Counting step: s −= (1 + k)·ΔE/(g·C); b decays towards 0 (Gauss–Markov); r
+        walks; g and k are constants."""
         p = self.params
         g = float(self._x[1])
+        scale = 1.0 + float(self._x[4])
         dt_s = max(dt_s, 0.0)
-        f = np.eye(4)
-        f[0, 1] = d_cells_j / (g * g * p.capacity_j)
+        f = np.eye(N_STATES)
+        f[0, 1] = scale * d_cells_j / (g * g * p.capacity_j)
+        f[0, 4] = -d_cells_j / (g * p.capacity_j)
         phi = math.exp(-dt_s / p.voltage_error_tc_s)
         f[2, 2] = phi
-        self._x[0] -= d_cells_j / (g * p.capacity_j)
+        self._x[0] -= scale * d_cells_j / (g * p.capacity_j)
         self._x[2] *= phi
-        q = np.diag([(p.counting_error_frac * d_cells_j / (g * p.capacity_j)) ** 2, 0.0,
-                     (1.0 - phi * phi) * p.voltage_std_v**2,
-                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s])
+        q = np.diag([0.0, 0.0, (1.0 - phi * phi) * p.voltage_std_v**2,
+                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s, 0.0])
         self._p = f @ self._p @ f.T + q
 
     def _voltage_update(self, t_s: float, v: float, i_now: float) -> bool:
@@ -320,7 +339,7 @@ class BatteryEstimator:
         p = self.params
         soc = min(max(self._soc, 0.0), 1.0)
         slope = max(p.ocv_slope_v(soc), 1e-3)
-        h = np.array([slope, 0.0, 1.0, -i_now])
+        h = np.array([slope, 0.0, 1.0, -i_now, 0.0])
         nu_v = v - (p.ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
         s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
         self._nis = nu_v * nu_v / s_v
@@ -346,7 +365,8 @@ class BatteryEstimator:
         self._x = self._x + k * nu
         self._project_soc()
         self._x[1] = min(max(float(self._x[1]), 0.5), 1.5)
-        ikh = np.eye(4) - np.outer(k, h)
+        self._x[4] = min(max(float(self._x[4]), -0.3), 0.3)
+        ikh = np.eye(N_STATES) - np.outer(k, h)
         self._p = ikh @ self._p @ ikh.T + np.outer(k, k) * noise_var
 
     def _project_soc(self) -> None:
@@ -505,12 +525,20 @@ class BatteryEstimator:
         est = cls(params)
         x = np.array([math.nan if v is None else v for v in data["x"]], dtype=np.float64)
         p = np.array(data["P"], dtype=np.float64)
-        if x.shape != (4,) or p.shape != (16,) or not np.all(np.isfinite(p)):
+        if x.shape == (4,) and p.shape == (16,):  # before the scale-error state: add it
+            p4 = p.reshape(4, 4)
+            p = np.zeros((N_STATES, N_STATES))
+            p[:4, :4] = p4
+            p[4, 4] = params.counting_error_frac**2 if not math.isnan(float(x[0])) else 0.0
+            x = np.append(x, 0.0)
+            p = p.reshape(-1)
+        if (x.shape != (N_STATES,) or p.shape != (N_STATES * N_STATES,)
+                or not np.all(np.isfinite(p))):
             raise ValueError("battery checkpoint state has the wrong size or is not finite")
         if not math.isnan(float(x[0])) and not np.all(np.isfinite(x)):
             raise ValueError("battery checkpoint state is not finite")
         est._x = x
-        est._p = p.reshape(4, 4)
+        est._p = p.reshape(N_STATES, N_STATES)
         est._t = opt("t_s")
         est._last_counter_j = opt("last_counter_j")
         est._consumed_j = float(data["consumed_j"])
@@ -568,6 +596,7 @@ class BatteryEstimator:
                                 self._current_run.gated, self._voltage_run.gated)
         soc = min(max(self._soc, 0.0), 1.0)
         g = float(self._x[1])
+        scale = 1.0 + float(self._x[4])
         ocv = p.ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
         # the mean load, or the present one when it is higher (never above what the present
@@ -577,9 +606,9 @@ class BatteryEstimator:
         s_cut = self._cutoff_soc(load_a)
         eff = max(0.0, 1.0 - max(load_a, 0.0) * self._r_ohm / ocv)
         span = max(soc - s_cut, 0.0)
-        usable = span * g * p.capacity_j * eff
-        # usable = (s − s_cut)·g·C·eff, linearised in (s, g)
-        grad = np.array([g, span, 0.0, 0.0]) * p.capacity_j * eff
+        usable = span * g * p.capacity_j * eff / scale
+        # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised
+        grad = np.array([g, span, 0.0, 0.0, -span * g / scale]) * p.capacity_j * eff / scale
         std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
         floor_j, floor_std = self._usable_at_floor(soc, g, s_cut, eff)
         return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
@@ -601,7 +630,9 @@ class BatteryEstimator:
         With x ~ N(x̂, P), s given g is N(ŝ + P_sg/P_gg·(g_min − ĝ), P_ss − P_sg²/P_gg), and
         the usable energy (s − s_cut)·g_min·C·eff. It grows with g, so if no pack is below
         the floor, the usable energy's quantile is at least this one's (docs/algorithm.md
-        §1, "Battery", the capacity floor).
+        §1, "Battery", the capacity floor). The sensor's scale error k is conditioned on
+        g = g_min the same way (the voltage observes (1 + k)/g, so the two are correlated),
+        and its spread given g is added to the std.
         """
         p = self.params
         g_min = p.capacity_min_frac
@@ -611,8 +642,17 @@ class BatteryEstimator:
         gain = p_sg / p_gg if p_gg > 0 else 0.0
         s_floor = min(max(soc + gain * (g_min - g), 0.0), 1.0)
         var_s = max(p_ss - gain * p_sg, 0.0)
-        scale = g_min * p.capacity_j * eff
-        return max(s_floor - s_cut, 0.0) * scale, math.sqrt(var_s) * scale
+        p_kk, p_gk, p_sk = float(self._p[4, 4]), float(self._p[1, 4]), float(self._p[0, 4])
+        gain_k = p_gk / p_gg if p_gg > 0 else 0.0
+        sensor = 1.0 + float(self._x[4]) + gain_k * (g_min - g)
+        var_k = max(p_kk - gain_k * p_gk, 0.0)
+        cov_sk = p_sk - gain * p_gk
+        scale = g_min * p.capacity_j * eff / sensor
+        usable = max(s_floor - s_cut, 0.0) * scale
+        # d usable / d s = scale, d usable / d k = −usable/(1 + k)
+        dk = usable / sensor
+        var = var_s * scale**2 + var_k * dk**2 - 2.0 * cov_sk * scale * dk
+        return usable, math.sqrt(max(var, 0.0))
 
 
 class FrozenReadingGate:
