@@ -5,6 +5,7 @@ processes over loopback UDP, for two seeds: seed 1 by ``emplan-mav sim``, seed 2
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import subprocess
 import sys
@@ -329,3 +330,43 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     assert log.count("REQUEST_MESSAGE SMART_BATTERY_INFO") == 1  # refused: not asked again
     assert "the vehicle has no smart battery report" in log
     assert all(std > 0.07 for _, std in _capacity_rows(tmp_path / "plain"))
+
+
+def _log_records(log: Path, message: str) -> list[str]:
+    return [line for line in log.read_text().splitlines() if f" {message} " in f"{line} "]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_qos_changes_and_the_infeasible_spell_are_logged_once(tmp_path: Path) -> None:
+    """agriculture-short on campaign-w5-cap100 (seed 3), 200 s: from about 120 s not even the
+    minimum-energy plan fits, at every planning period. The daemon logs that spell once
+    (and the planner's own warning once), not once a period; each QoS change is one
+    "qos changed" line with its reason, and the lines follow the QoS in force."""
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "emplan_mav", "sim", str(REPO / "missions" /
+                                                        "agriculture-short.yaml"),
+         "--scenario", str(REPO / "sim" / "scenarios" / "campaign-w5-cap100.yaml"),
+         "--seed", "3", "--baselines", "", "--max-sim-s", "200", "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=500, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    with (out / "mpc" / "run.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    infeasible_s = sum(1 for row in rows if row["plan_status"] == "infeasible_min_plan")
+    assert infeasible_s >= 40  # four planning periods of it at least: repeats were possible
+    log = out / "mpc" / "daemon.log"
+    spell = _log_records(log, "plan infeasible: minimum-energy plan")
+    assert 1 <= len(spell) <= 3, spell
+    assert "transition=started" in spell[0]
+    assert len(_log_records(log, "planner: infeasible, minimum-energy plan")) <= len(spell)
+    changes = _log_records(log, "qos changed")
+    assert changes
+    assert all(" reason=" in line for line in changes)
+    values = [json.loads(line.split("qos=", 1)[1].split(" previous=", 1)[0])["detector.fps"]
+              for line in changes]
+    assert all(a != b for a, b in itertools.pairwise(values))  # never repeated
+    flown = [float(row["qos:detector.fps"]) for row in rows if row["qos:detector.fps"]]
+    assert values[-1] == flown[-1]
+    assert len(changes) >= len({*flown})  # every value flown was logged
+    assert "infeasible" in changes[-1]

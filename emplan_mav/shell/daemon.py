@@ -84,7 +84,7 @@ from emplan_mav.core.lifecycle import (
     resume_decision,
 )
 from emplan_mav.core.mission import Mission, MissionError
-from emplan_mav.core.planner.problem import Plan, PlanningProblem
+from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
 from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
     AirDataRecord,
@@ -122,6 +122,15 @@ from emplan_mav.shell.link.decode import (
 )
 from emplan_mav.shell.link.tlog import TlogWriter
 from emplan_mav.shell.link.transport import Link, LinkError, open_link, parse_url
+from emplan_mav.shell.logchange import (
+    DropRepeats,
+    PlanEnergy,
+    QosChangeLog,
+    Spell,
+    Transition,
+    plan_energy,
+    plan_reason,
+)
 from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
 from emplan_mav.shell.runlog import RunLog
 from emplan_mav.shell.service import Notifier
@@ -174,6 +183,13 @@ ACTIVE_MISSION_NAME = "active-mission.yaml"
 PENDING_MISSION_NAME = "pending-mission.yaml"
 #: ended flights: ``flights/<flight id>/`` holds its last checkpoint and ``end.json``
 FLIGHTS_DIR = "flights"
+#: the planner's module logger and its warning repeated at every infeasible plan: the daemon
+#: logs that spell itself (:meth:`Daemon._infeasible_spell`) and drops the repeats
+MPC_LOGGER = "emplan_mav.core.planner.mpc"
+MPC_INFEASIBLE_MESSAGE = "planner: infeasible, minimum-energy plan"
+#: an infeasible spell is logged again when its shortfall moved by more than this (and by
+#: more than half of itself) from the one last logged
+INFEASIBLE_RELOG_J = 1800.0
 
 
 # ======================================================================== vehicle time
@@ -553,6 +569,13 @@ class Daemon:
         self.run_log: RunLog | None = None
         self._on_record = self._record_handlers()
         self._on_event = self._event_handlers()
+        # what changes is logged once (shell/logchange.py): the QoS in force with the reason
+        # of its change, the infeasible spell at its start, change of meaning and end
+        self._qos_log = QosChangeLog()
+        self._qos_cause: str | None = None  # the reason of the next QoS change
+        self._plan_energy: PlanEnergy | None = None  # the last plan's problem's figures
+        self._infeasible = Spell(tolerance=INFEASIBLE_RELOG_J, rel_tolerance=0.5)
+        self._mpc_repeats = DropRepeats(MPC_INFEASIBLE_MESSAGE)
 
     # -------------------------------------------------------------- construction helpers
 
@@ -834,6 +857,7 @@ class Daemon:
             self.tlog = TlogWriter(cfg.tlog)
         if cfg.run_log is not None:
             self.run_log = RunLog(cfg.run_log, self.engine)
+        logging.getLogger(MPC_LOGGER).addFilter(self._mpc_repeats)
         self.control = ControlServer(cfg.control_socket, self.on_upload, self.status_dict)
         try:
             self.control.open()
@@ -939,6 +963,7 @@ class Daemon:
             self.run_log.close()
         self.publisher.close()
         self.notifier.close()
+        logging.getLogger(MPC_LOGGER).removeFilter(self._mpc_repeats)
 
     def stop(self) -> None:
         self._stop.set()
@@ -1220,12 +1245,14 @@ class Daemon:
         log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
                                            "flight_id": self.flight_id})
         self.statustext(f"mission {ev.mission} started")
+        self._qos_cause = "mission start"
         self.notifier.status(f"flying {ev.mission}")
 
     def _on_stage_changed(self, ev: StageChanged) -> None:
         log.info("stage changed", extra={"previous": ev.previous,
                                          "stage": ev.current, "t_s": ev.t_s})
         self.statustext(f"stage {ev.previous} -> {ev.current}")
+        self._qos_cause = f"stage start: {ev.current}"
         self.checkpoint_now()
         if self._guided:
             self.send_guided_point()
@@ -1246,12 +1273,32 @@ class Daemon:
             self.stop()
 
     def _on_plan_infeasible(self, ev: PlanInfeasible) -> None:
-        log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
-                                              "t_s": ev.t_s})
-        self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
+        self._infeasible_spell(ev.t_s, ev.shortfall_j)
+
+    def _infeasible_spell(self, t_s: float, shortfall_j: float | None) -> None:
+        """The planner's "infeasible, minimum-energy plan": logged (and a STATUSTEXT) when it
+        starts, when its meaning changes (another stage, or the shortfall moved by more than
+        INFEASIBLE_RELOG_J and half of itself from the one last logged), and when it ends;
+        the planner's own repeats of it are dropped meanwhile (DropRepeats)."""
+        spell = self._infeasible
+        stage = self.engine.stage.name if shortfall_j is not None else None
+        repeats = spell.repeats
+        tr = spell.step(stage, shortfall_j or 0.0)
+        self._mpc_repeats.suppress = spell.active
+        if tr is None:
+            return
+        if tr is Transition.ENDED:
+            log.info("plan feasible again", extra={"t_s": t_s, "repeats": repeats})
+            return
+        assert shortfall_j is not None
+        log.warning("plan infeasible: minimum-energy plan", extra={
+            "shortfall_j": round(shortfall_j), "stage": stage, "t_s": t_s,
+            "transition": tr.value, "repeats": repeats})
+        self.statustext(f"plan infeasible: short {shortfall_j / 3600.0:.1f} Wh",
                         SEV_WARNING)
 
     def _on_plan_fallback(self, ev: PlanFallback) -> None:
+        self._qos_cause = f"planner fallback: {ev.reason}"
         log.warning("planner fallback", extra={
             "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
         if ev.consecutive_failures >= MAX_PLAN_FAILURES:
@@ -1259,6 +1306,7 @@ class Daemon:
                             "minimum-energy QoS", SEV_WARNING)
 
     def _on_stage_cut(self, ev: StageCut) -> None:
+        self._qos_cause = f"reserve guard: {ev.stage} cut short"
         log.warning("stage cut short to keep the reserve", extra={
             "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
         self.statustext(f"{ev.stage} cut short: reserve kept "
@@ -1300,6 +1348,7 @@ class Daemon:
         log.info("mission swapped", extra={"previous": ev.previous, "mission": ev.current,
                                            "t_s": ev.t_s})
         self.statustext(f"mission {ev.previous} -> {ev.current}")
+        self._qos_cause = f"mission swapped: {ev.current}"
         try:
             _atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
                           self.mission_text.encode("utf-8"))
@@ -1312,8 +1361,13 @@ class Daemon:
             self.send_guided_point()
 
     def _publish_qos(self, t_s: float) -> None:
+        qos = self.engine.qos_now()
         if self.link_up or self.publisher.udp:
-            self.publisher.publish(self.engine.qos_now(), t_s)
+            self.publisher.publish(qos, t_s)
+        change = self._qos_log.step(qos, self._qos_cause or "set by the engine")
+        self._qos_cause = None
+        if change is not None:
+            log.info("qos changed", extra={**change.extra(), "t_s": t_s})
 
     def _sink_report(self, r: SinkReport) -> None:
         if r.outcome == "confirmed":
@@ -1429,7 +1483,11 @@ class Daemon:
             if not self.engine.planning_due(t):
                 continue
             if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
-                self._events(self.engine.greedy_step(t))
+                self._qos_cause = "greedy step"
+                events = self.engine.greedy_step(t)
+                if not events:
+                    self._infeasible_spell(t, None)
+                self._events(events)
                 self._publish_qos(t)
                 continue
             try:
@@ -1450,10 +1508,16 @@ class Daemon:
             plan = solving.result() if solving.done() else None
             if not solving.done():
                 log.warning("planner late", extra={"deadline_s": due_t_s - t, "t_s": now})
+            if plan is not None:  # the reason of a QoS change this plan makes
+                energy = plan_energy(request.problem)
+                self._qos_cause = plan_reason(plan.status.value, energy, self._plan_energy)
+                self._plan_energy = energy
             self._events(self.engine.apply_plan(now, request, plan))
+            if plan is not None and plan.status is not PlanStatus.INFEASIBLE_MIN_PLAN:
+                self._infeasible_spell(now, None)
             self._publish_qos(now)
             if plan is not None:
-                log.info("plan", extra={"status": plan.status.value,
+                log.debug("plan", extra={"status": plan.status.value,
                                         "margin_j": round(plan.margin_j),
                                         "solve_ms": round(plan.solve_time_s * 1e3, 1),
                                         "qos": self.engine.qos_now()})
