@@ -7,6 +7,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -708,3 +709,48 @@ def test_report_md_says_why_a_baseline_beat_the_planner(
     text = runreport.write_report(load_mission(MISSION), [], summary, tmp_path).read_text()
     assert f"**greedy beat the planner** on mission_value (0.8 against 0.6): {why}" in text
     assert "static beat" not in text
+
+
+def test_report_md_defines_the_margins_its_margin_figure_draws(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 31: the report draws the confidence margin the planner keeps, so that a QoS
+    drop is explained by the figure, and report.md says what the margins are."""
+    from emplan_mav.lab import runreport
+
+    monkeypatch.setattr(runreport, "_figures", lambda *a: [])
+    text = runreport.write_report(load_mission(MISSION), [], {"baselines": {}},
+                                  tmp_path).read_text()
+    assert runreport.MARGIN_DEFINITION in text
+    for defined in ("margin (margin.png): usable − reserve − predicted to the end",
+                    "confidence margin: what the planner keeps back against the "
+                    "uncertainty", "z·σ"):
+        assert defined in text
+
+
+@pytest.mark.parametrize("planned", [True, False])
+def test_the_margin_figure_is_drawn_from_the_run_log(tmp_path: Path, planned: bool) -> None:
+    """margin.png from run.csv's usable, predicted-to-end, margin and confidence-margin
+    columns and the QoS; a policy without plans (no confidence_margin_j) still gets one."""
+    plt = pytest.importorskip("matplotlib.pyplot")
+    from emplan_mav.lab import runreport
+
+    n = 200
+    t = np.arange(n, dtype=float)
+    usable = 80_000.0 - 300.0 * t
+    conf = np.where(t < 60, np.nan, 14_000.0)
+    margin = np.where(t < 100, 20_000.0, 13_000.0)
+    run: dict[str, list[str]] = {
+        "t_s": [f"{v}" for v in t], "active": ["1"] * n,
+        "usable_energy_j": [f"{v}" for v in usable],
+        "predicted_to_end_j": [f"{u - 17_000.0 - m}" for u, m in zip(usable, margin,
+                                                                     strict=True)],
+        "margin_j": [f"{v}" for v in margin],
+        "plan_status": ["none"] * 60 + ["optimal"] * 40 + ["infeasible_min_plan"] * 100,
+        "qos:detector.fps": ["10"] * 100 + ["2"] * 100}
+    if planned:
+        run["confidence_margin_j"] = ["" if math.isnan(v) else f"{v}" for v in conf]
+    path = runreport._margin_figure(plt, load_mission(MISSION), "mpc", run, tmp_path)
+    assert path == tmp_path / "margin.png"
+    img = plt.imread(path)
+    assert img.shape[0] > 500
+    assert img.shape[1] > 500

@@ -342,7 +342,8 @@ def test_qos_changes_and_the_infeasible_spell_are_logged_once(tmp_path: Path) ->
     """agriculture-short on campaign-w5-cap100 (seed 3), 200 s: from about 120 s not even the
     minimum-energy plan fits, at every planning period. The daemon logs that spell once
     (and the planner's own warning once), not once a period; each QoS change is one
-    "qos changed" line with its reason, and the lines follow the QoS in force."""
+    "qos changed" line with its reason, and the lines follow the QoS in force. The run log
+    carries the confidence margin of the plan in force, which margin.png draws."""
     out = tmp_path / "run"
     r = subprocess.run(
         [sys.executable, "-m", "emplan_mav", "sim", str(REPO / "missions" /
@@ -370,3 +371,11 @@ def test_qos_changes_and_the_infeasible_spell_are_logged_once(tmp_path: Path) ->
     assert values[-1] == flown[-1]
     assert len(changes) >= len({*flown})  # every value flown was logged
     assert "infeasible" in changes[-1]
+    # the report draws the confidence margin the planner kept: in the log from the first
+    # plan on, z·σ of a pack and a flight power not yet known to better than a few Wh
+    planned = [row for row in rows if row["plan_status"] != "none"]
+    assert planned
+    assert all(float(row["confidence_margin_j"]) > 1800.0 for row in planned)
+    assert all(row["confidence_margin_j"] == "" for row in rows[:rows.index(planned[0])])
+    assert "![margin](margin.png)" in (out / "report.md").read_text()
+    assert (out / "margin.png").stat().st_size > 0

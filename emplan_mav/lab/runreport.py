@@ -417,7 +417,7 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
               "objective weights; 1 is every variable at its best for the whole planned "
               "time. oracle value: the same for the planner's problem at mission start "
               "solved with the flight's true power (clairvoyant). value_ratio: "
-              "mission_value / oracle value."]
+              "mission_value / oracle value.", "", MARGIN_DEFINITION]
     lines += _baselines_ahead(summary)
     clock = summary.get("clock")
     if clock == "lockstep":
@@ -586,7 +586,78 @@ def _figures(mission: Mission, flights: list[FlightLogs], out_dir: Path) -> list
         axs[3].set_ylabel("cross-track [m] (joins clipped)")
         axs[3].set_xlabel("vehicle time [s]")
         out.append(_save(fig, out_dir / "flight.png"))
+        out.append(_margin_figure(plt, mission, main.policy, run, out_dir))
     return out
+
+
+#: report.md's definition of the margins ``margin.png`` draws
+MARGIN_DEFINITION = (
+    "margin (margin.png): usable − reserve − predicted to the end, where usable is the "
+    "battery filter's usable energy (down to the mission's cutoff voltage) and predicted to "
+    "the end the energy the rest of the plan in force needs (flight and payload), as the "
+    "daemon predicts it each second (status `engine.margin_j`, NAMED_VALUE_FLOAT "
+    "MARGIN_WH). confidence margin: what the planner keeps back against the uncertainty, "
+    "usable − reserve − its budget at the end of the mission, the budget being usable − "
+    "reserve − z·σ (σ the root-sum-square of the usable energy's and of the predicted "
+    "flight energy's standard deviations, z of the mission's `planner.confidence`), or the "
+    "capacity floor's bound when it is the larger (run.csv `confidence_margin_j`, from the "
+    "last plan's problem). The planner spends the rest: while the margin exceeds the "
+    "confidence margin it can raise the QoS, and when the margin falls to it (a smaller "
+    "usable energy, a larger predicted flight energy, or a larger σ) the QoS drops; with "
+    "\"infeasible\" plans the margin is below the confidence margin even at minimum QoS.")
+
+
+def _margin_figure(plt: Any, mission: Mission, policy: str, run: dict[str, list[str]],
+                   out_dir: Path) -> Path:
+    """``margin.png``: usable energy, the prediction to the end and the margins of the
+    ``policy`` flight, with its QoS, so that a QoS change can be read against them."""
+    t = floats(run, "t_s")
+    reserve_wh = mission.battery.reserve_wh
+    usable_wh = floats(run, "usable_energy_j") / 3600
+    needed_wh = reserve_wh + floats(run, "predicted_to_end_j") / 3600
+    margin_wh = floats(run, "margin_j") / 3600
+    conf_wh = (floats(run, "confidence_margin_j") / 3600 if "confidence_margin_j" in run
+               else np.full(t.shape, np.nan))
+    has_conf = bool(np.isfinite(conf_wh).any())
+    fig, axs = plt.subplots(2, 1, figsize=(8, 7.5), sharex=True)
+    fig.suptitle(f"{mission.name}: the {policy} flight: usable energy, predicted energy to "
+                 "the end and the margin the planner keeps"
+                 + ("" if has_conf else f"\n({policy} solves no plan: no confidence margin)"),
+                 fontsize=10)
+    axs[0].plot(t, usable_wh, label="usable (estimated)")
+    axs[0].plot(t, needed_wh, label="reserve + predicted to the end")
+    if has_conf:
+        axs[0].plot(t, needed_wh + conf_wh, ls="--",
+                    label="reserve + predicted to the end + confidence margin")
+    axs[0].axhline(reserve_wh, color="r", ls=":", label="reserve")
+    axs[0].set_ylim(0.0, 1.15 * mission.battery.capacity_wh)
+    axs[0].set_ylabel("energy [Wh]")
+    axs[0].legend(fontsize=8)
+    axs[1].plot(t, margin_wh, label="margin: usable − reserve − predicted to the end")
+    if has_conf:
+        axs[1].plot(t, conf_wh, ls="--", label="confidence margin the planner keeps")
+    axs[1].axhline(0.0, color="k", lw=0.6)
+    active = floats(run, "active") > 0
+    shown = margin_wh[active & np.isfinite(margin_wh)]
+    if shown.size:
+        lo, hi = float(np.quantile(shown, 0.02)), float(np.quantile(shown, 0.98))
+        top = max(hi, float(np.nanmax(conf_wh)) if has_conf else hi)
+        pad = 0.15 * max(top - min(lo, 0.0), 0.5)
+        axs[1].set_ylim(min(lo, 0.0) - pad, top + pad)
+    axs[1].set_ylabel("margin [Wh]")
+    infeasible = np.array([s == "infeasible_min_plan" for s in run["plan_status"]])
+    if infeasible.any():
+        axs[1].fill_between(t, 0, 1, where=infeasible, transform=axs[1].get_xaxis_transform(),
+                            color="r", alpha=0.08, label="plan infeasible (minimum QoS)")
+    qos_ax = axs[1].twinx()
+    for i, k in enumerate(k for k in run if k.startswith("qos:")):
+        qos_ax.step(t, floats(run, k), where="post", color=f"C{(i + 3) % 10}", lw=0.9,
+                    label=f"QoS {k[4:]} (right)")
+    qos_ax.set_ylabel("QoS")
+    handles = [h for ax in (axs[1], qos_ax) for h in ax.get_legend_handles_labels()[0]]
+    axs[1].legend(handles=handles, fontsize=8, loc="best")
+    axs[1].set_xlabel("vehicle time [s]")
+    return _save(fig, out_dir / "margin.png")
 
 
 def _axis_top(values: Any, factor: float, quantile: float = 0.995,

@@ -1261,7 +1261,8 @@ class Daemon:
         log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
         self.statustext(f"mission {ev.mission} complete")
         if self.run_log is not None:
-            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None,
+                               self._confidence_margin_j())
         # the mission's record goes to the history now; a checkpoint of the complete
         # state stays behind, so that a restart on this boot, in the air, does not
         # fly the mission again (the flight ends at the disarm or a reboot)
@@ -1359,6 +1360,10 @@ class Daemon:
         self.checkpoint_now()
         if self._guided:
             self.send_guided_point()
+
+    def _confidence_margin_j(self) -> float | None:
+        """The margin the last plan's problem kept against the uncertainty (run log)."""
+        return None if self._plan_energy is None else self._plan_energy.confidence_margin_j
 
     def _publish_qos(self, t_s: float) -> None:
         qos = self.engine.qos_now()
@@ -1537,7 +1542,8 @@ class Daemon:
             t = await ticker.tick()
             if self.run_log is not None:
                 try:
-                    self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd)
+                    self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd,
+                                       self._confidence_margin_j())
                 except Exception:
                     log.exception("run log failed")
             if not self.link_up or not self.decided:

@@ -5,7 +5,8 @@ slow component (``flight_slow_std_w``, docs/algorithm.md §1) are logged so that
 prediction NEES can be read from the log and the SITL's truth.
 
 Read by ``emplan-mav sim`` (``lab/runreport.py``) and ``emplan-mav replay``; columns
-``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions.
+``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions; ``confidence_margin_j`` the
+margin the plan in force keeps against the uncertainty (empty without a plan).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flig
                  "usable_std_j", "predicted_to_end_j", "margin_j", "plan_status",
                  "crosstrack_m", "roll_cmd_rad", "stages_cut", "capacity_factor",
                  "capacity_factor_std", "predicted_60s_std_j", "predicted_300s_std_j",
-                 "flight_slow_std_w", "usable_floor_j", "usable_floor_std_j")
+                 "flight_slow_std_w", "usable_floor_j", "usable_floor_std_j",
+                 "confidence_margin_j")
 
 
 #: the horizons of ``predicted_60s_j`` and ``predicted_300s_j``
@@ -45,7 +47,10 @@ class RunLog:
                                *(f"tee:{n}" for n in self._tee)])
 
     def write(self, t_s: float, engine: MissionEngine, measured_power_w: float | None,
-              cmd: GuidanceCommand | None) -> None:
+              cmd: GuidanceCommand | None, confidence_margin_j: float | None = None) -> None:
+        """One row; ``confidence_margin_j`` is what the plan in force keeps back at the end
+        against the uncertainty (usable − reserve − its budget, ``shell/logchange.py``
+        PlanEnergy), None for a policy that solves no problem."""
         s = engine.status(t_s)
         (p60, p300), (p60_std, p300_std) = engine.predict_energy_j(t_s, _HORIZONS_S)
         row: list[object] = [
@@ -57,7 +62,7 @@ class RunLog:
             _num(None if cmd is None else cmd.roll_rad), s.stages_cut,
             _num(s.capacity_factor), _num(s.capacity_factor_std), _num(p60_std),
             _num(p300_std), _num(s.flight_slow_std_w), _num(s.usable_floor_j),
-            _num(s.usable_floor_std_j)]
+            _num(s.usable_floor_std_j), _num(confidence_margin_j)]
         row += [_num(s.qos.get(n)) for n in self._qos]
         row += [_num(s.tee.get(n)) for n in self._tee]
         self._writer.writerow(row)
