@@ -246,6 +246,19 @@ class Bridge:
                            loiter_radius_m=radius_m or self.nav.loiter_radius_m,
                            loiter_clockwise=not ccw, heading_target_rad=None)
 
+    def jump_to_landing_sequence(self) -> bool:
+        """MAV_CMD_DO_LAND_START: ArduPlane jumps its mission to the nearest DO_LAND_START
+        and switches to AUTO; without one it answers FAILED. The SITL holds no mission: the
+        scenario declares whether the autopilot's has one (``autopilot_mission_land_start``),
+        and AUTO then flies as it does (a loiter at home). docs/ardupilot.md row:
+        DO_LAND_START."""
+        if not self.scenario.autopilot_mission_land_start:
+            log.info("landing sequence refused: no DO_LAND_START in the mission",
+                     extra={"t_s": self.t_s})
+            return False
+        log.info("landing sequence start", extra={"t_s": self.t_s})
+        return self.set_mode(int(ap.PlaneMode.AUTO))
+
     def change_airspeed(self, airspeed_mps: float) -> bool:
         p = self.params
         if not p.airspeed_min_mps <= airspeed_mps <= p.airspeed_max_mps:

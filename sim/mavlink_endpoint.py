@@ -17,7 +17,9 @@ What it emulates, with ArduPlane's units and sentinels:
   and BATTERY_STATUS is an SMBus monitor's (the bridge fills it): no energy counter, the
   consumed charge the gauge's full-charge less its remaining capacity.
 * Modes: SET_MODE (ACKed as ArduPilot does, with ``command`` = 11, the SET_MODE message id) and
-  MAV_CMD_DO_SET_MODE.
+  MAV_CMD_DO_SET_MODE. MAV_CMD_DO_LAND_START: ACCEPTED and AUTO when the scenario declares
+  the autopilot's mission has a DO_LAND_START item (``autopilot_mission_land_start``), else
+  FAILED, as ``GCS_MAVLINK_Plane`` answers.
 * GUIDED: SET_ATTITUDE_TARGET with ArduPlane's type_mask semantics.  ArduPlane inverts the
   mask; the attitude-ignore bit (128) CLEAR forces roll, pitch and yaw from the quaternion;
   with bit 128 SET, a clear body-rate-ignore bit selects that axis alone (bit 1 roll, 2 pitch,
@@ -150,6 +152,7 @@ class Vehicle(Protocol):
     def reposition(self, lat_deg: float, lon_deg: float, alt_amsl_m: float | None,
                    radius_m: float | None, ccw: bool) -> None: ...
     def change_airspeed(self, airspeed_mps: float) -> bool: ...
+    def jump_to_landing_sequence(self) -> bool: ...
     def change_altitude(self, alt_amsl_m: float) -> None: ...
     def change_heading(self, heading_rad: float | None, *, heading_is_yaw: bool = False,
                        accel_param3: float = 0.0) -> None: ...
@@ -496,6 +499,11 @@ class VehicleEndpoint:
                 self._vehicle.set_mode(15)
             self._vehicle.reposition(x, y, alt, radius, ccw)
             return acc
+        if command == mav.MAV_CMD_DO_LAND_START:
+            # as GCS_MAVLINK_Plane::handle_command_int_packet: the autopilot's mission has a
+            # DO_LAND_START (the scenario says so) and the switch to AUTO went: ACCEPTED,
+            # else FAILED, the mode unchanged. docs/ardupilot.md row: DO_LAND_START
+            return acc if self._vehicle.jump_to_landing_sequence() else fail
         if command == mav.MAV_CMD_GUIDED_CHANGE_SPEED:
             if not guided:
                 return fail

@@ -86,6 +86,9 @@ class Scenario:
     name: str = "default"
     seed: int = 1
     initial_mode: str = "LOITER"
+    #: the autopilot holds a mission with a DO_LAND_START item: MAV_CMD_DO_LAND_START is
+    #: ACCEPTED (AUTO), else FAILED (docs/ardupilot.md row: DO_LAND_START)
+    autopilot_mission_land_start: bool = False
     start_unix_s: float = 1_780_000_000.0
     start: StartParams = field(default_factory=StartParams)
     wind: WindParams = field(default_factory=WindParams)

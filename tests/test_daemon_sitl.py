@@ -84,12 +84,12 @@ def _start_sitl(root: Path, port: int, n: int = 0) -> subprocess.Popen[bytes]:
 
 
 def _fly(root: Path, guidance: str = "roll", survey_s: float = 900.0,
-         extra: str = "") -> Iterator[Flight]:
+         extra: str = "", scenario_extra: str = "") -> Iterator[Flight]:
     """The SITL at speed-up 10 in GUIDED and the daemon on it, stopped at the end."""
     (root / "mission.yaml").write_text(_mission_text(survey_s=survey_s) + extra)
     scenario = (REPO / "sim" / "scenarios" / "default.yaml").read_text()
     (root / "scenario.yaml").write_text(
-        scenario.replace("initial_mode: LOITER", "initial_mode: GUIDED"))
+        scenario.replace("initial_mode: LOITER", "initial_mode: GUIDED") + scenario_extra)
     port = _free_udp_port()
     (root / "daemon.yaml").write_text(
         f"connection: udpin:127.0.0.1:{port}\nmission: mission.yaml\nstate_dir: state\n"
@@ -402,3 +402,38 @@ def test_end_action_rtl_switches_to_rtl_when_the_mission_ends(tmp_path: Path) ->
         acks = [m for m in f.messages() if m.name == "COMMAND_ACK" and m.get("command") == 176]
         assert acks
         assert acks[-1].get("result") == 0
+
+
+@pytest.mark.parametrize("has_land_start", [True, False])
+def test_end_action_land_sequence_asks_the_autopilot_and_reports_its_answer(
+        tmp_path: Path, has_land_start: bool) -> None:
+    """``end_action: land_sequence``: the last stage over, the daemon sends
+    MAV_CMD_DO_LAND_START. An autopilot whose mission has a DO_LAND_START item accepts and
+    flies it in AUTO; one without answers FAILED, and the daemon says so (a WARNING
+    STATUSTEXT, in status's warnings) and leaves the aircraft loitering in GUIDED.
+    docs/ardupilot.md row: "DO_LAND_START"."""
+    flag = "true" if has_land_start else "false"
+    for f in _fly(tmp_path, survey_s=40.0, extra="\nend_action: land_sequence\n",
+                  scenario_extra=f"\nautopilot_mission_land_start: {flag}\n"):
+        st = f.wait(lambda s: s["engine"]["complete"] and (
+            s["mode"] == "AUTO" or any("landing sequence refused" in w["text"]
+                                       for w in s["warnings"])), 120,
+            "the mission complete and the autopilot's answer reported")
+        sent = [m for m in f.messages() if m.name == "COMMAND_LONG"
+                and m.get("command") == 189 and m.component_id == 191]
+        assert sent
+        acks = [m for m in f.messages() if m.name == "COMMAND_ACK" and m.get("command") == 189]
+        assert acks
+        if has_land_start:
+            assert acks[-1].get("result") == 0
+            assert st["mode"] == "AUTO"
+            assert "landing sequence started" in f.log()
+        else:
+            assert acks[-1].get("result") == 4  # MAV_RESULT_FAILED
+            assert st["mode"] == "GUIDED"
+            [warning] = [w for w in st["warnings"] if "landing sequence refused" in w["text"]]
+            assert "FAILED" in warning["text"]
+            # still in GUIDED 20 s later: the loiter at the last guided point
+            t0 = st["t_s"]
+            later = f.wait(lambda s, t0=t0: s["t_s"] > t0 + 20.0, 60, "20 s on")
+            assert later["mode"] == "GUIDED"

@@ -223,7 +223,7 @@ def test_an_upload_while_not_flying_is_swapped_in_at_once(tmp_path: Path) -> Non
     assert st["pending_swap"] is None
 
 
-def test_end_action_is_loiter_by_default_rtl_on_request_and_nothing_else() -> None:
+def test_end_action_is_loiter_by_default_rtl_or_land_sequence_on_request() -> None:
     from emplan_mav.core.mission import MissionError
     from emplan_mav.shell.missionfile import parse_uploaded
 
@@ -231,6 +231,8 @@ def test_end_action_is_loiter_by_default_rtl_on_request_and_nothing_else() -> No
     assert parse_uploaded(text, source="m", base_dir=MISSION.parent).end_action == "loiter"
     rtl = parse_uploaded(text + "\nend_action: rtl\n", source="m", base_dir=MISSION.parent)
     assert rtl.end_action == "rtl"
-    with pytest.raises(MissionError, match="expected one of loiter, rtl"):
-        parse_uploaded(text + "\nend_action: land_sequence\n", source="m",
-                       base_dir=MISSION.parent)
+    land = parse_uploaded(text + "\nend_action: land_sequence\n", source="m",
+                          base_dir=MISSION.parent)
+    assert land.end_action == "land_sequence"
+    with pytest.raises(MissionError, match="expected one of loiter, rtl, land_sequence"):
+        parse_uploaded(text + "\nend_action: land\n", source="m", base_dir=MISSION.parent)

@@ -649,3 +649,28 @@ def test_change_altitude_sticks_until_a_mode_change_over_a_later_reposition() ->
             gpi[-1].relative_alt / 1000.0
     finally:
         client.close()
+
+
+@pytest.mark.parametrize("has_land_start", [False, True])
+def test_do_land_start_answers_as_arduplane(has_land_start: bool) -> None:
+    """MAV_CMD_DO_LAND_START: FAILED, the mode unchanged, when the autopilot's mission has no
+    DO_LAND_START item (the scenario's ``autopilot_mission_land_start``); ACCEPTED and AUTO
+    when it has. docs/ardupilot.md row: DO_LAND_START."""
+    c = Client(autopilot_mission_land_start=has_land_start)
+    try:
+        assert c.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+        c.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_LAND_START, 0, 0, 0, 0, 0, 0, 0, 0)
+        result = c.ack(mav.MAV_CMD_DO_LAND_START)
+        c.advance(1.5)
+        hb = [m for m in c.msgs if m.get_type() == "HEARTBEAT"
+              and m.get_srcComponent() == 1][-1]  # the autopilot's, not the payload's
+        if has_land_start:
+            assert result == mav.MAV_RESULT_ACCEPTED
+            assert c.bridge.custom_mode == 10
+            assert hb.custom_mode == 10  # AUTO
+        else:
+            assert result == mav.MAV_RESULT_FAILED
+            assert c.bridge.custom_mode == 15
+            assert hb.custom_mode == 15  # still GUIDED
+    finally:
+        c.close()

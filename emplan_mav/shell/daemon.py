@@ -164,6 +164,10 @@ CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
 CMD_DO_REPOSITION = 192
 CMD_DO_SET_MODE = 176
+CMD_DO_LAND_START = 189
+#: MAV_RESULT names, for the operator's messages
+_MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
 #: a clean stop in course mode waits this long (wall clock) for the vehicle to acknowledge
@@ -576,6 +580,8 @@ class Daemon:
         self._plan_energy: PlanEnergy | None = None  # the last plan's problem's figures
         self._infeasible = Spell(tolerance=INFEASIBLE_RELOG_J, rel_tolerance=0.5)
         self._mpc_repeats = DropRepeats(MPC_INFEASIBLE_MESSAGE)
+        #: end_action land_sequence: DO_LAND_START sent, its answer not yet reported
+        self._land_start_asked = False
 
     # -------------------------------------------------------------- construction helpers
 
@@ -971,12 +977,18 @@ class Daemon:
     async def _stopper(self) -> None:
         await self._stop.wait()
         self._stopping = True
-        if self.release_heading():
+        released = self.release_heading()
+        if released or self._land_start_asked:  # their answers are waited for, a while
             deadline = self._monotonic() + RELEASE_WAIT_S
-            while self.commands.pending(CMD_DO_REPOSITION) and self._monotonic() < deadline:
+            while ((self.commands.pending(CMD_DO_REPOSITION)
+                    or self.commands.pending(CMD_DO_LAND_START))
+                   and self._monotonic() < deadline):
                 await asyncio.sleep(0.05)
+        if released:
             log.info("heading target released: loitering at the guided point",
                      extra={"acknowledged": not self.commands.pending(CMD_DO_REPOSITION)})
+        if self._land_start_asked:
+            self._land_start_answered(None)
         raise _StopError
 
     def release_heading(self) -> bool:
@@ -1085,6 +1097,9 @@ class Daemon:
 
     def _on_command_ack(self, item: CommandAck, _wall_s: float) -> bool:
         self.commands.on_ack(item)
+        if item.command == CMD_DO_LAND_START and self._land_start_asked \
+                and not item.in_progress:
+            self._land_start_answered(item.result)
         if (item.command == CMD_REQUEST_MESSAGE and item.refused
                 and not self._pack_info_refused):
             # it has no gauge to ask ("not now" and "in progress" are asked again)
@@ -1400,6 +1415,15 @@ class Daemon:
         (RTL: MAV_CMD_DO_SET_MODE; loiter: at the last guided point, where course mode sends
         it once more to clear the heading target)."""
         in_guided = self._guided and self.link_up and self.mode == PLANE_MODE_GUIDED
+        if self.mission.end_action == "land_sequence" and in_guided:
+            # loitering at the guided point first (course mode): what the aircraft is left
+            # doing if the autopilot refuses; then into its own landing sequence, in AUTO
+            self.release_heading()
+            self._land_start_asked = True
+            self.commands.send(CMD_DO_LAND_START, lambda: self.codec.do_land_start(
+                self._target(), MAV_COMP_ID_AUTOPILOT1), "DO_LAND_START")
+            log.info("mission complete: end_action land_sequence, DO_LAND_START sent")
+            return
         if self.mission.end_action == "rtl" and in_guided:
             self.commands.send(CMD_DO_SET_MODE, lambda: self.codec.set_mode(
                 self._target(), MAV_COMP_ID_AUTOPILOT1, PLANE_MODE_RTL), "DO_SET_MODE RTL")
@@ -1409,6 +1433,23 @@ class Daemon:
         self.release_heading()  # course mode: loiter, not the last heading
         self.statustext("mission complete: the aircraft stays in GUIDED at the last "
                         "guided point; RTL or land it", SEV_NOTICE)
+
+    def _land_start_answered(self, result: int | None) -> None:
+        """The autopilot's answer to DO_LAND_START (None: none came): ACCEPTED, it flies its
+        mission's landing sequence in AUTO; a refusal (FAILED: its mission has no
+        DO_LAND_START, or AUTO refused) leaves it in GUIDED at the last guided point, and the
+        operator is told. docs/ardupilot.md row: DO_LAND_START."""
+        self._land_start_asked = False
+        if result == 0:
+            log.info("landing sequence started: the autopilot flies its mission's landing "
+                     "in AUTO", extra={"result": result})
+            self.statustext("mission complete: landing sequence started (AUTO)", SEV_NOTICE)
+            return
+        why = "no answer" if result is None else _MAV_RESULTS.get(result, f"result {result}")
+        log.warning("landing sequence refused: the aircraft stays in GUIDED at the last "
+                    "guided point", extra={"result": result, "answer": why})
+        self.statustext(f"landing sequence refused ({why}): loitering in GUIDED; land it",
+                        SEV_WARNING)
 
     async def _guidance(self) -> None:
         ticker = Ticker(self.nav_clock, 1.0 / GUIDANCE_RATE_HZ)

@@ -292,7 +292,8 @@ class Mission:
     objective: ObjectiveSpec
     planner: PlannerSpec
     #: what the daemon leaves the aircraft doing when the last stage ends, still in GUIDED:
-    #: "loiter" (at the last guided point) or "rtl" (switch to RTL)
+    #: "loiter" (at the last guided point), "rtl" (switch to RTL) or "land_sequence"
+    #: (MAV_CMD_DO_LAND_START: the autopilot's mission's landing sequence, in AUTO)
     end_action: str = "loiter"
 
     def bound(self, stage: StageSpec, name: str) -> Bound:

@@ -917,7 +917,7 @@ def _planner(n: _Node) -> PlannerSpec:
 
 
 #: ``end_action``: what the aircraft is left doing when the last stage ends
-END_ACTIONS = ("loiter", "rtl")
+END_ACTIONS = ("loiter", "rtl", "land_sequence")
 
 
 def parse_mission(text: str, *, source: str = "<mission>",

@@ -446,6 +446,11 @@ class Codec:
                                   float(_mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                   float(custom_mode))
 
+    def do_land_start(self, target_system: int, target_component: int) -> bytes:
+        """COMMAND_LONG MAV_CMD_DO_LAND_START, no parameters: ArduPlane jumps its mission to
+        the nearest DO_LAND_START item and switches to AUTO (FAILED when it has none)."""
+        return self._command_long(target_system, target_component, _mav.MAV_CMD_DO_LAND_START)
+
     def set_attitude_target_roll(self, target_system: int, target_component: int,
                                  roll_rad: float, *, time_boot_ms: int | None = None) -> bytes:
         """SET_ATTITUDE_TARGET commanding the roll angle only (ArduPlane: see
