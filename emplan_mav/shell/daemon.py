@@ -1529,7 +1529,11 @@ class Daemon:
             if not self.engine.planning_due(t):
                 continue
             if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
-                self._qos_cause = "greedy step"
+                st = self.engine.status(t)
+                self._qos_cause = (
+                    "greedy step (the baseline: the next step's QoS on a proportional share "
+                    f"of the energy left; usable {st.usable_energy_j / 3600.0:.2f} Wh, "
+                    f"margin {st.margin_j / 3600.0:.2f} Wh)")
                 events = self.engine.greedy_step(t)
                 if not events:
                     self._infeasible_spell(t, None)
