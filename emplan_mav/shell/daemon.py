@@ -84,7 +84,7 @@ from emplan_mav.core.lifecycle import (
     resume_decision,
 )
 from emplan_mav.core.mission import Mission, MissionError
-from emplan_mav.core.planner.problem import Plan, PlanningProblem
+from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
 from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
     AirDataRecord,
@@ -122,6 +122,15 @@ from emplan_mav.shell.link.decode import (
 )
 from emplan_mav.shell.link.tlog import TlogWriter
 from emplan_mav.shell.link.transport import Link, LinkError, open_link, parse_url
+from emplan_mav.shell.logchange import (
+    DropRepeats,
+    PlanEnergy,
+    QosChangeLog,
+    Spell,
+    Transition,
+    plan_energy,
+    plan_reason,
+)
 from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
 from emplan_mav.shell.runlog import RunLog
 from emplan_mav.shell.service import Notifier
@@ -155,6 +164,10 @@ CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
 CMD_DO_REPOSITION = 192
 CMD_DO_SET_MODE = 176
+CMD_DO_LAND_START = 189
+#: MAV_RESULT names, for the operator's messages
+_MAV_RESULTS = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 CMD_GUIDED_CHANGE_SPEED = 43000
 CMD_GUIDED_CHANGE_ALTITUDE = 43001
 #: a clean stop in course mode waits this long (wall clock) for the vehicle to acknowledge
@@ -174,6 +187,13 @@ ACTIVE_MISSION_NAME = "active-mission.yaml"
 PENDING_MISSION_NAME = "pending-mission.yaml"
 #: ended flights: ``flights/<flight id>/`` holds its last checkpoint and ``end.json``
 FLIGHTS_DIR = "flights"
+#: the planner's module logger and its warning repeated at every infeasible plan: the daemon
+#: logs that spell itself (:meth:`Daemon._infeasible_spell`) and drops the repeats
+MPC_LOGGER = "emplan_mav.core.planner.mpc"
+MPC_INFEASIBLE_MESSAGE = "planner: infeasible, minimum-energy plan"
+#: an infeasible spell is logged again when its shortfall moved by more than this (and by
+#: more than half of itself) from the one last logged
+INFEASIBLE_RELOG_J = 1800.0
 
 
 # ======================================================================== vehicle time
@@ -553,6 +573,15 @@ class Daemon:
         self.run_log: RunLog | None = None
         self._on_record = self._record_handlers()
         self._on_event = self._event_handlers()
+        # what changes is logged once (shell/logchange.py): the QoS in force with the reason
+        # of its change, the infeasible spell at its start, change of meaning and end
+        self._qos_log = QosChangeLog()
+        self._qos_cause: str | None = None  # the reason of the next QoS change
+        self._plan_energy: PlanEnergy | None = None  # the last plan's problem's figures
+        self._infeasible = Spell(tolerance=INFEASIBLE_RELOG_J, rel_tolerance=0.5)
+        self._mpc_repeats = DropRepeats(MPC_INFEASIBLE_MESSAGE)
+        #: end_action land_sequence: DO_LAND_START sent, its answer not yet reported
+        self._land_start_asked = False
 
     # -------------------------------------------------------------- construction helpers
 
@@ -834,6 +863,7 @@ class Daemon:
             self.tlog = TlogWriter(cfg.tlog)
         if cfg.run_log is not None:
             self.run_log = RunLog(cfg.run_log, self.engine)
+        logging.getLogger(MPC_LOGGER).addFilter(self._mpc_repeats)
         self.control = ControlServer(cfg.control_socket, self.on_upload, self.status_dict)
         try:
             self.control.open()
@@ -939,6 +969,7 @@ class Daemon:
             self.run_log.close()
         self.publisher.close()
         self.notifier.close()
+        logging.getLogger(MPC_LOGGER).removeFilter(self._mpc_repeats)
 
     def stop(self) -> None:
         self._stop.set()
@@ -946,12 +977,18 @@ class Daemon:
     async def _stopper(self) -> None:
         await self._stop.wait()
         self._stopping = True
-        if self.release_heading():
+        released = self.release_heading()
+        if released or self._land_start_asked:  # their answers are waited for, a while
             deadline = self._monotonic() + RELEASE_WAIT_S
-            while self.commands.pending(CMD_DO_REPOSITION) and self._monotonic() < deadline:
+            while ((self.commands.pending(CMD_DO_REPOSITION)
+                    or self.commands.pending(CMD_DO_LAND_START))
+                   and self._monotonic() < deadline):
                 await asyncio.sleep(0.05)
+        if released:
             log.info("heading target released: loitering at the guided point",
                      extra={"acknowledged": not self.commands.pending(CMD_DO_REPOSITION)})
+        if self._land_start_asked:
+            self._land_start_answered(None)
         raise _StopError
 
     def release_heading(self) -> bool:
@@ -1060,6 +1097,9 @@ class Daemon:
 
     def _on_command_ack(self, item: CommandAck, _wall_s: float) -> bool:
         self.commands.on_ack(item)
+        if item.command == CMD_DO_LAND_START and self._land_start_asked \
+                and not item.in_progress:
+            self._land_start_answered(item.result)
         if (item.command == CMD_REQUEST_MESSAGE and item.refused
                 and not self._pack_info_refused):
             # it has no gauge to ask ("not now" and "in progress" are asked again)
@@ -1220,12 +1260,14 @@ class Daemon:
         log.info("mission started", extra={"mission": ev.mission, "t_s": ev.t_s,
                                            "flight_id": self.flight_id})
         self.statustext(f"mission {ev.mission} started")
+        self._qos_cause = "mission start"
         self.notifier.status(f"flying {ev.mission}")
 
     def _on_stage_changed(self, ev: StageChanged) -> None:
         log.info("stage changed", extra={"previous": ev.previous,
                                          "stage": ev.current, "t_s": ev.t_s})
         self.statustext(f"stage {ev.previous} -> {ev.current}")
+        self._qos_cause = f"stage start: {ev.current}"
         self.checkpoint_now()
         if self._guided:
             self.send_guided_point()
@@ -1234,7 +1276,8 @@ class Daemon:
         log.info("mission complete", extra={"mission": ev.mission, "t_s": ev.t_s})
         self.statustext(f"mission {ev.mission} complete")
         if self.run_log is not None:
-            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None)
+            self.run_log.write(ev.t_s, self.engine, self.measured_power_w, None,
+                               self._confidence_margin_j())
         # the mission's record goes to the history now; a checkpoint of the complete
         # state stays behind, so that a restart on this boot, in the air, does not
         # fly the mission again (the flight ends at the disarm or a reboot)
@@ -1246,12 +1289,32 @@ class Daemon:
             self.stop()
 
     def _on_plan_infeasible(self, ev: PlanInfeasible) -> None:
-        log.warning("plan infeasible", extra={"shortfall_j": round(ev.shortfall_j),
-                                              "t_s": ev.t_s})
-        self.statustext(f"plan infeasible: short {ev.shortfall_j / 3600.0:.1f} Wh",
+        self._infeasible_spell(ev.t_s, ev.shortfall_j)
+
+    def _infeasible_spell(self, t_s: float, shortfall_j: float | None) -> None:
+        """The planner's "infeasible, minimum-energy plan": logged (and a STATUSTEXT) when it
+        starts, when its meaning changes (another stage, or the shortfall moved by more than
+        INFEASIBLE_RELOG_J and half of itself from the one last logged), and when it ends;
+        the planner's own repeats of it are dropped meanwhile (DropRepeats)."""
+        spell = self._infeasible
+        stage = self.engine.stage.name if shortfall_j is not None else None
+        repeats = spell.repeats
+        tr = spell.step(stage, shortfall_j or 0.0)
+        self._mpc_repeats.suppress = spell.active
+        if tr is None:
+            return
+        if tr is Transition.ENDED:
+            log.info("plan feasible again", extra={"t_s": t_s, "repeats": repeats})
+            return
+        assert shortfall_j is not None
+        log.warning("plan infeasible: minimum-energy plan", extra={
+            "shortfall_j": round(shortfall_j), "stage": stage, "t_s": t_s,
+            "transition": tr.value, "repeats": repeats})
+        self.statustext(f"plan infeasible: short {shortfall_j / 3600.0:.1f} Wh",
                         SEV_WARNING)
 
     def _on_plan_fallback(self, ev: PlanFallback) -> None:
+        self._qos_cause = f"planner fallback: {ev.reason}"
         log.warning("planner fallback", extra={
             "reason": ev.reason, "consecutive_failures": ev.consecutive_failures})
         if ev.consecutive_failures >= MAX_PLAN_FAILURES:
@@ -1263,7 +1326,9 @@ class Daemon:
             log.info("stage ended by the plan: the energy left is worth more as QoS",
                      extra={"stage": ev.stage, "t_s": ev.t_s})
             self.statustext(f"{ev.stage} ended by plan: energy kept for QoS and reserve")
+            self._qos_cause = f"plan: {ev.stage} ended early"
             return
+        self._qos_cause = f"reserve guard: {ev.stage} cut short"
         log.warning("stage cut short to keep the reserve", extra={
             "stage": ev.stage, "shortfall_j": round(ev.shortfall_j), "t_s": ev.t_s})
         self.statustext(f"{ev.stage} cut short: reserve kept "
@@ -1305,6 +1370,7 @@ class Daemon:
         log.info("mission swapped", extra={"previous": ev.previous, "mission": ev.current,
                                            "t_s": ev.t_s})
         self.statustext(f"mission {ev.previous} -> {ev.current}")
+        self._qos_cause = f"mission swapped: {ev.current}"
         try:
             _atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
                           self.mission_text.encode("utf-8"))
@@ -1316,9 +1382,18 @@ class Daemon:
         if self._guided:
             self.send_guided_point()
 
+    def _confidence_margin_j(self) -> float | None:
+        """The margin the last plan's problem kept against the uncertainty (run log)."""
+        return None if self._plan_energy is None else self._plan_energy.confidence_margin_j
+
     def _publish_qos(self, t_s: float) -> None:
+        qos = self.engine.qos_now()
         if self.link_up or self.publisher.udp:
-            self.publisher.publish(self.engine.qos_now(), t_s)
+            self.publisher.publish(qos, t_s)
+        change = self._qos_log.step(qos, self._qos_cause or "set by the engine")
+        self._qos_cause = None
+        if change is not None:
+            log.info("qos changed", extra={**change.extra(), "t_s": t_s})
 
     def _sink_report(self, r: SinkReport) -> None:
         if r.outcome == "confirmed":
@@ -1346,6 +1421,15 @@ class Daemon:
         (RTL: MAV_CMD_DO_SET_MODE; loiter: at the last guided point, where course mode sends
         it once more to clear the heading target)."""
         in_guided = self._guided and self.link_up and self.mode == PLANE_MODE_GUIDED
+        if self.mission.end_action == "land_sequence" and in_guided:
+            # loitering at the guided point first (course mode): what the aircraft is left
+            # doing if the autopilot refuses; then into its own landing sequence, in AUTO
+            self.release_heading()
+            self._land_start_asked = True
+            self.commands.send(CMD_DO_LAND_START, lambda: self.codec.do_land_start(
+                self._target(), MAV_COMP_ID_AUTOPILOT1), "DO_LAND_START")
+            log.info("mission complete: end_action land_sequence, DO_LAND_START sent")
+            return
         if self.mission.end_action == "rtl" and in_guided:
             self.commands.send(CMD_DO_SET_MODE, lambda: self.codec.set_mode(
                 self._target(), MAV_COMP_ID_AUTOPILOT1, PLANE_MODE_RTL), "DO_SET_MODE RTL")
@@ -1355,6 +1439,23 @@ class Daemon:
         self.release_heading()  # course mode: loiter, not the last heading
         self.statustext("mission complete: the aircraft stays in GUIDED at the last "
                         "guided point; RTL or land it", SEV_NOTICE)
+
+    def _land_start_answered(self, result: int | None) -> None:
+        """The autopilot's answer to DO_LAND_START (None: none came): ACCEPTED, it flies its
+        mission's landing sequence in AUTO; a refusal (FAILED: its mission has no
+        DO_LAND_START, or AUTO refused) leaves it in GUIDED at the last guided point, and the
+        operator is told. docs/ardupilot.md row: DO_LAND_START."""
+        self._land_start_asked = False
+        if result == 0:
+            log.info("landing sequence started: the autopilot flies its mission's landing "
+                     "in AUTO", extra={"result": result})
+            self.statustext("mission complete: landing sequence started (AUTO)", SEV_NOTICE)
+            return
+        why = "no answer" if result is None else _MAV_RESULTS.get(result, f"result {result}")
+        log.warning("landing sequence refused: the aircraft stays in GUIDED at the last "
+                    "guided point", extra={"result": result, "answer": why})
+        self.statustext(f"landing sequence refused ({why}): loitering in GUIDED; land it",
+                        SEV_WARNING)
 
     async def _guidance(self) -> None:
         ticker = Ticker(self.nav_clock, 1.0 / GUIDANCE_RATE_HZ)
@@ -1434,7 +1535,15 @@ class Daemon:
             if not self.engine.planning_due(t):
                 continue
             if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
-                self._events(self.engine.greedy_step(t))
+                st = self.engine.status(t)
+                self._qos_cause = (
+                    "greedy step (the baseline: the next step's QoS on a proportional share "
+                    f"of the energy left; usable {st.usable_energy_j / 3600.0:.2f} Wh, "
+                    f"margin {st.margin_j / 3600.0:.2f} Wh)")
+                events = self.engine.greedy_step(t)
+                if not events:
+                    self._infeasible_spell(t, None)
+                self._events(events)
                 self._publish_qos(t)
                 continue
             try:
@@ -1455,10 +1564,16 @@ class Daemon:
             plan = solving.result() if solving.done() else None
             if not solving.done():
                 log.warning("planner late", extra={"deadline_s": due_t_s - t, "t_s": now})
+            if plan is not None:  # the reason of a QoS change this plan makes
+                energy = plan_energy(request.problem)
+                self._qos_cause = plan_reason(plan.status.value, energy, self._plan_energy)
+                self._plan_energy = energy
             self._events(self.engine.apply_plan(now, request, plan))
+            if plan is not None and plan.status is not PlanStatus.INFEASIBLE_MIN_PLAN:
+                self._infeasible_spell(now, None)
             self._publish_qos(now)
             if plan is not None:
-                log.info("plan", extra={"status": plan.status.value,
+                log.debug("plan", extra={"status": plan.status.value,
                                         "margin_j": round(plan.margin_j),
                                         "solve_ms": round(plan.solve_time_s * 1e3, 1),
                                         "qos": self.engine.qos_now()})
@@ -1478,7 +1593,8 @@ class Daemon:
             t = await ticker.tick()
             if self.run_log is not None:
                 try:
-                    self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd)
+                    self.run_log.write(t, self.engine, self.measured_power_w, self._last_cmd,
+                                       self._confidence_margin_j())
                 except Exception:
                     log.exception("run log failed")
             if not self.link_up or not self.decided:
