@@ -306,6 +306,7 @@ class Bridge:
         """Battery monitor readings: noise, then the stuck / spike faults of the scenario."""
         sn = self.scenario.sensors
         v, i = self.battery.voltage_v, self.battery.current_a
+        i *= 1.0 + sn.battery_current_scale_error
         if sn.battery_voltage_noise_v > 0:
             v += sn.battery_voltage_noise_v * float(self._rng.standard_normal())
         if sn.battery_current_noise_a > 0:

@@ -60,6 +60,9 @@ class PayloadParams:
 class SensorParams:
     battery_voltage_noise_v: float = 0.0
     battery_current_noise_a: float = 0.0
+    #: the current sensor reads (1 + this) times the true current (a scale error: a shunt
+    #: or hall sensor's calibration, BATT_AMP_PERVLT off by a few percent)
+    battery_current_scale_error: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +172,8 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("battery: ocv_soc increasing, same length as ocv_cell_v")
     if not 0 < s.battery_soc0 <= 1:
         raise ScenarioError("battery_soc0: in (0, 1]")
+    if not -0.2 < s.sensors.battery_current_scale_error < 0.2:
+        raise ScenarioError("sensors.battery_current_scale_error: in (-0.2, 0.2)")
     if s.wind.turbulence not in ("none", "milspec", "tustin"):
         raise ScenarioError("wind.turbulence: none, milspec or tustin")
     if s.wind.speed_mps < 0 or s.wind.gust_peak_mps < 0 or s.wind.gust_duration_s <= 0:

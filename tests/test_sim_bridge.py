@@ -674,3 +674,20 @@ def test_do_land_start_answers_as_arduplane(has_land_start: bool) -> None:
             assert hb.custom_mode == 15  # still GUIDED
     finally:
         c.close()
+
+
+def test_a_current_sensor_scale_error_scales_the_reported_current() -> None:
+    """sensors.battery_current_scale_error: BATTERY_STATUS reports (1 + ε) times the pack's
+    true current, and the consumed charge counts that (the daemon's counting must learn ε);
+    the truth log's current stays the true one."""
+    from emplan_sim.scenario import SensorParams
+
+    client = Client("calm", sensors=SensorParams(battery_current_scale_error=0.04))
+    try:
+        client.advance(20.0)
+        b = client.bridge
+        assert b.sensed_current_a == pytest.approx(1.04 * b.battery.current_a, rel=1e-9)
+        assert b.battery.energy_used_j > 0
+        assert b.sensed_wh * 3600.0 == pytest.approx(1.04 * b.battery.energy_used_j, rel=0.01)
+    finally:
+        client.close()

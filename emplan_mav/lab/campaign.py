@@ -58,6 +58,8 @@ class RunSpec:
     pack_measured: float | None = None
     #: ``emplan-mav sim --smart-battery``: the pack reported by its gauge to ±this fraction
     smart_battery: float | None = None
+    #: ``emplan-mav sim --current-scale-std``: the current sensor's seeded scale error
+    current_scale_std: float | None = None
 
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
@@ -71,6 +73,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         cmd += ["--pack-measured", f"{spec.pack_measured:g}"]
     if spec.smart_battery is not None:
         cmd += ["--smart-battery", f"{spec.smart_battery:g}"]
+    if spec.current_scale_std is not None:
+        cmd += ["--current-scale-std", f"{spec.current_scale_std:g}"]
     if _STOPPING.is_set():  # a worker took this run as the campaign was interrupted
         return _crash(spec, "not flown: the campaign was interrupted")
     # a session of its own: the campaign alone decides when its runs stop (below)
@@ -313,6 +317,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pack-measured", type=float, default=None, metavar="STD",
                         help="every run's pack declared as measured to ±STD (see "
                              "emplan-mav sim --pack-measured)")
+    parser.add_argument("--current-scale-std", type=float, default=None, metavar="STD",
+                        help="every run's current sensor off by a seeded N(0, STD) scale "
+                             "error (see emplan-mav sim --current-scale-std)")
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="every run's pack a smart battery reporting it to ±STD (see "
                              "emplan-mav sim --smart-battery)")
@@ -344,7 +351,7 @@ def run_specs(args: argparse.Namespace) -> list[RunSpec]:
     out = Path(args.out).resolve()
     return [RunSpec(str(Path(args.mission).resolve()), sc, seed, args.speedup,
                     args.baselines, str(out / f"{Path(sc).stem}-seed{seed}"),
-                    args.pack_measured, args.smart_battery)
+                    args.pack_measured, args.smart_battery, args.current_scale_std)
             for sc in _scenarios(args.scenarios)
             for seed in range(args.first_seed, args.first_seed + args.seeds)]
 
@@ -539,6 +546,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     """What every run of one campaign shares (its seeds and scenarios may grow)."""
     return {"mission": str(Path(args.mission).resolve()), "speedup": args.speedup,
             "baselines": args.baselines, "pack_measured": args.pack_measured,
+            "current_scale_std": args.current_scale_std,
             "smart_battery": args.smart_battery}
 
 

@@ -117,6 +117,23 @@ def flight_scenario(source: Path, out_dir: Path) -> Path:
     return path
 
 
+def current_scale_error(scenario: Path, seed: int | None, std_fraction: float) -> float:
+    """Give the flight's scenario file a current-sensor scale error ε ~ N(0, std), drawn
+    from the flight's seed (clipped to ±3 std), so every policy and every rerun of a seed
+    flies the same sensor; returns ε."""
+    from emplan_sim.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    flight_seed = sc.seed if seed is None else seed
+    eps = random.Random(f"current-scale:{flight_seed}").gauss(0.0, std_fraction)
+    eps = max(-3.0 * std_fraction, min(3.0 * std_fraction, eps))
+    flown = yaml.safe_load(scenario.read_text(encoding="utf-8"))
+    flown.setdefault("sensors", {})["battery_current_scale_error"] = round(eps, 6)
+    scenario.write_text(yaml.safe_dump(flown, sort_keys=False), encoding="utf-8")
+    load_scenario(scenario)
+    return round(eps, 6)
+
+
 def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int | None, *,
                      std_fraction: float, out_dir: Path, smart: bool = False
                      ) -> tuple[Path, dict[str, Any]]:
@@ -309,6 +326,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="fly a smart battery whose gauge reports the pack measured the "
                              "same way over MAVLink, and a mission that trusts it to ±STD")
+    parser.add_argument("--current-scale-std", type=float, default=None, metavar="STD",
+                        help="give the SITL's current sensor a scale error drawn from the "
+                             "seed, N(0, STD) (a fraction, e.g. 0.03; default: the "
+                             "scenario's own, none in the bundled ones)")
     parser.add_argument("--guidance", choices=GUIDANCE_MODES, default="roll",
                         help="the daemon's guidance: roll setpoints (default) or course "
                              "(GUIDED_CHANGE_HEADING, flown by the autopilot's heading "
@@ -419,6 +440,12 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         sys.stderr.write(f"error: {exc}\n")
         return 2
     declared: dict[str, Any] | None = None
+    scale_error: float | None = None
+    if args.current_scale_std is not None:
+        if not 0.0 <= args.current_scale_std <= 0.06:
+            sys.stderr.write("error: --current-scale-std expects a fraction in [0, 0.06]\n")
+            return 2
+        scale_error = current_scale_error(scenario, args.seed, args.current_scale_std)
     daemon_mission = None
     if args.pack_measured is not None and args.smart_battery is not None:
         sys.stderr.write("error: --pack-measured and --smart-battery are two ways to know "
@@ -462,6 +489,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         summary["lockstep"] = {f.policy: lockstep_stats(f.folder) for f in flights}
     if declared is not None:
         summary["declared_pack"] = declared
+    if scale_error is not None:
+        summary["current_scale_error"] = scale_error
     if args.guidance != "roll":
         summary["guidance"] = args.guidance
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
