@@ -437,6 +437,18 @@ def test_a_current_sensor_scale_error_is_covered_with_the_energy_drawn(
     assert err_exact < err_off
 
 
+@pytest.mark.parametrize("health", [0.9, 1.0, 1.1])
+def test_a_soc_shaped_table_error_keeps_the_capacity_within_two_sigma(health: float) -> None:
+    """The SITL's pack has its own OCV curve, off the filter's generic table by a
+    SoC-shaped error (+0.05 V a cell at 5 %, +0.08 at 10 %, +0.01-0.04 above 20 %, 0 at
+    full): over a near-full discharge, the capacity factor's normalised error stays within
+    ±2σ on 90-110 % packs. (It drifts: on the 90 % pack from +1.25σ to +1.7σ while σ_g
+    falls from 8 % to 5.7 %, the table's error being read, in part, as capacity.)"""
+    rows = _fly_sitl_pack_states(health, capacity_std_frac=0.08)
+    z = [(s.capacity_factor - health) / s.capacity_factor_std for s, _ in rows]
+    assert max(abs(v) for v in z) < 2.0, z
+
+
 def test_the_counting_error_grows_with_the_energy_drawn() -> None:
     """Counting alone (no voltage: a monitor that reports only current and energy): the
     state of charge's variance grows with the square of the energy drawn, the sensor's
