@@ -4,6 +4,7 @@ kinematic aircraft of draft eq. 1 and a synthetic battery, lockstep and seeded."
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -343,13 +344,19 @@ def test_mission_value_scoring() -> None:
     assert flown.value == pytest.approx(0.5 * w["survey.a_m"] / sum(w.values()))
 
 
+@functools.cache
+def _static_energy_j(survey_s: float) -> float:
+    """The energy the static mission (survey of ``survey_s``, 2 m/s wind) draws: the probe
+    the reserve-guard tests size their too-small pack from (flown once for both)."""
+    return _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
+                max_t_s=2000.0, policy="static").energy_used_j
+
+
 def test_reserve_guard_cuts_the_survey_short() -> None:
     """A pack far too small for the mission: even the minimum-energy plan cannot finish the
     survey, so the engine ends it early and flies the landing with the reserve intact."""
     survey_s = 900.0
-    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
-                 max_t_s=2000.0, policy="static")
-    capacity_mah = 0.75 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
+    capacity_mah = 0.75 * _static_energy_j(survey_s) / 3600.0 / 0.8 / 14.8 * 1000.0
     m = _mission(survey_s, capacity_mah, bias_walk=0.1)
     planned = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0)
     cuts = [e for e in planned.events if isinstance(e, StageCut)]
@@ -366,9 +373,7 @@ def test_reserve_guard_cuts_within_its_window_when_every_solve_times_out() -> No
     QoS), it still ends the survey, within its window of the first instant at which flying
     the window at least energy and then landing stopped fitting, and the reserve holds."""
     survey_s = 900.0
-    probe = _fly(_mission(survey_s, 5000.0, bias_walk=0.1), wind_ne=(2.0, 0.0),
-                 max_t_s=2000.0, policy="static")
-    capacity_mah = 0.75 * probe.energy_used_j / 3600.0 / 0.8 / 14.8 * 1000.0
+    capacity_mah = 0.75 * _static_energy_j(survey_s) / 3600.0 / 0.8 / 14.8 * 1000.0
     m = _mission(survey_s, capacity_mah, bias_walk=0.1)
     f = _fly(m, wind_ne=(2.0, 0.0), max_t_s=2000.0, solver_fails=True)
     cuts = [e for e in f.events if isinstance(e, StageCut)]
