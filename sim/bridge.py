@@ -37,6 +37,7 @@ from emplan_sim.faults import FaultInjector, FaultyTransport
 from emplan_sim.fdm import AIRCRAFT_ROOT, EARTH_RADIUS_M, FdmState, InitialCondition, JsbsimFdm
 from emplan_sim.lockstep import Lockstep
 from emplan_sim.mavlink_endpoint import SmartBatteryInfo, Telemetry, Transport, VehicleEndpoint
+from emplan_sim.params import autopilot_params, battery_low_volt
 from emplan_sim.payload import PayloadComputer, PowerTable, QosParam, linear_power
 from emplan_sim.scenario import Scenario
 from emplan_sim.wind import GustField
@@ -178,7 +179,8 @@ class Bridge:
                                  f"SITL{sc.seed}") if b.smart else None
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
-                                        signing_key=signing_key, smart_battery=smart)
+                                        signing_key=signing_key, smart_battery=smart,
+                                        autopilot_params=autopilot_params(sc))
         #: in step with the companion (:meth:`use_lockstep`); None: paced by the wall clock
         self.lockstep: Lockstep | None = None
         self._transport = transport
@@ -405,11 +407,13 @@ class Bridge:
         return tel
 
     def _battery_failsafe(self) -> None:
-        """Low voltage held for the timer → RTL, once (ArduPlane BATT_FS_LOW_ACT = RTL)."""
+        """Below BATT_LOW_VOLT for the timer → RTL, once (BATT_FS_LOW_ACT 1, RTL; 0: no
+        action; sim/params.py)."""
         v = self.scenario.vehicle
-        if self.failsafe or v.battery_low_cell_v <= 0:
+        low_v = battery_low_volt(self.scenario)
+        if self.failsafe or low_v <= 0 or v.BATT_FS_LOW_ACT == 0:
             return
-        if self.sensed_voltage_v < v.battery_low_cell_v * self.scenario.battery.cells:
+        if self.sensed_voltage_v < low_v:
             if self._low_since_s is None:
                 self._low_since_s = self.t_s
             elif self.t_s - self._low_since_s >= v.battery_low_timer_s:

@@ -64,9 +64,12 @@ import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
+
+if TYPE_CHECKING:
+    from emplan_sim.params import ServedParam
 
 log = logging.getLogger(__name__)
 
@@ -334,8 +337,12 @@ class VehicleEndpoint:
                  *, system_id: int = 1, component_id: int = 1, payload_component_id: int = 100,
                  tap: Callable[[bytes], None] | None = None,
                  signing_key: bytes | None = None,
-                 smart_battery: SmartBatteryInfo | None = None) -> None:
+                 smart_battery: SmartBatteryInfo | None = None,
+                 autopilot_params: tuple[ServedParam, ...] = ()) -> None:
         self._transport = transport
+        #: the autopilot's parameters (sim/params.py), served from ``component_id``
+        self._ap_params = autopilot_params
+        self._ap_param_index = {p.name: i for i, p in enumerate(autopilot_params)}
         self._smart = smart_battery
         self._vehicle = vehicle
         self._payload = payload
@@ -389,7 +396,7 @@ class VehicleEndpoint:
             try:
                 self._handle(msg, tel)
             except Exception:  # a malformed message must not stop the vehicle
-                log.exception("mavlink_handle_failed", extra={"msg": msg.get_type()})
+                log.exception("mavlink_handle_failed", extra={"msg_type": msg.get_type()})
 
     def _for_me(self, msg: Any, comp: int) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -427,6 +434,10 @@ class VehicleEndpoint:
                                                       msg.ts1))
             elif msg.ts1 == self.timesync_sent_ts1:
                 self.timesync_answered = True
+        elif mid in (mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+                     mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST) and self._ap_params \
+                and self._for_me(msg, self.component_id):
+            self._autopilot_param(msg)
         elif mid in (mav.MAVLINK_MSG_ID_PARAM_SET, mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
                      mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST) and self._payload is not None \
                 and getattr(msg, "target_system", 0) in (0, self.system_id) \
@@ -548,6 +559,33 @@ class VehicleEndpoint:
             thr = float(msg.thrust)
         self._vehicle.force_attitude(roll, pitch, thr)
         self._vehicle.note_setpoint_time(int(msg.time_boot_ms))
+
+    def _autopilot_param(self, msg: Any) -> None:
+        """As ArduPilot's ``GCS_MAVLINK::handle_param_request_read`` / ``param_io_timer``:
+        by index (``param_index`` >= 0) the parameter there, answered with its index; by
+        name (``param_index`` -1) the parameter of that name, answered with index -1 (65535
+        on the wire, the field is uint16); a name
+        or index that does not exist gets no answer. ``handle_param_request_list`` sends
+        them all, each with its index. docs/ardupilot.md row: parameters served by the
+        SITL."""
+        params = self._ap_params
+        if msg.get_msgId() == mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            for k in range(len(params)):
+                self._ap_param_value(k, k)
+            return
+        if msg.param_index >= 0:
+            if msg.param_index < len(params):
+                self._ap_param_value(int(msg.param_index), int(msg.param_index))
+            return
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+        k = self._ap_param_index.get(name)
+        if k is not None:
+            self._ap_param_value(k, 0xFFFF)  # -1 in the firmware's uint16_t field
+
+    def _ap_param_value(self, k: int, index: int) -> None:
+        p = self._ap_params[k]
+        self._ap.send(self._ap.param_value_encode(p.name.encode(), float(p.value),
+                                                  p.param_type, len(self._ap_params), index))
 
     def _payload_param(self, msg: Any, comp: int) -> None:
         """PARAM_* for one payload component; indices count that component's params only."""

@@ -75,10 +75,21 @@ class VehicleParams:
     #: AIRSPEED_MIN is ``airspeed_min_mps``). docs/ardupilot.md row: the forced roll's limits
     ROLL_LIMIT_DEG: float = 45.0
     STALL_PREVENTION: int = 1
-    #: ArduPlane-like battery failsafe (BATT_LOW_VOLT per cell, BATT_LOW_TIMER, action RTL);
-    #: 0 disables it
+    #: ArduPlane-like battery failsafe: below BATT_LOW_VOLT for BATT_LOW_TIMER
+    #: (``battery_low_timer_s``) the action BATT_FS_LOW_ACT (1 RTL, as the SITL always did; 0
+    #: none; ArduPlane's own default is 0). BATT_LOW_VOLT is pack volts; None (the default):
+    #: ``battery_low_cell_v`` a cell. 0 disables it
     battery_low_cell_v: float = 3.4
     battery_low_timer_s: float = 10.0
+    BATT_LOW_VOLT: float | None = None
+    BATT_FS_LOW_ACT: int = 1
+    #: served to the companion (sim/params.py) with ArduPlane's defaults; the SITL does not
+    #: act on them (docs/ardupilot.md row: parameters served by the SITL)
+    BATT_LOW_MAH: float = 0.0
+    BATT_CRT_VOLT: float = 0.0
+    BATT_FS_CRT_ACT: int = 0
+    FS_LONG_ACTN: int = 0
+    FS_GCS_ENABL: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,6 +152,11 @@ def _build(cls: type, raw: Any, where: str) -> Any:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ScenarioError(f"{path}: expected an integer")
             kw[key] = value
+        elif default is None:  # an optional number
+            if value is not None and (isinstance(value, bool) or not isinstance(
+                    value, int | float) or not math.isfinite(float(value))):
+                raise ScenarioError(f"{path}: expected a finite number or null")
+            kw[key] = None if value is None else float(value)
         elif isinstance(default, float):
             if isinstance(value, bool) or not isinstance(value, int | float) \
                     or not math.isfinite(float(value)):
@@ -180,6 +196,10 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("vehicle.esc_efficiency: in (0, 1]")
     if not 0 < s.vehicle.ROLL_LIMIT_DEG <= 90 or s.vehicle.STALL_PREVENTION not in (0, 1):
         raise ScenarioError("vehicle: ROLL_LIMIT_DEG in (0, 90], STALL_PREVENTION 0 or 1")
+    v = s.vehicle
+    if min(v.BATT_LOW_MAH, v.BATT_CRT_VOLT, v.BATT_FS_LOW_ACT, v.BATT_FS_CRT_ACT,
+           v.FS_LONG_ACTN, v.FS_GCS_ENABL) < 0 or (v.BATT_LOW_VOLT or 0.0) < 0:
+        raise ScenarioError("vehicle: BATT_* and FS_* parameters >= 0")
     for i, r in enumerate(s.faults.reboots):
         if r.mode is not None and r.mode not in PlaneMode.__members__:
             raise ScenarioError(f"faults.reboots[{i}].mode: one of "

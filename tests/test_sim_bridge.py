@@ -649,3 +649,64 @@ def test_change_altitude_sticks_until_a_mode_change_over_a_later_reposition() ->
             gpi[-1].relative_alt / 1000.0
     finally:
         client.close()
+
+
+def test_autopilot_parameters_served_like_arduplane() -> None:
+    """docs/ardupilot.md row: parameters served by the SITL. PARAM_REQUEST_READ by name is
+    answered from the autopilot component with index -1 (65535 in the uint16 field), by
+    index with that index; a name
+    that does not exist gets no answer; PARAM_REQUEST_LIST sends every one, indexed; the
+    values are the scenario's (vehicle.ROLL_LIMIT_DEG, vehicle.BATT_*), the types
+    ArduPlane's."""
+    sc = load_scenario("default")
+    client = Client(vehicle=replace(sc.vehicle, ROLL_LIMIT_DEG=30.0, BATT_LOW_VOLT=15.5,
+                                    BATT_FS_LOW_ACT=2))
+    try:
+        c = client.conn.mav
+        client.drain()
+        for name in (b"ROLL_LIMIT_DEG", b"BATT_LOW_VOLT", b"BATT_FS_LOW_ACT",
+                     b"BATT_CAPACITY", b"NO_SUCH_PARAM", b"ARSPD_FBW_MIN"):
+            c.param_request_read_send(1, 1, name, -1)
+        pv = [m for m in client.advance(0.3) if m.get_type() == "PARAM_VALUE"]
+        got = {m.param_id: (m.param_value, m.param_type, m.param_index) for m in pv}
+        assert all(m.get_srcComponent() == 1 for m in pv)
+        assert got == {
+            "ROLL_LIMIT_DEG": (30.0, mav.MAV_PARAM_TYPE_REAL32, 65535),
+            "BATT_LOW_VOLT": (15.5, mav.MAV_PARAM_TYPE_REAL32, 65535),
+            "BATT_FS_LOW_ACT": (2.0, mav.MAV_PARAM_TYPE_INT8, 65535),
+            "BATT_CAPACITY": (5000.0, mav.MAV_PARAM_TYPE_INT32, 65535),
+        }  # no answer for a name the autopilot does not have (newer names only here)
+        c.param_request_read_send(1, 1, b"", 0)
+        (first,) = [m for m in client.advance(0.3) if m.get_type() == "PARAM_VALUE"]
+        assert (first.param_id, first.param_index) == ("ROLL_LIMIT_DEG", 0)
+        c.param_request_list_send(1, 1)
+        pv = [m for m in client.advance(0.3) if m.get_type() == "PARAM_VALUE"]
+        assert [m.param_index for m in pv] == list(range(first.param_count))
+        names = {m.param_id: m.param_value for m in pv}
+        # the defaults: ArduPlane's, and the SITL's own failsafe at 3.4 V a cell
+        assert names["STALL_PREVENTION"] == 1.0
+        assert names["FS_GCS_ENABL"] == 0.0
+        assert names["GUIDED_TIMEOUT"] == 3.0
+        assert names["AIRSPEED_MIN"] == sc.vehicle.airspeed_min_mps
+        assert load_scenario("default").vehicle.BATT_LOW_VOLT is None
+        c.param_request_read_send(1, 100, b"ROLL_LIMIT_DEG", -1)  # not the payload's
+        assert not [m for m in client.advance(0.3) if m.get_type() == "PARAM_VALUE"]
+    finally:
+        client.close()
+
+
+def test_battery_failsafe_follows_batt_low_volt_and_its_action() -> None:
+    """docs/ardupilot.md row: parameters served by the SITL. BATT_LOW_VOLT above the pack's
+    voltage with BATT_FS_LOW_ACT 1 switches to RTL after BATT_LOW_TIMER; with action 0 it
+    does not."""
+    sc = load_scenario("default")
+    for act, mode in ((1, 11), (0, None)):
+        client = Client(vehicle=replace(sc.vehicle, BATT_LOW_VOLT=20.0, BATT_FS_LOW_ACT=act,
+                                        battery_low_timer_s=2.0))
+        try:
+            client.advance(4.0)
+            assert client.bridge.failsafe is (mode is not None)
+            if mode is not None:
+                assert client.bridge.custom_mode == mode
+        finally:
+            client.close()

@@ -49,4 +49,12 @@ vehicle:
   ROLL_LIMIT_DEG: 45.0        # ArduPlane ROLL_LIMIT_DEG
   STALL_PREVENTION: 1         # ArduPlane STALL_PREVENTION: the load-factor roll limit
   battery_low_cell_v: 3.4     # battery failsafe: loaded volts per cell (0 = off) ...
-  battery_low_timer_s: 10.0   # ... held this long, then RTL (as BATT_FS_LOW_ACT = RTL)
+  battery_low_timer_s: 10.0   # ... held this long (BATT_LOW_TIMER), then BATT_FS_LOW_ACT
+  BATT_LOW_VOLT: null         # pack volts; null: battery_low_cell_v a cell
+  BATT_FS_LOW_ACT: 1          # 1 RTL (what the SITL flies for any action but 0), 0 none
+  # served to the companion with ArduPlane's defaults (sim/params.py), not acted on:
+  BATT_LOW_MAH: 0.0
+  BATT_CRT_VOLT: 0.0
+  BATT_FS_CRT_ACT: 0
+  FS_LONG_ACTN: 0
+  FS_GCS_ENABL: 0
