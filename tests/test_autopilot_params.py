@@ -191,3 +191,34 @@ def test_param_file_errors_name_the_line(text, line, what):
         parse_param_text(text)
     assert e.value.line == line
     assert what in str(e.value)
+
+
+def test_param_reader_retries_on_vehicle_time_and_tells_absent_from_no_answer():
+    """docs/ardupilot.md row: parameter handshake (no answer for a name ArduPilot does not
+    have: absent after the retries; no answer at all: the mission's limits)."""
+    from emplan_mav.core.autopilot_params import ParamReader
+
+    r = ParamReader(("A", "B", "C"), attempts=3, retry_s=1.0)
+    assert r.start(10.0) == ["A", "B", "C"]
+    assert r.on_value("A", 1.0)
+    assert not r.on_value("Z", 1.0)  # not asked for
+    assert r.poll(10.5) == []  # the retry is not due
+    assert r.poll(11.0) == ["B", "C"]
+    assert r.on_value("B", 2.0)
+    assert r.poll(12.0) == ["C"]
+    assert r.poll(13.0) == []  # three attempts spent
+    assert r.done
+    assert r.answered
+    assert r.absent == ("C",)
+    assert r.values == {"A": 1.0, "B": 2.0}
+    silent = ParamReader(("A",), attempts=2, retry_s=1.0)
+    silent.start(0.0)
+    assert silent.poll(1.0) == ["A"]
+    assert silent.poll(2.0) == []
+    assert silent.done
+    assert not silent.answered
+    assert silent.absent == ()
+    full = ParamReader(("A",))
+    full.start(0.0)
+    full.on_value("A", 3.0)
+    assert full.done

@@ -270,7 +270,12 @@ def test_events() -> None:
     assert ack.accepted
     pv = decode1(d, msg("PARAM_VALUE", src=_PAYLOAD, param_id="QOS_LEVEL", param_value=2.0,
                         param_type=9, param_count=1, param_index=0))
-    assert pv == ParamValue(2.0, "QOS_LEVEL", 2.0, 1, 42)
+    assert pv == ParamValue(2.0, "QOS_LEVEL", 2.0, 1, 42, 9, 0, 1)
+    # the answer to a read by name: index -1, 65535 in the uint16 field (docs/ardupilot.md
+    # row: parameter handshake)
+    pv = decode1(d, msg("PARAM_VALUE", param_id="BATT_FS_LOW_ACT", param_value=1.0,
+                        param_type=2, param_count=900, param_index=65535))
+    assert pv == ParamValue(2.0, "BATT_FS_LOW_ACT", 1.0, 1, 1, 2, None, 900)
     mi = decode1(d, msg("MESSAGE_INTERVAL", message_id=33, interval_us=40_000))
     assert isinstance(mi, MessageInterval)
     assert (mi.t_s, mi.msg_id, mi.rate_hz) == (2.0, 33, 25.0)

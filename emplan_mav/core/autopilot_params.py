@@ -312,3 +312,76 @@ def parse_param_text(text: str) -> dict[str, float]:
         seen[name] = n
         out[name] = x
     return out
+
+
+#: the handshake asks each parameter this many times at most ...
+READ_ATTEMPTS = 3
+#: ... this far apart (vehicle seconds)
+READ_RETRY_S = 1.0
+
+
+class ParamReader:
+    """The parameter handshake's bookkeeping, on vehicle time: which names to ask for
+    (PARAM_REQUEST_READ by name) now, which have answered, and when it is over.
+
+    ArduPilot answers a PARAM_REQUEST_READ for a name it does not have with nothing at all
+    (``GCS_MAVLINK::param_io_timer``), so a parameter is *absent* when the autopilot has
+    answered others but never this one after every attempt; when it answered none, the
+    handshake ended with *no answer* (an autopilot without parameters over this link, or
+    one that drops the requests) and the mission's own limits are flown."""
+
+    def __init__(self, names: tuple[str, ...] = HANDSHAKE_PARAMS, *,
+                 attempts: int = READ_ATTEMPTS, retry_s: float = READ_RETRY_S) -> None:
+        self.names = names
+        self.attempts = attempts
+        self.retry_s = retry_s
+        self.values: dict[str, float] = {}
+        self._asked: dict[str, int] = {}
+        self._next_t_s: float | None = None
+        self.started_t_s: float | None = None
+        self.done = False
+
+    def start(self, t_s: float) -> list[str]:
+        """Begin (or begin again): every name is asked for now."""
+        self.values.clear()
+        self._asked = dict.fromkeys(self.names, 1)
+        self.started_t_s = t_s
+        self._next_t_s = t_s + self.retry_s
+        self.done = False
+        return list(self.names)
+
+    def on_value(self, name: str, value: float) -> bool:
+        """A PARAM_VALUE from the autopilot; True when it was one asked for."""
+        if name not in self._asked or self.started_t_s is None:
+            return False
+        self.values[name] = value
+        if len(self.values) == len(self.names):
+            self.done = True
+        return True
+
+    def poll(self, t_s: float) -> list[str]:
+        """The names to ask for again at ``t_s`` (none before the retry is due); once every
+        attempt is spent, the handshake is done."""
+        if self.done or self._next_t_s is None or t_s < self._next_t_s:
+            return []
+        missing = [n for n in self.names if n not in self.values]
+        again = [n for n in missing if self._asked[n] < self.attempts]
+        if not again:
+            self.done = True
+            return []
+        for n in again:
+            self._asked[n] += 1
+        self._next_t_s = t_s + self.retry_s
+        return again
+
+    @property
+    def answered(self) -> bool:
+        """The autopilot answered at least one request."""
+        return bool(self.values)
+
+    @property
+    def absent(self) -> tuple[str, ...]:
+        """Asked for every time and never answered, while others were (see the class)."""
+        if not (self.done and self.answered):
+            return ()
+        return tuple(n for n in self.names if n not in self.values)

@@ -53,6 +53,24 @@ class SmartBatteryRecord:
 
 
 @dataclass(frozen=True, slots=True)
+class ParamValue:
+    """PARAM_VALUE: one parameter of a component (the autopilot's, or a payload node's QoS).
+
+    ``value`` is the number (ArduPilot sends ``cast_to_float`` of the parameter, not its
+    bytes); ``param_type`` the MAV_PARAM_TYPE; ``index`` None for the answer to a read by
+    name (ArduPilot's -1, 65535 on the wire)."""
+
+    t_s: float
+    name: str
+    value: float
+    system_id: int
+    component_id: int
+    param_type: int = 9  # MAV_PARAM_TYPE_REAL32
+    index: int | None = None
+    count: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class NavRecord:
     """GLOBAL_POSITION_INT: position and ground velocity (NED)."""
 

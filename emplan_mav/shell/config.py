@@ -68,6 +68,9 @@ class DaemonConfig:
     checkpoint_period_s: float = 5.0  # vehicle time
     planner_deadline_s: float | None = None  # vehicle time; None: the planning period
     link_timeout_s: float = 2.0  # wall clock
+    #: the take-over is refused when the vehicle is further than this from the mission's
+    #: origin (m); None: no limit
+    takeover_max_distance_m: float | None = 5000.0
     #: mpc: the planner; static / greedy: the evaluation baselines (see core.engine)
     policy: Policy = "mpc"
     run_log: Path | None = None  # CSV of estimates, predictions and decisions, 1 Hz
@@ -161,6 +164,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
     cp = root.get("checkpoint_period_s")
     dl = root.get("planner_deadline_s")
     lt = root.get("link_timeout_s")
+    tmd = root.get("takeover_max_distance_m")
     pol = root.get("policy")
     run_log = root.get("run_log")
     cfg = DaemonConfig(
@@ -177,6 +181,8 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         planner_deadline_s=None if dl is None or dl.is_null() else dl.float_(
             min=0.0, min_open=True, max=3600.0),
         link_timeout_s=2.0 if lt is None else lt.float_(min=0.5, max=60.0),
+        takeover_max_distance_m=5000.0 if tmd is None else None if tmd.is_null()
+        else tmd.float_(min=0.0, min_open=True),
         policy="mpc" if pol is None else cast("Policy", pol.choice(POLICIES)),
         run_log=None if run_log is None or run_log.is_null() else _path(run_log, base),
         source=source,

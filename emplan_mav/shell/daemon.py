@@ -61,6 +61,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from emplan_mav.core.autopilot_params import (
+    ParamReader,
+    Review,
+    Severity,
+    limit_command,
+    review,
+)
 from emplan_mav.core.engine import MAX_PLAN_FAILURES, MissionEngine
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
@@ -84,6 +91,8 @@ from emplan_mav.core.lifecycle import (
     resume_decision,
 )
 from emplan_mav.core.mission import Mission, MissionError
+from emplan_mav.core.mission.derived import great_circle_m
+from emplan_mav.core.mission.model import GeoPoint
 from emplan_mav.core.planner.problem import Plan, PlanningProblem
 from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
@@ -551,6 +560,13 @@ class Daemon:
         self._reboot_unjudged = False
         self.measured_power_w: float | None = None
         self.run_log: RunLog | None = None
+        #: the parameter handshake (docs/ardupilot.md row: parameter handshake)
+        self.params = ParamReader()
+        self.autopilot_review: Review | None = None
+        self._reviewed_mission: Mission | None = None
+        #: why the take-over was refused (cleared when the vehicle leaves GUIDED)
+        self.takeover_refused: str | None = None
+        self._last_nav: NavRecord | None = None
         self._on_record = self._record_handlers()
         self._on_event = self._event_handlers()
 
@@ -1027,6 +1043,7 @@ class Daemon:
 
     def _on_nav(self, item: NavRecord, wall_s: float) -> bool:
         self._nav_wall_s = wall_s
+        self._last_nav = item
         self._events(self.engine.on_nav(item))
         return self.nav_clock.advance(item.t_s)
 
@@ -1071,6 +1088,8 @@ class Daemon:
         return False
 
     def _on_param_value(self, item: ParamValue, _wall_s: float) -> bool:
+        if self._autopilot_param(item):
+            return False
         for r in self.publisher.on_param_value(item):
             self._sink_report(r)
         return False
@@ -1129,6 +1148,7 @@ class Daemon:
             self.request_streams()
         self._request_pack_info()
         if first:
+            self.start_param_handshake()
             log.info("vehicle heartbeat", extra={"mode": plane_mode_name(hb.custom_mode),
                                                  "armed": hb.armed})
             self.notifier.status(f"vehicle {self.vehicle_system_id} in "
@@ -1144,6 +1164,7 @@ class Daemon:
         if prev_mode is not None and prev_mode != hb.custom_mode:
             log.info("vehicle mode", extra={"mode": plane_mode_name(hb.custom_mode),
                                             "previous": plane_mode_name(prev_mode)})
+            self._mode_changed(hb.custom_mode)
         if prev_armed != hb.armed and not first:
             log.info("vehicle armed" if hb.armed else "vehicle disarmed")
 
@@ -1372,6 +1393,9 @@ class Daemon:
             self._guided = False
             return
         e = self.engine
+        if (not self._guided and not e.active and not e.complete and self.armed
+                and not self.takeover_allowed()):
+            return
         if not self._guided:
             self._guided = True
             self._sent_speed = self._sent_alt = None
@@ -1385,6 +1409,7 @@ class Daemon:
         cmd = e.guidance(t_s)
         if cmd is None:
             return
+        cmd = self.autopilot_limited(cmd)
         tgt = self._target()
         if self.cfg.guidance == "roll":
             # stamped with the vehicle time of the position it was computed from (ArduPlane
@@ -1415,6 +1440,145 @@ class Daemon:
                                lambda: self.codec.guided_change_altitude(
                                    tgt, MAV_COMP_ID_AUTOPILOT1, a),
                                f"GUIDED_CHANGE_ALTITUDE {a:.1f}")
+
+    # -------------------------------------------------------------- parameter handshake
+
+    def start_param_handshake(self) -> None:
+        """Ask the autopilot for the parameters that bound what the daemon may do
+        (PARAM_REQUEST_READ by name, each up to READ_ATTEMPTS times READ_RETRY_S apart on
+        vehicle time; docs/ardupilot.md row: parameter handshake)."""
+        self.autopilot_review = None
+        self._reviewed_mission = None
+        for name in self.params.start(self.vehicle_elapsed_s()):
+            self._send_param_read(name)
+        log.info("reading the autopilot's parameters", extra={"names": list(self.params.names)})
+
+    def _send_param_read(self, name: str) -> None:
+        self._send(self.codec.param_request_read(self._target(), MAV_COMP_ID_AUTOPILOT1, name))
+
+    def poll_param_handshake(self) -> None:
+        r = self.params
+        if r.started_t_s is None or r.done:
+            return
+        for name in r.poll(self.vehicle_elapsed_s()):
+            self._send_param_read(name)
+        if r.done:
+            self._params_read()
+
+    def _autopilot_param(self, item: ParamValue) -> bool:
+        """A PARAM_VALUE of the autopilot's that the handshake asked for: True when taken."""
+        if (item.system_id != self.vehicle_system_id
+                or item.component_id != MAV_COMP_ID_AUTOPILOT1 or self.params.done):
+            return False
+        if not self.params.on_value(item.name, item.value):
+            return False
+        if self.params.done:
+            self._params_read()
+        return True
+
+    def _params_read(self) -> None:
+        r = self.params
+        waited = self.vehicle_elapsed_s() - (r.started_t_s or 0.0)
+        if not r.answered:
+            log.warning("the autopilot did not answer the parameter requests: flying the "
+                        "mission's own limits", extra={"attempts": r.attempts,
+                                                       "waited_s": round(waited, 1)})
+            self.statustext(f"autopilot parameters: no answer in {waited:.0f} s; flying "
+                            "the mission's own limits", SEV_WARNING)
+        else:
+            log.info("autopilot parameters read", extra={
+                "values": dict(r.values), "absent": list(r.absent),
+                "waited_s": round(waited, 2)})
+        self.current_review()
+
+    def current_review(self) -> Review | None:
+        """The handshake's findings for the mission flying (again after a swap); each
+        mismatch said once per mission, as a STATUSTEXT and a log line. None until the
+        handshake is over."""
+        if not self.params.done:
+            return None
+        mission = self.engine.mission
+        if self.autopilot_review is not None and self._reviewed_mission is mission:
+            return self.autopilot_review
+        rv = review(mission, self.params.values)
+        self.autopilot_review, self._reviewed_mission = rv, mission
+        for f in rv.findings:
+            log.log(logging.INFO if f.severity is Severity.INFO else logging.WARNING,
+                    "autopilot parameter", extra={
+                        "param": f.param, "severity": f.severity.value, "text": f.message,
+                        "autopilot_value": f.autopilot_value,
+                        "mission_value": f.mission_value})
+        for f in rv.mismatches:
+            self.statustext(f.message, SEV_ERROR if f.severity is Severity.UNSAFE
+                            else SEV_WARNING)
+        return rv
+
+    def autopilot_limited(self, cmd: GuidanceCommand) -> GuidanceCommand:
+        """The roll command (and course mode's lateral acceleration limit) within the
+        autopilot's bank limit where it is stricter than the mission's."""
+        rv = self.current_review()
+        if rv is None or rv.bank_limit_deg >= rv.mission_bank_limit_deg:
+            return cmd
+        return limit_command(cmd, rv.bank_limit_deg)
+
+    def takeover_allowed(self) -> bool:
+        """May the daemon take control now? Not before the handshake is over (at most
+        READ_ATTEMPTS × READ_RETRY_S of vehicle time), not when a parameter makes the plan
+        unsafe, nor when the vehicle is further than ``takeover_max_distance_m`` from the
+        mission's origin. A refusal is said once (status, STATUSTEXT, log) and holds until
+        the vehicle leaves GUIDED; the parameters are then read again."""
+        if self.takeover_refused is not None:
+            return False
+        if self.params.started_t_s is None:  # no heartbeat of the autopilot's came first
+            self.start_param_handshake()
+        self.poll_param_handshake()
+        rv = self.current_review()
+        if rv is None:
+            return False
+        reasons = [f.message for f in rv.unsafe]
+        far = self._too_far()
+        if far is not None:
+            reasons.append(far)
+        if not reasons:
+            return True
+        self.takeover_refused = "; ".join(reasons)
+        log.error("take-over refused", extra={"reasons": reasons})
+        for text in reasons:
+            self.statustext(f"take-over refused: {text}", SEV_ERROR)
+        return False
+
+    def _too_far(self) -> str | None:
+        nav, limit = self._last_nav, self.cfg.takeover_max_distance_m
+        if nav is None or limit is None:
+            return None
+        origin = self.engine.mission.origin
+        d = great_circle_m(GeoPoint(nav.lat_deg, nav.lon_deg), origin)
+        if d <= limit:
+            return None
+        return (f"vehicle at {nav.lat_deg:.5f}, {nav.lon_deg:.5f} is {d / 1000.0:.1f} km from "
+                f"the mission's origin {origin.lat_deg:.5f}, {origin.lon_deg:.5f} (limit "
+                f"{limit / 1000.0:g} km, takeover_max_distance_m)")
+
+    def _mode_changed(self, mode: int) -> None:
+        if self.takeover_refused is not None and mode != PLANE_MODE_GUIDED:
+            log.info("take-over refusal cleared: the vehicle left GUIDED; reading the "
+                     "autopilot's parameters again")
+            self.takeover_refused = None
+            self.start_param_handshake()
+
+    def autopilot_status(self) -> dict[str, Any]:
+        r = self.params
+        rv = self.autopilot_review
+        return {
+            "params": ("not asked" if r.started_t_s is None else "reading" if not r.done
+                       else "read" if r.answered else "no answer"),
+            "absent": list(r.absent),
+            "bank_limit_deg": None if rv is None else rv.bank_limit_deg,
+            "findings": [] if rv is None else [
+                {"param": f.param, "severity": f.severity.value, "text": f.message}
+                for f in rv.mismatches],
+            "takeover_refused": self.takeover_refused,
+        }
 
     # -------------------------------------------------------------- planner
 
@@ -1503,6 +1667,7 @@ class Daemon:
         while True:
             await ticker.tick()
             self.commands.poll()
+            self.poll_param_handshake()
             for r in self.publisher.poll():
                 self._sink_report(r)
 
@@ -1644,6 +1809,7 @@ class Daemon:
                                           "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
                                           "n": len(lat)}
         out["warnings"] = list(self.warnings)
+        out["autopilot"] = self.autopilot_status()
         try:
             s = self.engine.status(t)
             out["engine"] = asdict(s)

@@ -514,6 +514,17 @@ class Codec:
                                  _mav.MAV_CMD_GUIDED_CHANGE_HEADING, _mav.MAV_FRAME_GLOBAL,
                                  p1=float(kind), p2=deg, p3=lateral_accel_mps2)
 
+    def param_request_read(self, target_system: int, target_component: int,
+                           name: str) -> bytes:
+        """PARAM_REQUEST_READ by name (param_index -1). ArduPilot answers with a PARAM_VALUE
+        of index -1, or not at all when it has no parameter of that name
+        (``GCS_MAVLINK::param_io_timer``; docs/ardupilot.md row: parameter handshake)."""
+        raw = name.encode("ascii")
+        if not 1 <= len(raw) <= 16:
+            raise ValueError("parameter name must be 1..16 ASCII characters")
+        return self.encode(self._tx.param_request_read_encode(
+            target_system, target_component, raw, -1))
+
     def param_set(self, target_system: int, target_component: int, name: str,
                   value: float, *, param_type: int = _mav.MAV_PARAM_TYPE_REAL32) -> bytes:
         """PARAM_SET to a component (the payload node); confirm with its PARAM_VALUE."""

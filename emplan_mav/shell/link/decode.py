@@ -30,6 +30,7 @@ from emplan_mav.core.records import (
     HeartbeatRecord,
     LocalPositionRecord,
     NavRecord,
+    ParamValue,
     SmartBatteryRecord,
     WindRecord,
 )
@@ -77,15 +78,6 @@ class CommandAck:
         """DENIED, UNSUPPORTED or FAILED: asking again will not help, where
         TEMPORARILY_REJECTED and CANCELLED say "not now" and may."""
         return self.result in (2, 3, 4)
-
-
-@dataclass(frozen=True, slots=True)
-class ParamValue:
-    t_s: float
-    name: str
-    value: float
-    system_id: int
-    component_id: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,9 +231,12 @@ class Decoder:
         if name == "HEARTBEAT":
             out.append(self._heartbeat(msg))
         elif name == "PARAM_VALUE":
+            index = int(msg.get("param_index"))
             out.append(ParamValue(self.clock.t_s or 0.0, str(msg.get("param_id")),
                                   float(msg.get("param_value")), msg.system_id,
-                                  msg.component_id))
+                                  msg.component_id, int(msg.get("param_type")),
+                                  None if index in (-1, 0xFFFF) else index,
+                                  int(msg.get("param_count"))))
         elif name == "STATUSTEXT":
             out.append(StatusText(self.clock.t_s or 0.0, int(msg.get("severity")),
                                   str(msg.get("text")), msg.system_id, msg.component_id))
