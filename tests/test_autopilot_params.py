@@ -222,3 +222,18 @@ def test_param_reader_retries_on_vehicle_time_and_tells_absent_from_no_answer():
     full.start(0.0)
     full.on_value("A", 3.0)
     assert full.done
+    # an older name is not waited for once its newer one answered; asked again otherwise
+    old = ParamReader(("NEW", "OLD", "X"), fallback_for={"OLD": "NEW"})
+    old.start(0.0)
+    old.on_value("NEW", 1.0)
+    assert not old.done
+    assert old.poll(1.0) == ["X"]
+    old.on_value("X", 1.0)
+    assert old.done
+    assert old.absent == ()
+    older = ParamReader(("NEW", "OLD"), fallback_for={"OLD": "NEW"}, attempts=2)
+    older.start(0.0)
+    older.on_value("OLD", 2.0)
+    assert older.poll(1.0) == ["NEW"]
+    assert older.poll(2.0) == []
+    assert older.absent == ("NEW",)

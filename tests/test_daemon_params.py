@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from emplan_mav.core.autopilot_params import HANDSHAKE_PARAMS, READ_ATTEMPTS, ParamReader
+from emplan_mav.core.autopilot_params import HANDSHAKE_PARAMS, READ_ATTEMPTS
 from emplan_mav.core.records import HeartbeatRecord, NavRecord, ParamValue
 from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.daemon import Daemon
@@ -76,22 +76,34 @@ def test_no_answer_flies_the_missions_own_limits_after_the_retries(tmp_path: Pat
 
 
 def test_absent_parameters_are_not_an_error(tmp_path: Path) -> None:
-    """A newer firmware has no ARSPD_FBW_MIN/MAX, LIM_ROLL_CD, TRIM_ARSPD_CM: no answer for
-    them (ArduPilot's param_io_timer sends none), absent after the retries, and the
-    take-over goes on."""
+    """A firmware without GUIDED_TIMEOUT (before ArduPilot pull request 31032): no answer
+    for it (ArduPilot's param_io_timer sends none), absent after the retries, and the
+    take-over goes on. The older names (ARSPD_FBW_MIN, …) are not waited for: their newer
+    names answered."""
     d = _daemon(tmp_path)
     d.start_param_handshake()
-    _answer(d, NEWER)
+    _answer(d, {k: v for k, v in NEWER.items() if k != "GUIDED_TIMEOUT"})
     _fly(d, 0.0, 6.0)
     st = d.status_dict()["autopilot"]
     assert st["params"] == "read"
-    assert set(st["absent"]) == {"ARSPD_FBW_MIN", "ARSPD_FBW_MAX", "LIM_ROLL_CD",
-                                 "TRIM_ARSPD_CM"}
+    assert st["absent"] == ["GUIDED_TIMEOUT"]
     assert st["takeover_refused"] is None
     assert d.engine.active
-    again = [m for m in _sent(d) if m.name == "PARAM_REQUEST_READ"
-             and m.get("param_id") == "ROLL_LIMIT_DEG"]
-    assert len(again) == 1  # answered the first time: not asked again
+    asked = [m.get("param_id") for m in _sent(d) if m.name == "PARAM_REQUEST_READ"]
+    assert asked.count("GUIDED_TIMEOUT") == READ_ATTEMPTS
+    assert asked.count("ROLL_LIMIT_DEG") == 1  # answered the first time: not asked again
+    assert asked.count("ARSPD_FBW_MIN") == 1
+
+
+def test_a_current_firmware_answering_everything_is_taken_over_at_once(
+        tmp_path: Path) -> None:
+    d = _daemon(tmp_path)
+    d.start_param_handshake()
+    _answer(d, NEWER)
+    assert d.params.done
+    _fly(d, 0.0, 1.0)
+    assert d.engine.active
+    assert d.engine._activated_t_s == 0.0
 
 
 def test_unsafe_low_battery_failsafe_refuses_the_take_over(tmp_path: Path) -> None:
@@ -148,7 +160,6 @@ def test_a_stricter_roll_limit_clamps_the_roll_command(tmp_path: Path) -> None:
     rolls = {}
     for lim in (45.0, 30.0):
         d = _daemon(tmp_path / str(lim))
-        d.params = ParamReader(tuple(NEWER))  # no absent names: no retries to wait for
         d.start_param_handshake()
         _answer(d, {**NEWER, "ROLL_LIMIT_DEG": lim})
         rolls[lim] = _turning(d, 2.0)
@@ -170,7 +181,6 @@ def test_take_over_refused_when_the_vehicle_is_far_from_the_missions_origin(
     """takeover_max_distance_m (default 5 km): a vehicle 6.7 km north of the origin is not
     taken over; the message gives the distance and both positions."""
     d = _daemon(tmp_path)
-    d.params = ParamReader(tuple(NEWER))
     d.start_param_handshake()
     _answer(d, NEWER)
     o = d.mission.origin
@@ -185,7 +195,6 @@ def test_take_over_refused_when_the_vehicle_is_far_from_the_missions_origin(
     assert f"{o.lat_deg:.5f}, {o.lon_deg:.5f}" in refused
     assert not d.engine.active
     far = _daemon(tmp_path / "b", takeover_max_distance_m=10_000.0)
-    far.params = ParamReader(tuple(NEWER))
     far.start_param_handshake()
     _answer(far, NEWER)
     far._dispatch(_hb(0.0, True), 0.0)

@@ -40,6 +40,10 @@ HANDSHAKE_PARAMS: tuple[str, ...] = (
     "BATT_FS_LOW_ACT", "BATT_FS_CRT_ACT", "FS_LONG_ACTN", "FS_GCS_ENABL",
     "ARSPD_FBW_MIN", "ARSPD_FBW_MAX", "LIM_ROLL_CD", "TRIM_ARSPD_CM",
 )
+#: an older firmware's name → the newer one: not waited for once the newer one answered
+FALLBACK_FOR: dict[str, str] = {"ARSPD_FBW_MIN": "AIRSPEED_MIN", "ARSPD_FBW_MAX": "AIRSPEED_MAX",
+                                "LIM_ROLL_CD": "ROLL_LIMIT_DEG",
+                                "TRIM_ARSPD_CM": "AIRSPEED_CRUISE"}
 #: ArduPlane's floor of the load-factor bank limit (``Plane::update_load_factor``)
 STALL_FLOOR_DEG = 25.0
 #: BATT_CAPACITY this far from the mission's pack (fraction) is a warning
@@ -328,11 +332,14 @@ class ParamReader:
     (``GCS_MAVLINK::param_io_timer``), so a parameter is *absent* when the autopilot has
     answered others but never this one after every attempt; when it answered none, the
     handshake ended with *no answer* (an autopilot without parameters over this link, or
-    one that drops the requests) and the mission's own limits are flown."""
+    one that drops the requests) and the mission's own limits are flown. An older name
+    (``fallback_for``) is not waited for once its newer name has answered."""
 
     def __init__(self, names: tuple[str, ...] = HANDSHAKE_PARAMS, *,
-                 attempts: int = READ_ATTEMPTS, retry_s: float = READ_RETRY_S) -> None:
+                 attempts: int = READ_ATTEMPTS, retry_s: float = READ_RETRY_S,
+                 fallback_for: dict[str, str] | None = None) -> None:
         self.names = names
+        self.fallback_for = FALLBACK_FOR if fallback_for is None else fallback_for
         self.attempts = attempts
         self.retry_s = retry_s
         self.values: dict[str, float] = {}
@@ -355,17 +362,21 @@ class ParamReader:
         if name not in self._asked or self.started_t_s is None:
             return False
         self.values[name] = value
-        if len(self.values) == len(self.names):
+        if not self._missing():
             self.done = True
         return True
+
+    def _missing(self) -> list[str]:
+        """The names still waited for."""
+        return [n for n in self.names if n not in self.values
+                and self.fallback_for.get(n) not in self.values]
 
     def poll(self, t_s: float) -> list[str]:
         """The names to ask for again at ``t_s`` (none before the retry is due); once every
         attempt is spent, the handshake is done."""
         if self.done or self._next_t_s is None or t_s < self._next_t_s:
             return []
-        missing = [n for n in self.names if n not in self.values]
-        again = [n for n in missing if self._asked[n] < self.attempts]
+        again = [n for n in self._missing() if self._asked[n] < self.attempts]
         if not again:
             self.done = True
             return []
@@ -384,4 +395,4 @@ class ParamReader:
         """Asked for every time and never answered, while others were (see the class)."""
         if not (self.done and self.answered):
             return ()
-        return tuple(n for n in self.names if n not in self.values)
+        return tuple(self._missing())
