@@ -225,7 +225,7 @@ def _battery_findings(mission: Mission, params: Mapping[str, float]) -> list[Fin
             else:
                 fires = value >= reserve_ocv_v
                 at = (f"the pack's open-circuit voltage at the mission's reserve "
-                      f"{b.reserve_wh:g} Wh ({reserve_ocv_v:.2f} V)")
+                      f"{b.reserve_wh:.1f} Wh ({reserve_ocv_v:.2f} V)")
                 mission_value = reserve_ocv_v
                 unit = "V"
             if not fires:

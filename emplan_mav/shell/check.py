@@ -1,4 +1,12 @@
-"""``emplan-mav check MISSION...``: validate missions and print a short summary."""
+"""``emplan-mav check MISSION...``: validate missions and print a short summary.
+
+With ``--autopilot-params FILE`` (a ground station's ``.param`` file: MAVProxy's
+``NAME VALUE`` or Mission Planner's ``NAME,VALUE``) each valid mission is also checked
+against the autopilot's parameters, as the daemon's handshake checks them in flight
+(``emplan_mav.core.autopilot_params``). Exit status: 2 for an invalid mission or a
+malformed parameter file (its line named), 1 when a mission is unsafe with those
+parameters (the daemon would refuse the take-over), else 0.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +15,10 @@ import json
 import math
 import sys
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
+from emplan_mav.core.autopilot_params import ParamFileError, Severity, parse_param_text, review
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.mission.derived import HOME_ORIGIN_WARN_M, summarize
 from emplan_mav.shell.missionfile import load_mission
@@ -17,6 +27,26 @@ from emplan_mav.shell.missionfile import load_mission
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("missions", nargs="+", metavar="MISSION", help="mission YAML files")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--autopilot-params", metavar="FILE", default=None,
+                        help="check each mission against the autopilot's parameters saved "
+                        "by a ground station (.param: NAME VALUE or NAME,VALUE)")
+
+
+def read_param_file(path: str) -> dict[str, float]:
+    """A ``.param`` file's parameters; ``MissionError`` naming the file (and line)."""
+    try:
+        with Path(path).open("rb") as fh:
+            raw = fh.read(1_000_000)
+    except OSError as exc:
+        raise MissionError(f"cannot read: {exc.strerror or exc}", source=path) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise MissionError("not a UTF-8 text file", source=path) from None
+    try:
+        return parse_param_text(text)
+    except ParamFileError as exc:
+        raise MissionError(exc.reason, source=path, line=exc.line) from None
 
 
 def _describe(mission: Mission) -> dict[str, Any]:
@@ -50,6 +80,16 @@ def _fmt_min(seconds: float) -> str:
 def run(args: argparse.Namespace) -> int:
     results: list[dict[str, Any]] = []
     errors: list[str] = []
+    params: dict[str, float] | None = None
+    if args.autopilot_params is not None:
+        try:
+            params = read_param_file(args.autopilot_params)
+        except MissionError as exc:
+            if args.json:
+                sys.stdout.write(json.dumps({"valid": False, "error": str(exc)}) + "\n")
+            sys.stderr.write(f"error: {exc}\n")
+            return 2
+    unsafe = False
     for path in args.missions:
         try:
             mission = load_mission(path)
@@ -59,6 +99,13 @@ def run(args: argparse.Namespace) -> int:
             continue
         d = _describe(mission)
         d["valid"] = True
+        if params is not None:
+            rv = review(mission, params)
+            unsafe |= bool(rv.unsafe)
+            d["autopilot"] = {"source": args.autopilot_params, "unsafe": bool(rv.unsafe),
+                              "bank_limit_deg": rv.bank_limit_deg,
+                              "findings": [{"param": f.param, "severity": f.severity.value,
+                                            "text": f.message} for f in rv.findings]}
         results.append(d)
     if args.json:
         sys.stdout.write(json.dumps({"valid": not errors, "missions": results}) + "\n")
@@ -116,7 +163,20 @@ def run(args: argparse.Namespace) -> int:
                            f"{_fmt_km(far_m)} from the vehicle's home ({h[0]:.4f}, "
                            f"{h[1]:.4f}, vehicle.home), more than "
                            f"{_fmt_km(HOME_ORIGIN_WARN_M)}{hint}")
+            ap = d.get("autopilot")
+            if ap is not None:
+                out.append(f"  autopilot parameters ({ap['source']}): "
+                           + ("UNSAFE: the daemon would refuse to take control"
+                              if ap["unsafe"] else "no reason to refuse the take-over"))
+                out.extend(f"    {f['severity']}: {f['text']}" for f in ap["findings"]
+                           if f["severity"] != Severity.INFO.value)
+                if (ap["bank_limit_deg"] < limit
+                        and s["tightest_turn_bank_in_wind_deg"] > 0.8 * ap["bank_limit_deg"]):
+                    out.append(f"    warning: the tightest turn needs "
+                               f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half "
+                               f"the airspeed, more than 80 % of the autopilot's "
+                               f"{ap['bank_limit_deg']:.1f}°: guidance will saturate there")
             sys.stdout.write("\n".join(out) + "\n")
     for e in errors:
         sys.stderr.write(f"error: {e}\n")
-    return 2 if errors else 0
+    return 2 if errors else 1 if unsafe else 0
