@@ -21,6 +21,8 @@ state_dir: /var/lib/emplan-mav          # checkpoint, active mission, flights/ h
 control_socket: /run/emplan-mav/control.sock
 tlog: /var/lib/emplan-mav/flight.tlog
 checkpoint_period_s: 5                  # seconds of vehicle time
+# takeover_max_distance_m: 5000        # refuse to take control further than this from the
+#                                      # mission's origin (m); null: no limit
 
 # MAVLink 2 signing: a 32-byte key file readable only by the service user, or a passphrase
 # (SHA-256, as MAVProxy's `signing setup`). Unsigned commands are then ignored.

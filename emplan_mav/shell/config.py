@@ -19,6 +19,7 @@ Example (``systemd/emplan-mav.yaml``)::
     control_socket: /run/emplan-mav/control.sock
     signing: {key_file: /etc/emplan-mav/signing.key, require_signed: true}
     tlog: /var/lib/emplan-mav/flight.tlog
+    takeover_max_distance_m: 5000 # refuse the take-over further from the mission's origin
 """
 
 from __future__ import annotations
