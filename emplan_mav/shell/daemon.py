@@ -33,6 +33,12 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   heartbeat (streaming stops; on recovery: STATUSTEXT, stream rates re-requested, guided
   point re-sent), command and PARAM_SET retries, systemd WATCHDOG.
 * **control**: the Unix control socket (upload, status); SIGHUP reloads the mission file.
+* **parameter handshake** (no task of its own: the first heartbeat starts it, the retries
+  task polls it): the autopilot's parameters that bound what the daemon may do, read by
+  name and checked against the mission (``emplan_mav.core.autopilot_params``); the
+  take-over waits for it and is refused when a finding is unsafe or the vehicle is beyond
+  ``takeover_max_distance_m`` of the mission's origin; a stricter bank limit clamps the
+  roll command.
 
 Vehicle time: periodic tasks wait on a :class:`VehicleTimer` advanced by the decoded
 ``time_boot_ms`` and act once vehicle time has passed their next deadline, so the daemon
