@@ -237,3 +237,11 @@ def test_param_reader_retries_on_vehicle_time_and_tells_absent_from_no_answer():
     assert older.poll(1.0) == ["NEW"]
     assert older.poll(2.0) == []
     assert older.absent == ("NEW",)
+
+
+def test_a_very_short_guided_timeout_is_a_warning():
+    r = review(MISSION, {**DEFAULTS, "GUIDED_TIMEOUT": 0.2})
+    (f,) = by_param(r, "GUIDED_TIMEOUT")
+    assert f.severity is Severity.WARNING
+    assert "0.2 s" in f.message
+    assert by_param(review(MISSION, {**DEFAULTS, "GUIDED_TIMEOUT": 3.0}), "GUIDED_TIMEOUT") == []

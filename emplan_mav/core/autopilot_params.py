@@ -244,8 +244,19 @@ def _battery_findings(mission: Mission, params: Mapping[str, float]) -> list[Fin
     return out
 
 
+#: a GUIDED_TIMEOUT shorter than this drops the forced roll on one late setpoint (s)
+GUIDED_TIMEOUT_WARN_S = 0.5
+
+
 def _failsafe_findings(params: Mapping[str, float]) -> list[Finding]:
     out: list[Finding] = []
+    gt = params.get("GUIDED_TIMEOUT")
+    if gt is not None and gt < GUIDED_TIMEOUT_WARN_S:
+        out.append(Finding(Severity.WARNING, "GUIDED_TIMEOUT",
+                           f"GUIDED_TIMEOUT {gt:g} s: a roll setpoint later than that (the "
+                           f"daemon sends them at 25 Hz) hands the roll back to the "
+                           f"autopilot's loiter; {GUIDED_TIMEOUT_WARN_S:g} s or more is "
+                           "advised", gt))
     gcs = params.get("FS_GCS_ENABL")
     if gcs is not None and gcs == 0:
         out.append(Finding(Severity.WARNING, "FS_GCS_ENABL",
