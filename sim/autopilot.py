@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass, replace
 from enum import IntEnum
 
-G_MPS2 = 9.80665
+from emplan_mav.core.maths import G_MPS2
 
 
 class PlaneMode(IntEnum):

@@ -18,8 +18,8 @@ from emplan_mav.core.evaluation import score, variable_weights
 from emplan_mav.core.events import MissionComplete, StageChanged, StageCut
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
+from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission import Mission, parse_mission
-from emplan_mav.core.mission.derived import G_MPS2
 from emplan_mav.core.policies import Policy
 from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
 

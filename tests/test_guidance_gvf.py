@@ -13,7 +13,6 @@ from hypothesis import strategies as st
 
 from emplan_mav.bench.guidance import reference_step_numpy
 from emplan_mav.core.guidance.gvf import (
-    G_MPS2,
     GuidanceGains,
     GuidanceStatus,
     Setpoint,
@@ -30,6 +29,7 @@ from emplan_mav.core.guidance.kinematic import (
     simulate,
 )
 from emplan_mav.core.guidance.paths import Circle, Direction, Ellipse, Line, Tee
+from emplan_mav.core.maths import G_MPS2
 
 AIRSPEED = 16.0
 GAINS = GuidanceGains(k_e=0.03, k_d=1.5)

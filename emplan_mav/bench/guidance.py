@@ -20,12 +20,9 @@ import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
 from emplan_mav.core.guidance.frames import LocalFrame
-from emplan_mav.core.guidance.gvf import (
-    G_MPS2,
-    GuidanceGains,
-    guidance_step,
-)
+from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step
 from emplan_mav.core.guidance.paths import Ellipse, Tee
+from emplan_mav.core.maths import G_MPS2
 
 _E = np.array([[0.0, 1.0], [-1.0, 0.0]])
 

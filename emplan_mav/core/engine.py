@@ -66,7 +66,6 @@ from emplan_mav.core.planner.problem import (
     Plan,
     PlanningProblem,
     PlanStatus,
-    z_for_confidence,
 )
 from emplan_mav.core.planning import (
     AdoptedPlan,
@@ -192,7 +191,6 @@ class MissionEngine:
                 self._tee_now[f"{p.name}.{t.name}"] = t.nominal
         self._tee_target = dict(self._tee_now)
         self._apply_fixed(mission.stages[0])
-        self._z_alpha = z_for_confidence(mission.planner.confidence)
 
     @property
     def _plan(self) -> Plan | None:

@@ -21,7 +21,7 @@ import numpy as np
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
-from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.maths import G_MPS2, z_for_confidence
 from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -30,7 +30,6 @@ from emplan_mav.core.planner.problem import (
     PlanStatus,
     QosVariables,
     TeeVariables,
-    z_for_confidence,
 )
 
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least

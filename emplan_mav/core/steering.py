@@ -15,7 +15,7 @@ from emplan_mav.core.events import GuidanceCommand, GuidedPoint
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
 from emplan_mav.core.guidance.paths import Tee
-from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission.model import Mission, PathKind, PathSpec, StageSpec
 
 

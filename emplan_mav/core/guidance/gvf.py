@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.maths import G_MPS2
 
-G_MPS2 = 9.80665
 MIN_GROUNDSPEED_MPS = 1.0
 """Below this the ground track is undefined; the heading stands in for it (if known)."""
 MIN_COS_CRAB = 0.2

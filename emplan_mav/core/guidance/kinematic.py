@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-G_MPS2 = 9.80665
+from emplan_mav.core.maths import G_MPS2
 
 
 @dataclass(frozen=True, slots=True)

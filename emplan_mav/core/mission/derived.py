@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.maths import G_MPS2, z_for_confidence
 from emplan_mav.core.mission.model import (
     EndKind,
     GeoPoint,
@@ -20,9 +21,7 @@ from emplan_mav.core.mission.model import (
     PathSpec,
     StageSpec,
 )
-from emplan_mav.core.planner.problem import z_for_confidence
 
-G_MPS2 = 9.80665
 #: rough whole-aircraft figures for a first flight-power guess when the mission has no
 #: initial bias: lift-to-drag ratio and electrical-to-propulsive efficiency of a small
 #: electric fixed-wing in cruise.

@@ -42,7 +42,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from scipy.stats import norm
+
+# re-exported for the planner's callers: it lives in core/maths.py
+from emplan_mav.core.maths import z_for_confidence as z_for_confidence  # noqa: PLC0414
 
 FloatArray = np.ndarray
 
@@ -77,13 +79,6 @@ class PlanStatus(enum.Enum):
     """Time limit or numerical failure: the previous plan shifted by one step."""
     FAILED_MIN_PLAN = "failed_min_plan"
     """Time limit or numerical failure and no previous plan: a minimum-energy plan."""
-
-
-def z_for_confidence(alpha: float) -> float:
-    """``z_alpha = Phi^-1(alpha)`` for a one-sided confidence level ``alpha`` in (0, 1)."""
-    if not 0.0 < alpha < 1.0:
-        raise ValueError(f"confidence level must be in (0, 1), got {alpha}")
-    return float(norm.ppf(alpha))
 
 
 def _frozen(a: object, shape: tuple[int, ...], name: str) -> FloatArray:
