@@ -273,6 +273,27 @@ def test_climb_is_charged_ahead() -> None:
     assert prob.flight_energy_j[0] == pytest.approx(base + climb, rel=0.05)
 
 
+def test_a_plan_adopted_after_a_stage_change_keeps_its_requests_tee_columns() -> None:
+    """A plan's TEE columns are the tunables of the request it was solved for. The stage
+    can change while the plan is solved (the daemon solves in a worker thread): the survey's
+    request has the survey's a_m and b_m, the landing's path has none. Until this test, the
+    engine named the columns after the stages flown when the plan came back (none here), so
+    the plan's a_m and b_m were dropped, and misnamed when a later path had tunables."""
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    e = _engine_at(m, 80.0)
+    request = e.plan_request(0.0)
+    assert request.tee_names == ("survey.a_m", "survey.b_m")
+    plan = e.solve(request.problem)
+    lat, lon, alt = e.frame.to_geodetic(np.array([0.0, 0.0, -80.0]))
+    events = e.on_nav(NavRecord(301.0, lat, lon, alt, 80.0, 16.0, 0.0, 0.0))
+    assert [type(ev) for ev in events] == [StageChanged]
+    assert e.stage.name == "landing"
+    e.apply_plan(301.0, request, plan)
+    saved = e.checkpoint()["plan"]
+    assert saved["tee_names"] == ["survey.a_m", "survey.b_m"]
+    assert np.asarray(saved["tee"]).shape[1] == 2
+
+
 def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
     """The landing (a line from 80 m down to 40 m) is credited the m·g·Δh its descent
     supplies, and timed at airspeed minus wind speed whatever the wind's direction: the

@@ -567,7 +567,7 @@ class MissionEngine:
         self._plan_failures = 0
         # the request's times, shifted by any clock restart since it was built
         self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
-                                    request.edges_s, self._current_tee_names())
+                                    request.edges_s, request.tee_names)
         if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
             events.append(PlanInfeasible(t_s, plan_.shortfall_j))
             events += self._reserve_guard(t_s, request, plan_)
@@ -606,15 +606,6 @@ class MissionEngine:
         self._cut_requested = True
         self.stages_cut += 1
         return [StageCut(t_s, self.stage.name, short_j)]
-
-    def _current_tee_names(self) -> tuple[str, ...]:
-        names: list[str] = []
-        for st in self.mission.stages[self.stage_index:]:
-            for t in self.mission.paths[st.path].tunables:
-                name = f"{st.path}.{t.name}"
-                if name not in names:
-                    names.append(name)
-        return tuple(names)
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
