@@ -71,3 +71,13 @@ def build_tee(path: PathSpec) -> Tee:
         return Circle(path.centre.north_m, path.centre.east_m, path.radius_m, direction)
     return Line(path.centre.north_m, path.centre.east_m, math.radians(path.rotation_deg),
                 path.length_m)
+
+
+def default_qos(mission: Mission) -> dict[str, float]:
+    """Every QoS at its default, by dotted name (``node.qos``)."""
+    return {f"{n.name}.{q.name}": q.default for n in mission.payload.nodes for q in n.qos}
+
+
+def nominal_tunables(mission: Mission) -> dict[str, float]:
+    """Every path's tunables at their nominal values, by dotted name (``path.tunable``)."""
+    return {f"{p.name}.{t.name}": t.nominal for p in mission.paths.values() for t in p.tunables}

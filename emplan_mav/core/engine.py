@@ -25,7 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from emplan_mav.core.assembly import battery_params, build_tee, estimator_params
+from emplan_mav.core.assembly import (
+    battery_params,
+    build_tee,
+    default_qos,
+    estimator_params,
+    nominal_tunables,
+)
 from emplan_mav.core.energy.battery import (
     BatteryEstimator,
     BatteryState,
@@ -42,7 +48,6 @@ from emplan_mav.core.events import (
     MissionComplete,
     MissionStarted,
     MissionSwapped,
-    PackReported,
     PlanFallback,
     PlanInfeasible,
     StageChanged,
@@ -50,17 +55,15 @@ from emplan_mav.core.events import (
 )
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.paths import Tee
-from emplan_mav.core.horizon import remaining_stage_times_s, tee_params
-from emplan_mav.core.mission.derived import power_table, qos_vector
+from emplan_mav.core.horizon import remaining_stage_times_s, stage_done, tee_params
+from emplan_mav.core.mission.derived import power_table, qos_corner, qos_vector
 from emplan_mav.core.mission.model import (
-    LINE_PASS_WIDTH_M,
-    EndKind,
     Mission,
-    PathKind,
     PathSpec,
     PlannerMode,
     StageSpec,
 )
+from emplan_mav.core.pack_report import PackReports
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -71,6 +74,7 @@ from emplan_mav.core.planning import (
     AdoptedPlan,
     PlanInputs,
     PlanRequest,
+    ReserveGuard,
     altitude_m,
     build_request,
     stage_shortfall_j,
@@ -92,7 +96,13 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
-from emplan_mav.core.steering import guidance_command, guided_point, slewed_tunables
+from emplan_mav.core.steering import (
+    guidance_command,
+    guided_point,
+    pattern_period_s,
+    slewed_tunables,
+)
+from emplan_mav.core.usable import GapDraw, UsableBounds, usable_bounds
 
 
 @dataclass(slots=True)
@@ -104,28 +114,12 @@ class _Nav:
 
 
 
-#: a smart battery's full-charge capacity further than this many of the label's σ
-#: (``capacity_std_fraction``) from the label is not believed: another pack's gauge, or a
-#: figure the gauge has not learnt
-SMART_CAPACITY_SIGMAS = 4.0
 #: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
 MAX_PLAN_FAILURES = 3
-#: consecutive plans that must find the shortfall before the reserve guard ends a stage
-GUARD_CONFIRMATIONS = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
 PERIOD_CHANGE = 0.03
-
-
-@dataclass(slots=True)
-class _GapDraw:
-    """Energy taken off the last battery sample's usable energy, up to ``t_s``."""
-
-    battery_t_s: float
-    t_s: float
-    drawn_j: float = 0.0
-    std_j: float = 0.0
 
 
 class MissionEngine:
@@ -144,12 +138,12 @@ class MissionEngine:
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery))
         self._battery_state: BatteryState | None = None
-        self._gap: _GapDraw | None = None  # energy taken off since the last battery sample
+        self._gap: GapDraw | None = None  # energy taken off since the last battery sample
         self.battery_records_empty = 0
         self.frozen_gate = FrozenReadingGate()
         self.stages_cut = 0
         self._cut_requested = False
-        self._guard_strikes = 0
+        self._guard = ReserveGuard()
         self._activated_t_s = 0.0
         self.active = False
         self.complete = False
@@ -168,8 +162,7 @@ class MissionEngine:
         self._pending: Mission | None = None
         self._pending_now = False
         self._guidance_t_s: float | None = None
-        self._laps_done = 0.0
-        self._pack_outcome: tuple[float | None, bool, str] | None = None
+        self._pack_reports = PackReports()
 
     # -- mission and its derived pieces ---------------------------------------------------
     def _set_mission(self, mission: Mission) -> None:
@@ -182,13 +175,9 @@ class MissionEngine:
         #: battery sample, it changes only with the plan
         self._compute_power: tuple[ComputePowerTable, bytes, float] | None = None
         self.qos_names: tuple[str, ...] = mission.payload.qos_names()
-        self._qos: dict[str, float] = {
-            f"{n.name}.{q.name}": q.default for n in mission.payload.nodes for q in n.qos}
+        self._qos: dict[str, float] = default_qos(mission)
         # current (slewed) and target values of every tunable, by dotted name
-        self._tee_now: dict[str, float] = {}
-        for p in mission.paths.values():
-            for t in p.tunables:
-                self._tee_now[f"{p.name}.{t.name}"] = t.nominal
+        self._tee_now: dict[str, float] = nominal_tunables(mission)
         self._tee_target = dict(self._tee_now)
         self._apply_fixed(mission.stages[0])
 
@@ -241,42 +230,12 @@ class MissionEngine:
         self._battery_state = self.battery.update(rec)
 
     def on_smart_battery(self, rec: SmartBatteryRecord) -> list[Event]:
-        """A smart battery's report of itself: its full-charge capacity, if the mission
-        trusts the gauge (``battery.smart_battery``) and the figure fits the mission's pack,
-        is fused once into the battery filter as a measurement of the capacity factor."""
+        """A smart battery's report of itself (:mod:`emplan_mav.core.pack_report`)."""
         self._tick(rec.t_s)
-        last = self._pack_outcome
-        full = rec.capacity_full_mah
-        if last is not None and last[1] and full == last[0]:
-            return []  # the gauge repeats the report already used: no news
-        spec = self.mission.battery
-        std = spec.smart_capacity_std_fraction
-        factor = None if full is None else full / spec.capacity_mah
-        reason = ""
-        if std is None:
-            reason = "the mission declares no smart battery"
-        elif rec.battery_id != 0:
-            reason = f"battery {rec.battery_id}, not the first"
-        elif rec.cells_in_series is not None and rec.cells_in_series != spec.cell_count:
-            reason = (f"{rec.cells_in_series} cells in series, the mission's pack has "
-                      f"{spec.cell_count}")
-        elif factor is None:
-            reason = "no full-charge capacity"
-        elif (abs(factor - 1.0) > SMART_CAPACITY_SIGMAS * spec.capacity_std_fraction
-              or not 0.5 <= factor <= 1.5):
-            reason = (f"{full:.0f} mAh is beyond {SMART_CAPACITY_SIGMAS:g} σ of the "
-                      f"label's {spec.capacity_mah:.0f} mAh")
-        elif not self.battery.measure_capacity(factor, std):
-            reason = "a report of this pack was already used this flight"
-        else:
-            state = self.battery.state()
-            if state is not None:
-                self._battery_state = state
-        outcome = (full, not reason, reason)
-        if outcome == last:
-            return []  # the same outcome again
-        self._pack_outcome = outcome
-        return [PackReported(rec.t_s, full, factor, not reason, reason)]
+        event = self._pack_reports.judge(rec, self.mission.battery, self.battery)
+        if event is not None and event.used:  # fused: the filter's state has moved
+            self._battery_state = self.battery.state() or self._battery_state
+        return [] if event is None else [event]
 
     def on_nav(self, rec: NavRecord) -> list[Event]:
         self._tick(rec.t_s)
@@ -307,8 +266,7 @@ class MissionEngine:
 
     def _rebase(self, delta_s: float) -> None:
         """The vehicle clock restarted (autopilot reboot): shift every time the engine keeps
-        by ``delta_s`` so stage timing and the planning schedule continue where they were.
-        The estimator re-bases itself (it treats the restart as a gap)."""
+        by ``delta_s`` (the estimator re-bases itself: it treats the restart as a gap)."""
         self.stage_start_t_s += delta_s
         self._next_plan_t_s += delta_s
         self._activated_t_s += delta_s
@@ -372,7 +330,10 @@ class MissionEngine:
             events += self._swap(t_s)
         if not self.active or self.complete:
             return events
-        if self._stage_done(t_s) or self._cut_requested:
+        if self._cut_requested or stage_done(
+                self.stage, self._path(), elapsed_s=t_s - self.stage_start_t_s,
+                lap_period_s=self.estimator.params.period_s,
+                pos_ne_m=None if self._nav is None else self._nav.pos_ne_m):
             self._cut_requested = False
             previous = self.stage.name
             if self._pending is not None:
@@ -391,45 +352,13 @@ class MissionEngine:
                 self._update_period(t_s)
         return events
 
-    def _stage_done(self, t_s: float) -> bool:
-        end = self.stage.end
-        elapsed = t_s - self.stage_start_t_s
-        if end.kind is EndKind.DURATION:
-            return elapsed >= end.duration_s
-        if end.kind is EndKind.LAPS:
-            return elapsed >= end.laps * self.estimator.params.period_s
-        if self._nav is None or end.point is None:
-            return False
-        dn = float(self._nav.pos_ne_m[0]) - end.point.north_m
-        de = float(self._nav.pos_ne_m[1]) - end.point.east_m
-        if math.hypot(dn, de) <= end.radius_m:
-            return True
-        path = self._path()
-        if path.kind is PathKind.LINE:
-            # passed the point along the line (a wide miss still ends the transit)
-            c = math.radians(path.rotation_deg)
-            along = dn * math.cos(c) + de * math.sin(c)
-            across = -dn * math.sin(c) + de * math.cos(c)
-            return along >= 0.0 and abs(across) <= LINE_PASS_WIDTH_M
-        return False
-
-    def _airspeed(self) -> float:
-        return self.mission.vehicle.airspeed_mps
-
     def _update_period(self, t_s: float) -> None:
         """Period of the flown pattern: one lap at cruise airspeed in the current wind."""
         path = self._path()
-        if path.kind is PathKind.LINE:
-            return  # a transit has no period: keep the last one
-        tee = self.tees[path.name]
-        try:
-            period = tee.lap_period_s(self._tee_params(path), self._airspeed(), self._wind_ne_mps)
-        except ValueError:
-            return
-        if not math.isfinite(period) or period <= 0:
-            return
+        period = pattern_period_s(path, self.tees[path.name], self._tee_params(path),
+                                  self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
         now = self.estimator.params.period_s
-        if abs(period - now) > PERIOD_CHANGE * now:
+        if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
 
     # -- planning ---------------------------------------------------------------------------
@@ -470,8 +399,8 @@ class MissionEngine:
 
     def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
         """(stage, remaining duration) for the current and every later stage."""
-        pos = (0.0, 0.0) if self._nav is None else (float(self._nav.pos_ne_m[0]),
-                                                      float(self._nav.pos_ne_m[1]))
+        n = self._nav
+        pos = (0.0, 0.0) if n is None else (float(n.pos_ne_m[0]), float(n.pos_ne_m[1]))
         return remaining_stage_times_s(
             self.mission, self.tees, stage_index=self.stage_index,
             elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
@@ -499,43 +428,12 @@ class MissionEngine:
         """``plan_request(t_s).problem``."""
         return self.plan_request(t_s).problem
 
-    def _usable_bounds(self, t_s: float
-                       ) -> tuple[tuple[float, float], tuple[float, float] | None]:
-        """(mean, std) of the usable energy at ``t_s``, and the same if the pack is at the
-        mission's capacity floor (None without a floor, or while the learnt capacity is
-        below it).
-
-        The battery estimate is as of its last sample; the energy drawn since (a telemetry
-        dropout, or simply the sample's age) is taken off at the estimated power, and its
-        uncertainty added, so a silent sensor can only make the plan more conservative.
-        The draw is accumulated slice by slice, each slice at the model as it is when the
-        slice is taken off: a model that changes within the gap (its noise learned, a
-        regime change) changes the rate from then on, never the energy already taken off,
-        so the usable energy never rises while the monitor is silent.
-        """
-        b = self._battery_state
-        if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
-            bp = self.battery.params
-            return (bp.capacity_j, bp.capacity_std_frac * bp.capacity_j), None
-        gap = self._gap
-        if gap is None or gap.battery_t_s != b.t_s:
-            gap = self._gap = _GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
-        if t_s > gap.t_s:
-            cum_j, std_j = self.estimator.estimate(b.t_s).predict_cumulative(
-                np.array([gap.t_s - b.t_s, t_s - b.t_s]))
-            gap.drawn_j += (max(float(cum_j[1] - cum_j[0]), 0.0)
-                            + self.compute_power_w() * (t_s - gap.t_s))
-            gap.std_j = max(gap.std_j, float(std_j[1]))
-            gap.t_s = t_s
-        usable = (max(b.usable_energy_j - gap.drawn_j, 0.0),
-                  math.hypot(b.usable_std_j, gap.std_j))
-        if not math.isfinite(b.usable_floor_j):
-            return usable, None
-        return usable, (max(b.usable_floor_j - gap.drawn_j, 0.0),
-                        math.hypot(b.usable_floor_std_j, gap.std_j))
-
-    def _usable_j(self, t_s: float) -> float:
-        return self._usable_bounds(t_s)[0][0]
+    def _usable_bounds(self, t_s: float) -> UsableBounds:
+        """The usable energy at ``t_s`` and at the capacity floor (:mod:`.usable`)."""
+        bounds, self._gap = usable_bounds(self._battery_state, self.battery.params, self._gap,
+                                          self.estimator, compute_power_w=self.compute_power_w(),
+                                          t_s=t_s)
+        return bounds
 
     def solve(self, problem: PlanningProblem) -> Plan:
         """Pure but for the engine's own :attr:`plan_cache`; safe to run in a worker thread
@@ -552,8 +450,7 @@ class MissionEngine:
         else:
             self._adopted = None
             reason = "repeated planner failure: minimum-energy QoS"
-            for name in self.qos_names:
-                self._qos[name] = self.mission.bound(self.stage, name).min
+            self._qos.update(qos_corner(self.mission, self.stage, "min"))
         return [PlanFallback(t_s, self._plan_failures, reason)]
 
     def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
@@ -577,7 +474,7 @@ class MissionEngine:
             # (the landing) still fit the budget; then go on with the reserve intact.
             events += self._reserve_guard(t_s, request, plan_)
         else:
-            self._guard_strikes = 0
+            self._guard.strikes = 0
             if plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
                 events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
         self._follow_plan(t_s)
@@ -595,37 +492,24 @@ class MissionEngine:
                 or len(request.stage_of) != plan_.n_steps):
             return []
         short_j = stage_shortfall_j(request, plan_, self.stage)
-        if short_j is None:
-            self._guard_strikes = 0
+        if not self._guard.confirmed(short_j) or short_j is None:
             return []
-        # a shortfall must persist over several plans before the stage is given up
-        self._guard_strikes += 1
-        if self._guard_strikes < GUARD_CONFIRMATIONS:
-            return []
-        self._guard_strikes = 0
         self._cut_requested = True
         self.stages_cut += 1
         return [StageCut(t_s, self.stage.name, short_j)]
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
-        adopted = self._adopted
-        if adopted is None or not self.rule.follows_plan:
+        if self._adopted is None or not self.rule.follows_plan:
             return
-        p = adopted.plan
-        k = adopted.step_at(t_s)
-        for j, name in enumerate(self.qos_names):
-            b = self.mission.bound(self.stage, name)
-            self._qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
-        for j, name in enumerate(adopted.tee_names):
-            if j < p.tee.shape[1]:
-                self._tee_target[name] = float(p.tee[k, j])
+        qos, tee = self._adopted.targets_at(t_s, self.mission, self.stage)
+        self._qos.update(qos)
+        self._tee_target.update(tee)
 
     # -- decisions out ----------------------------------------------------------------------
     def guidance(self, t_s: float) -> GuidanceCommand | None:
-        """The guidance command now (:mod:`emplan_mav.core.steering`), the flown path's
-        tunables first slewed towards the plan's targets; None before a position or a
-        start."""
+        """The guidance command now (:mod:`.steering`), the flown path's tunables first
+        slewed towards the plan's targets; None before a position or a start."""
         if self._nav is None or not self.active:
             return None
         self._follow_plan(t_s)
@@ -650,8 +534,7 @@ class MissionEngine:
     def predict_energy_j(self, t_s: float, horizons_s: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
         """(mean, std) of the battery energy over [t_s, t_s + h] at the QoS in use, for each
-        h of ``horizons_s`` (1-D, increasing): the estimator's flight-energy prediction plus
-        g(QoS)·h, from one estimate."""
+        h of ``horizons_s`` (1-D, increasing): the flight's prediction plus g(QoS)·h."""
         h = np.asarray(horizons_s, dtype=np.float64)
         mean, std = self.estimator.estimate(max(t_s, self._last_t_s)).predict_cumulative(h)
         return mean + self.compute_power_w() * h, std

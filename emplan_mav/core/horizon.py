@@ -12,7 +12,14 @@ from collections.abc import Mapping
 import numpy as np
 
 from emplan_mav.core.guidance.paths import Tee
-from emplan_mav.core.mission.model import EndKind, Mission, PathKind, StageSpec
+from emplan_mav.core.mission.model import (
+    LINE_PASS_WIDTH_M,
+    EndKind,
+    Mission,
+    PathKind,
+    PathSpec,
+    StageSpec,
+)
 
 #: horizon cap (steps) so one solve stays within the companion board's budget
 MAX_STEPS = 480
@@ -98,3 +105,27 @@ def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, to
     if not lengths:  # nothing left to fly: one short step in the current stage
         lengths, owner = [1.0], [stages[0][0]]
     return np.array(lengths[:MAX_STEPS]), owner[:MAX_STEPS]
+
+
+def stage_done(stage: StageSpec, path: PathSpec, *, elapsed_s: float, lap_period_s: float,
+               pos_ne_m: np.ndarray | None) -> bool:
+    """Whether ``stage`` (flown on ``path`` for ``elapsed_s``, laps of ``lap_period_s``, the
+    vehicle at ``pos_ne_m``, None before a position) has ended."""
+    end = stage.end
+    if end.kind is EndKind.DURATION:
+        return elapsed_s >= end.duration_s
+    if end.kind is EndKind.LAPS:
+        return elapsed_s >= end.laps * lap_period_s
+    if pos_ne_m is None or end.point is None:
+        return False
+    dn = float(pos_ne_m[0]) - end.point.north_m
+    de = float(pos_ne_m[1]) - end.point.east_m
+    if math.hypot(dn, de) <= end.radius_m:
+        return True
+    if path.kind is PathKind.LINE:
+        # passed the point along the line (a wide miss still ends the transit)
+        c = math.radians(path.rotation_deg)
+        along = dn * math.cos(c) + de * math.sin(c)
+        across = -dn * math.sin(c) + de * math.cos(c)
+        return along >= 0.0 and abs(across) <= LINE_PASS_WIDTH_M
+    return False

@@ -32,6 +32,8 @@ from emplan_mav.core.planner.problem import (
     TeeVariables,
 )
 
+#: consecutive plans that must find the shortfall before the reserve guard ends a stage
+GUARD_CONFIRMATIONS = 3
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
 #: they save)
 CLIMB_EFFICIENCY = 0.45
@@ -95,6 +97,20 @@ class AdoptedPlan:
         """The plan's step that covers ``t_s`` (its last beyond the horizon)."""
         return min(int(np.searchsorted(self.edges_s, t_s - self.t0_s, side="right")),
                    self.plan.n_steps - 1)
+
+    def targets_at(self, t_s: float, mission: Mission, stage: StageSpec
+                   ) -> tuple[dict[str, float], dict[str, float]]:
+        """The QoS (clipped to ``stage``'s bounds, in ``mission``'s order) and the tunable
+        targets of the step that covers ``t_s``."""
+        p = self.plan
+        k = self.step_at(t_s)
+        qos: dict[str, float] = {}
+        for j, name in enumerate(mission.payload.qos_names()):
+            b = mission.bound(stage, name)
+            qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
+        tee = {name: float(p.tee[k, j]) for j, name in enumerate(self.tee_names)
+               if j < p.tee.shape[1]}
+        return qos, tee
 
     def shifted(self, delta_s: float) -> AdoptedPlan:
         return dataclasses.replace(self, t0_s=self.t0_s + delta_s)
@@ -289,3 +305,24 @@ def stage_shortfall_j(request: PlanRequest, plan: Plan, current: StageSpec) -> f
     if later[0] or need <= budget:
         return None
     return need - budget
+
+
+@dataclass(slots=True)
+class ReserveGuard:
+    """The reserve guard's count of plans in a row that found the stage short
+    (:func:`stage_shortfall_j`): a shortfall must persist over ``GUARD_CONFIRMATIONS``
+    plans before the stage is given up."""
+
+    strikes: int = 0
+
+    def confirmed(self, short_j: float | None) -> bool:
+        """Count one plan's shortfall (None: it fits, the count starts again); True when
+        the stage must end now."""
+        if short_j is None:
+            self.strikes = 0
+            return False
+        self.strikes += 1
+        if self.strikes < GUARD_CONFIRMATIONS:
+            return False
+        self.strikes = 0
+        return True

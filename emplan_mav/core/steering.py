@@ -70,3 +70,18 @@ def guided_point(frame: LocalFrame, stage: StageSpec, path: PathSpec, params: np
         radius = float(np.min(params)) if params.size else 60.0
     lat, lon, _ = frame.to_geodetic(np.array([n, e, -altitude_m]))
     return GuidedPoint(lat, lon, altitude_m, radius, path.direction == "cw")
+
+
+def pattern_period_s(path: PathSpec, tee: Tee, params: np.ndarray, airspeed_mps: float,
+                     wind_ne_mps: np.ndarray) -> float | None:
+    """The period of the flown pattern: one lap of ``tee`` (``path`` at ``params``) at
+    ``airspeed_mps`` in the wind; None for a transit (no period) or no lap to fly."""
+    if path.kind is PathKind.LINE:
+        return None
+    try:
+        period = tee.lap_period_s(params, airspeed_mps, wind_ne_mps)
+    except ValueError:
+        return None
+    if not math.isfinite(period) or period <= 0:
+        return None
+    return period
