@@ -1,9 +1,9 @@
 """The daemon's configuration file (YAML), parsed as strictly as missions.
 
-Every value is read through the mission parser's :class:`_Node`, so every error names the
-file, line, column and field (``MissionError``), unknown keys are errors, and only plain
-YAML values, lists and mappings are accepted. Command-line flags override the file (see
-:func:`add_override_arguments` / :func:`apply_overrides`).
+Every value is read through :class:`emplan_mav.core.strict_yaml.Node`, as a mission's
+is, so every error names the file, line, column and field (``MissionError``), unknown keys
+are errors, and only plain YAML values, lists and mappings are accepted. Command-line
+flags override the file (see :func:`add_override_arguments` / :func:`apply_overrides`).
 
 Example (``systemd/emplan-mav.yaml``)::
 
@@ -31,8 +31,9 @@ from typing import Any, cast
 
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.mission.model import PublishSpec
-from emplan_mav.core.mission.parse import _Node, _publish, compose_yaml
+from emplan_mav.core.mission.parse import publish_spec
 from emplan_mav.core.policies import POLICIES, Policy
+from emplan_mav.core.strict_yaml import Node, compose
 from emplan_mav.shell.link.codec import load_key_file
 from emplan_mav.shell.link.transport import LinkError, parse_url
 
@@ -75,7 +76,7 @@ class DaemonConfig:
     source: str = "<config>"
 
 
-def _path(n: _Node, base: Path) -> Path:
+def _path(n: Node, base: Path) -> Path:
     text = n.str_()
     if not text:
         n.fail("expected a non-empty path")
@@ -83,7 +84,7 @@ def _path(n: _Node, base: Path) -> Path:
     return p if p.is_absolute() else (base / p)
 
 
-def _connection(n: _Node) -> str:
+def _connection(n: Node) -> str:
     url = n.str_()
     try:
         parse_url(url)
@@ -92,7 +93,7 @@ def _connection(n: _Node) -> str:
     return url
 
 
-def _signing(n: _Node, base: Path) -> SigningSpec:
+def _signing(n: Node, base: Path) -> SigningSpec:
     kf, pp = n.get("key_file"), n.get("passphrase")
     if (kf is None) == (pp is None):
         if kf is None:
@@ -128,7 +129,7 @@ def key_file_problem(path: Path) -> str | None:
     return None
 
 
-def _opt_int(root: _Node, key: str, lo: int, hi: int) -> int | None:
+def _opt_int(root: Node, key: str, lo: int, hi: int) -> int | None:
     n = root.get(key)
     if n is None or n.is_null():
         return None
@@ -141,7 +142,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
     if len(text.encode("utf-8", errors="replace")) > MAX_CONFIG_BYTES:
         raise MissionError(f"file is larger than {MAX_CONFIG_BYTES} bytes", source=source)
     base = base_dir or Path.cwd()
-    root = compose_yaml(text, source)
+    root = compose(text, source, expected="a mapping of daemon settings")
     connection = _connection(root.req("connection"))
     mission = _path(root.req("mission"), base)
     state_dir = _path(root.req("state_dir"), base)
@@ -155,7 +156,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         for name, sn in sinks_node.items():
             if not name.isidentifier():
                 sn.fail(f"expected a payload node name, got {name!r}")
-            sinks[name] = _publish(sn)
+            sinks[name] = publish_spec(sn)
     sig = root.get("signing")
     tlog = root.get("tlog")
     cp = root.get("checkpoint_period_s")

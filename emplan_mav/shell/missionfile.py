@@ -8,7 +8,7 @@ from pathlib import Path
 import yaml
 
 from emplan_mav.core.mission import Mission, MissionError, parse_mission
-from emplan_mav.core.mission.parse import MAX_MISSION_BYTES, compose_yaml
+from emplan_mav.core.mission.parse import MAX_MISSION_BYTES, compose_mission
 
 
 def read_mission_text(path: Path) -> str:
@@ -66,7 +66,7 @@ def inline_tables(text: str, mission: Mission) -> str:
     An upload is parsed by the daemon far from the uploader's files; inlined, the mission
     is whole in the text the daemon keeps. The rest of the text, comments included, is
     unchanged; text without a CSV reference is returned as it is."""
-    root = compose_yaml(text, mission.source)
+    root = compose_mission(text, mission.source)
     payload = root.get("payload")
     table = None if payload is None else payload.get("power_table")
     if table is None or not isinstance(table.node, yaml.MappingNode):

@@ -3,7 +3,7 @@
 The YAML is composed into a node tree with PyYAML's *safe* loader and never constructed
 into Python objects by PyYAML: only the plain scalar, sequence and mapping tags are
 accepted, so ``!!python/object`` and friends are rejected with their position. Every value
-is read through :class:`_Node`, which remembers its line, column and field path, so every
+is read through :class:`Node`, which remembers its line, column and field path, so every
 error names the file, line, column and field, and says what was expected.
 
 Unknown keys are errors (typos must not pass). Bounds are checked for order and physical
@@ -13,19 +13,14 @@ sense. Parsing is pure: a power-table CSV named by the mission is fetched throug
 
 from __future__ import annotations
 
-import difflib
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from itertools import pairwise
-from typing import NoReturn
 
-import numpy as np
 import yaml
 
-from emplan_mav.core.mission.errors import MissionError
 from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
-    LINE_PASS_WIDTH_M,
     SMART_CAPACITY_STD_FRACTION_RANGE,
     BatterySpec,
     Bound,
@@ -53,267 +48,32 @@ from emplan_mav.core.mission.model import (
     TunableSpec,
     VehicleSpec,
 )
+from emplan_mav.core.mission.plausibility import (
+    check_endurance,
+    check_reachable,
+    check_specific_energy,
+)
+from emplan_mav.core.strict_yaml import MAX_BYTES, Node, compose
 
 SCHEMA_VERSION = 1
-MAX_MISSION_BYTES = 1 << 20
-
-_STR = "tag:yaml.org,2002:str"
-_INT = "tag:yaml.org,2002:int"
-_FLOAT = "tag:yaml.org,2002:float"
-_BOOL = "tag:yaml.org,2002:bool"
-_NULL = "tag:yaml.org,2002:null"
-_MAP = "tag:yaml.org,2002:map"
-_SEQ = "tag:yaml.org,2002:seq"
-_ALLOWED_TAGS = {_STR, _INT, _FLOAT, _BOOL, _NULL, _MAP, _SEQ}
+MAX_MISSION_BYTES = MAX_BYTES
 
 ReadText = Callable[[str], str]
 
-
-class _Node:
-    """A YAML node with its field path; typed accessors raise :class:`MissionError`."""
-
-    def __init__(self, node: yaml.Node, path: str, source: str) -> None:
-        self.node = node
-        self.path = path
-        self.source = source
-        self._used: set[str] = set()
-        #: every key looked for (read or not): the valid keys an unknown one is matched to
-        self._asked: set[str] = set()
-
-    # -- errors -------------------------------------------------------------------------
-    def fail(self, message: str) -> NoReturn:
-        mark = self.node.start_mark
-        raise MissionError(message, source=self.source, line=mark.line + 1,
-                           column=mark.column + 1, field=self.path)
-
-    # -- scalars --------------------------------------------------------------------------
-    def _scalar(self) -> tuple[str, str]:
-        if not isinstance(self.node, yaml.ScalarNode):
-            self.fail(f"expected a single value, got a {_kind(self.node)}")
-        return self.node.tag, self.node.value
-
-    def is_null(self) -> bool:
-        return isinstance(self.node, yaml.ScalarNode) and self.node.tag == _NULL
-
-    def str_(self) -> str:
-        tag, value = self._scalar()
-        if tag != _STR:
-            self.fail(f"expected a string, got {value!r}")
-        return value
-
-    def bool_(self) -> bool:
-        tag, value = self._scalar()
-        if tag != _BOOL:
-            self.fail(f"expected true or false, got {value!r}")
-        return value.lower() in ("true", "yes", "on")
-
-    def float_(self, *, min: float | None = None, max: float | None = None,
-               min_open: bool = False) -> float:
-        tag, value = self._scalar()
-        if tag not in (_INT, _FLOAT):
-            self.fail(f"expected a number, got {value!r}")
-        try:
-            x = float(yaml.safe_load(value)) if tag == _FLOAT else float(int(value, 0))
-        except (ValueError, TypeError):
-            self.fail(f"expected a number, got {value!r}")
-        if not math.isfinite(x):
-            self.fail(f"expected a finite number, got {value!r}")
-        if min is not None and (x < min or (min_open and x <= min)):
-            self.fail(f"expected a number {'>' if min_open else '>='} {min:g}, got {x:g}")
-        if max is not None and x > max:
-            self.fail(f"expected a number <= {max:g}, got {x:g}")
-        return x
-
-    def pos(self) -> float:
-        return self.float_(min=0.0, min_open=True)
-
-    def int_(self, *, min: int | None = None, max: int | None = None) -> int:
-        tag, value = self._scalar()
-        if tag != _INT:
-            self.fail(f"expected a whole number, got {value!r}")
-        digits = value.lstrip("+-")
-        if len(digits) > 1 and digits.isdigit() and digits.startswith("0"):
-            self.fail(f"a whole number with a leading zero is ambiguous (YAML 1.1 reads it "
-                      f"as octal), got {value!r}")
-        try:
-            x = int(value.replace("_", ""), 10 if digits.isdigit() else 0)
-        except ValueError:  # YAML 1.1 sexagesimal (1:30) and friends
-            self.fail(f"expected a whole number in decimal, got {value!r}")
-        if min is not None and x < min:
-            self.fail(f"expected a whole number >= {min}, got {x}")
-        if max is not None and x > max:
-            self.fail(f"expected a whole number <= {max}, got {x}")
-        return x
-
-    def choice(self, options: tuple[str, ...]) -> str:
-        value = self.str_()
-        if value not in options:
-            self.fail(f"expected one of {', '.join(options)}, got {value!r}")
-        return value
-
-    # -- sequences ------------------------------------------------------------------------
-    def seq(self, *, nonempty: bool = False) -> list[_Node]:
-        if not isinstance(self.node, yaml.SequenceNode):
-            self.fail(f"expected a list, got a {_kind(self.node)}")
-        items = [_Node(n, f"{self.path}[{i}]", self.source) for i, n in enumerate(self.node.value)]
-        if nonempty and not items:
-            self.fail("expected a non-empty list")
-        return items
-
-    def floats(self, *, nonempty: bool = True) -> tuple[float, ...]:
-        return tuple(n.float_() for n in self.seq(nonempty=nonempty))
-
-    # -- mappings -------------------------------------------------------------------------
-    def _pairs(self) -> list[tuple[str, yaml.Node, yaml.Node]]:
-        if not isinstance(self.node, yaml.MappingNode):
-            self.fail(f"expected a mapping of keys to values, got a {_kind(self.node)}")
-        out: list[tuple[str, yaml.Node, yaml.Node]] = []
-        seen: set[str] = set()
-        for k, v in self.node.value:
-            if not (isinstance(k, yaml.ScalarNode) and k.tag == _STR):
-                _Node(k, self.path, self.source).fail("expected a string key")
-            if k.value in seen:
-                _Node(k, self._child_path(k.value), self.source).fail("duplicate key")
-            seen.add(k.value)
-            out.append((k.value, k, v))
-        return out
-
-    def keys(self) -> list[str]:
-        return [k for k, _, _ in self._pairs()]
-
-    def has(self, key: str) -> bool:
-        self._asked.add(key)
-        return key in self.keys()
-
-    def _child_path(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def get(self, key: str) -> _Node | None:
-        self._asked.add(key)
-        for k, _, v in self._pairs():
-            if k == key:
-                self._used.add(key)
-                return _Node(v, self._child_path(key), self.source)
-        return None
-
-    def req(self, key: str) -> _Node:
-        child = self.get(key)
-        if child is None:
-            # a typo is more helpful pointed at where it is than reported as a missing key
-            self.fail_on_typo(key)
-            self.fail(f"missing required key {key!r}")
-        return child
-
-    def fail_on_typo(self, *keys: str) -> None:
-        """Fail at an unread key that looks like a misspelling of one of ``keys``."""
-        for k, knode, _ in self._pairs():
-            if k in self._used or k in keys:
-                continue
-            close = difflib.get_close_matches(k, keys, 1, 0.75)
-            if close:
-                _Node(knode, self._child_path(k), self.source).fail(
-                    f"unknown key {k!r} (did you mean {close[0]!r}?)")
-
-    def items(self) -> Iterator[tuple[str, _Node]]:
-        for k, _, v in self._pairs():
-            self._used.add(k)
-            yield k, _Node(v, self._child_path(k), self.source)
-
-    def done(self, allowed: tuple[str, ...] = ()) -> None:
-        """Fail on the first key that was neither read nor listed in ``allowed``.
-
-        The message lists every valid key (each one the parser looked for, read or absent)
-        and names the closest as "did you mean" when the unknown key looks like a typo."""
-        valid = self._asked | self._used | set(allowed)
-        for k, knode, _ in self._pairs():
-            if k not in self._used and k not in allowed:
-                close = difflib.get_close_matches(k, sorted(valid - {k}), 1, 0.75)
-                hint = f"did you mean {close[0]!r}? " if close else ""
-                _Node(knode, self._child_path(k), self.source).fail(
-                    f"unknown key {k!r} ({hint}expected one of: {', '.join(sorted(valid))})")
+#: what a mission file holds (said when it holds something else)
+MISSION_ROOT = "a mission mapping with 'schema: 1'"
 
 
-def _kind(node: yaml.Node) -> str:
-    if isinstance(node, yaml.MappingNode):
-        return "mapping"
-    if isinstance(node, yaml.SequenceNode):
-        return "list"
-    return f"value {node.value!r}" if isinstance(node, yaml.ScalarNode) else "node"
-
-
-def _check_tags(node: yaml.Node, source: str) -> None:
-    """Reject every non-plain tag (``!!python/object``, custom ``!tags``) before anything else."""
-    stack: list[tuple[yaml.Node, str]] = [(node, "")]
-    seen: set[int] = set()
-    while stack:
-        n, path = stack.pop()
-        if id(n) in seen:
-            # an alias: PyYAML shares the anchored node; refusing a second visit keeps the
-            # walk linear (an "alias bomb" would otherwise expand exponentially)
-            m = n.start_mark
-            raise MissionError("YAML anchors and aliases (&name, *name) are not allowed",
-                               source=source, line=m.line + 1, column=m.column + 1, field=path)
-        seen.add(id(n))
-        if n.tag not in _ALLOWED_TAGS:
-            m = n.start_mark
-            raise MissionError(f"YAML tag {n.tag!r} is not allowed (only plain values, lists "
-                               "and mappings)", source=source, line=m.line + 1,
-                               column=m.column + 1, field=path)
-        if isinstance(n, yaml.SequenceNode):
-            stack.extend((v, f"{path}[{i}]") for i, v in enumerate(n.value))
-        elif isinstance(n, yaml.MappingNode):
-            for k, v in n.value:
-                key = k.value if isinstance(k, yaml.ScalarNode) else "?"
-                child = f"{path}.{key}" if path else str(key)
-                stack.extend(((k, child), (v, child)))
-
-
-def _line_column(text: str, offset: int) -> tuple[int, int]:
-    """1-based line and column of character ``offset`` in ``text``."""
-    line = text.count("\n", 0, offset) + 1
-    return line, offset - (text.rfind("\n", 0, offset) + 1) + 1
-
-
-def compose_yaml(text: str, source: str) -> _Node:
-    """Compose ``text`` safely into a root :class:`_Node` (no object construction)."""
-    if len(text.encode("utf-8", errors="replace")) > MAX_MISSION_BYTES:
-        raise MissionError(f"file is larger than {MAX_MISSION_BYTES} bytes", source=source)
-    if "\x00" in text:
-        line, column = _line_column(text, text.index("\x00"))
-        raise MissionError("not valid YAML: NUL bytes are not allowed", source=source,
-                           line=line, column=column)
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.reader.ReaderError as exc:
-        line, column = _line_column(text, exc.position)
-        char = exc.character if isinstance(exc.character, str) else chr(exc.character)
-        raise MissionError(f"not valid YAML: control character {char!r} is not allowed",
-                           source=source, line=line, column=column) from None
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        detail = str(exc.problem or exc.context)
-        if exc.context and exc.context_mark is not None and exc.problem_mark is not None:
-            detail += f" ({exc.context} at line {exc.context_mark.line + 1})"
-        raise MissionError(f"not valid YAML: {detail}", source=source,
-                           line=None if mark is None else mark.line + 1,
-                           column=None if mark is None else mark.column + 1) from None
-    except yaml.YAMLError as exc:
-        raise MissionError(f"not valid YAML: {exc}", source=source) from None
-    if root is None:
-        raise MissionError("empty file: expected a mission mapping with 'schema: 1'",
-                           source=source, line=1, column=1)
-    _check_tags(root, source)
-    node = _Node(root, "", source)
-    if not isinstance(root, yaml.MappingNode):
-        node.fail(f"expected a mission mapping with 'schema: 1', got a {_kind(root)}")
-    return node
+def compose_mission(text: str, source: str) -> Node:
+    """The root :class:`Node` of mission YAML ``text`` (:func:`strict_yaml.compose`)."""
+    return compose(text, source, expected=MISSION_ROOT)
 
 
 # ----------------------------------------------------------------------------------------
 # sections
 # ----------------------------------------------------------------------------------------
 
-def _geo(n: _Node) -> GeoPoint:
+def _geo(n: Node) -> GeoPoint:
     p = GeoPoint(lat_deg=n.req("lat_deg").float_(min=-90, max=90),
                  lon_deg=n.req("lon_deg").float_(min=-180, max=180),
                  alt_amsl_m=_opt_float(n, "alt_amsl_m", 0.0, min=-500.0, max=9000.0))
@@ -321,12 +81,12 @@ def _geo(n: _Node) -> GeoPoint:
     return p
 
 
-def _opt_float(n: _Node, key: str, default: float, **kw: float) -> float:
+def _opt_float(n: Node, key: str, default: float, **kw: float) -> float:
     child = n.get(key)
     return default if child is None else child.float_(**kw)  # type: ignore[arg-type]
 
 
-def _local(n: _Node, origin: GeoPoint) -> LocalPoint:
+def _local(n: Node, origin: GeoPoint) -> LocalPoint:
     """A point given as ``{north_m, east_m}`` or ``{lat_deg, lon_deg}``."""
     keys = set(n.keys())
     if {"north_m", "east_m"} & keys:
@@ -355,7 +115,7 @@ def _geo_to_local(lat_deg: float, lon_deg: float, origin: GeoPoint) -> tuple[flo
     return float(ned[0]), float(ned[1])
 
 
-def _vehicle(n: _Node) -> VehicleSpec:
+def _vehicle(n: Node) -> VehicleSpec:
     g = n.req("guidance")
     gains = GuidanceGainsSpec(k_e=g.req("k_e").pos(), k_d=g.req("k_d").float_(min=0.0))
     g.done()
@@ -384,75 +144,7 @@ def _vehicle(n: _Node) -> VehicleSpec:
     return v
 
 
-#: Bounds on the pack's energy per kilogram of the whole vehicle (``vehicle.mass_kg``). A
-#: pack holds at most what its cells do: LiPo packs 100-200 Wh/kg, Li-ion (18650/21700)
-#: packs up to about 250, silicon-anode cells about 450 Wh/kg; and the pack weighs less
-#: than the vehicle: beyond 500 Wh/kg of vehicle mass no battery can be. At the other end
-#: a flight pack is rarely under 10 % of an electric aircraft's mass (20-40 % is usual) at
-#: 100 Wh/kg or more, about 10 Wh/kg of vehicle; below 2 Wh/kg it is no flight pack.
-SPECIFIC_ENERGY_WH_PER_KG = (2.0, 500.0)
-#: Bounds on the endurance at minimum QoS by the flight power guess: under a minute is no
-#: flight; over 24 h is beyond a battery-electric aircraft (at 300 Wh/kg, half the mass in
-#: pack, L/D 15 and 50 % efficiency a 15 m/s aircraft flies about 8 h).
-ENDURANCE_S = (60.0, 24 * 3600.0)
-#: the typical figures a slip is matched against: about 30 Wh/kg of vehicle, 1 h
-_TYPICAL_WH_PER_KG = 30.0
-_TYPICAL_ENDURANCE_S = 3600.0
-
-
-def _fig(x: float) -> str:
-    """A figure to three significant digits, without an exponent."""
-    return f"{x:.0f}" if abs(x) >= 100 else f"{x:.3g}" if abs(x) >= 0.01 else f"{x:.1e}"
-
-
-def _duration(t_s: float) -> str:
-    return (f"{t_s:.0f} s" if t_s < 120 else f"{t_s / 60:.1f} min" if t_s < 7200
-            else f"{t_s / 3600:.1f} h")
-
-
-def _capacity_slip(key: str, value: float, nominal_v: float,
-                   plausible: Callable[[float], float | None]) -> str:
-    """': is X the ... figure? ...' naming the likeliest unit slip of ``key: value``.
-
-    ``plausible(wh)`` is None for an implausible capacity, else how far (in log) it is from
-    a typical one; the closest reading of the figure in another unit wins."""
-    readings = ([("mAh", "capacity_mah", value), ("Ah", "capacity_mah", value * 1000.0)]
-                if key == "capacity_wh" else
-                [("Ah", "capacity_mah", value * 1000.0), ("Wh", "capacity_wh", value)])
-    scored = []
-    for unit, k, v in readings:
-        wh = v / 1000.0 * nominal_v if k == "capacity_mah" else v
-        d = plausible(wh)
-        if d is not None:
-            scored.append((d, unit, k, v, wh))
-    if not scored:
-        return ": check the figure and its unit"
-    _, unit, k, v, wh = min(scored)
-    return (f": is {value:g} the {unit} figure? {k}: {v:g} is {_fig(wh)} Wh"
-            + (f" at {nominal_v:g} V" if k == "capacity_mah" else ""))
-
-
-def _check_specific_energy(n: _Node, key: str, value: float, wh: float, *, nominal_v: float,
-                           mass_kg: float | None) -> None:
-    if mass_kg is None:
-        return
-    lo, hi = SPECIFIC_ENERGY_WH_PER_KG
-    se = wh / mass_kg
-    if lo <= se <= hi:
-        return
-
-    def plausible(wh: float) -> float | None:
-        x = wh / mass_kg
-        return abs(math.log(x / _TYPICAL_WH_PER_KG)) if lo <= x <= hi else None
-
-    given = (f"{value:g} Wh is" if key == "capacity_wh"
-             else f"{value:g} mAh at {nominal_v:g} V is {_fig(wh)} Wh,")
-    n.fail(f"{given} {_fig(se)} Wh per kg of the vehicle's {mass_kg:g} kg, "
-           f"{'more' if se > hi else 'less'} than any flight pack (bounds {lo:g} to {hi:g} "
-           f"Wh/kg, missions/README.md){_capacity_slip(key, value, nominal_v, plausible)}")
-
-
-def _battery(n: _Node, mass_kg: float | None = None) -> BatterySpec:
+def _battery(n: Node, mass_kg: float | None = None) -> BatterySpec:
     cells = n.req("cell_count").int_(min=1, max=24)
     nominal_node = n.get("nominal_voltage_v")
     nominal = 3.7 * cells if nominal_node is None else nominal_node.float_(
@@ -465,12 +157,12 @@ def _battery(n: _Node, mass_kg: float | None = None) -> BatterySpec:
     if has_wh:
         wh = n.req("capacity_wh").float_(min=0.0, min_open=True, max=100_000.0)
         mah = wh / nominal * 1000.0
-        _check_specific_energy(n.req("capacity_wh"), "capacity_wh", wh, wh, nominal_v=nominal,
+        check_specific_energy(n.req("capacity_wh"), "capacity_wh", wh, wh, nominal_v=nominal,
                                mass_kg=mass_kg)
     else:
         mah = n.req("capacity_mah").float_(min=0.0, min_open=True, max=10_000_000.0)
         wh = mah / 1000.0 * nominal
-        _check_specific_energy(n.req("capacity_mah"), "capacity_mah", mah, wh,
+        check_specific_energy(n.req("capacity_mah"), "capacity_mah", mah, wh,
                                nominal_v=nominal, mass_kg=mass_kg)
     cutoff_node = n.req("cutoff_v")
     cutoff = cutoff_node.float_(min=0.0, min_open=True)
@@ -532,7 +224,7 @@ def _battery(n: _Node, mass_kg: float | None = None) -> BatterySpec:
                        smart_capacity_std_fraction=smart_std)
 
 
-def _energy_model(n: _Node) -> EnergyModelSpec:
+def _energy_model(n: Node) -> EnergyModelSpec:
     order = n.req("fourier_order").int_(min=0, max=12)
     init = n.req("initial")
     bias: float | None = None
@@ -569,7 +261,7 @@ def _energy_model(n: _Node) -> EnergyModelSpec:
     return spec
 
 
-def _publish(n: _Node) -> PublishSpec:
+def publish_spec(n: Node) -> PublishSpec:
     keys = n.keys()
     if len(keys) != 1 or keys[0] not in ("mavlink", "udp_json"):
         n.fail_on_typo("mavlink", "udp_json")
@@ -591,7 +283,7 @@ def _publish(n: _Node) -> PublishSpec:
     return spec
 
 
-def _qos(n: _Node) -> QosParamSpec:
+def _qos(n: Node) -> QosParamSpec:
     name = _ident(n.req("name"))
     integer = n.req("integer").bool_()
     lo_node, hi_node = n.req("min"), n.req("max")
@@ -616,7 +308,7 @@ def _qos(n: _Node) -> QosParamSpec:
     return spec
 
 
-def _ident(n: _Node) -> str:
+def _ident(n: Node) -> str:
     s = n.str_()
     if not s or not (s[0].isalpha() or s[0] == "_") or not all(
             c.isalnum() or c in "_-" for c in s):
@@ -624,7 +316,7 @@ def _ident(n: _Node) -> str:
     return s
 
 
-def _power_table(n: _Node, qos_names: tuple[str, ...], read_text: ReadText | None
+def _power_table(n: Node, qos_names: tuple[str, ...], read_text: ReadText | None
                  ) -> PowerTableSpec:
     params_node = n.req("parameters")
     params = tuple(p.str_() for p in params_node.seq(nonempty=True))
@@ -681,7 +373,7 @@ def _power_table(n: _Node, qos_names: tuple[str, ...], read_text: ReadText | Non
     return PowerTableSpec(parameters=params, axes=axes, values_w=values)
 
 
-def _nested(n: _Node, shape: list[int], out: list[float]) -> None:
+def _nested(n: Node, shape: list[int], out: list[float]) -> None:
     if not shape:
         out.append(n.float_(min=0.0))
         return
@@ -692,17 +384,17 @@ def _nested(n: _Node, shape: list[int], out: list[float]) -> None:
         _nested(item, shape[1:], out)
 
 
-def _payload(n: _Node, read_text: ReadText | None) -> PayloadSpec:
+def _payload(n: Node, read_text: ReadText | None) -> PayloadSpec:
     nodes = []
     names: set[str] = set()
     comp_ids: set[int] = set()
-    qos_nodes: dict[str, _Node] = {}
+    qos_nodes: dict[str, Node] = {}
     for item in n.req("nodes").seq(nonempty=True):
         name = _ident(item.req("name"))
         if name in names:
             item.req("name").fail(f"duplicate node name {name!r}")
         names.add(name)
-        publish = _publish(item.req("publish"))
+        publish = publish_spec(item.req("publish"))
         if publish.component_id is not None:
             if publish.component_id in comp_ids or publish.component_id == 191:
                 item.req("publish").fail(f"component id {publish.component_id} is already used")
@@ -729,7 +421,7 @@ def _payload(n: _Node, read_text: ReadText | None) -> PayloadSpec:
     return PayloadSpec(nodes=tuple(nodes), power_table=table)
 
 
-def _tunables(n: _Node | None, path: PathSpec) -> tuple[TunableSpec, ...]:
+def _tunables(n: Node | None, path: PathSpec) -> tuple[TunableSpec, ...]:
     if n is None:
         return ()
     allowed = {PathKind.ELLIPSE: ("a_m", "b_m", "altitude_m"),
@@ -759,7 +451,7 @@ def _tunables(n: _Node | None, path: PathSpec) -> tuple[TunableSpec, ...]:
     return tuple(out)
 
 
-def _path(name: str, n: _Node, origin: GeoPoint) -> PathSpec:
+def _path(name: str, n: Node, origin: GeoPoint) -> PathSpec:
     kind = PathKind(n.req("type").choice(("ellipse", "circle", "line")))
     altitude = n.req("altitude_m").float_(min=0.0, max=5000.0)
     if kind is PathKind.ELLIPSE:
@@ -782,7 +474,7 @@ def _path(name: str, n: _Node, origin: GeoPoint) -> PathSpec:
                     p.rotation_deg, p.direction, p.length_m, tun)
 
 
-def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
+def _stage(n: Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
            origin: GeoPoint) -> StageSpec:
     name = _ident(n.req("name"))
     path_node = n.req("path")
@@ -808,7 +500,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
         pt_node = r.req("point")
         end = StageEnd(EndKind.REACH, point=_local(pt_node, origin), radius_m=radius)
         r.done()
-        _check_reachable(pt_node, end, paths[path])
+        check_reachable(pt_node, end, paths[path])
     e.done()
     bounds: dict[str, Bound] = {}
     b = n.get("bounds")
@@ -832,56 +524,7 @@ def _stage(n: _Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
     return StageSpec(name=name, path=path, end=end, bounds=bounds)
 
 
-def _check_reachable(n: _Node, end: StageEnd, path: PathSpec) -> None:
-    """Refuse a reach point that the flown path never comes near: the stage would never end.
-
-    The engine ends a reach when the aircraft is within ``radius_m`` of the point or, on a
-    line, when it passes the point within ``LINE_PASS_WIDTH_M`` across the line (the line
-    is flown on past its length). A circle or an ellipse is taken at every size its
-    tunables allow; the ellipse is sampled, and refused only beyond the sampling's error."""
-    assert end.point is not None
-    pn, pe = end.point.north_m, end.point.east_m
-    dn, de = pn - path.centre.north_m, pe - path.centre.east_m
-    c, s = math.cos(math.radians(path.rotation_deg)), math.sin(math.radians(path.rotation_deg))
-    if path.kind is PathKind.LINE:
-        across = abs(-dn * s + de * c)
-        if across > max(LINE_PASS_WIDTH_M, end.radius_m):
-            n.fail(f"the reach point is {across:.0f} m off the line {path.name!r}, but a "
-                   f"line stage ends only within {LINE_PASS_WIDTH_M:g} m of its line "
-                   f"(LINE_PASS_WIDTH_M) or within radius_m = {end.radius_m:g} m of the "
-                   "point: this stage would never end")
-        return
-
-    def size(name: str, nominal: float) -> tuple[float, float]:
-        for t in path.tunables:
-            if t.name == name:
-                return t.min, t.max
-        return nominal, nominal
-
-    if path.kind is PathKind.CIRCLE:
-        lo, hi = size("radius_m", path.radius_m)
-        d = math.hypot(dn, de)
-        gap, tol = max(lo - d, d - hi, 0.0), 0.0
-        shape = (f"the circle {path.name!r} (radius {lo:g} m)" if lo == hi else
-                 f"the circle {path.name!r} at any radius from {lo:g} to {hi:g} m")
-    else:
-        (a_lo, a_hi), (b_lo, b_hi) = size("a_m", path.a_m), size("b_m", path.b_m)
-        th = np.linspace(0.0, 2.0 * math.pi, 721)[:, None, None]
-        a = np.linspace(a_lo, a_hi, 9)[None, :, None]
-        b = np.linspace(b_lo, b_hi, 9)[None, None, :]
-        x, y = a * np.cos(th), b * np.sin(th)
-        gap = float(np.min(np.hypot(c * x - s * y - dn, s * x + c * y - de)))
-        # a sampled curve is at most half a step further than the true one
-        tol = 0.5 * (2.0 * math.pi * max(a_hi, b_hi) / 720 + (a_hi - a_lo) / 8
-                     + (b_hi - b_lo) / 8)
-        shape = (f"the ellipse {path.name!r}" + ("" if (a_lo, b_lo) == (a_hi, b_hi)
-                                                 else " at any of its tunable sizes"))
-    if gap - tol > end.radius_m:
-        n.fail(f"the reach point is {gap:.0f} m from {shape}, but the stage ends only within "
-               f"radius_m = {end.radius_m:g} m of the point: this stage would never end")
-
-
-def _variable(n: _Node, key: str, variables: dict[str, Bound]) -> Bound:
+def _variable(n: Node, key: str, variables: dict[str, Bound]) -> Bound:
     """The global bounds of the QoS or TEE parameter ``key``; an error at ``n`` if unknown."""
     if key not in variables:
         n.fail(f"unknown QoS or TEE parameter {key!r} (expected one of: "
@@ -889,7 +532,7 @@ def _variable(n: _Node, key: str, variables: dict[str, Bound]) -> Bound:
     return variables[key]
 
 
-def _objective(n: _Node, variables: dict[str, Bound]) -> ObjectiveSpec:
+def _objective(n: Node, variables: dict[str, Bound]) -> ObjectiveSpec:
     mode = PlannerMode(n.req("mode").choice(("finish_mission", "max_endurance")))
     weights: dict[str, float] = {}
     w = n.get("weights")
@@ -901,7 +544,7 @@ def _objective(n: _Node, variables: dict[str, Bound]) -> ObjectiveSpec:
     return ObjectiveSpec(mode=mode, weights=weights)
 
 
-def _planner(n: _Node) -> PlannerSpec:
+def _planner(n: Node) -> PlannerSpec:
     spec = PlannerSpec(
         period_s=n.req("period_s").float_(min=0.5, max=600.0),
         horizon_step_s=n.req("horizon_step_s").float_(min=1.0, max=3600.0),
@@ -923,7 +566,7 @@ END_ACTIONS = ("loiter", "rtl")
 def parse_mission(text: str, *, source: str = "<mission>",
                   read_text: ReadText | None = None) -> Mission:
     """Parse and validate mission YAML ``text``; raise :class:`MissionError` on any fault."""
-    root = compose_yaml(text, source)
+    root = compose_mission(text, source)
     schema_node = root.req("schema")
     schema = schema_node.int_()
     if schema != SCHEMA_VERSION:
@@ -937,7 +580,7 @@ def parse_mission(text: str, *, source: str = "<mission>",
     paths: dict[str, PathSpec] = {}
     paths_node = root.req("paths")
     for key, pn in paths_node.items():
-        ident = _Node(pn.node, pn.path, source)
+        ident = Node(pn.node, pn.path, source)
         if not key or not key[0].isalpha():
             ident.fail(f"expected a path name starting with a letter, got {key!r}")
         paths[key] = _path(key, pn, origin)
@@ -974,33 +617,5 @@ def parse_mission(text: str, *, source: str = "<mission>",
                       battery=battery, energy_model=energy, payload=payload, paths=paths,
                       stages=stages, objective=objective, planner=planner,
                       end_action=end_action)
-    _check_endurance(root.req("battery"), mission)
+    check_endurance(root.req("battery"), mission)
     return mission
-
-
-def _check_endurance(n: _Node, mission: Mission) -> None:
-    """Refuse an endurance at minimum QoS outside :data:`ENDURANCE_S` (a unit slip)."""
-    from emplan_mav.core.mission.derived import summarize
-
-    s = summarize(mission)
-    power_w = s.flight_power_w + s.compute_power_min_w
-    if not math.isfinite(power_w) or power_w <= 0:
-        return  # no flight power guess: nothing to judge by
-    lo, hi = ENDURANCE_S
-    if lo <= s.endurance_min_qos_s <= hi:
-        return
-    b = mission.battery
-    key = "capacity_wh" if n.has("capacity_wh") else "capacity_mah"
-    value = b.capacity_wh if key == "capacity_wh" else b.capacity_mah
-    usable = s.usable_energy_wh / b.capacity_wh
-
-    def plausible(wh: float) -> float | None:
-        t = wh * usable * 3600.0 / power_w
-        return abs(math.log(t / _TYPICAL_ENDURANCE_S)) if lo <= t <= hi else None
-
-    n.req(key).fail(
-        f"the pack lasts {_duration(s.endurance_min_qos_s)} at minimum QoS "
-        f"({_fig(s.usable_energy_wh)} Wh above the reserve at {power_w:.1f} W, the flight "
-        f"power guess and the least compute power), outside {lo / 60:g} min to "
-        f"{hi / 3600:g} h (missions/README.md)"
-        f"{_capacity_slip(key, value, b.nominal_voltage_v, plausible)}")
