@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
-from emplan_mav.core.energy.estimator import EnergyEstimate
+from emplan_mav.core.energy.estimate import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
 from emplan_mav.core.maths import G_MPS2, z_for_confidence
 from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
