@@ -70,6 +70,28 @@ def test_the_sitl_depends_on_the_core_at_most(path: Path) -> None:
     assert not bad, f"{path} imports {sorted(bad)}; the SITL may import emplan_mav.core only"
 
 
+@pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "core" / "mission").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_mission_model_does_not_import_the_planner(path: Path) -> None:
+    """`core/mission/` (the model, its parser and derived figures) imports nothing of
+    `core/planner/`: shared maths lives in a neutral module (`core/maths.py`)."""
+    bad = {m for m in _imports(path) if _under(m, ("emplan_mav.core.planner",))}
+    assert not bad, f"{path} imports {sorted(bad)}; the mission must not depend on the planner"
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "emplan_mav" / "shell").rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(REPO)))
+def test_the_daemon_imports_no_private_name_of_the_core(path: Path) -> None:
+    """The daemon's modules use the core's public names only (`shell/config.py` read the
+    mission parser's `_Node` until the strict-YAML reader was made a module of its own)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    bad = sorted(f"{node.module}.{a.name}" for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and node.module
+                 and _under(node.module, ("emplan_mav.core",))
+                 for a in node.names if a.name.startswith("_"))
+    assert not bad, f"{path} imports {bad}; use the core's public names"
+
+
 def test_no_print_in_library_code() -> None:
     offenders = []
     for path in sorted((REPO / "emplan_mav").rglob("*.py")) + sorted((REPO / "sim").rglob("*.py")):

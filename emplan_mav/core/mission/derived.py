@@ -1,4 +1,5 @@
-"""Figures derived from a mission without flying it: power at QoS corners, stage times.
+"""Figures derived from a mission without flying it: power at QoS corners, stage times
+(the engine's own, :mod:`emplan_mav.core.horizon`).
 
 These are first estimates for ``emplan-mav check`` and for the planner's initial horizon;
 in flight the estimator replaces the flight-power guess.
@@ -11,10 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emplan_mav.core.assembly import build_tee
 from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.horizon import remaining_stage_times_s
 from emplan_mav.core.maths import G_MPS2, z_for_confidence
 from emplan_mav.core.mission.model import (
-    EndKind,
     GeoPoint,
     Mission,
     PathKind,
@@ -71,32 +73,14 @@ def flight_power_guess_w(mission: Mission) -> tuple[float, str]:
     return math.nan, "unknown (no initial bias and no vehicle mass)"
 
 
-def path_length_m(path: PathSpec) -> float:
-    """Nominal path length: perimeter of an ellipse (Ramanujan II) or circle, line length."""
-    if path.kind is PathKind.CIRCLE:
-        return 2.0 * math.pi * path.radius_m
-    if path.kind is PathKind.LINE:
-        return path.length_m
-    a, b = path.a_m, path.b_m
-    h = ((a - b) / (a + b)) ** 2
-    return math.pi * (a + b) * (1.0 + 3.0 * h / (10.0 + math.sqrt(4.0 - 3.0 * h)))
-
-
-def stage_duration_guess_s(mission: Mission, stage: StageSpec, start_ne_m: tuple[float, float]
-                           ) -> float:
-    """Duration of ``stage`` at cruise airspeed in still air, from ``start_ne_m``."""
-    path = mission.paths[stage.path]
-    v = mission.vehicle.airspeed_mps
-    end = stage.end
-    if end.kind is EndKind.DURATION:
-        return end.duration_s
-    if end.kind is EndKind.LAPS:
-        return end.laps * path_length_m(path) / v
-    assert end.point is not None
-    if path.kind is PathKind.LINE:
-        start_ne_m = (path.centre.north_m, path.centre.east_m)
-    return max(0.0, math.hypot(end.point.north_m - start_ne_m[0],
-                               end.point.east_m - start_ne_m[1]) - end.radius_m) / v
+def stage_durations_guess_s(mission: Mission) -> list[float]:
+    """Every stage's duration flown from the origin at cruise airspeed in still air, the
+    tunables at nominal: :func:`emplan_mav.core.horizon.remaining_stage_times_s`, the
+    engine's own stage times, before the first stage has started."""
+    tees = {name: build_tee(p) for name, p in mission.paths.items()}
+    return [d for _, d in remaining_stage_times_s(
+        mission, tees, stage_index=0, elapsed_s=0.0, pos_ne_m=(0.0, 0.0), tee_now={},
+        wind_ne_mps=np.zeros(2))]
 
 
 #: ground speed over airspeed at which turns are checked (wind at half the airspeed)
@@ -177,15 +161,7 @@ def summarize(mission: Mission) -> MissionSummary:
     p_max = table.power_w(qos_vector(mission, qos_corner(mission, None, "max")))
     flight, source = flight_power_guess_w(mission)
     usable_wh = mission.battery.capacity_wh - mission.battery.reserve_wh
-    durations = []
-    pos = (0.0, 0.0)
-    for st in mission.stages:
-        durations.append(stage_duration_guess_s(mission, st, pos))
-        if st.end.point is not None:
-            pos = (st.end.point.north_m, st.end.point.east_m)
-        else:
-            c = mission.paths[st.path].centre
-            pos = (c.north_m, c.east_m)
+    durations = stage_durations_guess_s(mission)
     r_min = min(tightest_radius_m(p) for p in mission.paths.values())
     v = mission.vehicle.airspeed_mps
     b = mission.battery
