@@ -56,7 +56,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -822,7 +822,28 @@ class Daemon:
 
     # -------------------------------------------------------------- main
 
+    @contextlib.contextmanager
+    def _signal_handlers(self) -> Iterator[None]:
+        """SIGTERM and SIGINT stop the daemon, SIGHUP reloads its mission, for the whole of
+        :meth:`run`: the wait for a serial device, the flight and the shutdown."""
+        loop = asyncio.get_running_loop()
+        installed: list[signal.Signals] = []
+        for sig, fn in ((signal.SIGTERM, self._stop.set), (signal.SIGINT, self._stop.set),
+                        (signal.SIGHUP, self._reload.set)):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, fn)
+                installed.append(sig)
+        try:
+            yield
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+
     async def run(self) -> int:
+        with self._signal_handlers():
+            return await self._run()
+
+    async def _run(self) -> int:
         cfg = self.cfg
         cfg.state_dir.mkdir(parents=True, exist_ok=True)
         self.restore_checkpoint()
@@ -841,14 +862,7 @@ class Daemon:
             log.error("cannot open the control socket", extra={"error": str(exc)})
             self._close()
             return 1
-        loop = asyncio.get_running_loop()
-        installed: list[signal.Signals] = []
         code = 0
-        for sig, fn in ((signal.SIGTERM, self._stop.set), (signal.SIGINT, self._stop.set),
-                        (signal.SIGHUP, self._reload.set)):
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, fn)
-                installed.append(sig)
         log.info("daemon started", extra={
             "connection": cfg.connection, "mission": self.mission.name,
             "component_id": cfg.component_id, "guidance": cfg.guidance,
@@ -877,8 +891,6 @@ class Daemon:
             code = 1
         finally:
             self._tg = None
-            for sig in installed:
-                loop.remove_signal_handler(sig)
             self.notifier.stopping()
             if self.clock.t_s is not None:
                 await self.write_checkpoint()
@@ -894,39 +906,43 @@ class Daemon:
         SIGTERM ends the wait. (A restart loop would exhaust systemd's StartLimitBurst.)
         """
         url = self.cfg.connection
-        loop = asyncio.get_running_loop()
-        installed: list[signal.Signals] = []
         logged = -math.inf
-        try:
-            while True:
-                try:
-                    return await open_link(url, confirm_peer=True)
-                except LinkError as exc:
-                    u = parse_url(url)
-                    if (u.kind != "serial" or os.path.exists(u.device)
-                            or isinstance(exc.__cause__, ImportError)):  # no pyserial
-                        log.error("cannot open the link", extra={"error": str(exc)})
-                        return None
-                    if not installed:
-                        for sig in (signal.SIGTERM, signal.SIGINT):
-                            with contextlib.suppress(NotImplementedError, RuntimeError):
-                                loop.add_signal_handler(sig, self._stop.set)
-                                installed.append(sig)
-                        self.notifier.ready(f"waiting for {u.device}")
-                    now = self._monotonic()
-                    if now - logged >= WAITING_LOG_S:
-                        logged = now
-                        log.warning("waiting for the serial device",
-                                    extra={"device": u.device, "connection": url})
-                    self.notifier.watchdog()
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._stop.wait(), SERIAL_WAIT_S)
-                    if self._stop.is_set():
-                        log.info("stopped while waiting for the serial device")
-                        return None
-        finally:
-            for sig in installed:
-                loop.remove_signal_handler(sig)
+        waiting = False
+        while True:
+            # SIGTERM is the daemon's from the start of run: it ends a link that hangs
+            # opening (a TCP connect), as the default action would have
+            opening = asyncio.ensure_future(open_link(url, confirm_peer=True))
+            stopping = asyncio.ensure_future(self._stop.wait())
+            try:
+                await asyncio.wait({opening, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stopping.cancel()
+            if not opening.done():
+                opening.cancel()
+                log.info("stopped while opening the link")
+                return None
+            try:
+                return opening.result()
+            except LinkError as exc:
+                u = parse_url(url)
+                if (u.kind != "serial" or os.path.exists(u.device)
+                        or isinstance(exc.__cause__, ImportError)):  # no pyserial
+                    log.error("cannot open the link", extra={"error": str(exc)})
+                    return None
+                if not waiting:
+                    waiting = True
+                    self.notifier.ready(f"waiting for {u.device}")
+                now = self._monotonic()
+                if now - logged >= WAITING_LOG_S:
+                    logged = now
+                    log.warning("waiting for the serial device",
+                                extra={"device": u.device, "connection": url})
+                self.notifier.watchdog()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), SERIAL_WAIT_S)
+                if self._stop.is_set():
+                    log.info("stopped while waiting for the serial device")
+                    return None
 
     def _close(self) -> None:
         if self.control is not None:
