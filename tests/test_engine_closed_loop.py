@@ -19,8 +19,8 @@ from emplan_mav.core.evaluation import score, variable_weights
 from emplan_mav.core.events import MissionComplete, StageChanged, StageCut
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, ground_velocity
+from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission import Mission, parse_mission
-from emplan_mav.core.mission.derived import G_MPS2
 from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
 from emplan_mav.core.planning import guard_window_s
 from emplan_mav.core.policies import Policy
@@ -282,6 +282,27 @@ def test_climb_is_charged_ahead() -> None:
     assert prob.flight_energy_j[0] == pytest.approx(base + climb, rel=0.05)
 
 
+def test_a_plan_adopted_after_a_stage_change_keeps_its_requests_tee_columns() -> None:
+    """A plan's TEE columns are the tunables of the request it was solved for. The stage
+    can change while the plan is solved (the daemon solves in a worker thread): the survey's
+    request has the survey's a_m and b_m, the landing's path has none. Until this test, the
+    engine named the columns after the stages flown when the plan came back (none here), so
+    the plan's a_m and b_m were dropped, and misnamed when a later path had tunables."""
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    e = _engine_at(m, 80.0)
+    request = e.plan_request(0.0)
+    assert request.tee_names == ("survey.a_m", "survey.b_m")
+    plan = e.solve(request.problem)
+    lat, lon, alt = e.frame.to_geodetic(np.array([0.0, 0.0, -80.0]))
+    events = e.on_nav(NavRecord(301.0, lat, lon, alt, 80.0, 16.0, 0.0, 0.0))
+    assert [type(ev) for ev in events] == [StageChanged]
+    assert e.stage.name == "landing"
+    e.apply_plan(301.0, request, plan)
+    saved = e.checkpoint()["plan"]
+    assert saved["tee_names"] == ["survey.a_m", "survey.b_m"]
+    assert np.asarray(saved["tee"]).shape[1] == 2
+
+
 def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
     """The landing (a line from 80 m down to 40 m) is credited the m·g·Δh its descent
     supplies, and timed at airspeed minus wind speed whatever the wind's direction: the
@@ -477,10 +498,11 @@ def test_a_smart_battery_report_is_used_once_if_it_fits_the_pack() -> None:
     [ev] = e.on_smart_battery(report(4.0))
     assert ev.used
     assert ev.capacity_factor == pytest.approx(0.91)
-    w_prior, w_meas = 1 / 0.08**2, 1 / 0.02**2
+    # a measurement of g/(1 + k), k the current sensor's scale error (prior ±3 %)
+    p_gg, p_kk, r = 0.08**2, 0.03**2, 0.02**2
     st = e.status(4.0)
-    assert st.capacity_factor == pytest.approx((w_prior + w_meas * 0.91) / (w_prior + w_meas))
-    assert st.capacity_factor_std == pytest.approx((w_prior + w_meas) ** -0.5)
+    assert st.capacity_factor == pytest.approx(1.0 + p_gg / (p_gg + p_kk + r) * (0.91 - 1.0))
+    assert st.capacity_factor_std == pytest.approx((p_gg - p_gg**2 / (p_gg + p_kk + r)) ** 0.5)
     assert e.on_smart_battery(report(5.0)) == []  # the gauge repeats itself
     [again] = e.on_smart_battery(report(6.0, 4600.0))
     assert (again.used, again.reason) == (False, "a report of this pack was already used "

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 from emplan_mav.core.assembly import battery_params
 from emplan_mav.core.events import GuidanceCommand
-from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission.model import Mission
 
 #: what the handshake asks for, in this order. ARSPD_FBW_MIN/MAX, LIM_ROLL_CD and

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from emplan_mav.core.energy.compute_power import ComputePowerTable
-from emplan_mav.core.energy.estimator import EnergyEstimate
+from emplan_mav.core.energy.estimate import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
-from emplan_mav.core.mission.derived import G_MPS2
+from emplan_mav.core.maths import G_MPS2, z_for_confidence
 from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
 from emplan_mav.core.planner.convex_power import table_power_w
 from emplan_mav.core.planner.problem import (
@@ -31,7 +31,6 @@ from emplan_mav.core.planner.problem import (
     PlanStatus,
     QosVariables,
     TeeVariables,
-    z_for_confidence,
 )
 
 #: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
@@ -115,6 +114,25 @@ class AdoptedPlan:
         """The plan's step that covers ``t_s`` (its last beyond the horizon)."""
         return min(int(np.searchsorted(self.edges_s, t_s - self.t0_s, side="right")),
                    self.plan.n_steps - 1)
+
+    def targets_at(self, t_s: float, mission: Mission, stage: StageSpec
+                   ) -> tuple[dict[str, float], dict[str, float]]:
+        """The QoS (clipped to ``stage``'s bounds, in ``mission``'s order) and the tunable
+        targets of the step that covers ``t_s``."""
+        p = self.plan
+        k = self.step_at(t_s)
+        qos: dict[str, float] = {}
+        for j, name in enumerate(mission.payload.qos_names()):
+            b = mission.bound(stage, name)
+            qos[name] = float(np.clip(p.qos[k, j], b.min, b.max))
+        tee = {name: float(p.tee[k, j]) for j, name in enumerate(self.tee_names)
+               if j < p.tee.shape[1]}
+        return qos, tee
+
+    def cut_due(self, t_s: float, stage: str) -> bool:
+        """Whether this plan ends stage ``stage`` by ``t_s``."""
+        return (self.cut_after_s is not None and self.cut_stage == stage
+                and t_s >= self.t0_s + self.cut_after_s)
 
     def shifted(self, delta_s: float) -> AdoptedPlan:
         return dataclasses.replace(self, t0_s=self.t0_s + delta_s)
@@ -374,3 +392,25 @@ def planned_cut_s(request: PlanRequest, plan: Plan) -> float | None:
     if np.all(phi[idx] >= 1.0):
         return None
     return float(np.sum(phi[idx] * request.problem.step_s[idx]))
+
+
+@dataclass(slots=True)
+class ReserveGuard:
+    """The reserve guard's count of planning instants in a row that found flying on short
+    (the request's recourse shortfall, :func:`~emplan_mav.core.planner.fly_fraction.
+    recourse_shortfall_j`): it must persist over ``GUARD_CONFIRMATIONS`` instants before
+    the stage is given up, which the guard's window (:func:`guard_window_s`) covers."""
+
+    strikes: int = 0
+
+    def confirmed(self, short_j: float) -> bool:
+        """Count one instant's shortfall (not > 0, or NaN: it fits, the count starts
+        again); True when the stage must end now."""
+        if not short_j > 0.0:
+            self.strikes = 0
+            return False
+        self.strikes += 1
+        if self.strikes < GUARD_CONFIRMATIONS:
+            return False
+        self.strikes = 0
+        return True

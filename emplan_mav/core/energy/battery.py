@@ -12,20 +12,16 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   would grow like √N instead of with the energy drawn).
 * Voltage: V = N·OCV(s) − I·(R + r) + b + noise, b the model's slowly varying error (a
   state, so it is not averaged away) and r the error of the declared resistance. The filter
-  is an EKF on [s, g, b, r, k] (:class:`BatteryEstimator`). Only (1 + k)/g is observed
-  through the voltage against the counted energy: the two are nearly collinear, and the
-  filter keeps their correlation. The first sample initialises s
+  is an EKF on [s, g, b, r, k] (:class:`BatteryEstimator`); only (1 + k)/g is observed
+  (nearly collinear: the filter keeps their correlation). The first sample initialises s
   from the voltage (again within ``init_window_s`` if the load becomes lighter).
 * Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
-  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV)),
-  i.e. minus the I²R loss, expressed in the sensor's units (over 1 + k, because the
-  flight power the planner predicts is the sensor's V·I), at the mean load Ī (current
-  averaged over ``load_mean_tc_s``),
-  or at the present current when it is higher: the rest of the mission draws the mean, and
-  the present current swings with every climb, turn and gust (by ±40 W on a survey, which
-  moved the estimate by several kJ from one plan to the next); taking the higher of the two
-  keeps the estimate never above what the present load would leave. The reserve is the
-  caller's business.
+  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV))
+  over 1 + k (in the sensor's units, as the planner's predicted power is), at the mean
+  load Ī (averaged over ``load_mean_tc_s``), or at the present current when it is higher:
+  the present current swings with every climb, turn and gust (±40 W on a survey), and
+  the higher of the two keeps the estimate never above what the present load would leave.
+  The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
 * Spikes are gated. A current sample further than ``max(current_gate_a,
@@ -62,9 +58,7 @@ LIPO_OCV_V_PER_CELL: tuple[float, ...] = (3.30, 3.50, 3.60, 3.68, 3.73, 3.77, 3.
                                           3.90, 3.97, 4.06, 4.20)
 
 
-#: the filter's states: state of charge s, capacity factor g, voltage-model error b (V),
-#: resistance error r (Ω), current-sensor scale error k
-N_STATES = 5
+N_STATES = 5  #: [s, g, b, r, k] (BatteryEstimator)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,18 +184,17 @@ class _Persistence:
 
 
 class BatteryEstimator:
-    """Extended Kalman filter on x = [s, g, b, r] (docs/algorithm.md §1, "Battery").
+    """Extended Kalman filter on x = [s, g, b, r, k] (docs/algorithm.md §1, "Battery").
 
     s is the state of charge (fraction of the *true* energy capacity g·``capacity_j``), g
     the capacity factor (prior 1 ± ``capacity_std_frac``), b the voltage model's slowly
-    varying error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``) and r the error
-    of the pack resistance R (prior ± ``resistance_std_frac``·R, a slow random walk).
-    Counting moves s by −ΔE/(g·C), which correlates s with g; the voltage measures
-    N·OCV(s) − I·(R + r) + b, with white noise ``voltage_noise_v``. Because the model error
-    b is a state, a long run of voltage samples does not average it away, so g is learnt
-    only as far as the change of voltage along the discharge really tells it; r is learnt
-    from how the voltage follows the current (take-off, climbs, turns).
-    """
+    varying error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``), r the error of
+    the pack resistance R (prior ± ``resistance_std_frac``·R, a slow random walk) and k the
+    current sensor's scale error (prior ± ``counting_error_frac``). Counting moves s by
+    −(1 + k)·ΔE/(g·C); the voltage measures N·OCV(s) − I·(R + r) + b, white noise
+    ``voltage_noise_v``. As b is a state, voltage samples do not average it away: g is
+    learnt only as far as the discharge's voltage tells it; r from how the voltage follows
+    the current."""
 
     def __init__(self, params: BatteryParams) -> None:
         self.params = params
