@@ -35,6 +35,7 @@ from emplan_mav.core.planner.clarabel_adapter import SolveResult, SolveStatus
 from emplan_mav.core.planner.convex_power import ConvexCover, table_power_w
 from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
 from emplan_mav.core.planner.qp_common import (
+    Assembled,
     PlanCache,
     Setup,
     fix_integers,
@@ -48,22 +49,6 @@ FloatArray = np.ndarray
 _GUARD = 1e-7  # of the energy scale: a hair inside each budget row
 _PHI_SNAP = 1e-6
 _TIE_BREAK = 1e-3
-
-
-@dataclasses.dataclass(frozen=True, slots=True)
-class _Qp:
-    n: int
-    n_rows: int
-    p_rows: np.ndarray
-    p_cols: np.ndarray
-    p_vals: FloatArray
-    q: FloatArray
-    a_rows: np.ndarray
-    a_cols: np.ndarray
-    a_vals: FloatArray
-    b: FloatArray
-    block: int
-    n_pad: int
 
 
 def phi_bounds(problem: PlanningProblem) -> tuple[FloatArray, FloatArray]:
@@ -117,7 +102,7 @@ def recourse_shortfall_j(problem: PlanningProblem) -> float:
 
 
 def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
-              qos_hi: FloatArray, *, energy_objective: bool) -> _Qp:
+              qos_hi: FloatArray, *, energy_objective: bool) -> tuple[Assembled, int]:
     """The QP (module docstring) in Clarabel's form; one pattern per shape."""
     covers, cols, e_scale, ranges = st.covers, st.cols, st.e_scale, st.ranges
     tee_lo, tee_hi, rate = st.tee_lo, st.tee_hi, st.rate
@@ -289,10 +274,10 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
     p_rows = np.concatenate(pr).astype(np.int64) if pr else np.zeros(0, np.int64)
     p_cols = np.concatenate(pc).astype(np.int64) if pc else np.zeros(0, np.int64)
     p_vals = np.concatenate(pv) if pv else np.zeros(0)
-    return _Qp(n=n, n_rows=r, p_rows=p_rows, p_cols=p_cols, p_vals=p_vals, q=q,
-               a_rows=np.concatenate(rows).astype(np.int64),
-               a_cols=np.concatenate(colz).astype(np.int64), a_vals=np.concatenate(vals),
-               b=np.concatenate(bs), block=m, n_pad=n_pad)
+    return Assembled(n=n, n_rows=r, n_eq=0, p_rows=p_rows, p_cols=p_cols, p_vals=p_vals,
+                     q=q, a_rows=np.concatenate(rows).astype(np.int64),
+                     a_cols=np.concatenate(colz).astype(np.int64),
+                     a_vals=np.concatenate(vals), b=np.concatenate(bs)), m
 
 
 def window_full_j(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
@@ -400,18 +385,18 @@ def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache, qos_lo: FloatA
     key = ("fly_fraction", padded_steps(problem.n_steps), problem.qos.n, problem.tee.n,
            st.cols, tuple(c.n_pieces for c in st.covers), energy_objective,
            problem.time_limit_s)
-    qp = _assemble(problem, st, qos_lo, qos_hi, energy_objective=energy_objective)
-    res = cache.structure(key, qp, problem.time_limit_s, n_eq=0).solve(
+    qp, block = _assemble(problem, st, qos_lo, qos_hi, energy_objective=energy_objective)
+    res = cache.structure(key, qp, problem.time_limit_s).solve(
         qp.p_vals, qp.q, qp.a_vals, qp.b)
     if res.status in _RETRY:
         log.info("planner: retrying with refinement", extra={"solver_status": res.status.value})
         first = res
-        res = cache.structure(key, qp, problem.time_limit_s, robust=True, n_eq=0).solve(
+        res = cache.structure(key, qp, problem.time_limit_s, robust=True).solve(
             qp.p_vals, qp.q, qp.a_vals, qp.b)
         res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
                                   iterations=res.iterations + first.iterations)
     x = res.x if res.x.size == qp.n else np.full(qp.n, np.nan)
-    qos, tee, phi = recover(problem, st, np.nan_to_num(x), qp.block, qos_lo, qos_hi)
+    qos, tee, phi = recover(problem, st, np.nan_to_num(x), block, qos_lo, qos_hi)
     return res, qos, tee, phi
 
 

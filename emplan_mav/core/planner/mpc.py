@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,6 +44,7 @@ from emplan_mav.core.planner.qp_common import (
     PlanCache,
     padded_steps,
 )
+from emplan_mav.core.planner.qp_common import Assembled as _Assembled
 from emplan_mav.core.planner.qp_common import Setup as _Setup
 from emplan_mav.core.planner.qp_common import fallback_greedy as _fallback_greedy
 from emplan_mav.core.planner.qp_common import fix_integers as _fix_integers
@@ -71,21 +71,6 @@ _BUDGET_GUARD = 1e-7  # of the energy scale E_s (about 0.1 J on a 1 MJ budget)
 _RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
           SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
 FloatArray = np.ndarray
-
-
-@dataclass(frozen=True, slots=True)
-class _Assembled:
-    n: int
-    n_rows: int
-    n_eq: int
-    p_rows: np.ndarray
-    p_cols: np.ndarray
-    p_vals: FloatArray
-    q: FloatArray
-    a_rows: np.ndarray
-    a_cols: np.ndarray
-    a_vals: FloatArray
-    b: FloatArray
 
 
 def _t_index(st: _Setup) -> list[int | None]:

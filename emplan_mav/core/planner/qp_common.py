@@ -8,7 +8,6 @@ import hashlib
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -21,21 +20,23 @@ STEP_BUCKET = 8
 SNAP = 1e-6  # of a variable's range: interior-point answers this close to a bound are on it
 
 
-class Pattern(Protocol):
-    """The sparsity pattern of an assembled QP (what :class:`QpStructure` is built from)."""
+@dataclass(frozen=True, slots=True)
+class Assembled:
+    """A QP in Clarabel's form: COO triplets in the pattern's fixed order (indices empty
+    when only the values were built), the linear cost ``q``, the right side ``b``, the first
+    ``n_eq`` rows equalities."""
 
-    @property
-    def n(self) -> int: ...
-    @property
-    def n_rows(self) -> int: ...
-    @property
-    def p_rows(self) -> np.ndarray: ...
-    @property
-    def p_cols(self) -> np.ndarray: ...
-    @property
-    def a_rows(self) -> np.ndarray: ...
-    @property
-    def a_cols(self) -> np.ndarray: ...
+    n: int
+    n_rows: int
+    n_eq: int
+    p_rows: np.ndarray
+    p_cols: np.ndarray
+    p_vals: FloatArray
+    q: FloatArray
+    a_rows: np.ndarray
+    a_cols: np.ndarray
+    a_vals: FloatArray
+    b: FloatArray
 
 
 class PlanCache:
@@ -52,13 +53,13 @@ class PlanCache:
             self._structures.move_to_end((*key, robust))
         return s
 
-    def structure(self, key: tuple[object, ...], build: Pattern,
-                  time_limit_s: float, robust: bool = False, n_eq: int = -1) -> QpStructure:
+    def structure(self, key: tuple[object, ...], build: Assembled,
+                  time_limit_s: float, robust: bool = False) -> QpStructure:
         key = (*key, robust)
         s = self._structures.get(key)
         if s is None:
             s = QpStructure(build.n, build.p_rows, build.p_cols, build.a_rows, build.a_cols,
-                            build.n_rows, build_n_eq(build, n_eq), time_limit_s=time_limit_s,
+                            build.n_rows, build.n_eq, time_limit_s=time_limit_s,
                             robust=robust)
             self._structures[key] = s
             while len(self._structures) > self._max:
@@ -193,7 +194,3 @@ def fix_integers(problem: PlanningProblem, levels: FloatArray, lo: FloatArray,
 
 
 
-
-def build_n_eq(build: Pattern, n_eq: int) -> int:
-    """The zero-cone rows of ``build``: ``n_eq`` when given, else its own ``n_eq`` field."""
-    return n_eq if n_eq >= 0 else int(getattr(build, "n_eq", 0))
