@@ -119,13 +119,14 @@ def flight_scenario(source: Path, out_dir: Path) -> Path:
 
 def current_scale_error(scenario: Path, seed: int | None, std_fraction: float) -> float:
     """Give the flight's scenario file a current-sensor scale error ε ~ N(0, std), drawn
-    from the flight's seed (clipped to ±3 std), so every policy and every rerun of a seed
-    flies the same sensor; returns ε."""
+    from the scenario's name and the flight's seed (clipped to ±3 std), so every policy and
+    every rerun of a flight flies the same sensor, and every scenario of a campaign another;
+    returns ε."""
     from emplan_sim.scenario import load_scenario
 
     sc = load_scenario(scenario)
     flight_seed = sc.seed if seed is None else seed
-    eps = random.Random(f"current-scale:{flight_seed}").gauss(0.0, std_fraction)
+    eps = random.Random(f"current-scale:{sc.name}:{flight_seed}").gauss(0.0, std_fraction)
     eps = max(-3.0 * std_fraction, min(3.0 * std_fraction, eps))
     flown = yaml.safe_load(scenario.read_text(encoding="utf-8"))
     flown.setdefault("sensors", {})["battery_current_scale_error"] = round(eps, 6)
