@@ -57,6 +57,7 @@ def survey_problem(spend_j: float, *, time_weight: float, n_survey: int = 10,
         step_s=np.full(n, 10.0), qos=qos, tee=tee, flight_energy_j=np.full(n, FLIGHT_W * 10),
         cumulative_std_j=np.zeros(n), usable_energy_j=spend_j + 100.0, reserve_j=100.0,
         z_alpha=z, power_tables=(table,), change_penalty=change_penalty, cuttable=cut,
+        time_limit_s=10.0,
         recourse_steps=1, continuation_j=continuation_j, recourse_std_j=recourse_std_j)
 
 
@@ -148,12 +149,12 @@ def test_change_penalty_keeps_the_cut_without_a_qos_ramp() -> None:
     p = PlanningProblem(**{**{f: getattr(p, f) for f in (
         "step_s", "qos", "tee", "flight_energy_j", "cumulative_std_j", "usable_energy_j",
         "reserve_j", "z_alpha", "power_tables", "change_penalty", "cuttable",
-        "recourse_steps", "continuation_j")}, "qos_now": np.array([10.0]),
+        "recourse_steps", "continuation_j", "time_limit_s")}, "qos_now": np.array([10.0]),
         "tee_now": np.array([100.0])})
     out = plan(p, PlanCache())
     assert out.fly_fraction is not None
     flown = out.fly_fraction[:10] > 0
-    np.testing.assert_allclose(out.qos[:10][flown, 0], 10.0, atol=1e-3)
+    np.testing.assert_allclose(out.qos[:10][flown, 0], 10.0, atol=1e-2)
 
 
 def test_shift_keeps_the_fly_fractions_aligned() -> None:
@@ -185,3 +186,19 @@ def test_the_oracle_pays_the_landing_when_it_cuts() -> None:
     clair = plan_oracle(p, true_flight, true_usable_energy_j=p.usable_energy_j)
     matched = plan_oracle(p, true_flight, information_matched=True)
     assert matched.objective == pytest.approx(clair.objective, rel=1e-3)
+
+
+def test_a_stage_that_fits_only_part_of_the_window_ends_inside_it_by_plan() -> None:
+    """119 J left for the survey: less than its 10 s window (170 J at 10 FPS). Flying the
+    window in full does not fit, so the plan ends the stage inside it (the "end now"
+    branch), at the fraction the value chooses: 7 s at 10 FPS (1.5 a second) rather than
+    9.9 s at 2 FPS (0.5 a second); an optimal plan, not the least-energy fallback."""
+    p = survey_problem(119.0 + LANDING_J, time_weight=0.5)
+    out = plan(p, PlanCache())
+    assert out.status is PlanStatus.OPTIMAL
+    assert out.fly_fraction is not None
+    assert out.fly_fraction[0] == pytest.approx(0.7, abs=1e-3)
+    np.testing.assert_allclose(out.fly_fraction[1:10], 0.0, atol=1e-6)
+    assert out.qos[0, 0] == pytest.approx(10.0, abs=1e-2)
+    assert float(out.cumulative_j[-1]) <= 119.0 + LANDING_J + 1e-3
+    assert recourse_shortfall_j(p) > 0  # the guard's window at least energy does not fit

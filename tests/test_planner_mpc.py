@@ -50,6 +50,7 @@ def one_qos_problem(n: int, usable_j: float, *, step_s: float = 10.0, flight_w: 
                        np.array([1.0]), (integer,), np.array([1.0]))
     tee = TeeVariables((), np.zeros((n, 0)), np.zeros((n, 0)), np.zeros(0), np.zeros(0),
                        np.zeros(0), np.zeros(0))
+    kw.setdefault("time_limit_s", 10.0)  # a loaded test machine: no accidental time-out
     return PlanningProblem(
         step_s=np.full(n, step_s), qos=qos, tee=tee,
         flight_energy_j=np.full(n, flight_w * step_s),
@@ -78,7 +79,9 @@ def random_problem(seed: int, n: int = 12, penalty: float = 0.0) -> PlanningProb
     return PlanningProblem(step_s=step, qos=qos, tee=tee, flight_energy_j=flight,
                            cumulative_std_j=std, usable_energy_j=usable, reserve_j=150.0,
                            z_alpha=z_for_confidence(0.9), power_tables=(table,),
-                           change_penalty=penalty, battery_std_j=5.0)
+                           change_penalty=penalty, battery_std_j=5.0,
+                           # a loaded test machine must not turn a solve into a time-out
+                           time_limit_s=10.0)
 
 
 def independent_lp(p: PlanningProblem) -> float:

@@ -101,8 +101,9 @@ def recourse_shortfall_j(problem: PlanningProblem) -> float:
     return need - problem.recourse_budget_j
 
 
-def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
-              qos_hi: FloatArray, *, energy_objective: bool) -> tuple[Assembled, int]:
+def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,  # noqa: PLR0917
+              qos_hi: FloatArray, phi_lo: FloatArray, phi_hi: FloatArray, *,
+              energy_objective: bool) -> tuple[Assembled, int]:
     """The QP (module docstring) in Clarabel's form; one pattern per shape."""
     covers, cols, e_scale, ranges = st.covers, st.cols, st.e_scale, st.ranges
     tee_lo, tee_hi, rate = st.tee_lo, st.tee_hi, st.rate
@@ -128,7 +129,7 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
     es = e_scale
     lo_all = np.hstack([pad(qos_lo), pad(tee_lo)])
     hi_all = np.hstack([pad(qos_hi), pad(tee_hi)])
-    phi_lo, phi_hi = (pad(a) for a in phi_bounds(problem))
+    phi_lo, phi_hi = pad(phi_lo), pad(phi_hi)
     cut = pad(np.asarray(problem.cuttable, dtype=np.float64))
     rows: list[np.ndarray] = []
     colz: list[np.ndarray] = []
@@ -211,17 +212,11 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
     e_rows.append((iphi[:, None], phi_coef[:, None]))
     in_window = (ks < problem.recourse_steps).astype(np.float64)
     if not energy_objective:
-        # the recourse row charges a window step flown in part as if flown in full at
-        # its most (see window_charge_j): a fraction of the window never loosens it
-        e_full = window_full_j(problem, st, qos_lo, qos_hi)
         for row, weight, budget in ((r, in_window, problem.recourse_budget_j
-                                     - problem.continuation_j - e_full),
+                                     - problem.continuation_j),
                                     (r + 1, np.ones(n_pad), problem.mean_budget_j)):
             for cc_, vv in e_rows:
-                coef_ = vv * weight[:, None] / es
-                if row == r and cc_ is e_rows[-1][0]:
-                    coef_[0, 0] -= e_full / es
-                add(np.full(cc_.shape, row), cc_, coef_)
+                add(np.full(cc_.shape, row), cc_, vv * weight[:, None] / es)
             bs.append(np.array([budget / es - _GUARD]))
         r += 2
     # objective
@@ -280,36 +275,13 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
                      a_vals=np.concatenate(vals), b=np.concatenate(bs)), m
 
 
-def window_full_j(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,
-                  qos_hi: FloatArray) -> float:
-    """The most step 0 can draw flown in full (its QoS and TEE box's worst corner, at the
-    cover), when it is a cuttable window step; else 0.
-
-    The recourse row charges the window ``E_0 + (1 − phi_0)·E_full``: exact when the
-    window is flown (phi_0 = 1), and never less than the full step's energy
-    ``E_0/phi_0`` (``phi_0 e + (1 − phi_0) E_full ≥ e``), so the plan cannot meet the row
-    by flying a fraction of the window and the rest of the stage after it."""
-    if problem.cuttable is None or problem.recourse_steps != 1 or not problem.cuttable[0]:
-        return 0.0
-    tv = problem.tee
-    sens, nom = tv.sensitivity_w_per_unit, tv.nominal
-    tee_w = float(np.maximum(sens * (st.tee_lo[0] - nom), sens * (st.tee_hi[0] - nom)).sum())
-    comp = 0.0
-    for cov, cols in zip(st.covers, st.cols, strict=True):
-        lo, hi = qos_lo[0, list(cols)], qos_hi[0, list(cols)]
-        corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi, strict=True)],
-                                       indexing="ij")).reshape(len(cols), -1).T
-        comp += float(cov.power_w(corners).max())
-    return float(problem.flight_energy_j[0] + problem.step_s[0] * (tee_w + comp))
-
-
 def recover(problem: PlanningProblem, st: Setup, x: FloatArray, block: int,  # noqa: PLR0917
-            qos_lo: FloatArray, qos_hi: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            qos_lo: FloatArray, qos_hi: FloatArray, phi_lo: FloatArray, phi_hi: FloatArray
+            ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(qos, tee, phi) from the perspective solution: the decisions are y/phi and z/phi
     where a step is flown; where it is not, the minimum-value QoS and the last flown TEE."""
     nq, nt = problem.qos.n, problem.tee.n
     xs = x.reshape(-1, block)[:problem.n_steps]
-    phi_lo, phi_hi = phi_bounds(problem)
     phi = np.clip(xs[:, -1], phi_lo, phi_hi)
     phi = np.where(phi <= _PHI_SNAP, 0.0, np.where(phi >= 1.0 - _PHI_SNAP, 1.0, phi))
     flown = phi > 0
@@ -341,11 +313,6 @@ def evaluate(problem: PlanningProblem, covers: tuple[ConvexCover, ...], qos: Flo
     energy = phi * step * power
     cum = np.cumsum(energy)
     window = float(cum[problem.recourse_steps - 1]) + problem.continuation_j
-    cut = problem.cuttable
-    if (problem.recourse_steps == 1 and cut is not None and cut[0] and phi.size > 1
-            and cut[1] and phi[1] > 0):
-        # the stage goes on past the window: the window is flown in full
-        window += (1.0 - float(phi[0])) * float(step[0] * power[0])
     margin = min(problem.recourse_budget_j - window, problem.mean_budget_j - float(cum[-1]))
     return energy, cum, margin, excess
 
@@ -379,13 +346,14 @@ _RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
           SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
 
 
-def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache, qos_lo: FloatArray,
-           qos_hi: FloatArray, *, energy_objective: bool
-           ) -> tuple[SolveResult, FloatArray, FloatArray, FloatArray]:
+def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache,  # noqa: PLR0917
+           qos_lo: FloatArray, qos_hi: FloatArray, phi_lo: FloatArray, phi_hi: FloatArray, *,
+           energy_objective: bool) -> tuple[SolveResult, FloatArray, FloatArray, FloatArray]:
     key = ("fly_fraction", padded_steps(problem.n_steps), problem.qos.n, problem.tee.n,
            st.cols, tuple(c.n_pieces for c in st.covers), energy_objective,
            problem.time_limit_s)
-    qp, block = _assemble(problem, st, qos_lo, qos_hi, energy_objective=energy_objective)
+    qp, block = _assemble(problem, st, qos_lo, qos_hi, phi_lo, phi_hi,
+                          energy_objective=energy_objective)
     res = cache.structure(key, qp, problem.time_limit_s).solve(
         qp.p_vals, qp.q, qp.a_vals, qp.b)
     if res.status in _RETRY:
@@ -396,8 +364,38 @@ def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache, qos_lo: FloatA
         res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
                                   iterations=res.iterations + first.iterations)
     x = res.x if res.x.size == qp.n else np.full(qp.n, np.nan)
-    qos, tee, phi = recover(problem, st, np.nan_to_num(x), block, qos_lo, qos_hi)
+    qos, tee, phi = recover(problem, st, np.nan_to_num(x), block, qos_lo, qos_hi, phi_lo,
+                            phi_hi)
     return res, qos, tee, phi
+
+
+def _branch(problem: PlanningProblem, st: Setup, cache: PlanCache, phi_lo: FloatArray,
+            phi_hi: FloatArray) -> tuple[Plan | SolveResult, float, int]:
+    """The optimal plan within these fly-fraction bounds (a :class:`SolveResult` when the
+    solver failed or the bounds leave no feasible plan), with the solve time and iterations.
+
+    Integer QoS: the relaxation's ``y/phi`` rounded down to levels, then re-solved with the
+    levels fixed (``y = level·phi``), so the energy rounding frees goes to flying longer;
+    a level lower at most three times if rounding raised the cover's power.
+    """
+    qv = problem.qos
+    res, qos, tee, phi = _solve(problem, st, cache, qv.lower, qv.upper, phi_lo, phi_hi,
+                                energy_objective=False)
+    t, it = res.solve_time_s, res.iterations
+    if res.status.ok and any(qv.integer):
+        levels = round_down_levels(problem, qos)
+        for _ in range(3):
+            lo, hi = fix_integers(problem, levels, qv.lower, qv.upper)
+            res, qos, tee, phi = _solve(problem, st, cache, lo, hi, phi_lo, phi_hi,
+                                        energy_objective=False)
+            t, it = t + res.solve_time_s, it + res.iterations
+            if not res.status.infeasible:
+                break
+            levels = round_down_levels(problem, levels - np.asarray(qv.level_step)[None, :]
+                                       * np.array(qv.integer)[None, :])
+    if not res.status.ok:
+        return res, t, it
+    return make_plan(problem, st.covers, PlanStatus.OPTIMAL, qos, tee, phi, t, it), t, it
 
 
 def plan_cut(problem: PlanningProblem, st: Setup, cache: PlanCache
@@ -405,40 +403,52 @@ def plan_cut(problem: PlanningProblem, st: Setup, cache: PlanCache
     """Plan with fly fractions; a :class:`SolveResult` when the solver failed (the caller
     falls back on the previous plan), else the plan.
 
-    Integer QoS: the relaxation's ``y/phi`` rounded down to levels, then re-solved with the
-    levels fixed (``y = level·phi``), so the energy rounding frees goes to flying longer;
-    a level lower at most three times if rounding raised the cover's power.
+    When the current stage may be cut inside the recourse window (step 0), the union of
+    "fly the window, decide later" and "end the stage inside the window" is not convex:
+    its hull holds plans that fly part of the window and the stage after it, which the
+    recourse row would under-count. So the two are solved apart: **continue** (phi_0 = 1,
+    the window flown; the stage may end at any later step) and, when that is infeasible or
+    ends the stage in the very next step, **end now** (phi_k = 0 after step 0: the stage
+    ends within the window, at the fraction phi_0 the plan chooses). The better plan by
+    value is the plan; both rows are exact in both.
     """
-    qv = problem.qos
-    res, qos, tee, phi = _solve(problem, st, cache, qv.lower, qv.upper,
-                                energy_objective=False)
-    t, it = res.solve_time_s, res.iterations
-    if res.status.ok and any(qv.integer):
-        levels = round_down_levels(problem, qos)
-        for _ in range(3):
-            lo, hi = fix_integers(problem, levels, qv.lower, qv.upper)
-            res2, qos2, tee2, phi2 = _solve(problem, st, cache, lo, hi, energy_objective=False)
-            t, it = t + res2.solve_time_s, it + res2.iterations
-            if res2.status.ok:
-                return make_plan(problem, st.covers, PlanStatus.OPTIMAL, qos2, tee2, phi2, t, it)
-            if not res2.status.infeasible:
-                return res2
-            levels = round_down_levels(problem, levels - np.asarray(qv.level_step)[None, :]
-                                       * np.array(qv.integer)[None, :])
-        res = dataclasses.replace(res, status=SolveStatus.PRIMAL_INFEASIBLE)
-    if res.status.ok:
-        return make_plan(problem, st.covers, PlanStatus.OPTIMAL, qos, tee, phi, t, it)
-    if not res.status.infeasible:
-        return res
-    # not even cutting now and flying the rest at least energy fits: the least-energy plan
-    res3, qos, tee, phi = _solve(problem, st, cache, qv.lower, qv.upper, energy_objective=True)
+    lo, hi = phi_bounds(problem)
+    cut = np.asarray(problem.cuttable, dtype=bool)
+    if problem.recourse_steps == 1 and cut[0]:
+        go_lo = lo.copy()
+        go_lo[0] = 1.0
+        go, t, it = _branch(problem, st, cache, go_lo, hi)
+        best = go if isinstance(go, Plan) else None
+        if (best is None or best.fly_fraction is None or best.n_steps < 2
+                or best.fly_fraction[1] < 1.0):
+            stop_hi = hi.copy()
+            stop_hi[1:][cut[1:]] = 0.0
+            stop, t2, it2 = _branch(problem, st, cache, lo, stop_hi)
+            t, it = t + t2, it + it2
+            if isinstance(stop, Plan) and (best is None or stop.objective > best.objective):
+                best = stop
+        failed = go if not isinstance(go, Plan) else None
+    else:
+        only, t, it = _branch(problem, st, cache, lo, hi)
+        best = only if isinstance(only, Plan) else None
+        failed = only if not isinstance(only, Plan) else None
+    if best is not None:
+        return dataclasses.replace(best, solve_time_s=t, iterations=it)
+    assert failed is not None
+    if not failed.status.infeasible:
+        return failed
+    # not even ending the stage now and flying the rest at least energy fits: the
+    # least-energy plan
+    res3, qos, tee, phi = _solve(problem, st, cache, problem.qos.lower, problem.qos.upper,
+                                 lo, hi, energy_objective=True)
     t, it = t + res3.solve_time_s, it + res3.iterations
     if not res3.status.ok:
         return res3
     qos = round_down_levels(problem, qos)
-    # Infeasible means the window at least energy and the continuation do not fit: the
-    # reserve guard's condition, and the guard (with its confirmation) ends the stage; the
-    # shortfall reported is the guard's figure, by how much flying on is short.
+    # Infeasible means the window at least energy and the continuation do not fit, nor
+    # ending the stage within the window: the reserve guard's condition, and the guard
+    # (with its confirmation) ends the stage; the shortfall reported is the guard's
+    # figure, by how much flying on is short.
     p = make_plan(problem, st.covers, PlanStatus.INFEASIBLE_MIN_PLAN, qos, tee, phi, t, it,
                   message="flying on does not keep the reserve: the stage is to be cut")
     return dataclasses.replace(p, shortfall_j=max(p.shortfall_j,
