@@ -77,6 +77,7 @@ from emplan_mav.core.planning import (
     ReserveGuard,
     altitude_m,
     build_request,
+    ends_in_window,
     planned_cut_s,
 )
 from emplan_mav.core.policies import (
@@ -461,13 +462,14 @@ class MissionEngine:
     def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
                    ) -> list[Event]:
         """Adopt ``plan_``, solved for ``request``; ``None`` means the solve was late or
-        failed (:meth:`plan_failed`). The reserve guard acts on the request either way."""
-        events = self._reserve_guard(t_s, request)
+        failed (:meth:`plan_failed`). The reserve guard acts on the request either way,
+        unless the plan ends the stage inside the recourse window (it is the recourse)."""
+        cut_s = None if plan_ is None else planned_cut_s(request, plan_)
+        events = [] if ends_in_window(request, cut_s) else self._reserve_guard(t_s, request)
         if plan_ is None:
             return events + self.plan_failed(t_s)
         self._next_plan_t_s = t_s + self.mission.planner.period_s
         self._plan_failures = 0
-        cut_s = planned_cut_s(request, plan_)
         # the request's times, shifted by any clock restart since it was built
         self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
                                     request.edges_s, request.tee_names, cut_s,

@@ -394,6 +394,15 @@ def planned_cut_s(request: PlanRequest, plan: Plan) -> float | None:
     return float(np.sum(phi[idx] * request.problem.step_s[idx]))
 
 
+def ends_in_window(request: PlanRequest, cut_s: float | None) -> bool:
+    """Whether a plan's stage end ``cut_s`` (:func:`planned_cut_s`) falls inside the
+    request's recourse window: the plan then is the recourse the reserve guard would force,
+    certified by the recourse row, and the guard need not cut before it."""
+    p = request.problem
+    return (cut_s is not None and p.cuttable is not None
+            and cut_s <= float(np.sum(p.step_s[:p.recourse_steps])) + 1e-9)
+
+
 @dataclass(slots=True)
 class ReserveGuard:
     """The reserve guard's count of planning instants in a row that found flying on short
