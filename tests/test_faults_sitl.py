@@ -223,7 +223,9 @@ class BatteryFlight:
 def battery_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[BatteryFlight]:
     r = Rig(tmp_path_factory.mktemp("battery"), free_udp_port())
     try:
-        r.start(BATTERY_FAULTS, speedup=10.0, duration_s=600.0)
+        # -vv: the per-plan journal line is DEBUG (docs/status.md, "what changes is logged
+        # once"); test_planning_goes_on_after_a_reboot counts it
+        r.start(BATTERY_FAULTS, speedup=10.0, duration_s=600.0, daemon_args=("-vv",))
         samples: list[dict[str, Any]] = []
 
         def sample(s: dict[str, Any]) -> bool:

@@ -297,9 +297,11 @@ def _capacity_rows(out: Path) -> list[tuple[float, float]]:
 @pytest.mark.timeout(600)
 def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     """``--smart-battery 0.02``: the daemon asks for SMART_BATTERY_INFO, the SITL's gauge
-    answers (real bytes, in the tlog), and the battery filter's capacity is the gauge's,
-    ±2 %, from then on. Without a gauge the vehicle refuses the request and the flight
-    goes on with the label's 8 %."""
+    answers (real bytes, in the tlog), and the battery filter's capacity is the gauge's
+    from then on: the gauge measures the capacity in its own current sensor's units,
+    g/(1 + k), so g's σ falls from the label's 8 % to √(8² − 8⁴/(8² + 3² + 2²)) = 3.3 %
+    (the sensor's ±3 % scale error stays in it) and g is the gauge's within that. Without
+    a gauge the vehicle refuses the request and the flight goes on with the label's 8 %."""
     from emplan_mav.shell.link.codec import Codec
     from emplan_mav.shell.link.tlog import iter_frames
 
@@ -320,7 +322,7 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
                                              "daemon.log").read_text()
     rows = _capacity_rows(tmp_path / "smart")
     assert rows
-    assert all(std < 0.021 and abs(g - gauge) < 0.01 for g, std in rows), rows[:3]
+    assert all(std < 0.034 and abs(g - gauge) < 0.035 for g, std in rows), (gauge, rows[:3])
 
     # the mission trusts a gauge the pack lacks
     trusting = trusting_a_smart_battery(tmp_path / "trusting.yaml")
@@ -339,15 +341,22 @@ def _log_records(log: Path, message: str) -> list[str]:
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_qos_changes_and_the_infeasible_spell_are_logged_once(tmp_path: Path) -> None:
-    """agriculture-short on campaign-w5-cap100 (seed 3), 200 s: from about 120 s not even the
+    """agriculture-short made a single 25-minute survey with no landing stage to end it
+    for (so nothing can be cut, and the plan keeps the per-step chance constraints), on
+    campaign-w5-cap100 (seed 3), 200 s: from the first plan (about 120 s) not even the
     minimum-energy plan fits, at every planning period. The daemon logs that spell once
     (and the planner's own warning once), not once a period; each QoS change is one
     "qos changed" line with its reason, and the lines follow the QoS in force. The run log
     carries the confidence margin of the plan in force, which margin.png draws."""
+    text = (REPO / "missions" / "agriculture-short.yaml").read_text()
+    assert "end: {duration_s: 600}" in text
+    head, _, tail = text.partition("  - name: landing\n")
+    long_survey = tmp_path / "long-survey.yaml"
+    long_survey.write_text(head.replace("end: {duration_s: 600}", "end: {duration_s: 1500}")
+                           + tail[tail.index("objective:"):])
     out = tmp_path / "run"
     r = subprocess.run(
-        [sys.executable, "-m", "emplan_mav", "sim", str(REPO / "missions" /
-                                                        "agriculture-short.yaml"),
+        [sys.executable, "-m", "emplan_mav", "sim", str(long_survey),
          "--scenario", str(REPO / "sim" / "scenarios" / "campaign-w5-cap100.yaml"),
          "--seed", "3", "--baselines", "", "--max-sim-s", "200", "--out", str(out), "--json"],
         capture_output=True, text=True, timeout=500, check=False)
