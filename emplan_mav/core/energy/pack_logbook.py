@@ -1,0 +1,430 @@
+"""The pack logbook (issue 30): what each battery pack showed on its earlier flights.
+
+Pure: records are frozen values, every time is an argument (``unix_s``, the companion's
+wall clock as the shell read it); the file is the shell's (``shell/logbook_file.py``).
+
+One :class:`PackRecord` per pack: its capacity factor g (true capacity over the label,
+the battery filter's state g) and internal resistance R0 (the filter's R + r), each as a
+Gaussian (mean, std), the cycle count, the last flights' summaries and the time of the
+last update.
+
+* **Posterior → next flight's prior** (:func:`prior_for_flight`). A pack does not keep
+  its figures between flights: it ages with the cycles and with time on the shelf. The
+  record's variances grow as a stated random walk, per day idle and per cycle flown:
+  σ²(g) ← σ²(g) + q_g,day·days + q_g,cycle·1 (the flight about to start is one cycle), and
+  the same for R0 (as a fraction of its mean), so an ageing pack is never trusted more than
+  it has been measured lately (:class:`AgeingModel`, the figures stated there).
+* **End-of-flight update** (:func:`record_flight`). The flight started from the record's
+  prior, so the battery filter's final (g, R0) is already the posterior of everything the
+  logbook knew plus what the flight showed; it replaces the record's figures (fusing it
+  with the prior again would count the prior twice). A flight that started from the
+  label (the pack's first) is the first record.
+* **The charger's figure** (:func:`record_charge`). What the charger put back, Q mAh, is
+  the charge from the last flight's end to full: Q = (1 − s_end)·g·Q_label, with s_end the
+  filter's final state of charge. So g_meas = Q / ((1 − s_end)·Q_label), with the
+  relative variance of the charger's figure (``charger_std_frac``) plus that of
+  (1 − s_end); it is fused as a scalar Kalman update. The correlation of s_end with g
+  in the filter is not kept (a stated approximation: it makes the update slightly
+  over-confident when s_end is low). Once per flight: a second charge after the same
+  flight is refused, as is one with no flight logged.
+* **Rested voltage at power-on** (:func:`rest_check`). A pack charged to full rests at
+  the same voltage every time (its charger's end voltage, less its own self-discharge);
+  the logbook keeps each flight's power-on rested voltage. One that disagrees with the
+  recent ones beyond ``REST_SIGMAS`` of their spread (with a floor for the monitor's
+  noise) means another pack under the same name, or one not charged: it is reported and
+  the prior widens to the label's (:func:`widened`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["LOGBOOK_FORMAT", "LOGBOOK_VERSION", "MAX_FLIGHTS", "REST_SIGMAS", "AgeingModel",
+           "ChargeRefusedError", "FlightSummary", "LogbookError", "PackPrior", "PackRecord",
+           "RestCheck", "from_json", "label_prior", "new_record", "prior_for_flight",
+           "record_charge", "record_flight", "rest_check", "to_json", "valid_pack_id",
+           "widened"]
+
+LOGBOOK_FORMAT = "emplan-mav pack logbook"
+LOGBOOK_VERSION = 1
+#: the flights' summaries kept per pack (the oldest dropped)
+MAX_FLIGHTS = 20
+#: a power-on rested voltage this many σ from the pack's recent ones is reported
+REST_SIGMAS = 3.0
+#: the rested voltage's σ is never taken below this per cell (monitor noise, temperature)
+REST_FLOOR_V_PER_CELL = 0.02
+#: a sample counts as rested below this current
+REST_CURRENT_A = 1.5
+SECONDS_PER_DAY = 86400.0
+
+
+class LogbookError(ValueError):
+    """A logbook (or one of its records) that does not fit the format: ``field`` names
+    where (``packs.B07.capacity_factor``), the message says why."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}" if field else reason)
+        self.field = field
+        self.reason = reason
+
+
+class ChargeRefusedError(ValueError):
+    """A charger's figure that cannot be related to the pack's capacity (with why)."""
+
+
+@dataclass(frozen=True, slots=True)
+class AgeingModel:
+    """How fast a pack's figures become uncertain: random-walk standard deviations.
+
+    The defaults are stated guesses for hobby LiPo packs, not measurements: capacity fades
+    by 10-20 % over 200-300 cycles (about 0.05 % a cycle on average, with spread), and
+    changes little on the shelf; so 0.5 % of the label per √cycle and 0.3 % per √day keep
+    a pack flown daily at about ±1 % after many flights rather than converging to nothing,
+    and a pack left a year at ±6 %. Resistance rises faster and with temperature: 3 % of
+    its value per √cycle, 2 % per √day.
+    """
+
+    capacity_per_sqrt_cycle: float = 0.005
+    capacity_per_sqrt_day: float = 0.003
+    resistance_frac_per_sqrt_cycle: float = 0.03
+    resistance_frac_per_sqrt_day: float = 0.02
+    #: the charger's figure, 1 σ as a fraction of its reading (hobby chargers count to a few %)
+    charger_std_frac: float = 0.03
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{f.name} must be finite and >= 0")
+
+
+@dataclass(frozen=True, slots=True)
+class FlightSummary:
+    """One flight of a pack, as the battery filter ended it."""
+
+    flight_id: str
+    mission: str
+    ended_unix_s: float
+    capacity_factor: float
+    capacity_factor_std: float
+    resistance_ohm: float
+    resistance_std_ohm: float
+    consumed_wh: float
+    end_soc: float
+    end_soc_std: float
+    #: the pack's rested voltage at power-on (None: not rested, or not seen)
+    rest_voltage_v: float | None = None
+    #: the charger's figure recorded after this flight (None: none)
+    charged_mah: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PackRecord:
+    """What the logbook knows of one pack (as of ``updated_unix_s``)."""
+
+    pack_id: str
+    capacity_factor: float
+    capacity_factor_std: float
+    resistance_ohm: float
+    resistance_std_ohm: float
+    cycles: int
+    updated_unix_s: float
+    flights: tuple[FlightSummary, ...] = ()
+
+    @property
+    def last_flight(self) -> FlightSummary | None:
+        return self.flights[-1] if self.flights else None
+
+
+@dataclass(frozen=True, slots=True)
+class PackPrior:
+    """What a flight starts from: the capacity factor and R0 as Gaussians.
+
+    ``resistance_ohm`` None keeps the mission's declared resistance and its doubt.
+    """
+
+    pack_id: str
+    capacity_factor: float
+    capacity_factor_std: float
+    resistance_ohm: float | None
+    resistance_std_ohm: float | None
+    #: where it came from: "logbook" (walked forward), "label" (a pack the logbook does not
+    #: know yet), "widened" (the power-on check disagreed), "label (logbook refused)"
+    source: str
+    cycles: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.capacity_factor) and 0.5 <= self.capacity_factor <= 1.5):
+            raise ValueError("capacity_factor must be in [0.5, 1.5]")
+        if not (math.isfinite(self.capacity_factor_std) and self.capacity_factor_std > 0):
+            raise ValueError("capacity_factor_std must be > 0")
+        if (self.resistance_ohm is None) != (self.resistance_std_ohm is None):
+            raise ValueError("resistance_ohm and resistance_std_ohm go together")
+        if self.resistance_ohm is not None and not (
+                math.isfinite(self.resistance_ohm) and self.resistance_ohm >= 0):
+            raise ValueError("resistance_ohm must be >= 0")
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def label_prior(pack_id: str, capacity_std_frac: float, source: str = "label") -> PackPrior:
+    """The label's prior (1 ± ``capacity_std_frac``, the mission's resistance)."""
+    return PackPrior(pack_id, 1.0, max(capacity_std_frac, 1e-6), None, None, source)
+
+
+def new_record(pack_id: str, unix_s: float) -> PackRecord:
+    """A pack the logbook has not seen fly (its figures are the first flight's)."""
+    return PackRecord(pack_id, math.nan, math.nan, math.nan, math.nan, 0, unix_s)
+
+
+def _known(rec: PackRecord) -> bool:
+    return math.isfinite(rec.capacity_factor) and math.isfinite(rec.capacity_factor_std)
+
+
+def _walked(rec: PackRecord, unix_s: float, cycles: int,
+            model: AgeingModel) -> tuple[float, float]:
+    """(σ_g, σ_R) of ``rec`` walked ``cycles`` and the idle time to ``unix_s``."""
+    days = max(unix_s - rec.updated_unix_s, 0.0) / SECONDS_PER_DAY
+    var_g = (rec.capacity_factor_std ** 2 + model.capacity_per_sqrt_cycle ** 2 * cycles
+             + model.capacity_per_sqrt_day ** 2 * days)
+    r = rec.resistance_ohm
+    var_r = (rec.resistance_std_ohm ** 2
+             + (model.resistance_frac_per_sqrt_cycle * r) ** 2 * cycles
+             + (model.resistance_frac_per_sqrt_day * r) ** 2 * days)
+    return math.sqrt(var_g), math.sqrt(var_r)
+
+
+def prior_for_flight(rec: PackRecord | None, pack_id: str, unix_s: float,
+                     label_std_frac: float, model: AgeingModel | None = None) -> PackPrior:
+    """The next flight's prior: the record walked forward to ``unix_s`` and one cycle;
+    the label's when the pack has no record yet. The capacity σ is never above the
+    label's doubt (the logbook knows at least as much as the label)."""
+    m = model or AgeingModel()
+    if rec is None or not _known(rec):
+        return label_prior(pack_id, label_std_frac)
+    s_g, s_r = _walked(rec, unix_s, 1, m)
+    s_g = min(s_g, max(label_std_frac, 1e-6))
+    have_r = math.isfinite(rec.resistance_ohm) and math.isfinite(s_r)
+    g = min(max(rec.capacity_factor, 0.5), 1.5)
+    return PackPrior(pack_id, g, s_g, rec.resistance_ohm if have_r else None,
+                     s_r if have_r else None, "logbook", rec.cycles)
+
+
+def widened(prior: PackPrior, label_std_frac: float, source: str = "widened") -> PackPrior:
+    """The prior when the pack may not be the one logged: the mean kept, the capacity σ
+    widened to cover the label's doubt about it too (√(σ² + σ_label²)), R0 back to the
+    mission's declaration."""
+    std = math.hypot(prior.capacity_factor_std, label_std_frac)
+    return dataclasses.replace(prior, capacity_factor_std=std, resistance_ohm=None,
+                               resistance_std_ohm=None, source=source)
+
+
+def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
+                  unix_s: float) -> PackRecord:
+    """The record after a flight: the filter's posterior replaces the figures (the flight
+    started from the record's prior), the cycle counted, the summary kept (the last
+    ``MAX_FLIGHTS``). A flight already logged (same id) changes nothing."""
+    base = rec or new_record(pack_id, unix_s)
+    if any(f.flight_id == summary.flight_id for f in base.flights):
+        return base
+    flights = (*base.flights, summary)[-MAX_FLIGHTS:]
+    r_ok = math.isfinite(summary.resistance_ohm) and math.isfinite(summary.resistance_std_ohm)
+    return dataclasses.replace(
+        base, capacity_factor=summary.capacity_factor,
+        capacity_factor_std=summary.capacity_factor_std,
+        resistance_ohm=summary.resistance_ohm if r_ok else base.resistance_ohm,
+        resistance_std_ohm=summary.resistance_std_ohm if r_ok else base.resistance_std_ohm,
+        cycles=base.cycles + 1, updated_unix_s=unix_s, flights=flights)
+
+
+def record_charge(rec: PackRecord, charged_mah: float, label_mah: float, unix_s: float,
+                  model: AgeingModel | None = None) -> PackRecord:
+    """Fuse what the charger put back after the last flight (see the module docstring);
+    :class:`ChargeRefusedError` when it cannot be related to the capacity."""
+    m = model or AgeingModel()
+    if not (math.isfinite(charged_mah) and charged_mah > 0):
+        raise ChargeRefusedError(f"{charged_mah!r} mAh is not a positive charge")
+    last = rec.last_flight
+    if last is None or not _known(rec):
+        raise ChargeRefusedError(f"pack {rec.pack_id} has no flight logged: the charge put back "
+                            "is relative to a flight's end")
+    if last.charged_mah is not None:
+        raise ChargeRefusedError(f"a charge of {last.charged_mah:.0f} mAh is already recorded "
+                            f"after flight {last.flight_id}")
+    depth = 1.0 - last.end_soc
+    if not depth > 0.05:
+        raise ChargeRefusedError(f"flight {last.flight_id} ended at {last.end_soc:.0%} state of "
+                            "charge: too little was drawn to measure the capacity")
+    g_meas = charged_mah / (depth * label_mah)
+    if not 0.5 <= g_meas <= 1.5:
+        raise ChargeRefusedError(f"{charged_mah:.0f} mAh after a flight that ended at "
+                            f"{last.end_soc:.0%} is {g_meas:.0%} of the label's "
+                            f"{label_mah:.0f} mAh: not this pack's charge")
+    rel_var = m.charger_std_frac ** 2 + (last.end_soc_std / depth) ** 2
+    var_meas = (g_meas ** 2) * rel_var
+    s_g, s_r = _walked(rec, unix_s, 0, m)
+    var_g = s_g * s_g
+    gain = var_g / (var_g + var_meas)
+    g = rec.capacity_factor + gain * (g_meas - rec.capacity_factor)
+    std = math.sqrt((1.0 - gain) * var_g)
+    flights = (*rec.flights[:-1], dataclasses.replace(last, charged_mah=charged_mah))
+    return dataclasses.replace(rec, capacity_factor=g, capacity_factor_std=std,
+                               resistance_std_ohm=s_r if math.isfinite(s_r)
+                               else rec.resistance_std_ohm,
+                               updated_unix_s=max(unix_s, rec.updated_unix_s),
+                               flights=flights)
+
+
+@dataclass(frozen=True, slots=True)
+class RestCheck:
+    """The power-on check of the rested voltage against the pack's recent ones."""
+
+    agrees: bool
+    voltage_v: float
+    expected_v: float | None  # None: nothing to compare with (no rested voltage logged)
+    std_v: float | None
+    reason: str
+
+
+def rest_check(rec: PackRecord | None, voltage_v: float, cell_count: int) -> RestCheck:
+    """Whether ``voltage_v`` (rested, at power-on) fits the pack's logged rested voltages:
+    within ``REST_SIGMAS`` of their mean, σ their spread and the mean's own doubt, never
+    below ``REST_FLOOR_V_PER_CELL`` per cell."""
+    vs = [f.rest_voltage_v for f in (rec.flights if rec is not None else ())
+          if f.rest_voltage_v is not None]
+    if not vs:
+        return RestCheck(True, voltage_v, None, None, "no rested voltage logged for the pack")
+    vs = vs[-5:]
+    mean = sum(vs) / len(vs)
+    spread = (math.sqrt(sum((v - mean) ** 2 for v in vs) / (len(vs) - 1))
+              if len(vs) > 1 else 0.0)
+    floor = REST_FLOOR_V_PER_CELL * cell_count
+    std = math.hypot(max(spread, floor), max(spread, floor) / math.sqrt(len(vs)))
+    dev = voltage_v - mean
+    if abs(dev) <= REST_SIGMAS * std:
+        return RestCheck(True, voltage_v, mean, std, "rested voltage as logged")
+    return RestCheck(False, voltage_v, mean, std,
+                     f"rested voltage {voltage_v:.2f} V, the logbook has {mean:.2f} ± "
+                     f"{std:.2f} V ({dev / std:+.1f} σ): another pack under this name, or "
+                     "not charged")
+
+
+# ------------------------------------------------------------------ JSON form
+
+
+def _num(d: dict[str, Any], key: str, where: str, *, optional: bool = False,
+         finite: bool = True) -> float | None:
+    if key not in d:
+        if optional:
+            return None
+        raise LogbookError(f"{where}.{key}", "missing")
+    v = d[key]
+    if v is None and (optional or not finite):
+        return None if optional else math.nan
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise LogbookError(f"{where}.{key}", f"expected a number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise LogbookError(f"{where}.{key}", "not finite")
+    return f
+
+
+def _req(d: dict[str, Any], key: str, where: str, *, nan_ok: bool = False) -> float:
+    v = _num(d, key, where, finite=not nan_ok)
+    assert v is not None
+    return v
+
+
+def _flight_from(d: object, where: str) -> FlightSummary:
+    if not isinstance(d, dict):
+        raise LogbookError(where, "expected an object")
+    fid, mission = d.get("flight_id"), d.get("mission")
+    if not isinstance(fid, str) or not fid:
+        raise LogbookError(f"{where}.flight_id", "expected a non-empty string")
+    if not isinstance(mission, str):
+        raise LogbookError(f"{where}.mission", "expected a string")
+    return FlightSummary(
+        flight_id=fid, mission=mission, ended_unix_s=_req(d, "ended_unix_s", where),
+        capacity_factor=_req(d, "capacity_factor", where),
+        capacity_factor_std=_req(d, "capacity_factor_std", where),
+        resistance_ohm=_req(d, "resistance_ohm", where, nan_ok=True),
+        resistance_std_ohm=_req(d, "resistance_std_ohm", where, nan_ok=True),
+        consumed_wh=_req(d, "consumed_wh", where), end_soc=_req(d, "end_soc", where),
+        end_soc_std=_req(d, "end_soc_std", where),
+        rest_voltage_v=_num(d, "rest_voltage_v", where, optional=True),
+        charged_mah=_num(d, "charged_mah", where, optional=True))
+
+
+def _record_from(pack_id: str, d: object, where: str) -> PackRecord:
+    if not isinstance(d, dict):
+        raise LogbookError(where, "expected an object")
+    cycles = d.get("cycles")
+    if isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 0:
+        raise LogbookError(f"{where}.cycles", f"expected a count >= 0, got {cycles!r}")
+    flights = d.get("flights", [])
+    if not isinstance(flights, list):
+        raise LogbookError(f"{where}.flights", "expected a list")
+    rec = PackRecord(
+        pack_id=pack_id, capacity_factor=_req(d, "capacity_factor", where, nan_ok=True),
+        capacity_factor_std=_req(d, "capacity_factor_std", where, nan_ok=True),
+        resistance_ohm=_req(d, "resistance_ohm", where, nan_ok=True),
+        resistance_std_ohm=_req(d, "resistance_std_ohm", where, nan_ok=True),
+        cycles=cycles, updated_unix_s=_req(d, "updated_unix_s", where),
+        flights=tuple(_flight_from(f, f"{where}.flights[{k}]") for k, f in enumerate(flights)))
+    if _known(rec) and not (0.5 <= rec.capacity_factor <= 1.5
+                            and rec.capacity_factor_std > 0):
+        raise LogbookError(f"{where}.capacity_factor",
+                           "a capacity factor in [0.5, 1.5] with a std > 0 expected")
+    return rec
+
+
+def _safe(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def to_json(records: dict[str, PackRecord]) -> dict[str, Any]:
+    """The logbook as a JSON-safe object (NaN as null)."""
+    def flight(f: FlightSummary) -> dict[str, Any]:
+        d = dataclasses.asdict(f)
+        return {k: (_safe(v) if isinstance(v, float) else v) for k, v in d.items()}
+
+    packs = {}
+    for pid in sorted(records):
+        r = records[pid]
+        packs[pid] = {"capacity_factor": _safe(r.capacity_factor),
+                      "capacity_factor_std": _safe(r.capacity_factor_std),
+                      "resistance_ohm": _safe(r.resistance_ohm),
+                      "resistance_std_ohm": _safe(r.resistance_std_ohm),
+                      "cycles": r.cycles, "updated_unix_s": r.updated_unix_s,
+                      "flights": [flight(f) for f in r.flights]}
+    return {"format": LOGBOOK_FORMAT, "version": LOGBOOK_VERSION, "packs": packs}
+
+
+def valid_pack_id(pack_id: str) -> bool:
+    """A pack id: 1-32 characters, letters, digits, ``-``, ``_`` or ``.``."""
+    return (0 < len(pack_id) <= 32 and pack_id.isascii()
+            and all(c.isalnum() or c in "-_." for c in pack_id))
+
+
+def from_json(body: object) -> dict[str, PackRecord]:
+    """Inverse of :func:`to_json`; :class:`LogbookError` naming the field that does not fit."""
+    if not isinstance(body, dict):
+        raise LogbookError("", "the logbook is not a JSON object")
+    if body.get("format") != LOGBOOK_FORMAT:
+        raise LogbookError("format", f"not an emplan-mav pack logbook ({body.get('format')!r})")
+    if body.get("version") != LOGBOOK_VERSION:
+        raise LogbookError("version", f"unsupported version {body.get('version')!r} "
+                           f"(this daemon reads {LOGBOOK_VERSION})")
+    packs = body.get("packs")
+    if not isinstance(packs, dict):
+        raise LogbookError("packs", "expected an object")
+    out = {}
+    for pid, d in packs.items():
+        if not valid_pack_id(pid):
+            raise LogbookError(f"packs.{pid}", "not a pack id (1-32 of A-Z a-z 0-9 - _ .)")
+        out[pid] = _record_from(pid, d, f"packs.{pid}")
+    return out
