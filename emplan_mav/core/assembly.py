@@ -10,6 +10,7 @@ from typing import Any, Literal
 
 from emplan_mav.core.energy.battery import BatteryParams
 from emplan_mav.core.energy.estimator import EstimatorParams
+from emplan_mav.core.energy.pack_logbook import PackPrior
 from emplan_mav.core.guidance.paths import Circle, Ellipse, Line, Tee
 from emplan_mav.core.mission.model import BatterySpec, Mission, PathKind, PathSpec
 
@@ -39,12 +40,16 @@ def estimator_params(mission: Mission) -> EstimatorParams:
     )
 
 
-def battery_params(spec: BatterySpec) -> BatteryParams:
+def battery_params(spec: BatterySpec, prior: PackPrior | None = None) -> BatteryParams:
     """The battery estimator's settings from the mission's ``battery`` section.
 
     The energy capacity is the charge times the OCV table's mean voltage, not the nominal
     voltage on the label: the estimator's s is a fraction of open-circuit energy
     (docs/algorithm.md §1, "Battery").
+
+    With a pack's ``prior`` (the pack logbook's, issue 30) the capacity factor starts at
+    the prior's mean and σ instead of 1 ± ``capacity_std_fraction``, and the resistance at
+    the prior's R0 and σ when it has one; without, the label's settings, as before.
     """
     c = spec.circuit
     table: dict[str, Any] = {}
@@ -58,7 +63,17 @@ def battery_params(spec: BatterySpec) -> BatteryParams:
     base = BatteryParams(capacity_j=capacity_j, cell_count=spec.cell_count,
                          cutoff_v=spec.cutoff_v, capacity_std_frac=spec.capacity_std_fraction,
                          capacity_min_frac=spec.capacity_min_fraction, **table)
-    return base if r is None else dataclasses.replace(base, r_internal_ohm=r)
+    if r is not None:
+        base = dataclasses.replace(base, r_internal_ohm=r)
+    if prior is None:
+        return base
+    base = dataclasses.replace(base, capacity_prior_factor=prior.capacity_factor,
+                               capacity_std_frac=prior.capacity_factor_std)
+    if prior.resistance_ohm is None or prior.resistance_std_ohm is None:
+        return base
+    return dataclasses.replace(
+        base, r_internal_ohm=prior.resistance_ohm,
+        resistance_std_frac=prior.resistance_std_ohm / max(prior.resistance_ohm, 1e-6))
 
 
 def build_tee(path: PathSpec) -> Tee:

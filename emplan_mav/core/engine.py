@@ -33,6 +33,7 @@ from emplan_mav.core.energy.battery import (
 )
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator
+from emplan_mav.core.energy.pack_logbook import PackPrior
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
     EngineStatus,
@@ -132,7 +133,10 @@ class _GapDraw:
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
-    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT) -> None:
+    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT,
+                 pack_prior: PackPrior | None = None) -> None:
+        #: the pack's prior from the pack logbook (None: the mission's label)
+        self.pack_prior = pack_prior
         #: what the policy does, from the one table (core/policies.py)
         self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
@@ -143,7 +147,7 @@ class MissionEngine:
         self.plan_cache = PlanCache()
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
-        self.battery = BatteryEstimator(battery_params(mission.battery))
+        self.battery = BatteryEstimator(battery_params(mission.battery, pack_prior))
         self._battery_state: BatteryState | None = None
         self._gap: _GapDraw | None = None  # energy taken off since the last battery sample
         self.battery_records_empty = 0
@@ -333,6 +337,17 @@ class MissionEngine:
         self._update_period(t_s)
         return [MissionStarted(t_s, self.mission.name)]
 
+    def set_pack_prior(self, prior: PackPrior | None) -> bool:
+        """Another prior for the pack (the power-on check widened it): the battery filter
+        starts afresh from it. Only before the mission starts (False, nothing done, after)."""
+        if self.active or self.complete:
+            return False
+        self.pack_prior = prior
+        self.battery = BatteryEstimator(battery_params(self.mission.battery, prior))
+        self._battery_state = None
+        self._gap = None
+        return True
+
     def request_swap(self, mission: Mission, *, now: bool = False) -> None:
         """Swap in ``mission`` at the next stage boundary (or at once with ``now``)."""
         self._pending = mission
@@ -348,7 +363,8 @@ class MissionEngine:
     def _swap(self, t_s: float) -> list[Event]:
         assert self._pending is not None
         previous = self.mission.name
-        same_pack = battery_params(self._pending.battery) == self.battery.params
+        same_pack = (battery_params(self._pending.battery, self.pack_prior)
+                     == self.battery.params)
         self._set_mission(self._pending)
         self._pending = None
         self.estimator.params = dataclasses.replace(
@@ -357,7 +373,8 @@ class MissionEngine:
         if not same_pack:
             # another pack declared: its filter starts afresh. The same declaration is the
             # same pack in flight: what was counted and learnt of it is kept
-            self.battery = BatteryEstimator(battery_params(self.mission.battery))
+            self.battery = BatteryEstimator(battery_params(self.mission.battery,
+                                                           self.pack_prior))
             self._battery_state = None
             self._gap = None
         self.stage_index = 0
@@ -518,7 +535,8 @@ class MissionEngine:
         b = self._battery_state
         if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
             bp = self.battery.params
-            return (bp.capacity_j, bp.capacity_std_frac * bp.capacity_j), None
+            return (bp.capacity_prior_factor * bp.capacity_j,
+                    bp.capacity_std_frac * bp.capacity_j), None
         gap = self._gap
         if gap is None or gap.battery_t_s != b.t_s:
             gap = self._gap = _GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
@@ -692,8 +710,9 @@ class MissionEngine:
             battery_current_gated=0 if b is None else b.current_gated,
             battery_voltage_gated=0 if b is None else b.voltage_gated,
             battery_records_empty=self.battery_records_empty,
-            capacity_factor=1.0 if b is None else b.capacity_factor,
-            capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
+            capacity_factor=(self.battery.params.capacity_prior_factor if b is None
+                             else b.capacity_factor),
+            capacity_factor_std=(self.battery.params.capacity_std_frac if b is None
                                  else b.capacity_factor_std),
             battery_consumed_j=0.0 if b is None else b.consumed_j,
             flight_slow_std_w=est.model.slow_std_w,

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
+from emplan_mav.core.energy.pack_logbook import valid_pack_id
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.mission.model import PublishSpec
 from emplan_mav.core.mission.parse import _Node, _publish, compose_yaml
@@ -72,6 +73,9 @@ class DaemonConfig:
     policy: Policy = "mpc"
     run_log: Path | None = None  # CSV of estimates, predictions and decisions, 1 Hz
     exit_on_complete: bool = False  # stop when the mission completes (simulation runs)
+    #: the pack flown (``battery: {pack_id: B07}``): its flights start from the pack
+    #: logbook's prior (issue 30); None: the mission's label, as before
+    pack_id: str | None = None
     source: str = "<config>"
 
 
@@ -163,6 +167,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
     lt = root.get("link_timeout_s")
     pol = root.get("policy")
     run_log = root.get("run_log")
+    pack_id = _pack_id(root.get("battery"))
     cfg = DaemonConfig(
         connection=connection, mission=mission, state_dir=state_dir,
         control_socket=control_socket,
@@ -179,10 +184,24 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         link_timeout_s=2.0 if lt is None else lt.float_(min=0.5, max=60.0),
         policy="mpc" if pol is None else cast("Policy", pol.choice(POLICIES)),
         run_log=None if run_log is None or run_log.is_null() else _path(run_log, base),
-        source=source,
+        pack_id=pack_id, source=source,
     )
     root.done()
     return cfg
+
+
+def _pack_id(n: _Node | None) -> str | None:
+    """``battery: {pack_id: ID}`` (the pack logbook's name of the pack flown)."""
+    if n is None or n.is_null():
+        return None
+    node = n.get("pack_id")
+    n.done()
+    if node is None or node.is_null():
+        return None
+    text = node.str_()
+    if not valid_pack_id(text):
+        node.fail(f"expected a pack id (1-32 of A-Z a-z 0-9 - _ .), got {text!r}")
+    return text
 
 
 def load_config(path: str | Path) -> DaemonConfig:

@@ -61,6 +61,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from emplan_mav.core.assembly import battery_params
+from emplan_mav.core.energy.battery import BatteryEstimator
 from emplan_mav.core.engine import MAX_PLAN_FAILURES, MissionEngine
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
@@ -123,6 +125,7 @@ from emplan_mav.shell.link.decode import (
 from emplan_mav.shell.link.tlog import TlogWriter
 from emplan_mav.shell.link.transport import Link, LinkError, open_link, parse_url
 from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
+from emplan_mav.shell.pack_use import PackInUse, prior_from_dict
 from emplan_mav.shell.runlog import RunLog
 from emplan_mav.shell.service import Notifier
 from emplan_mav.shell.sinks import QosPublisher, SinkReport
@@ -492,7 +495,14 @@ class Daemon:
         self._unix_time = unix_time
         self.mission = mission
         self.mission_text = mission_text
-        self.engine = MissionEngine(mission, policy=cfg.policy)
+        #: the pack flown, when the config names it (``battery.pack_id``): its logbook prior
+        self.pack: PackInUse | None = None
+        if cfg.pack_id is not None:
+            self.pack = PackInUse(cfg.pack_id, cfg.state_dir,
+                                  mission.battery.capacity_std_fraction,
+                                  mission.battery.cell_count)
+            self.pack.next_prior(unix_time())
+        self.engine = self._new_engine()
         self.notifier = notifier or Notifier()
         self.quiescence = Quiescence()
         self.clock = VehicleTimer(self.quiescence)  # every time-carrying vehicle message
@@ -555,6 +565,11 @@ class Daemon:
         self._on_event = self._event_handlers()
 
     # -------------------------------------------------------------- construction helpers
+
+    def _new_engine(self) -> MissionEngine:
+        """A fresh engine for the mission, from the pack's prior when the pack is named."""
+        return MissionEngine(self.mission, policy=self.cfg.policy,
+                             pack_prior=None if self.pack is None else self.pack.prior)
 
     def _make_codec(self, system_id: int) -> Codec:
         return Codec(system_id=system_id, component_id=self.cfg.component_id,
@@ -622,7 +637,7 @@ class Daemon:
                 self._pending_at_rest(record)
                 return
             self.mission, self.mission_text = stored
-            self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+            self.engine = self._new_engine()
             self.publisher.close()
             self.publisher = self._make_publisher(self.mission)
         self._candidate = body
@@ -646,12 +661,13 @@ class Daemon:
         decision = resume_decision(cp, vehicle_t_s=vehicle_t_s, armed=armed,
                                    system_status=system_status, wall_s=wall_s)
         if isinstance(decision, Resume):
+            self._resume_pack(body)
             try:
                 self.engine.restore(eng)
             except (ValueError, KeyError, TypeError, IndexError) as exc:
                 log.warning("checkpoint does not fit the mission: ignored",
                             extra={"error": str(exc)})
-                self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+                self.engine = self._new_engine()
                 decision = Retire(f"checkpoint does not fit the mission: {exc}")
         if isinstance(decision, Resume):
             self.restored_from = cp.t_s
@@ -665,6 +681,7 @@ class Daemon:
             return decision
         record = None
         if cp.active or cp.complete:
+            self._log_retired_pack(body)
             record = self._archive(_flight_id(body), decision.reason)
         log.warning("checkpoint not resumed: a new flight starts from a fresh estimate",
                     extra={"reason": decision.reason, "checkpoint_t_s": cp.t_s,
@@ -674,6 +691,47 @@ class Daemon:
                            "record": None if record is None else str(record)}
         self._pending_at_rest(record)
         return decision
+
+    def _resume_pack(self, body: dict[str, Any]) -> None:
+        """A resumed flight keeps the pack prior it started from (and its power-on check)."""
+        kept = body.get("pack")
+        if self.pack is None or not isinstance(kept, dict) or kept.get("id") != self.pack.pack_id:
+            return
+        prior = prior_from_dict(kept.get("prior"))
+        if prior is not None:
+            self.pack.prior = prior
+            self.engine = self._new_engine()
+        self.pack.checked = True
+        self.pack.rest_voltage_v = _opt_float(kept.get("rest_voltage_v"))
+
+    def _log_retired_pack(self, body: dict[str, Any]) -> None:
+        """A flight retired from its checkpoint at start-up: its pack's posterior is the
+        checkpoint's battery filter; it goes to the logbook (once: a flight already logged,
+        at its mission's completion, is not counted again), and the next flight starts from
+        it, its rested voltage checked anew (another boot: maybe another pack)."""
+        kept = body.get("pack")
+        fid = _flight_id(body)
+        if self.pack is None or not isinstance(kept, dict) or kept.get("id") != self.pack.pack_id:
+            return
+        if fid is not None:
+            try:
+                params = battery_params(self.mission.battery, prior_from_dict(kept.get("prior")))
+                state = BatteryEstimator.from_checkpoint(
+                    params, body["engine"]["battery"]).state()
+            except (ValueError, KeyError, TypeError, IndexError) as exc:
+                log.warning("retired flight's battery state unreadable: not logged",
+                            extra={"error": str(exc), "flight_id": fid})
+                state = None
+            self.pack.log_flight(fid, str(body.get("mission")), state, self._unix_time(),
+                                 _opt_float(kept.get("rest_voltage_v")))
+        self.pack.next_prior(self._unix_time())
+        self.engine.set_pack_prior(self.pack.prior)
+
+    def _log_pack_flight(self) -> None:
+        """The flight's posterior (the battery filter's state now) to the pack logbook."""
+        if self.pack is not None and self.flight_id is not None:
+            self.pack.log_flight(self.flight_id, self.mission.name, self.engine.battery.state(),
+                                 self._unix_time())
 
     def _restore_pending(self) -> None:
         """The flight resumes: a mission it had waiting for the end of the stage waits on."""
@@ -759,19 +817,25 @@ class Daemon:
                                                                "reason": reason})
         return dest
 
-    def end_flight(self, reason: str) -> None:
+    def end_flight(self, reason: str, *, reboot: bool = False) -> None:
         """The flight is over (disarmed, autopilot rebooted on the ground): its record goes
         to the history and the engine starts afresh; the next arming starts a new flight."""
         e = self.engine
         if not (e.active or e.complete) or not self.decided:
             return
         self.checkpoint_now()
+        self._log_pack_flight()
         record = self._archive(self.flight_id, reason)
         log.warning("flight ended", extra={"reason": reason, "flight_id": self.flight_id,
                                            "record": None if record is None else str(record)})
         self.statustext(f"flight ended: {reason}", SEV_NOTICE)
         self.last_ended = {"reason": reason, "record": None if record is None else str(record)}
-        self.engine = MissionEngine(self.mission, policy=self.cfg.policy)
+        if self.pack is not None:
+            self.pack.next_prior(self._unix_time())
+            # a disarm on the same boot: the pack in the vehicle is the one just flown, not
+            # rested at full charge; a reboot may be another pack: its voltage is checked
+            self.pack.checked = not reboot
+        self.engine = self._new_engine()
         self.flight_id = None
         self.restored_from = None
         self._guided = False
@@ -798,7 +862,8 @@ class Daemon:
                 "mission": self.mission.name,
                 "mission_sha256": mission_digest(self.mission_text),
                 "t_s": self.clock.t_s, "wall_unix_s": self._unix_time(),
-                "flight_id": self.flight_id, "engine": self.engine.checkpoint()}
+                "flight_id": self.flight_id, "engine": self.engine.checkpoint(),
+                **({} if self.pack is None else {"pack": self.pack.checkpoint()})}
 
     async def write_checkpoint(self) -> None:
         if not self.decided:  # the checkpoint found at start-up is still to be judged
@@ -1036,8 +1101,24 @@ class Daemon:
 
     def _on_battery(self, item: BatteryRecord, _wall_s: float) -> bool:
         self.measured_power_w = item.power_w
+        if (self.pack is not None and self.decided and not self.engine.active
+                and not self.engine.complete):
+            self._pack_power_on(item)
         self._events(self.engine.on_battery(item))
         return False
+
+    def _pack_power_on(self, item: BatteryRecord) -> None:
+        """The first battery record before the flight: the pack's rested voltage against its
+        logbook; a disagreement is said and widens the prior (the filter starts from it)."""
+        assert self.pack is not None
+        widened = self.pack.power_on(item)
+        if widened is None:
+            return
+        self.engine.set_pack_prior(widened)
+        check = self.pack.check
+        assert check is not None
+        self.statustext(f"pack {self.pack.pack_id}: {check.reason}; capacity prior widened to "
+                        f"{100 * widened.capacity_factor_std:.1f} %", SEV_WARNING)
 
     def _on_smart_battery(self, item: SmartBatteryRecord, _wall_s: float) -> bool:
         self._pack_info_seen = True
@@ -1118,7 +1199,7 @@ class Daemon:
         if self._reboot_unjudged:
             self._reboot_unjudged = False
             if on_ground(hb.armed, hb.system_status):
-                self.end_flight("autopilot rebooted on the ground")
+                self.end_flight("autopilot rebooted on the ground", reboot=True)
             elif self.engine.active:
                 log.warning("autopilot rebooted in the air: the flight goes on",
                             extra={"system_status": hb.system_status})
@@ -1239,6 +1320,7 @@ class Daemon:
         # state stays behind, so that a restart on this boot, in the air, does not
         # fly the mission again (the flight ends at the disarm or a reboot)
         self.checkpoint_now()
+        self._log_pack_flight()
         self._archive(self.flight_id, "mission complete")
         self.checkpoint_now()
         self._end_action()
@@ -1644,6 +1726,7 @@ class Daemon:
                                           "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))],
                                           "n": len(lat)}
         out["warnings"] = list(self.warnings)
+        out["pack"] = None if self.pack is None else self.pack.status()
         try:
             s = self.engine.status(t)
             out["engine"] = asdict(s)

@@ -66,6 +66,7 @@ class BatteryParams:
     ocv_soc: tuple[float, ...] = LIPO_OCV_SOC
     ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL
     capacity_std_frac: float = 0.05       # capacity known to ±5 %
+    capacity_prior_factor: float = 1.0    # … around this factor of capacity_j (a logbook's)
     capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
     counting_error_frac: float = 0.03     # current-sensor scale error
     voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
@@ -98,6 +99,8 @@ class BatteryParams:
             raise ValueError("OCV table must be strictly increasing in both SoC and voltage")
         if self.r_internal_ohm < 0:
             raise ValueError("r_internal_ohm must be >= 0")
+        if not 0.5 <= self.capacity_prior_factor <= 1.5:
+            raise ValueError("capacity_prior_factor must be in [0.5, 1.5]")
         if self.capacity_min_frac is not None and not 0 < self.capacity_min_frac <= 1.5:
             raise ValueError("capacity_min_frac must be in (0, 1.5]")
 
@@ -152,6 +155,7 @@ class BatteryState:
     #: below it (the evidence contradicts the rule, which is then not used)
     usable_floor_j: float = math.nan
     usable_floor_std_j: float = math.nan
+    resistance_std_ohm: float = math.nan  # … and its std
 
 
 class _Persistence:
@@ -200,7 +204,7 @@ class BatteryEstimator:
     def _reset(self) -> None:
         """Every state as before the first record."""
         params = self.params
-        self._x = np.array([math.nan, 1.0, 0.0, 0.0])
+        self._x = np.array([math.nan, params.capacity_prior_factor, 0.0, 0.0])
         self._p = np.zeros((4, 4))
         self._t: float | None = None
         self._last_counter_j: float | None = None
@@ -255,7 +259,7 @@ class BatteryEstimator:
         soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
         slope = max(p.ocv_slope_v(soc), 1e-3)
         vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
-        self._x = np.array([soc, 1.0, 0.0, 0.0])
+        self._x = np.array([soc, p.capacity_prior_factor, 0.0, 0.0])
         self._p = np.array([
             [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
              i_now * vr / slope],
@@ -592,7 +596,8 @@ class BatteryEstimator:
                             capacity_factor_std=math.sqrt(max(self._p[1, 1], 0.0)),
                             resistance_ohm=self._r_ohm, voltage_nis=self._nis,
                             mean_current_a=load_a, usable_floor_j=floor_j,
-                            usable_floor_std_j=floor_std)
+                            usable_floor_std_j=floor_std,
+                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)))
 
     def _usable_at_floor(self, soc: float, g: float, s_cut: float,
                          eff: float) -> tuple[float, float]:
