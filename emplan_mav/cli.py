@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("emplan_mav.shell.daemon", "run the companion daemon against a vehicle"),
     "upload": ("emplan_mav.shell.control", "upload a mission to a running daemon"),
     "status": ("emplan_mav.shell.status", "show a running daemon's status on one screen"),
+    "packs": ("emplan_mav.shell.packs", "the pack logbook: list, show, forget, charged"),
     "sitl": ("emplan_sim.cli", "start the JSBSim SITL bridge (an ArduPlane-like vehicle)"),
     "sim": ("emplan_mav.lab.simrun", "fly a mission: SITL + daemon, with baselines and report"),
     "replay": ("emplan_mav.lab.replay", "run the energy estimator over a recorded flight"),

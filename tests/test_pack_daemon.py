@@ -178,3 +178,16 @@ def test_a_damaged_logbook_is_refused_and_the_flight_flies_on_the_label(
     assert path.read_text() == damaged
     left = read_checkpoint(tmp_path / CHECKPOINT_NAME)
     assert left is not None
+
+
+def test_status_shows_the_pack_and_its_prior(tmp_path: Path) -> None:
+    from emplan_mav.shell import status
+
+    _logbook(tmp_path)
+    d = _daemon(tmp_path)
+    st = d.status_dict()
+    assert st["pack"]["id"] == "B07"
+    assert st["engine"]["capacity_factor"] == 0.92  # before a sample: the prior
+    text = status.render(st)
+    assert "B07: prior 92.0 % ± " in text
+    assert "(logbook, 3 cycles)" in text

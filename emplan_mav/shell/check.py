@@ -3,20 +3,58 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
+import time
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
+from emplan_mav.core.energy.pack_logbook import PackPrior, prior_for_flight
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.mission.derived import HOME_ORIGIN_WARN_M, summarize
+from emplan_mav.shell import logbook_file
 from emplan_mav.shell.missionfile import load_mission
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("missions", nargs="+", metavar="MISSION", help="mission YAML files")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--pack", metavar="ID", help="plan on this pack's figure in the pack "
+                        "logbook (its next flight's prior) instead of the mission's label")
+    parser.add_argument("--state-dir", type=Path, metavar="DIR",
+                        help="the state directory holding the logbook (with --pack; default: "
+                             "the config's)")
+    parser.add_argument("--config", type=Path, metavar="FILE",
+                        help="the daemon config whose state directory to use (with --pack)")
+
+
+def _pack_prior(args: argparse.Namespace, label_std_frac: float) -> PackPrior:
+    """The next flight's prior of ``--pack`` from the logbook (``MissionError``-free:
+    :class:`ValueError` with why, when the logbook cannot be used)."""
+    from emplan_mav.shell import packs  # the config reader: only with --pack
+
+    try:
+        state_dir = packs.state_dir_of(args)
+    except packs.RefusedError as exc:
+        raise ValueError(str(exc)) from None
+    path = logbook_file.logbook_path(state_dir)
+    rec = logbook_file.load(path).get(args.pack)
+    if rec is None:
+        raise ValueError(f"pack {args.pack!r} is not in {path}")
+    return prior_for_flight(rec, args.pack, time.time(), label_std_frac)
+
+
+def with_pack(mission: Mission, prior: PackPrior) -> Mission:
+    """The mission as the flight on this pack will plan it: the label scaled by the pack's
+    capacity factor, its doubt the prior's σ (as a fraction of the scaled capacity)."""
+    b = mission.battery
+    g = prior.capacity_factor
+    return dataclasses.replace(mission, battery=dataclasses.replace(
+        b, capacity_wh=b.capacity_wh * g, capacity_mah=b.capacity_mah * g,
+        capacity_std_fraction=prior.capacity_factor_std / g))
 
 
 def _describe(mission: Mission) -> dict[str, Any]:
@@ -57,8 +95,18 @@ def run(args: argparse.Namespace) -> int:
             errors.append(str(exc))
             results.append({"source": path, "valid": False, "error": str(exc)})
             continue
+        if args.pack is not None:
+            try:
+                prior = _pack_prior(args, mission.battery.capacity_std_fraction)
+            except (ValueError, OSError, logbook_file.LogbookFileError) as exc:
+                errors.append(f"--pack {args.pack}: {exc}")
+                results.append({"source": path, "valid": False, "error": str(exc)})
+                continue
+            mission = with_pack(mission, prior)
         d = _describe(mission)
         d["valid"] = True
+        if args.pack is not None:
+            d["pack"] = prior.as_dict()
         results.append(d)
     if args.json:
         sys.stdout.write(json.dumps({"valid": not errors, "missions": results}) + "\n")
@@ -68,6 +116,11 @@ def run(args: argparse.Namespace) -> int:
                 continue
             s = d["summary"]
             out = [f"{d['source']}: {d['name']} — valid ({d['mode']})"]
+            if "pack" in d:
+                pk = d["pack"]
+                out.append(f"  pack {pk['pack_id']}: capacity {100 * pk['capacity_factor']:.1f}"
+                           f" % of the label ± {100 * pk['capacity_factor_std']:.1f} % "
+                           f"({pk['source']}, {pk['cycles']} cycles)")
             for st in d["stages"]:
                 b = ", ".join(f"{k} [{v[0]:g}, {v[1]:g}]" for k, v in st["bounds"].items())
                 out.append(f"  stage {st['name']}: {st['path_type']} '{st['path']}', "

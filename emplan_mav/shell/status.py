@@ -57,6 +57,13 @@ def render(status: dict[str, Any]) -> str:
         if isinstance(cf, (int, float)) and isinstance(cfs, (int, float)):
             lines.append(f"pack      capacity {100 * cf:.1f} % of the label "
                          f"± {100 * cfs:.1f} %, drawn {_wh(e.get('battery_consumed_j'))}")
+        pk = status.get("pack")
+        if isinstance(pk, dict) and isinstance(pk.get("prior"), dict):
+            pr = pk["prior"]
+            lines.append(f"          {pk.get('id')}: prior {100 * pr['capacity_factor']:.1f} % "
+                         f"± {100 * pr['capacity_factor_std']:.1f} % ({pr['source']}, "
+                         f"{pr['cycles']} cycles)"
+                         + (f"; {pk['error']}" if pk.get("error") else ""))
     elif status.get("engine_error"):
         lines.append(f"engine    error: {status['engine_error']}")
     last = flight.get("last_ended")
