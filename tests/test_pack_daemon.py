@@ -88,6 +88,20 @@ def test_the_config_names_the_pack() -> None:
         parse_config(base + "battery: {pack: B07}\n")
 
 
+def test_the_command_line_names_the_pack() -> None:
+    import argparse
+
+    from emplan_mav.shell.config import add_override_arguments, apply_overrides
+
+    p = argparse.ArgumentParser()
+    add_override_arguments(p)
+    base = ["--connection", "udpin:127.0.0.1:14550", "--mission", "m.yaml", "--state-dir", "s"]
+    assert apply_overrides(None, p.parse_args(base)).pack_id is None
+    assert apply_overrides(None, p.parse_args([*base, "--pack-id", "B07"])).pack_id == "B07"
+    with pytest.raises(MissionError, match="pack-id"):
+        apply_overrides(None, p.parse_args([*base, "--pack-id", "B 07"]))
+
+
 def test_without_a_pack_nothing_changes(tmp_path: Path) -> None:
     d = _daemon(tmp_path, None)
     assert d.engine.pack_prior is None

@@ -250,6 +250,9 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
                         "floor")
     g.add_argument("--run-log", metavar="FILE", type=Path,
                    help="CSV of estimates, predictions and decisions at 1 Hz vehicle time")
+    g.add_argument("--pack-id", metavar="ID",
+                   help="the pack flown (battery.pack_id): its flights start from the pack "
+                        "logbook")
     g.add_argument("--exit-on-complete", action="store_true", default=None,
                    help="stop the daemon when the mission completes (simulation runs)")
 
@@ -285,7 +288,7 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
     changes: dict[str, object] = {}
     for k in ("connection", "mission", "state_dir", "control_socket", "system_id",
               "vehicle_system_id", "component_id", "guidance", "tlog",
-              "checkpoint_period_s", "policy", "run_log", "exit_on_complete"):
+              "checkpoint_period_s", "policy", "run_log", "exit_on_complete", "pack_id"):
         v = get(k)
         if v is not None:
             changes[k] = v
@@ -296,6 +299,10 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
         old = cfg.signing or SigningSpec()
         changes["signing"] = dataclasses.replace(old, key_file=get("signing_key_file"),
                                                  passphrase=None)
+    pid = changes.get("pack_id")
+    if isinstance(pid, str) and not valid_pack_id(pid):
+        raise MissionError(f"expected a pack id (1-32 of A-Z a-z 0-9 - _ .), got {pid!r}",
+                           source="<command line>", field="pack-id")
     cp = changes.get("checkpoint_period_s")
     if isinstance(cp, float) and not 0.5 <= cp <= 600.0:
         raise MissionError("expected 0.5..600 s", source="<command line>",
