@@ -205,3 +205,24 @@ def test_status_shows_the_pack_and_its_prior(tmp_path: Path) -> None:
     text = status.render(st)
     assert "B07: prior 92.0 % ± " in text
     assert "(logbook, 3 cycles)" in text
+
+
+def test_complete_then_landed_is_one_cycle_ending_at_the_landing(tmp_path: Path) -> None:
+    """Logged at mission complete, then again at the disarm: one cycle, whose end state of
+    charge is the landing's (what the charger will put back)."""
+    from emplan_mav.core.events import MissionComplete
+
+    _logbook(tmp_path)
+    d = _daemon(tmp_path)
+    _fly(d, 0.0, 20.0)
+    d.engine.complete = True  # the mission's last stage done (the SITL test flies one)
+    d._on_mission_complete(MissionComplete(20.0, d.mission.name))
+    at_complete = logbook_file.load(logbook_file.logbook_path(tmp_path))["B07"]
+    assert at_complete.cycles == 4
+    _fly(d, 20.1, 30.0, amps=20.0)  # loiter and land on the same pack
+    d._dispatch(_hb(50.2, False, MAV_STATE_STANDBY), 0.0)
+    landed = logbook_file.load(logbook_file.logbook_path(tmp_path))["B07"]
+    assert landed.cycles == 4
+    assert landed.flights[-1].flight_id == at_complete.flights[-1].flight_id
+    assert landed.flights[-1].consumed_wh > at_complete.flights[-1].consumed_wh
+    assert landed.flights[-1].end_soc < at_complete.flights[-1].end_soc

@@ -83,7 +83,16 @@ def test_a_flight_is_counted_once() -> None:
     rec = _flown(3)
     assert rec.cycles == 3
     assert [f.flight_id for f in rec.flights] == ["F0", "F1", "F2"]
-    assert record_flight(rec, "B07", _summary("F2", g=0.5), T0) == rec
+    # an older flight again: nothing changes
+    assert record_flight(rec, "B07", _summary("F0", g=0.5), T0) == rec
+    # the last flight again (mission complete, then landed): the same cycle, seen later
+    later = record_flight(rec, "B07", _summary("F2", g=0.91, end_soc=0.2, rest_v=None),
+                          T0 + 600)
+    assert later.cycles == 3
+    assert later.capacity_factor == 0.91
+    assert later.flights[-1].end_soc == 0.2
+    assert later.flights[-1].rest_voltage_v == 16.8  # the power-on voltage is kept
+    assert len(later.flights) == 3
 
 
 def test_the_charger_figure_is_a_measurement() -> None:

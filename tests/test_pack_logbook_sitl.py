@@ -74,6 +74,11 @@ def test_a_flight_writes_the_logbook_and_the_next_starts_from_it(tmp_path: Path)
         _daemon(run)
         st = run.wait(lambda s: s["guiding"] and s["engine"]["active"]
                       and s["engine"]["battery_consumed_j"] > 0, 90, "flight 2 flying")
+        # flight 1's last checkpoint (it loitered on after the mission), retired at
+        # start-up, updated its record: one cycle still, its end the checkpoint's
+        rec = logbook_file.load(root / "state" / "packs.json")["B07"]
+        assert rec.cycles == 1
+        assert [f.flight_id for f in rec.flights] == [fid]
         prior = st["pack"]["prior"]
         assert prior["source"] == "logbook", st["pack"]
         assert prior["capacity_factor"] == rec.capacity_factor
@@ -83,7 +88,5 @@ def test_a_flight_writes_the_logbook_and_the_next_starts_from_it(tmp_path: Path)
                                                                 abs=0.01)
         assert prior["cycles"] == 1
         assert st["flight"]["id"] not in (None, fid)
-        # flight 1 retired at start-up is not logged twice
-        assert logbook_file.load(root / "state" / "packs.json")["B07"].cycles == 1
     finally:
         stop(run.daemon, run.sitl)

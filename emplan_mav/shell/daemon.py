@@ -706,8 +706,9 @@ class Daemon:
 
     def _log_retired_pack(self, body: dict[str, Any]) -> None:
         """A flight retired from its checkpoint at start-up: its pack's posterior is the
-        checkpoint's battery filter; it goes to the logbook (once: a flight already logged,
-        at its mission's completion, is not counted again), and the next flight starts from
+        checkpoint's battery filter; it goes to the logbook (one cycle: a flight already
+        logged at its mission's completion is updated, not counted again), and the next
+        flight starts from
         it, its rested voltage checked anew (another boot: maybe another pack)."""
         kept = body.get("pack")
         fid = _flight_id(body)

@@ -227,18 +227,32 @@ def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
                   unix_s: float) -> PackRecord:
     """The record after a flight: the filter's posterior replaces the figures (the flight
     started from the record's prior), the cycle counted, the summary kept (the last
-    ``MAX_FLIGHTS``). A flight already logged (same id) changes nothing."""
+    ``MAX_FLIGHTS``).
+
+    The last flight logged again (its mission completed, then it landed and disarmed) is
+    the same cycle seen later: its summary and the figures are replaced, the cycle not
+    counted again, so the end state of charge is the landing's (what the charger refills).
+    An older flight logged again changes nothing."""
     base = rec or new_record(pack_id, unix_s)
-    if any(f.flight_id == summary.flight_id for f in base.flights):
+    last = base.last_flight
+    again = last is not None and last.flight_id == summary.flight_id
+    if not again and any(f.flight_id == summary.flight_id for f in base.flights):
         return base
-    flights = (*base.flights, summary)[-MAX_FLIGHTS:]
+    if again:
+        assert last is not None
+        summary = dataclasses.replace(summary, rest_voltage_v=summary.rest_voltage_v
+                                      if summary.rest_voltage_v is not None
+                                      else last.rest_voltage_v)
+        flights = (*base.flights[:-1], summary)
+    else:
+        flights = (*base.flights, summary)[-MAX_FLIGHTS:]
     r_ok = math.isfinite(summary.resistance_ohm) and math.isfinite(summary.resistance_std_ohm)
     return dataclasses.replace(
         base, capacity_factor=summary.capacity_factor,
         capacity_factor_std=summary.capacity_factor_std,
         resistance_ohm=summary.resistance_ohm if r_ok else base.resistance_ohm,
         resistance_std_ohm=summary.resistance_std_ohm if r_ok else base.resistance_std_ohm,
-        cycles=base.cycles + 1, updated_unix_s=unix_s, flights=flights)
+        cycles=base.cycles + (0 if again else 1), updated_unix_s=unix_s, flights=flights)
 
 
 def record_charge(rec: PackRecord, charged_mah: float, label_mah: float, unix_s: float,
