@@ -108,3 +108,30 @@ def test_check_plans_on_the_pack_figure(tmp_path: Path,
     rc, _, err = _run(capsys, "check", "--pack", "B99", "--state-dir", sd, str(MISSION))
     assert rc == 2
     assert "'B99' is not in" in err
+
+
+def test_sim_carries_the_logbook_and_refuses_half_a_pack(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``emplan-mav sim --pack-id ID --logbook FILE``: the logbook goes into the flight's
+    state directory and comes back as the flight left it; one flag without the other, or a
+    damaged logbook, is refused before anything flies."""
+    from emplan_mav.lab import simrun
+
+    book = tmp_path / "book.json"
+    recs = logbook_file.load(logbook_file.logbook_path(_state(tmp_path)))
+    logbook_file.save(book, recs)
+    state = tmp_path / "flight" / "state"
+    simrun._logbook_in(book, state)
+    assert logbook_file.load(state / "packs.json") == recs
+    logbook_file.save(state / "packs.json", {"B07": recs["B07"]})  # as a flight may leave it
+    simrun._logbook_out(state, book)
+    assert set(logbook_file.load(book)) == {"B07"}
+    rc, _, err = _run(capsys, "sim", str(MISSION), "--pack-id", "B07", "--out",
+                      str(tmp_path / "r1"))
+    assert rc == 2
+    assert "--pack-id and --logbook go together" in err
+    book.write_text("{")
+    rc, _, err = _run(capsys, "sim", str(MISSION), "--pack-id", "B07", "--logbook",
+                      str(book), "--out", str(tmp_path / "r2"))
+    assert rc == 2
+    assert "line 1" in err

@@ -81,6 +81,10 @@ class FlightSpec:
     parent_pid: int | None = None
     #: the daemon's ``--guidance``: roll setpoints or course (GUIDED_CHANGE_HEADING)
     guidance: str = "roll"
+    #: ``--pack-id`` and ``--logbook``: the daemon flies this pack from this pack logbook,
+    #: copied into its state directory before the flight and back after it
+    pack_id: str | None = None
+    logbook: Path | None = None
 
 
 class ParentGoneError(Exception):
@@ -226,6 +230,34 @@ def _progress_line(run_csv: Path) -> str | None:
         return None
 
 
+def _pack_summary(pack_id: str, logbook: Path) -> dict[str, Any] | None:
+    """The pack's record after the flight (None: the flight left none)."""
+    from emplan_mav.shell import logbook_file
+
+    rec = logbook_file.load(logbook).get(pack_id)
+    if rec is None:
+        return None
+    return {"id": pack_id, "logbook": str(logbook), "capacity_factor": rec.capacity_factor,
+            "capacity_factor_std": rec.capacity_factor_std,
+            "resistance_ohm": rec.resistance_ohm, "cycles": rec.cycles,
+            "last_flight": None if rec.last_flight is None else rec.last_flight.flight_id}
+
+
+def _logbook_in(logbook: Path, state_dir: Path) -> None:
+    """The pack logbook carried into the flight's state directory (as on the board)."""
+    from emplan_mav.shell import logbook_file
+
+    state_dir.mkdir(parents=True, exist_ok=True)
+    logbook_file.save(logbook_file.logbook_path(state_dir), logbook_file.load(logbook))
+
+
+def _logbook_out(state_dir: Path, logbook: Path) -> None:
+    """... and back, as the flight left it (refused if the daemon left it damaged)."""
+    from emplan_mav.shell import logbook_file
+
+    logbook_file.save(logbook, logbook_file.load(logbook_file.logbook_path(state_dir)))
+
+
 def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
     """Fly one policy: start the bridge and the daemon, wait for the end, stop both."""
     out = spec.out_dir / spec.policy
@@ -247,6 +279,9 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
                   "--socket", str(out / "control.sock"), "--tlog", str(out / "flight.tlog"),
                   "--policy", spec.policy, "--run-log", str(out / "run.csv"),
                   "--guidance", spec.guidance, "--exit-on-complete"]
+    if spec.pack_id is not None and spec.logbook is not None:
+        daemon_cmd += ["--pack-id", spec.pack_id]
+        _logbook_in(spec.logbook, out / "state")
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with (out / "daemon.log").open("wb") as dlog, (out / "sitl.log").open("wb") as slog:
         daemon = subprocess.Popen(daemon_cmd, stdout=dlog, stderr=subprocess.STDOUT, env=env)
@@ -274,6 +309,8 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
         finally:
             daemon_rc = _stop(daemon)
             sitl_rc = _stop(sitl)
+            if spec.pack_id is not None and spec.logbook is not None:
+                _logbook_out(out / "state", spec.logbook)
     return FlightLogs(policy=spec.policy, folder=out, daemon_rc=daemon_rc, sitl_rc=sitl_rc)
 
 
@@ -313,6 +350,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the daemon's guidance: roll setpoints (default) or course "
                              "(GUIDED_CHANGE_HEADING, flown by the autopilot's heading "
                              "controller)")
+    parser.add_argument("--pack-id", metavar="ID", default=None,
+                        help="the planner's flight flies this pack from --logbook (the pack "
+                             "logbook, README 'Pack logbook'), copied into its state directory "
+                             "and back; the baselines fly the label")
+    parser.add_argument("--logbook", type=Path, default=None, metavar="FILE",
+                        help="the pack logbook carried from flight to flight (with --pack-id; "
+                             "created if missing)")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
     parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                         help="stop the flight, as on SIGTERM, once process PID is no longer "
@@ -450,9 +494,22 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
     sys.stderr.write(f"emplan-mav sim: flying {mission.name} with {', '.join(policies)} "
                      f"(scenario {args.scenario}, up to {max_sim:.0f} s simulated, "
                      f"{clock_name(args.speedup)}, {jobs} at a time)\n")
+    if (args.pack_id is None) != (args.logbook is None):
+        sys.stderr.write("error: --pack-id and --logbook go together\n")
+        return 2
+    logbook = None if args.logbook is None else args.logbook.resolve()
+    if logbook is not None:
+        from emplan_mav.shell import logbook_file
+        try:
+            logbook_file.load(logbook)
+        except logbook_file.LogbookFileError as exc:
+            sys.stderr.write(f"error: {exc}\n")
+            return 2
     specs = [FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
                         args.speedup, max_sim, out_dir, daemon_mission, args.parent_pid,
-                        args.guidance)
+                        args.guidance,
+                        pack_id=args.pack_id if policy == PRODUCT else None,
+                        logbook=logbook if policy == PRODUCT else None)
              for policy in policies]
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         flights = list(pool.map(lambda spec: fly(spec, show_progress=not args.json), specs))
@@ -464,6 +521,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         summary["declared_pack"] = declared
     if args.guidance != "roll":
         summary["guidance"] = args.guidance
+    if logbook is not None:
+        summary["pack"] = _pack_summary(args.pack_id, logbook)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     report = write_report(mission, flights, summary, out_dir)
     if args.json:
