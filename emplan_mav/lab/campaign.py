@@ -320,6 +320,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "knows the flight's power but not the pack, planning on FRACTION "
                              "of the label's capacity (e.g. 0.9); --mission is the mission "
                              "they flew")
+    parser.add_argument("--fleet", type=int, default=None, metavar="N",
+                        help="fly N packs, each --flights-per-pack times in sequence, one "
+                             "pack logbook carried from flight to flight (issue 30)")
+    parser.add_argument("--flights-per-pack", type=int, default=4, metavar="K",
+                        help="with --fleet: flights per pack (default %(default)s)")
+    parser.add_argument("--fade-per-cycle", type=float, default=0.0, metavar="F",
+                        help="with --fleet: the packs' capacity fades by this fraction per "
+                             "flight (default 0)")
     parser.add_argument("--json", action="store_true",
                         help="print the table as one JSON object on stdout, without the "
                              "progress lines on stderr")
@@ -469,6 +477,10 @@ def _write_table(table: dict[str, Any], as_json: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fleet is not None:
+        from emplan_mav.lab.fleet import run_fleet
+
+        return run_fleet(args, list(_scenarios(args.scenarios)))
     if args.tabulate:
         if args.oracle_pack is not None and not 0.5 <= args.oracle_pack <= 1.5:
             raise SystemExit("emplan-mav campaign --oracle-pack: a fraction of the label "

@@ -1,0 +1,49 @@
+"""``emplan-mav campaign --fleet N --flights-per-pack K`` (issue 30): the pure pieces (the
+packs' capacities, each flight's scenario, the table) and the argument checks. The flights
+themselves are ``emplan-mav sim --pack-id --logbook`` processes (tests/test_packs_cli.py,
+tests/test_pack_logbook_sitl.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from emplan_mav.cli import main
+from emplan_mav.lab.fleet import flight_scenario, pack_capacities, table_text
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_pack_capacities_are_seeded_and_within_ten_percent() -> None:
+    a = pack_capacities(50, 1)
+    assert a == pack_capacities(50, 1)
+    assert a != pack_capacities(50, 2)
+    assert all(0.9 <= g <= 1.1 for g in a)
+    assert max(a) - min(a) > 0.1  # they do differ
+
+
+def test_each_flight_flies_its_pack_capacity(tmp_path: Path) -> None:
+    from emplan_sim.scenario import load_scenario
+
+    src = REPO / "sim" / "scenarios" / "campaign-w5-cap100.yaml"
+    out = flight_scenario(str(src), 0.937, tmp_path / "s" / "P1-flight1.yaml")
+    sc = load_scenario(out)
+    base = load_scenario(src)
+    assert sc.battery.capacity_factor == 0.937
+    assert sc.battery.capacity_ah == base.battery.capacity_ah
+    assert sc.name == base.name
+
+
+def test_table_and_argument_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    row = {"pack": "P1", "flight": 1, "true_capacity": 0.93, "prior_capacity": 1.0,
+           "prior_std": 0.08, "prior_source": "label", "posterior_capacity": 0.95,
+           "posterior_std": 0.04, "normalised_error": 0.5, "completed": True,
+           "reserve_violated": False, "value_ratio": 0.8, "crashed": False, "error": None}
+    text = table_text([row])
+    assert text.splitlines()[1].split() == ["P1", "1", "93.0", "%", "100.0", "%", "8.0", "%",
+                                            "95.0", "%", "4.0", "%", "+0.50", "yes", "no",
+                                            "0.80"]
+    rc = main(["campaign", "--fleet", "0", "--out", str(tmp_path / "f")])
+    assert rc == 2
+    assert "--fleet and --flights-per-pack >= 1" in capsys.readouterr().err
