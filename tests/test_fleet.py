@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from emplan_mav.cli import main
-from emplan_mav.lab.fleet import flight_scenario, pack_capacities, table_text
+from emplan_mav.lab.fleet import flight_scenario, pack_capacities, sim_command, table_text
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,3 +47,16 @@ def test_table_and_argument_checks(tmp_path: Path, capsys: pytest.CaptureFixture
     rc = main(["campaign", "--fleet", "0", "--out", str(tmp_path / "f")])
     assert rc == 2
     assert "--fleet and --flights-per-pack >= 1" in capsys.readouterr().err
+
+
+def test_the_logbook_off_twin_flies_the_same_flight_on_the_label(tmp_path: Path) -> None:
+    on = sim_command("m.yaml", tmp_path / "s.yaml", 7, pack_id="P1",
+                     logbook=tmp_path / "packs.json", out_dir=tmp_path / "f")
+    off = sim_command("m.yaml", tmp_path / "s.yaml", 7, pack_id=None,
+                      logbook=tmp_path / "packs.json", out_dir=tmp_path / "f")
+    assert on[on.index("--pack-id") + 1] == "P1"
+    assert on[on.index("--logbook") + 1] == str(tmp_path / "packs.json")
+    assert "--pack-id" not in off
+    assert "--logbook" not in off
+    assert [a for a in on if a not in ("--pack-id", "P1", "--logbook",
+                                       str(tmp_path / "packs.json"))] == off

@@ -328,6 +328,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fade-per-cycle", type=float, default=0.0, metavar="F",
                         help="with --fleet: the packs' capacity fades by this fraction per "
                              "flight (default 0)")
+    parser.add_argument("--logbook-off", action="store_true",
+                        help="with --fleet: the same flights, each from the label (no pack "
+                             "named, no logbook)")
     parser.add_argument("--json", action="store_true",
                         help="print the table as one JSON object on stdout, without the "
                              "progress lines on stderr")

@@ -14,6 +14,9 @@ OCV deviation is modelled.
 The table, flight by flight per pack: the true capacity, the prior the flight started
 from, the posterior it left, the normalised error (posterior − truth)/σ, completion,
 reserve violation and value ratio. ``fleet.json`` in ``--out`` holds it.
+
+``--logbook-off`` flies the same packs, scenarios and seeds with no pack named: every
+flight from the label, as without the logbook (no posterior in the table).
 """
 
 from __future__ import annotations
@@ -57,12 +60,16 @@ def flight_scenario(source: str, capacity_factor: float, dest: Path) -> Path:
     return dest
 
 
-def _fly(mission: str, scenario: Path, seed: int, *, pack_id: str, logbook: Path,
-         out_dir: Path) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "emplan_mav", "sim", mission, "--scenario", str(scenario),
-           "--seed", str(seed), "--baselines", "", "--out", str(out_dir), "--json",
-           "--jobs", "1", "--pack-id", pack_id, "--logbook", str(logbook),
-           "--parent-pid", str(os.getpid())]
+def sim_command(mission: str, scenario: Path, seed: int, *, pack_id: str | None,
+                logbook: Path, out_dir: Path) -> list[str]:
+    """The ``emplan-mav sim`` of one flight; ``pack_id`` None: the label (logbook off)."""
+    pack = [] if pack_id is None else ["--pack-id", pack_id, "--logbook", str(logbook)]
+    return [sys.executable, "-m", "emplan_mav", "sim", mission, "--scenario", str(scenario),
+            "--seed", str(seed), "--baselines", "", "--out", str(out_dir), "--json",
+            "--jobs", "1", *pack, "--parent-pid", str(os.getpid())]
+
+
+def _fly(cmd: list[str]) -> dict[str, Any]:
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=7200, check=False)
     try:
         summary: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -133,14 +140,16 @@ def run_fleet(args: argparse.Namespace, scenarios: list[str]) -> int:
             source = scenarios[(p * k + j) % len(scenarios)]
             folder = out / f"{pid}-flight{j + 1}"
             scenario = flight_scenario(source, truth, out / "scenarios" / f"{folder.name}.yaml")
-            rec = logbook_file.load(logbook).get(pid) if logbook.exists() else None
+            rec = (logbook_file.load(logbook).get(pid)
+                   if logbook.exists() and not args.logbook_off else None)
             prior = prior_for_flight(rec, pid, time.time(), label_std).as_dict()
             sys.stderr.write(f"emplan-mav campaign: {pid} flight {j + 1}/{k} on "
                              f"{Path(source).stem}, pack at {truth:.3f} of its label, prior "
                              f"{prior['capacity_factor']:.3f} ± "
                              f"{prior['capacity_factor_std']:.3f}\n")
-            result = _fly(mission, scenario, args.first_seed + p * k + j, pack_id=pid,
-                          logbook=logbook, out_dir=folder)
+            result = _fly(sim_command(mission, scenario, args.first_seed + p * k + j,
+                                      pack_id=None if args.logbook_off else pid,
+                                      logbook=logbook, out_dir=folder))
             rows.append(_row(pid, j, truth, prior, result))
             (out / FLEET_FILE).write_text(json.dumps({"rows": rows}, indent=1) + "\n")
     if args.json:
