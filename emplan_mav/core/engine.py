@@ -39,6 +39,7 @@ from emplan_mav.core.energy.battery import (
 )
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator
+from emplan_mav.core.energy.pack_logbook import PackPrior
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
     EngineStatus,
@@ -103,7 +104,7 @@ from emplan_mav.core.steering import (
     pattern_period_s,
     slewed_tunables,
 )
-from emplan_mav.core.usable import GapDraw, UsableBounds, usable_bounds
+from emplan_mav.core.usable import GapDraw, UsableBounds, battery_status, usable_bounds
 
 
 @dataclass(slots=True)
@@ -126,7 +127,10 @@ PERIOD_CHANGE = 0.03
 class MissionEngine:
     """Pure mission state machine; see the module docstring for the calling pattern."""
 
-    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT) -> None:
+    def __init__(self, mission: Mission, *, policy: Policy = PRODUCT,
+                 pack_prior: PackPrior | None = None) -> None:
+        #: the pack's prior from the pack logbook (None: the mission's label)
+        self.pack_prior = pack_prior
         #: what the policy does, from the one table (core/policies.py)
         self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
@@ -137,7 +141,7 @@ class MissionEngine:
         self.plan_cache = PlanCache()
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
-        self.battery = BatteryEstimator(battery_params(mission.battery))
+        self.battery = BatteryEstimator(battery_params(mission.battery, pack_prior))
         self._battery_state: BatteryState | None = None
         self._gap: GapDraw | None = None  # energy taken off since the last battery sample
         self.battery_records_empty = 0
@@ -290,14 +294,21 @@ class MissionEngine:
         self._update_period(t_s)
         return [MissionStarted(t_s, self.mission.name)]
 
+    def set_pack_prior(self, prior: PackPrior | None) -> bool:
+        """Another prior for the pack (the power-on check widened it), before the mission
+        starts (False, nothing done, after): the battery filter starts afresh from it."""
+        if not (self.active or self.complete):
+            self.pack_prior, self._battery_state, self._gap = prior, None, None
+            self.battery = BatteryEstimator(battery_params(self.mission.battery, prior))
+        return not (self.active or self.complete)
+
     def request_swap(self, mission: Mission, *, now: bool = False) -> None:
         """Swap in ``mission`` at the next stage boundary (or at once with ``now``)."""
         self._pending = mission
         self._pending_now = now
 
     def swap_if_idle(self, t_s: float) -> list[Event]:
-        """Swap in the requested mission at once when none is flying (not started, or
-        complete); a mission in flight keeps it for the end of its stage."""
+        """Swap in the requested mission now if none flies (else at its stage's end)."""
         if self._pending is None or (self.active and not self.complete):
             return []
         return self._swap(t_s)
@@ -305,7 +316,7 @@ class MissionEngine:
     def _swap(self, t_s: float) -> list[Event]:
         assert self._pending is not None
         previous = self.mission.name
-        same_pack = battery_params(self._pending.battery) == self.battery.params
+        same_pack = battery_params(self._pending.battery, self.pack_prior) == self.battery.params
         self._set_mission(self._pending)
         self._pending = None
         self.estimator.params = dataclasses.replace(
@@ -314,7 +325,7 @@ class MissionEngine:
         if not same_pack:
             # another pack declared: its filter starts afresh. The same declaration is the
             # same pack in flight: what was counted and learnt of it is kept
-            self.battery = BatteryEstimator(battery_params(self.mission.battery))
+            self.battery = BatteryEstimator(battery_params(self.mission.battery, self.pack_prior))
             self._battery_state = None
             self._gap = None
         self.stage_index = 0
@@ -560,15 +571,8 @@ class MissionEngine:
             flight_power_w=est.flight_power_w, period_s=est.period_s,
             plan_status="none" if p is None else p.status.value,
             qos=dict(self._qos), tee=dict(self._tee_now), stages_cut=self.stages_cut,
-            battery_stuck_events=self.frozen_gate.stuck_events,
-            battery_dropped=self.frozen_gate.dropped,
-            battery_current_gated=0 if b is None else b.current_gated,
-            battery_voltage_gated=0 if b is None else b.voltage_gated,
-            battery_records_empty=self.battery_records_empty,
-            capacity_factor=1.0 if b is None else b.capacity_factor,
-            capacity_factor_std=(self.mission.battery.capacity_std_fraction if b is None
-                                 else b.capacity_factor_std),
-            battery_consumed_j=0.0 if b is None else b.consumed_j,
+            **battery_status(b, self.battery.params, self.frozen_gate,  # type: ignore[arg-type]
+                             self.battery_records_empty),
             flight_slow_std_w=est.model.slow_std_w,
             usable_floor_j=None if floor is None else floor[0],
             usable_floor_std_j=None if floor is None else floor[1])
@@ -577,16 +581,13 @@ class MissionEngine:
     def checkpoint(self) -> dict[str, Any]:
         """JSON-serialisable state (estimators, stage, plan, QoS and tunables)."""
         return {
-            "mission": self.mission.name,
-            "estimator": self.estimator.to_checkpoint(),
-            "battery": self.battery.to_checkpoint(),
-            "active": self.active, "complete": self.complete,
-            "stage_index": self.stage_index, "stage_start_t_s": self.stage_start_t_s,
-            "stages_cut": self.stages_cut,
+            "mission": self.mission.name, "estimator": self.estimator.to_checkpoint(),
+            "battery": self.battery.to_checkpoint(), "active": self.active,
+            "complete": self.complete, "stage_index": self.stage_index,
+            "stage_start_t_s": self.stage_start_t_s, "stages_cut": self.stages_cut,
             "qos": dict(self._qos), "tee_now": dict(self._tee_now),
             "tee_target": dict(self._tee_target),
-            "plan": None if self._adopted is None else self._adopted.to_checkpoint(),
-        }
+            "plan": None if self._adopted is None else self._adopted.to_checkpoint()}
 
     def restore(self, data: dict[str, Any]) -> None:
         """Resume from :meth:`checkpoint` output (raises ``ValueError`` if it does not fit)."""

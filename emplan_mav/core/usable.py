@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emplan_mav.core.energy.battery import BatteryParams, BatteryState
+from emplan_mav.core.energy.battery import BatteryParams, BatteryState, FrozenReadingGate
 from emplan_mav.core.energy.estimator import EnergyEstimator
 
 #: (mean, std) of the usable energy, and the same at the pack's capacity floor (or None)
@@ -43,7 +43,8 @@ def usable_bounds(battery: BatteryState | None, params: BatteryParams, gap: GapD
     """
     b = battery
     if b is None:  # no sample yet: a full pack of the filter's capacity, at its prior
-        return ((params.capacity_j, params.capacity_std_frac * params.capacity_j), None), gap
+        return ((params.capacity_prior_factor * params.capacity_j,
+                 params.capacity_std_frac * params.capacity_j), None), gap
     if gap is None or gap.battery_t_s != b.t_s:
         gap = GapDraw(battery_t_s=b.t_s, t_s=b.t_s)
     if t_s > gap.t_s:
@@ -59,3 +60,18 @@ def usable_bounds(battery: BatteryState | None, params: BatteryParams, gap: GapD
         return (usable, None), gap
     return (usable, (max(b.usable_floor_j - gap.drawn_j, 0.0),
                      math.hypot(b.usable_floor_std_j, gap.std_j))), gap
+
+
+def battery_status(b: BatteryState | None, params: BatteryParams, gate: FrozenReadingGate,
+                   records_empty: int) -> dict[str, float | int]:
+    """The battery filter's and the monitor's fields of the engine's status (before the
+    first sample: the filter's prior)."""
+    return {
+        "battery_stuck_events": gate.stuck_events, "battery_dropped": gate.dropped,
+        "battery_current_gated": 0 if b is None else b.current_gated,
+        "battery_voltage_gated": 0 if b is None else b.voltage_gated,
+        "battery_records_empty": records_empty,
+        "capacity_factor": params.capacity_prior_factor if b is None else b.capacity_factor,
+        "capacity_factor_std": (params.capacity_std_frac if b is None
+                                else b.capacity_factor_std),
+        "battery_consumed_j": 0.0 if b is None else b.consumed_j}

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
+from emplan_mav.core.energy.pack_logbook import valid_pack_id
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.mission.model import PublishSpec
 from emplan_mav.core.mission.parse import publish_spec
@@ -77,6 +78,9 @@ class DaemonConfig:
     policy: Policy = "mpc"
     run_log: Path | None = None  # CSV of estimates, predictions and decisions, 1 Hz
     exit_on_complete: bool = False  # stop when the mission completes (simulation runs)
+    #: the pack flown (``battery: {pack_id: B07}``): its flights start from the pack
+    #: logbook's prior (issue 30); None: the mission's label, as before
+    pack_id: str | None = None
     source: str = "<config>"
 
 
@@ -169,6 +173,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
     tmd = root.get("takeover_max_distance_m")
     pol = root.get("policy")
     run_log = root.get("run_log")
+    pack_id = _pack_id(root.get("battery"))
     cfg = DaemonConfig(
         connection=connection, mission=mission, state_dir=state_dir,
         control_socket=control_socket,
@@ -187,10 +192,24 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         else tmd.float_(min=0.0, min_open=True),
         policy="mpc" if pol is None else cast("Policy", pol.choice(POLICIES)),
         run_log=None if run_log is None or run_log.is_null() else _path(run_log, base),
-        source=source,
+        pack_id=pack_id, source=source,
     )
     root.done()
     return cfg
+
+
+def _pack_id(n: Node | None) -> str | None:
+    """``battery: {pack_id: ID}`` (the pack logbook's name of the pack flown)."""
+    if n is None or n.is_null():
+        return None
+    node = n.get("pack_id")
+    n.done()
+    if node is None or node.is_null():
+        return None
+    text = node.str_()
+    if not valid_pack_id(text):
+        node.fail(f"expected a pack id (1-32 of A-Z a-z 0-9 - _ .), got {text!r}")
+    return text
 
 
 def load_config(path: str | Path) -> DaemonConfig:
@@ -239,6 +258,9 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
                         "floor")
     g.add_argument("--run-log", metavar="FILE", type=Path,
                    help="CSV of estimates, predictions and decisions at 1 Hz vehicle time")
+    g.add_argument("--pack-id", metavar="ID",
+                   help="the pack flown (battery.pack_id): its flights start from the pack "
+                        "logbook")
     g.add_argument("--exit-on-complete", action="store_true", default=None,
                    help="stop the daemon when the mission completes (simulation runs)")
 
@@ -274,7 +296,7 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
     changes: dict[str, object] = {}
     for k in ("connection", "mission", "state_dir", "control_socket", "system_id",
               "vehicle_system_id", "component_id", "guidance", "tlog",
-              "checkpoint_period_s", "policy", "run_log", "exit_on_complete"):
+              "checkpoint_period_s", "policy", "run_log", "exit_on_complete", "pack_id"):
         v = get(k)
         if v is not None:
             changes[k] = v
@@ -285,6 +307,10 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
         old = cfg.signing or SigningSpec()
         changes["signing"] = dataclasses.replace(old, key_file=get("signing_key_file"),
                                                  passphrase=None)
+    pid = changes.get("pack_id")
+    if isinstance(pid, str) and not valid_pack_id(pid):
+        raise MissionError(f"expected a pack id (1-32 of A-Z a-z 0-9 - _ .), got {pid!r}",
+                           source="<command line>", field="pack-id")
     cp = changes.get("checkpoint_period_s")
     if isinstance(cp, float) and not 0.5 <= cp <= 600.0:
         raise MissionError("expected 0.5..600 s", source="<command line>",

@@ -70,6 +70,7 @@ class BatteryParams:
     ocv_soc: tuple[float, ...] = LIPO_OCV_SOC
     ocv_v_per_cell: tuple[float, ...] = LIPO_OCV_V_PER_CELL
     capacity_std_frac: float = 0.05       # capacity known to ±5 %
+    capacity_prior_factor: float = 1.0    # … around this factor of capacity_j (a logbook's)
     capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
     counting_error_frac: float = 0.03     # current-sensor scale error k, 1 σ (a constant)
     voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
@@ -102,6 +103,8 @@ class BatteryParams:
             raise ValueError("OCV table must be strictly increasing in both SoC and voltage")
         if self.r_internal_ohm < 0:
             raise ValueError("r_internal_ohm must be >= 0")
+        if not 0.5 <= self.capacity_prior_factor <= 1.5:
+            raise ValueError("capacity_prior_factor must be in [0.5, 1.5]")
         if self.capacity_min_frac is not None and not 0 < self.capacity_min_frac <= 1.5:
             raise ValueError("capacity_min_frac must be in (0, 1.5]")
 
@@ -151,21 +154,18 @@ class BatteryState:
     resistance_ohm: float = math.nan  # pack resistance, as learnt
     voltage_nis: float = math.nan     # last voltage innovation² / its variance (consistency)
     mean_current_a: float = math.nan  # the load the usable energy is at (load_mean_tc_s)
-    #: the usable energy if the pack is at its floor (``capacity_min_frac``), given the rest
-    #: of the filter's state, and its std; NaN without a floor or when the learnt capacity is
-    #: below it (the evidence contradicts the rule, which is then not used)
+    #: the usable energy at the capacity floor, the rest of the state given it, and its std
+    #: (NaN: no floor, or the learnt capacity below it, which contradicts the rule)
     usable_floor_j: float = math.nan
     usable_floor_std_j: float = math.nan
+    resistance_std_ohm: float = math.nan  # … and its std
 
 
 class _Persistence:
     """Consecutive outliers of one signal: when they last long enough they are real."""
 
     def __init__(self, params: BatteryParams) -> None:
-        self._p = params
-        self._count = 0
-        self._since = 0.0
-        self.gated = 0
+        self._p, self._count, self._since, self.gated = params, 0, 0.0, 0
 
     def clear(self) -> None:
         self._count = 0
@@ -186,15 +186,13 @@ class _Persistence:
 class BatteryEstimator:
     """Extended Kalman filter on x = [s, g, b, r, k] (docs/algorithm.md §1, "Battery").
 
-    s is the state of charge (fraction of the *true* energy capacity g·``capacity_j``), g
-    the capacity factor (prior 1 ± ``capacity_std_frac``), b the voltage model's slowly
-    varying error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``), r the error of
-    the pack resistance R (prior ± ``resistance_std_frac``·R, a slow random walk) and k the
-    current sensor's scale error (prior ± ``counting_error_frac``). Counting moves s by
-    −(1 + k)·ΔE/(g·C); the voltage measures N·OCV(s) − I·(R + r) + b, white noise
-    ``voltage_noise_v``. As b is a state, voltage samples do not average it away: g is
-    learnt only as far as the discharge's voltage tells it; r from how the voltage follows
-    the current."""
+    s: state of charge (fraction of the *true* energy g·``capacity_j``); g: capacity factor
+    (prior ``capacity_prior_factor`` ± ``capacity_std_frac``); b: the voltage model's slow
+    error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``); r: the resistance's
+    error (± ``resistance_std_frac``·R, a slow walk); k: the current sensor's scale error
+    (± ``counting_error_frac``). Counting moves s by −(1 + k)·ΔE/(g·C); the voltage measures
+    N·OCV(s) − I·(R + r) + b (white noise ``voltage_noise_v``). As b is a state, voltage
+    samples do not average it away: g is learnt only as far as the discharge tells it."""
 
     def __init__(self, params: BatteryParams) -> None:
         self.params = params
@@ -203,7 +201,7 @@ class BatteryEstimator:
     def _reset(self) -> None:
         """Every state as before the first record."""
         params = self.params
-        self._x = np.array([math.nan, 1.0, 0.0, 0.0, 0.0])
+        self._x = np.array([math.nan, params.capacity_prior_factor, 0.0, 0.0, 0.0])
         self._p = np.zeros((N_STATES, N_STATES))
         self._t: float | None = None
         self._last_counter_j: float | None = None
@@ -258,7 +256,7 @@ class BatteryEstimator:
         soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
         slope = max(p.ocv_slope_v(soc), 1e-3)
         vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
-        self._x = np.array([soc, 1.0, 0.0, 0.0, 0.0])
+        self._x = np.array([soc, p.capacity_prior_factor, 0.0, 0.0, 0.0])
         self._p = np.array([
             [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
              i_now * vr / slope, 0.0],
@@ -614,7 +612,8 @@ class BatteryEstimator:
                             capacity_factor_std=math.sqrt(max(self._p[1, 1], 0.0)),
                             resistance_ohm=self._r_ohm, voltage_nis=self._nis,
                             mean_current_a=load_a, usable_floor_j=floor_j,
-                            usable_floor_std_j=floor_std)
+                            usable_floor_std_j=floor_std,
+                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)))
 
     def _usable_at_floor(self, soc: float, g: float, s_cut: float,
                          eff: float) -> tuple[float, float]:
