@@ -112,6 +112,7 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
+from emplan_mav.shell.atomicfile import atomic_write
 from emplan_mav.shell.config import (
     DaemonConfig,
     add_override_arguments,
@@ -345,31 +346,7 @@ def write_checkpoint(path: Path, body: dict[str, Any]) -> None:
     line = json.dumps(body, separators=(",", ":"), sort_keys=True, allow_nan=False)
     digest = hashlib.sha256(line.encode()).hexdigest()
     data = f"{line}\n{digest}\n".encode()
-    _atomic_write(path, data)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
-    try:
-        view = memoryview(data)
-        while view:
-            n = os.write(fd, view)
-            view = view[n:]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    try:
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    atomic_write(path, data)
 
 
 def read_checkpoint(path: Path) -> dict[str, Any] | None:
@@ -848,7 +825,7 @@ class Daemon:
             dest.mkdir(parents=True, exist_ok=True)
             end = dest / "end.json"
             if not end.exists():
-                _atomic_write(end, (json.dumps({
+                atomic_write(end, (json.dumps({
                     "reason": reason, "mission": self.mission.name,
                     "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                 time.gmtime(self._unix_time())),
@@ -1498,8 +1475,8 @@ class Daemon:
         self.statustext(f"mission {ev.previous} -> {ev.current}")
         self._qos_cause = f"mission swapped: {ev.current}"
         try:
-            _atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
-                          self.mission_text.encode("utf-8"))
+            atomic_write(self.cfg.state_dir / ACTIVE_MISSION_NAME,
+                         self.mission_text.encode("utf-8"))
             if self._pending_swap is None:
                 (self.cfg.state_dir / PENDING_MISSION_NAME).unlink(missing_ok=True)
         except OSError as exc:
@@ -1993,7 +1970,7 @@ class Daemon:
                               "on the next flight (after a disarm and an arming)")
             return True, f"{mission.name} is already the running mission"
         try:  # before the swap can happen (a small file, as checkpoint_now writes)
-            _atomic_write(self.cfg.state_dir / PENDING_MISSION_NAME, text.encode("utf-8"))
+            atomic_write(self.cfg.state_dir / PENDING_MISSION_NAME, text.encode("utf-8"))
         except OSError as exc:
             log.error("pending mission not stored", extra={"error": str(exc)})
         self._pending_swap = (mission, text)

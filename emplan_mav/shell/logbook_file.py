@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from emplan_mav.core.energy.pack_logbook import LogbookError, PackRecord, from_json, to_json
+from emplan_mav.shell.atomicfile import atomic_write
 
 __all__ = ["LOGBOOK_NAME", "LogbookFileError", "load", "logbook_path", "save", "update"]
 
@@ -83,28 +84,7 @@ def _dump(records: dict[str, PackRecord]) -> bytes:
 def save(path: Path, records: dict[str, PackRecord]) -> None:
     """Replace ``path`` atomically by ``records`` (temporary file, fsync, rename, fsync of
     the directory)."""
-    data = _dump(records)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
-    try:
-        view = memoryview(data)
-        while view:
-            n = os.write(fd, view)
-            view = view[n:]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    try:
-        os.replace(tmp, path)
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    atomic_write(path, _dump(records), mode=0o644)
 
 
 @contextlib.contextmanager
