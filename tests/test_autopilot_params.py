@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from mission_helpers import REPO
 
 from emplan_mav.core.autopilot_params import (
     HANDSHAKE_PARAMS,
@@ -22,7 +23,6 @@ from emplan_mav.core.autopilot_params import (
 )
 from emplan_mav.core.events import GuidanceCommand
 from emplan_mav.shell.missionfile import load_mission
-from tests.mission_helpers import REPO
 
 #: 45°, 13..22 m/s, 4S 1600 mAh, 20 % reserve
 MISSION = load_mission(REPO / "missions" / "agriculture-short.yaml")

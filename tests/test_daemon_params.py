@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 
 import pytest
+from test_lifecycle import MISSION, _fly, _hb, _Link
 
 from emplan_mav.core.autopilot_params import HANDSHAKE_PARAMS, READ_ATTEMPTS
 from emplan_mav.core.records import HeartbeatRecord, NavRecord, ParamValue
@@ -17,7 +18,6 @@ from emplan_mav.shell.config import DaemonConfig
 from emplan_mav.shell.daemon import Daemon
 from emplan_mav.shell.link.codec import Codec
 from emplan_mav.shell.missionfile import load_mission, read_mission_text
-from tests.test_lifecycle import MISSION, _fly, _hb, _Link
 
 #: ArduPlane's parameters as a current firmware answers them: the older names are absent
 NEWER = {"ROLL_LIMIT_DEG": 45.0, "STALL_PREVENTION": 1.0, "AIRSPEED_MIN": 12.0,
