@@ -27,14 +27,14 @@ accumulator).
 from __future__ import annotations
 
 import dataclasses
-import logging
 
 import numpy as np
 
-from emplan_mav.core.planner.clarabel_adapter import SolveResult, SolveStatus
+from emplan_mav.core.planner.clarabel_adapter import SolveResult
 from emplan_mav.core.planner.convex_power import ConvexCover, table_power_w
 from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
 from emplan_mav.core.planner.qp_common import (
+    BUDGET_GUARD,
     Assembled,
     PlanCache,
     Setup,
@@ -42,11 +42,10 @@ from emplan_mav.core.planner.qp_common import (
     padded_steps,
     round_down_levels,
     snap,
+    solve_cached,
 )
 
-log = logging.getLogger(__name__)
 FloatArray = np.ndarray
-_GUARD = 1e-7  # of the energy scale: a hair inside each budget row
 _PHI_SNAP = 1e-6
 _TIE_BREAK = 1e-3
 
@@ -217,7 +216,7 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,  # noqa: 
                                     (r + 1, np.ones(n_pad), problem.mean_budget_j)):
             for cc_, vv in e_rows:
                 add(np.full(cc_.shape, row), cc_, vv * weight[:, None] / es)
-            bs.append(np.array([budget / es - _GUARD]))
+            bs.append(np.array([budget / es - BUDGET_GUARD]))
         r += 2
     # objective
     q = np.zeros(n)
@@ -342,10 +341,6 @@ def make_plan(problem: PlanningProblem, covers: tuple[ConvexCover, ...],  # noqa
                 fly_fraction=phi)
 
 
-_RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
-          SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
-
-
 def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache,  # noqa: PLR0917
            qos_lo: FloatArray, qos_hi: FloatArray, phi_lo: FloatArray, phi_hi: FloatArray, *,
            energy_objective: bool) -> tuple[SolveResult, FloatArray, FloatArray, FloatArray]:
@@ -354,15 +349,8 @@ def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache,  # noqa: PLR09
            problem.time_limit_s)
     qp, block = _assemble(problem, st, qos_lo, qos_hi, phi_lo, phi_hi,
                           energy_objective=energy_objective)
-    res = cache.structure(key, qp, problem.time_limit_s).solve(
-        qp.p_vals, qp.q, qp.a_vals, qp.b)
-    if res.status in _RETRY:
-        log.info("planner: retrying with refinement", extra={"solver_status": res.status.value})
-        first = res
-        res = cache.structure(key, qp, problem.time_limit_s, robust=True).solve(
-            qp.p_vals, qp.q, qp.a_vals, qp.b)
-        res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
-                                  iterations=res.iterations + first.iterations)
+    # (the pattern is always built here: one assembly serves both solves)
+    res, _ = solve_cached(cache, key, problem.time_limit_s, lambda _pattern: qp)
     x = res.x if res.x.size == qp.n else np.full(qp.n, np.nan)
     qos, tee, phi = recover(problem, st, np.nan_to_num(x), block, qos_lo, qos_hi, phi_lo,
                             phi_hi)

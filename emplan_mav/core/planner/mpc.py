@@ -31,7 +31,7 @@ from collections.abc import Callable
 import numpy as np
 
 from emplan_mav.core.planner import fly_fraction
-from emplan_mav.core.planner.clarabel_adapter import SolveResult, SolveStatus
+from emplan_mav.core.planner.clarabel_adapter import SolveResult
 from emplan_mav.core.planner.convex_power import ConvexCover, table_power_w
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -40,9 +40,11 @@ from emplan_mav.core.planner.problem import (
     PlanStatus,
 )
 from emplan_mav.core.planner.qp_common import (
+    BUDGET_GUARD,
     STEP_BUCKET,
     PlanCache,
     padded_steps,
+    solve_cached,
 )
 from emplan_mav.core.planner.qp_common import Assembled as _Assembled
 from emplan_mav.core.planner.qp_common import Setup as _Setup
@@ -67,9 +69,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-_BUDGET_GUARD = 1e-7  # of the energy scale E_s (about 0.1 J on a 1 MJ budget)
-_RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
-          SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
 FloatArray = np.ndarray
 
 
@@ -195,7 +194,7 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
     const = (flight - step * float(sens @ nom) + folded_offset) / es
     if final_only:
         # A hair inside the budget so the solver's feasibility tolerance cannot overspend.
-        bs.append(np.array([problem.budget_j[-1] / es - float(const.sum()) - _BUDGET_GUARD]))
+        bs.append(np.array([problem.budget_j[-1] / es - float(const.sum()) - BUDGET_GUARD]))
         r = 1
         n_eq = 0
     else:
@@ -206,7 +205,7 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
     if budget and not final_only:
         add(lambda: r + ks, lambda: ic, np.ones(n_steps))
         # A hair inside the budget so the solver's feasibility tolerance cannot overspend.
-        bs.append(pad(problem.budget_j) / es - _BUDGET_GUARD)
+        bs.append(pad(problem.budget_j) / es - BUDGET_GUARD)
         r += n_steps
     # Bounds on QoS and TEE.
     nv = nq + nt
@@ -296,26 +295,9 @@ def _solve(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: Float
                   and _final_budget_suffices(problem, st, qos_lo, qos_hi))
     key = (padded_steps(problem.n_steps), problem.qos.n, problem.tee.n, st.cols,
            tuple(c.n_pieces for c in st.covers), budget, final_only, problem.time_limit_s)
-    structure = cache.lookup(key)
-    asm = _assemble(problem, st, qos_lo, qos_hi, budget=budget,
-                    energy_objective=energy_objective, pattern=structure is None,
-                    final_only=final_only)
-    if structure is None:
-        structure = cache.structure(key, asm, problem.time_limit_s)
-    res = structure.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
-    if res.status in _RETRY:
-        # Numerical trouble on the fast path: retry once with iterative refinement on.
-        log.info("planner: retrying with refinement", extra={"solver_status": res.status.value})
-        first = res
-        robust = cache.lookup(key, robust=True)
-        if robust is None:
-            full = _assemble(problem, st, qos_lo, qos_hi, budget=budget,
-                             energy_objective=energy_objective, pattern=True,
-                             final_only=final_only)
-            robust = cache.structure(key, full, problem.time_limit_s, robust=True)
-        res = robust.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
-        res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
-                                  iterations=res.iterations + first.iterations)
+    res, asm = solve_cached(cache, key, problem.time_limit_s, lambda pattern: _assemble(
+        problem, st, qos_lo, qos_hi, budget=budget, energy_objective=energy_objective,
+        pattern=pattern, final_only=final_only))
     m = _block(problem, st, accumulate=not final_only)
     n_pad = padded_steps(problem.n_steps)
     x = (res.x.reshape(n_pad, m) if res.x.size == asm.n else np.full((n_pad, m), np.nan))
@@ -536,7 +518,7 @@ def plan(problem: PlanningProblem, cache: PlanCache | None = None) -> Plan:
             qos, tee = _fallback_greedy(problem, st)
         p = _make_plan(problem, PlanStatus.INFEASIBLE_MIN_PLAN, qos, tee, st, t + t2, it + it2,
                        message="not even the minimum-energy plan fits")
-        if p.shortfall_j <= 10 * _BUDGET_GUARD * st.e_scale:
+        if p.shortfall_j <= 10 * BUDGET_GUARD * st.e_scale:
             # Infeasible only by the solver guard (the budget fits exactly the minimum plan),
             # or no rounding of the feasible relaxation fitted: the minimum plan does fit.
             msg = ("integer rounding found no feasible levels; minimum-energy plan"

@@ -4,20 +4,28 @@ bounds, the energy scale), the horizon's step buckets, and integer QoS levels.""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import logging
 import math
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from emplan_mav.core.planner.clarabel_adapter import QpStructure
+from emplan_mav.core.planner.clarabel_adapter import QpStructure, SolveResult, SolveStatus
 from emplan_mav.core.planner.convex_power import ConvexCover, fit_convex_cover
 from emplan_mav.core.planner.problem import PlanningProblem, PowerTable
 
+log = logging.getLogger(__name__)
 FloatArray = np.ndarray
 STEP_BUCKET = 8
 SNAP = 1e-6  # of a variable's range: interior-point answers this close to a bound are on it
+BUDGET_GUARD = 1e-7  # of the energy scale E_s: a hair inside each budget row
+#: a solve that ended so is retried once with iterative refinement on
+RETRY = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INSUFFICIENT_PROGRESS,
+         SolveStatus.MAX_ITERATIONS, SolveStatus.OTHER)
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,4 +201,26 @@ def fix_integers(problem: PlanningProblem, levels: FloatArray, lo: FloatArray,
     return np.where(mask, levels, lo), np.where(mask, levels, hi)
 
 
+def solve_cached(cache: PlanCache, key: tuple[object, ...], time_limit_s: float,
+                 build: Callable[[bool], Assembled]) -> tuple[SolveResult, Assembled]:
+    """Solve the QP ``build`` assembles on the cached structure of ``key``.
 
+    ``build(pattern)`` gives the values, and the pattern's indices only when ``pattern``
+    (the structure is not cached yet). Numerical trouble on the fast path is retried once
+    with iterative refinement on (its own cached structure); the result counts both solves.
+    """
+    structure = cache.lookup(key)
+    asm = build(structure is None)
+    if structure is None:
+        structure = cache.structure(key, asm, time_limit_s)
+    res = structure.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
+    if res.status in RETRY:
+        log.info("planner: retrying with refinement", extra={"solver_status": res.status.value})
+        first = res
+        robust = cache.lookup(key, robust=True)
+        if robust is None:
+            robust = cache.structure(key, build(True), time_limit_s, robust=True)
+        res = robust.solve(asm.p_vals, asm.q, asm.a_vals, asm.b)
+        res = dataclasses.replace(res, solve_time_s=res.solve_time_s + first.solve_time_s,
+                                  iterations=res.iterations + first.iterations)
+    return res, asm
