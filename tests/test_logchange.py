@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import pytest
 
 from emplan_mav.core.planner.problem import PlanningProblem, QosVariables, TeeVariables
 from emplan_mav.shell.logchange import (
-    DropRepeats,
     PlanEnergy,
     QosChangeLog,
     Spell,
@@ -103,17 +100,3 @@ def test_plan_reason_says_what_moved_the_room_for_qos() -> None:
     assert plan_reason("infeasible_min_plan", now, before).startswith("infeasible")
     assert plan_reason("previous_shifted", now, before) == "planner fallback (previous_shifted)"
     assert plan_reason("optimal", now, None).startswith("first plan")
-
-
-def test_drop_repeats_drops_only_its_message_while_suppressed() -> None:
-    f = DropRepeats("planner: infeasible, minimum-energy plan")
-
-    def rec(msg: str) -> logging.LogRecord:
-        return logging.LogRecord("emplan_mav.core.planner.mpc", logging.WARNING, "", 0, msg,
-                                 None, None)
-
-    assert f.filter(rec("planner: infeasible, minimum-energy plan"))
-    f.suppress = True
-    assert not f.filter(rec("planner: infeasible, minimum-energy plan"))
-    assert f.filter(rec("planner: solver failed"))
-    assert f.dropped == 1

@@ -141,7 +141,6 @@ from emplan_mav.shell.link.decode import (
 from emplan_mav.shell.link.tlog import TlogWriter
 from emplan_mav.shell.link.transport import Link, LinkError, open_link, parse_url
 from emplan_mav.shell.logchange import (
-    DropRepeats,
     PlanEnergy,
     QosChangeLog,
     Spell,
@@ -206,10 +205,6 @@ ACTIVE_MISSION_NAME = "active-mission.yaml"
 PENDING_MISSION_NAME = "pending-mission.yaml"
 #: ended flights: ``flights/<flight id>/`` holds its last checkpoint and ``end.json``
 FLIGHTS_DIR = "flights"
-#: the planner's module logger and its warning repeated at every infeasible plan: the daemon
-#: logs that spell itself (:meth:`Daemon._infeasible_spell`) and drops the repeats
-MPC_LOGGER = "emplan_mav.core.planner.mpc"
-MPC_INFEASIBLE_MESSAGE = "planner: infeasible, minimum-energy plan"
 #: an infeasible spell is logged again when its shortfall moved by more than this (and by
 #: more than half of itself) from the one last logged
 INFEASIBLE_RELOG_J = 1800.0
@@ -588,7 +583,6 @@ class Daemon:
         self._qos_cause: str | None = None  # the reason of the next QoS change
         self._plan_energy: PlanEnergy | None = None  # the last plan's problem's figures
         self._infeasible = Spell(tolerance=INFEASIBLE_RELOG_J, rel_tolerance=0.5)
-        self._mpc_repeats = DropRepeats(MPC_INFEASIBLE_MESSAGE)
         #: end_action land_sequence: DO_LAND_START sent, its answer not yet reported
         self._land_start_asked = False
 
@@ -949,7 +943,6 @@ class Daemon:
             self.tlog = TlogWriter(cfg.tlog)
         if cfg.run_log is not None:
             self.run_log = RunLog(cfg.run_log, self.engine)
-        logging.getLogger(MPC_LOGGER).addFilter(self._mpc_repeats)
         self.control = ControlServer(cfg.control_socket, self.on_upload, self.status_dict)
         try:
             self.control.open()
@@ -1050,7 +1043,6 @@ class Daemon:
             self.run_log.close()
         self.publisher.close()
         self.notifier.close()
-        logging.getLogger(MPC_LOGGER).removeFilter(self._mpc_repeats)
 
     def stop(self) -> None:
         self._stop.set()
@@ -1397,13 +1389,12 @@ class Daemon:
     def _infeasible_spell(self, t_s: float, shortfall_j: float | None) -> None:
         """The planner's "infeasible, minimum-energy plan": logged (and a STATUSTEXT) when it
         starts, when its meaning changes (another stage, or the shortfall moved by more than
-        INFEASIBLE_RELOG_J and half of itself from the one last logged), and when it ends;
-        the planner's own repeats of it are dropped meanwhile (DropRepeats)."""
+        INFEASIBLE_RELOG_J and half of itself from the one last logged), and when it ends
+        (the planner's own line for each infeasible plan is DEBUG)."""
         spell = self._infeasible
         stage = self.engine.stage.name if shortfall_j is not None else None
         repeats = spell.repeats
         tr = spell.step(stage, shortfall_j or 0.0)
-        self._mpc_repeats.suppress = spell.active
         if tr is None:
             return
         if tr is Transition.ENDED:

@@ -17,7 +17,6 @@ All of it is pure (no clock, no I/O): the daemon logs what these return.
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import dataclass
 from enum import Enum
@@ -172,20 +171,3 @@ def plan_reason(status: str, now: PlanEnergy, before: PlanEnergy | None) -> str:
             f"{now.room_j / 3600.0:.2f} Wh (usable {_wh(now.usable_j - before.usable_j)}, "
             f"flight to the end {_wh(now.flight_j - before.flight_j)}, confidence margin "
             f"{_wh(now.confidence_margin_j - before.confidence_margin_j)})")
-
-
-class DropRepeats(logging.Filter):
-    """Drops the records of one message while ``suppress`` is set (the daemon's own
-    :class:`Spell` logs the condition that message repeats)."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__()
-        self.message = message
-        self.suppress = False
-        self.dropped = 0
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if self.suppress and record.msg == self.message:
-            self.dropped += 1
-            return False
-        return True
