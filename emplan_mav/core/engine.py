@@ -11,6 +11,9 @@ clocks. Planning is split so the shell can solve in a worker thread:
         plan = engine.solve(request.problem)              # worker thread, pure
         events = engine.apply_plan(t_s, request, plan)    # loop thread (None: late/failed)
 
+A shell that waits instead of asking at every tick awaits ``engine.planning_wake_t_s()``
+and looks again whenever telemetry or a command has moved the engine's state.
+
 The request is a value (:mod:`emplan_mav.core.planning`): built by a pure function from the
 mission and the engine's frozen :class:`~emplan_mav.core.planning.PlanInputs`, and handed
 back with its plan; the engine keeps only the plan it adopts.
@@ -380,18 +383,23 @@ class MissionEngine:
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
-        return (self.rule.planning is not Planning.NONE and self.active and not self.complete
-                and t_s >= self._next_plan_t_s and self.estimator_ready(t_s))
+        return t_s >= self.planning_wake_t_s()
 
-    def estimator_ready(self, t_s: float) -> bool:
-        """Whether the energy estimate can be planned on: given in the mission, or learned
-        from the first ``learn_window_s`` of flight (until then the QoS stays at its
-        defaults: a plan on the first few samples would be noise)."""
+    def planning_wake_t_s(self) -> float:
+        """The vehicle time from which planning is due, as far as the engine's state says
+        now (``inf``: not while nothing flies, or the policy never plans). The state can
+        move it earlier: a start, a new stage, a swap, the estimator having learned, a
+        vehicle reboot; a caller that waits for it looks again after each of those.
+
+        The estimate is planned on once it is given in the mission, or learned from the
+        first ``learn_window_s`` of flight (until then the QoS stays at its defaults: a plan
+        on the first few samples would be noise)."""
+        if self.rule.planning is Planning.NONE or not self.active or self.complete:
+            return math.inf
         em = self.mission.energy_model
-        if not em.learn:
-            return True
-        return (self.estimator.estimate(max(t_s, self._last_t_s)).learned
-                or t_s - self._activated_t_s >= em.learn_window_s)
+        if not em.learn or self.estimator.learned:
+            return self._next_plan_t_s
+        return max(self._next_plan_t_s, self._activated_t_s + em.learn_window_s)
 
     def _apply_fixed(self, stage: StageSpec) -> None:
         """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""

@@ -283,6 +283,21 @@ class VehicleTimer:
             fired |= self._fire(fut, owner)
         return fired
 
+    def wake(self, owner: asyncio.Task[Any] | None) -> bool:
+        """Wake ``owner``'s waits now, before their deadlines (its reason to wait has
+        changed); True when one was waiting. It counts as busy, as at a deadline."""
+        if owner is None:
+            return False
+        mine = [entry for entry in self._heap if entry[3] is owner]
+        if not mine:
+            return False
+        self._heap = [entry for entry in self._heap if entry[3] is not owner]
+        heapq.heapify(self._heap)
+        fired = False
+        for _, _, fut, _ in mine:
+            fired |= self._fire(fut, owner)
+        return fired
+
     def reset(self, t_s: float) -> None:
         """The vehicle rebooted: the clock goes back; every waiter is woken to re-plan."""
         self.t_s = t_s
@@ -542,6 +557,8 @@ class Daemon:
         self._reload = asyncio.Event()
         self._stop = asyncio.Event()
         self._tg: asyncio.TaskGroup | None = None
+        self._planner_task: asyncio.Task[Any] | None = None
+        self._planner_wait_t_s = math.inf  # the vehicle time the planner waits for
         self._guided = False
         self._stopping = False  # a clean stop under way: no more setpoints
         self._nav_wall_s = 0.0
@@ -1119,9 +1136,13 @@ class Daemon:
 
     def _dispatch(self, item: object, wall_s: float) -> bool:
         """Hand a decoded record to its handler in :meth:`_record_handlers` (by its type);
-        True when it woke a vehicle-time waiter. A record of no known type is ignored."""
+        True when it woke a vehicle-time waiter (the planner too, when the record moved
+        planning earlier: :meth:`_nudge_planner`). A record of no known type is ignored."""
         handler = self._on_record.get(type(item))
-        return False if handler is None else handler(item, wall_s)
+        if handler is None:
+            return False
+        woke = handler(item, wall_s)
+        return self._nudge_planner() or woke
 
     def _record_handlers(self) -> dict[type, Callable[[Any, float], bool]]:
         """Record type → handler(record, wall_s) -> woke."""
@@ -1336,6 +1357,16 @@ class Daemon:
                 handler(ev)
         if events:
             self._publish_qos(events[-1].t_s)
+            self._nudge_planner()
+
+    def _nudge_planner(self) -> bool:
+        """Wake the planner early when the engine's state has moved planning earlier than
+        the time it waits for (a start, a new stage, a swap, the estimator learned); True
+        when it was woken. Cheap enough for every message."""
+        if self.engine.planning_wake_t_s() < self._planner_wait_t_s:
+            self._planner_wait_t_s = math.inf  # one wake is enough: it looks again
+            return self.clock.wake(self._planner_task)
+        return False
 
     def _event_handlers(self) -> dict[type, Callable[[Any], None]]:
         """Engine event type → handler(event)."""
@@ -1762,14 +1793,25 @@ class Daemon:
     # -------------------------------------------------------------- planner
 
     async def _planner(self) -> None:
+        """Plan when the engine says planning is due (:meth:`MissionEngine.planning_wake_t_s`):
+        wait on the vehicle clock for that time, and be woken early (:meth:`_nudge_planner`)
+        when telemetry or a command moves it earlier. One solve at a time: a late solve
+        still running holds the next plan back until it ends."""
         assert self._tg is not None
-        ticker = Ticker(self.clock, 0.25)
+        self._planner_task = asyncio.current_task()
         solving: asyncio.Task[Plan | None] | None = None
         while True:
-            t = await ticker.tick()
-            if solving is not None and not solving.done():
-                continue  # a late solve is still running: one at a time
-            if not self.engine.planning_due(t):
+            t = self.clock.t_s
+            late = solving is not None and not solving.done()
+            wake = math.inf if late else self.engine.planning_wake_t_s()
+            if t is None or t < wake:
+                # a late solve wakes the planner when it ends (its done callback), not
+                # the engine's state
+                self._planner_wait_t_s = -math.inf if late else wake
+                try:
+                    await self.clock.until(-math.inf if t is None else wake)
+                finally:
+                    self._planner_wait_t_s = math.inf
                 continue
             if self.engine.rule.planning is Planning.IN_LOOP:  # greedy: a step in the loop
                 st = self.engine.status(t)
@@ -1792,6 +1834,7 @@ class Daemon:
             due_t_s = (t + self.cfg.planner_deadline_s if self.cfg.planner_deadline_s
                        else request.deadline_t_s)
             solving = self._tg.create_task(self._solve(request.problem), name="solve")
+            solving.add_done_callback(lambda _task: self.clock.wake(self._planner_task))
             timeout: asyncio.Future[Any] = self.clock.at(due_t_s)
             try:
                 await asyncio.wait({solving, timeout}, return_when=asyncio.FIRST_COMPLETED)

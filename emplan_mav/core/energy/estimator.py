@@ -461,6 +461,12 @@ class EnergyEstimator:
         self._rebuild(model)
         self.params = replace(self.params, period_s=float(period_s))
 
+    @property
+    def learned(self) -> bool:
+        """Whether the noise has been learned from a window of flight (as in
+        :meth:`estimate`'s ``learned``, without propagating the filter)."""
+        return self._learned
+
     def estimate(self, t_s: float) -> EnergyEstimate:
         """Snapshot propagated (without changing the filter) to ``t_s`` ≥ last sample."""
         q, p = self._q, self._p
