@@ -22,7 +22,7 @@ from emplan_mav.core.guidance.kinematic import KinematicParams, _rk4_kinematic, 
 from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission import Mission, parse_mission
 from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
-from emplan_mav.core.planning import guard_window_s
+from emplan_mav.core.planning import DESCENT_CREDIT, guard_window_s
 from emplan_mav.core.policies import Policy
 from emplan_mav.core.records import AttitudeRecord, BatteryRecord, NavRecord, WindRecord
 
@@ -303,15 +303,14 @@ def test_a_plan_adopted_after_a_stage_change_keeps_its_requests_tee_columns() ->
     assert np.asarray(saved["tee"]).shape[1] == 2
 
 
-def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
-    """The landing (a line from 80 m down to 40 m) is credited the m·g·Δh its descent
-    supplies, and timed at airspeed minus wind speed whatever the wind's direction: the
-    aircraft must first fly from the survey to the line, on any course. (Timing it with
-    the ground speed along the line under-predicted 5 of 40 SITL landings, by up to half.)"""
+def test_descent_is_credited_and_a_reach_is_timed_in_the_wind() -> None:
+    """The landing (a line from 80 m down to 40 m, flown east) is credited DESCENT_CREDIT
+    m·g·Δh for its descent, and timed by ``horizon.reach_time_s`` from the survey's lap
+    (tests/test_horizon_reach.py has the analytic cases): a wind from the west shortens
+    it, one from the east lengthens it."""
     m = _mission(survey_s=300.0, capacity_mah=5000.0)
     mass = m.vehicle.mass_kg
     assert mass is not None
-    v = m.vehicle.airspeed_mps
 
     def landing(wind_ne: tuple[float, float]) -> tuple[float, float, float]:
         e = _engine_at(m, 80.0, wind_ne)
@@ -322,13 +321,12 @@ def test_descent_is_credited_and_a_reach_is_timed_against_the_wind() -> None:
         base = e.estimator.estimate(0.0).predict_cumulative(np.cumsum(prob.step_s))[0]
         return times[1][1], prob.flight_energy_j[k], base[k] - (base[k - 1] if k else 0.0)
 
-    line_m = 700.0 - 30.0  # from the line's start to the end point's radius
     calm, e_calm, base_calm = landing((0.0, 0.0))
-    assert calm == pytest.approx(line_m / v)
-    for wind in ((0.0, 6.0), (6.0, 0.0), (0.0, -6.0)):
-        assert landing(wind)[0] == pytest.approx(line_m / (v - 6.0))
+    assert 0.0 < calm < (700.0 - 30.0) / m.vehicle.airspeed_mps  # joins the line midway
+    assert landing((0.0, 6.0))[0] < calm < landing((0.0, -6.0))[0]
     # the 40 m descent is credited to the landing's first step
-    assert e_calm == pytest.approx(max(base_calm - mass * G_MPS2 * 40.0, 0.0), rel=0.02)
+    assert e_calm == pytest.approx(max(base_calm - DESCENT_CREDIT * mass * G_MPS2 * 40.0, 0.0),
+                                   rel=0.02)
 
 
 def test_static_and_greedy_baselines() -> None:

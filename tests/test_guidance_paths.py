@@ -274,3 +274,20 @@ def test_invalid_geometry_is_rejected() -> None:
     assert Ellipse.param_names == ("a_m", "b_m")
     assert Circle.param_names == ("radius_m",)
     assert Line.param_names == ()
+
+
+def test_lap_points_go_the_way_the_path_is_flown_and_take_its_lap_period() -> None:
+    """Clockwise seen from above goes north → east; each path's points take its lap."""
+    wind = np.array([3.0, -2.0])
+    for tee in (Circle(0.0, 0.0, 100.0, "cw"), Ellipse(0.0, 0.0, 100.0, 100.0, 0.0, "cw"),
+                Circle(0.0, 0.0, 100.0, "ccw"), Ellipse(0.0, 0.0, 150.0, 90.0, 0.7, "ccw")):
+        lap = tee.lap_points(tee.nominal_params(), 16.0, wind, n=256)
+        assert lap is not None
+        pts, dt = lap
+        k = int(np.argmax(pts[:, 0]))  # the northernmost point
+        step_east = pts[(k + 1) % len(pts), 1] - pts[k, 1]
+        assert (step_east > 0) == (tee.direction == "cw"), tee
+        assert dt.sum() == pytest.approx(
+            tee.lap_period_s(tee.nominal_params(), 16.0, wind), rel=1e-3)
+    line = Line(0.0, 0.0, 0.0, 100.0)
+    assert line.lap_points(line.nominal_params(), 16.0, wind) is None

@@ -82,6 +82,7 @@ from emplan_mav.core.planning import (
     altitude_m,
     build_request,
     ends_in_window,
+    guard_window_s,
     planned_cut_s,
 )
 from emplan_mav.core.policies import (
@@ -422,14 +423,16 @@ class MissionEngine:
         return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
             else []
 
-    def _remaining_stage_times_s(self, t_s: float) -> list[tuple[StageSpec, float]]:
-        """(stage, remaining duration) for the current and every later stage."""
+    def _remaining_stage_times_s(self, t_s: float, cut_within_s: float | None = None
+                                 ) -> list[tuple[StageSpec, float]]:
+        """(stage, remaining duration) for the current and every later stage (the current
+        one cut within ``cut_within_s``: :func:`horizon.remaining_stage_times_s`)."""
         n = self._nav
         pos = (0.0, 0.0) if n is None else (float(n.pos_ne_m[0]), float(n.pos_ne_m[1]))
         return remaining_stage_times_s(
             self.mission, self.tees, stage_index=self.stage_index,
             elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
-            wind_ne_mps=self._wind_ne_mps)
+            wind_ne_mps=self._wind_ne_mps, cut_within_s=cut_within_s)
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
@@ -441,7 +444,8 @@ class MissionEngine:
             qos_now=tuple(self._qos[nm] for nm in self.qos_names),
             tee_now=dict(self._tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
             usable_floor=floor, estimate=self.estimator.estimate(t_s),
-            previous_plan=self._plan)
+            previous_plan=self._plan, stages_if_cut=tuple(self._remaining_stage_times_s(
+                t_s, cut_within_s=guard_window_s(self.mission))))
 
     def plan_request(self, t_s: float) -> PlanRequest:
         """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and

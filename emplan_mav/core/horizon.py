@@ -35,47 +35,119 @@ def tee_params(tee: Tee, path_name: str, tee_now: Mapping[str, float]) -> np.nda
 
 def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_index: int,
                             elapsed_s: float, pos_ne_m: tuple[float, float],
-                            tee_now: Mapping[str, float], wind_ne_mps: np.ndarray
+                            tee_now: Mapping[str, float], wind_ne_mps: np.ndarray,
+                            cut_within_s: float | None = None
                             ) -> list[tuple[StageSpec, float]]:
     """(stage, remaining duration) for stage ``stage_index`` (flown for ``elapsed_s``, the
     vehicle at ``pos_ne_m``) and every later stage, at cruise airspeed in the wind.
 
     A duration is what it says; laps take the lap period of the path as tuned now in the
-    wind (its length at airspeed if no lap can be flown); a reach is the straight distance
-    to the end point's circle (a line's from its start, unless it is the current stage),
-    at airspeed less the wind speed, whatever the course (at least 0.3 × airspeed).
+    wind (its length at airspeed if no lap can be flown); a reach is timed by
+    :func:`reach_time_s` from where it starts: the vehicle's position for the current
+    stage, the previous stage's end point, or, after a stage flown on a closed path (which
+    may end anywhere on it), the mean over one lap of the times from each of its points.
+    With ``cut_within_s``, the current stage is taken to end within that many seconds (a
+    cut inside the recourse window): the next reach is then timed from the worst of the
+    points the vehicle passes meanwhile.
     """
     out: list[tuple[StageSpec, float]] = []
-    v_ground = mission.vehicle.airspeed_mps
-    pos = pos_ne_m
+    v = mission.vehicle.airspeed_mps
+    starts: _Starts = ((pos_ne_m,), (1.0,))
     for i in range(stage_index, len(mission.stages)):
         st = mission.stages[i]
         path = mission.paths[st.path]
+        tee = tees[path.name]
+        params = tee_params(tee, path.name, tee_now)
         if st.end.kind is EndKind.DURATION:
             dur = st.end.duration_s
         elif st.end.kind is EndKind.LAPS:
-            tee = tees[path.name]
             try:
-                lap = tee.lap_period_s(tee_params(tee, path.name, tee_now),
-                                       mission.vehicle.airspeed_mps, wind_ne_mps)
+                lap = tee.lap_period_s(params, v, wind_ne_mps)
             except ValueError:
-                lap = tee.length_m(tee_params(tee, path.name, tee_now)) / v_ground
+                lap = tee.length_m(params) / v
             dur = st.end.laps * lap
         else:
-            assert st.end.point is not None
-            start = pos if i == stage_index else (
-                (path.centre.north_m, path.centre.east_m) if path.kind is PathKind.LINE
-                else pos)
-            dur = max(0.0, math.hypot(st.end.point.north_m - start[0],
-                                      st.end.point.east_m - start[1])
-                      - st.end.radius_m) / max(v_ground - float(np.hypot(
-                          *wind_ne_mps)), 0.3 * v_ground)
+            times = [reach_time_s(st, path, p, v, wind_ne_mps) for p in starts[0]]
+            dur = (max(times) if i == stage_index + 1 and cut_within_s is not None
+                   else float(np.dot(times, starts[1])))
         if i == stage_index and st.end.kind is not EndKind.REACH:
             dur -= elapsed_s
         out.append((st, max(dur, 0.0)))
         if st.end.point is not None:
-            pos = (st.end.point.north_m, st.end.point.east_m)
+            starts = (((st.end.point.north_m, st.end.point.east_m),), (1.0,))
+        else:
+            starts = _start_points(tee, params, v, wind_ne_mps, pos_ne_m,
+                                   current=i == stage_index, cut_within_s=cut_within_s)
     return out
+
+
+#: start points of the next reach and their weights (summing to 1)
+_Starts = tuple[tuple[tuple[float, float], ...], tuple[float, ...]]
+
+
+def _start_points(tee: Tee, params: np.ndarray, airspeed_mps: float,
+                  wind_ne_mps: np.ndarray, pos_ne_m: tuple[float, float], *, current: bool,
+                  cut_within_s: float | None) -> _Starts:
+    """Where a stage flown on ``tee`` may end: one lap's points weighted by the time spent
+    near each (the stage ends at no phase in particular); for the current stage cut within
+    ``cut_within_s``, the vehicle's position and the points it passes until then. An open
+    path (or no lap in this wind): the vehicle's position."""
+    lap = tee.lap_points(params, airspeed_mps, wind_ne_mps)
+    if lap is None:
+        return (pos_ne_m,), (1.0,)
+    pts, dt = lap
+    if current and cut_within_s is not None:
+        k0 = int(np.argmin(np.hypot(pts[:, 0] - pos_ne_m[0], pts[:, 1] - pos_ne_m[1])))
+        order = np.roll(np.arange(len(pts)), -k0)
+        ahead = order[np.cumsum(dt[order]) - dt[order] <= cut_within_s]
+        chosen = [pos_ne_m, *((float(pts[k, 0]), float(pts[k, 1])) for k in ahead)]
+        return tuple(chosen), tuple([1.0 / len(chosen)] * len(chosen))
+    w = dt / dt.sum()
+    return (tuple((float(p[0]), float(p[1])) for p in pts),
+            tuple(float(x) for x in w))
+
+
+def reach_time_s(stage: StageSpec, path: PathSpec, start_ne_m: tuple[float, float],
+                 airspeed_mps: float, wind_ne_mps: np.ndarray) -> float:
+    """The time to reach ``stage``'s end point from ``start_ne_m`` at constant airspeed in
+    the wind. On a line: across to it, then along it to the point's circle, each leg at its
+    ground speed (the field turns the vehicle onto the line almost square when it is far
+    from it); otherwise straight to the circle. A ground speed is at least 0.3 × airspeed.
+
+    Checked against 242 SITL landings of agriculture-short (docs/algorithm.md §4): from the
+    position at the stage's start it takes 0.97-1.28 times the flown time (median 1.14)."""
+    end = stage.end
+    assert end.point is not None
+    e = np.array([end.point.north_m, end.point.east_m])
+    p = np.array(start_ne_m, dtype=np.float64)
+    if path.kind is PathKind.LINE:
+        c = math.radians(path.rotation_deg)
+        u = np.array([math.cos(c), math.sin(c)])
+        n = np.array([-u[1], u[0]])
+        s0 = np.array([path.centre.north_m, path.centre.east_m])
+        along = max(float((e - s0) @ u) - float((p - s0) @ u) - end.radius_m, 0.0)
+        across = float((p - s0) @ n)
+        t = along / _ground_speed(u, airspeed_mps, wind_ne_mps)
+        if abs(across) > 0.0:
+            t += abs(across) / _ground_speed(-math.copysign(1.0, across) * n, airspeed_mps,
+                                             wind_ne_mps)
+        return t
+    d = e - p
+    dist = float(np.hypot(d[0], d[1]))
+    if dist <= end.radius_m:
+        return 0.0
+    return (dist - end.radius_m) / _ground_speed(d / dist, airspeed_mps, wind_ne_mps)
+
+
+def _ground_speed(course: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray) -> float:
+    """Ground speed along the unit vector ``course`` while crabbing into the wind, at least
+    0.3 × airspeed (and that when the cross wind exceeds the airspeed)."""
+    w = np.asarray(wind_ne_mps, dtype=np.float64)
+    w_along = float(w @ course)
+    w_cross = float(w[0] * course[1] - w[1] * course[0])
+    v2 = airspeed_mps * airspeed_mps - w_cross * w_cross
+    g = w_along + math.sqrt(v2) if v2 > 0.0 else 0.0
+    return max(g, 0.3 * airspeed_mps)
 
 
 def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float,

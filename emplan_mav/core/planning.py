@@ -12,6 +12,7 @@ it adopts.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +23,14 @@ from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimate import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
 from emplan_mav.core.maths import G_MPS2, z_for_confidence
-from emplan_mav.core.mission.model import Mission, PathSpec, PlannerMode, StageSpec, TunableSpec
+from emplan_mav.core.mission.model import (
+    EndKind,
+    Mission,
+    PathSpec,
+    PlannerMode,
+    StageSpec,
+    TunableSpec,
+)
 from emplan_mav.core.planner.convex_power import table_power_w
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -33,9 +41,18 @@ from emplan_mav.core.planner.problem import (
     TeeVariables,
 )
 
-#: climbs cost m·g·Δh / η ahead of time; descents are credited m·g·Δh (η = 1: the least
-#: they save)
+#: climbs cost m·g·Δh / η ahead of time
 CLIMB_EFFICIENCY = 0.45
+#: descents are credited DESCENT_CREDIT·m·g·Δh, with this σ: what the SITL's landings saved
+#: against level flight, median 1.8 (10th-90th percentile 1.55-2.6) over the 136 of 242
+#: agriculture-short landings long enough to finish their 40 m descent (docs/algorithm.md
+#: §3): the throttle idles through a descent, which saves the propeller's m·g·Δh at the
+#: propulsion's efficiency (1/1.8 = 0.55), not at 1
+DESCENT_CREDIT = 1.8
+DESCENT_CREDIT_STD = 0.3
+#: σ of a reach's flight energy from its time model (:func:`horizon.reach_time_s`, 0.97-1.28
+#: times the flown time on those landings, median 1.14: its mean is long already)
+REACH_TIME_STD_FRACTION = 0.05
 #: consecutive planning instants that must find the recourse short before the reserve
 #: guard ends a stage; the guard's window (and the plan's recourse window) is this many
 #: planning periods, so a cut confirmed at the last instant is still within the window
@@ -76,6 +93,9 @@ class PlanInputs:
     estimate: EnergyEstimate
     #: the plan in force (None: none); the warm start when its shape fits the problem
     previous_plan: Plan | None
+    #: ``stages`` if the current stage is cut inside the recourse window (the next reach
+    #: timed from the worst point flown meanwhile); None: as ``stages``
+    stages_if_cut: tuple[tuple[StageSpec, float], ...] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -299,7 +319,7 @@ def recourse_terms(mission: Mission, table: ComputePowerTable, inputs: PlanInput
     table's power at the stage's minimum-value QoS and each tunable at its least-power
     bound."""
     m = mission
-    stages = list(inputs.stages)
+    stages = list(inputs.stages if inputs.stages_if_cut is None else inputs.stages_if_cut)
     first = 1 if cuttable(m, stages[0][0]) else next(
         (i for i, (st, _) in enumerate(stages) if cuttable(m, st)), len(stages))
     cont = [(st, d) for st, d in stages[first:] if not cuttable(m, st) and d > 0]
@@ -310,6 +330,12 @@ def recourse_terms(mission: Mission, table: ComputePowerTable, inputs: PlanInput
     energy = float(cum[1] - cum[0])
     climbs = climb_energy_j(m, inputs, [stages[0][0], *(st for st, _ in cont)])
     energy += float(climbs[1:].sum())
+    # the continuation's own models: the reaches' times and the descents' credit
+    reach_j = sum(float(est.flight_power_w) * d for st, d in cont
+                  if st.end.kind is EndKind.REACH)
+    credit_j = -float(np.minimum(climbs[1:], 0.0).sum())
+    model_std = math.hypot(REACH_TIME_STD_FRACTION * reach_j,
+                           DESCENT_CREDIT_STD / DESCENT_CREDIT * credit_j)
     names = m.payload.qos_names()
     weights = [m.objective.weights.get(nm, 1.0) for nm in names]
     col = {nm: i for i, nm in enumerate(names)}
@@ -328,7 +354,8 @@ def recourse_terms(mission: Mission, table: ComputePowerTable, inputs: PlanInput
             if st.path == inputs.flown_path:  # the level learnt holds x_now's offset
                 w_min -= s_ * (inputs.tee_now[name] - t.nominal)
             energy += d * w_min
-    return Recourse(max(energy, 0.0), float(std[1]), tail_std)
+    return Recourse(max(energy, 0.0), math.hypot(float(std[1]), model_std),
+                    math.hypot(tail_std, model_std))
 
 
 def nominal_shift_j(inputs: PlanInputs, names: list[str], specs: list[TunableSpec],
@@ -353,12 +380,12 @@ def nominal_shift_j(inputs: PlanInputs, names: list[str], specs: list[TunableSpe
 def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpec]
                    ) -> np.ndarray:
     """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
-    m·g·Δh credited to the first step of every stage that descends.
+    DESCENT_CREDIT·m·g·Δh credited to the first step of every stage that descends.
 
-    The credit is the least a descent saves: the descent supplies m·g·Δh of the
-    propeller's work, which costs m·g·Δh/η of electrical energy in level flight (and
-    when the throttle idles, gliding at ~1/10 the sink rate, the whole flight power for
-    the time it takes). A step's energy never goes below zero."""
+    The descent supplies m·g·Δh of the propeller's work, which costs about m·g·Δh/η of
+    electrical energy in level flight: the throttle idles while the vehicle sinks. A step's
+    energy never goes below zero (a stage shorter than its descent saves its whole flight
+    power, no more)."""
     out = np.zeros(len(stage_of))
     mass = mission.vehicle.mass_kg
     if mass is None:
@@ -372,7 +399,7 @@ def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpe
             if target > alt:
                 out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
             else:
-                out[k] -= mass * G_MPS2 * (alt - target)
+                out[k] -= DESCENT_CREDIT * mass * G_MPS2 * (alt - target)
             alt = target
         previous = st
     return out

@@ -247,7 +247,7 @@ def oracle(mission: Mission, logs: FlightLogs, *, usable_scale: float = 1.0,
         pos_ne_m=(float(ned[0]), float(ned[1])), tee_now=at_start.tee_now,
         wind_ne_mps=wind)
     request = build_request(mission, engine.table, dataclasses.replace(
-        at_start, stages=tuple(stages), alt_rel_m=float(rel)))
+        at_start, stages=tuple(stages), stages_if_cut=None, alt_rel_m=float(rel)))
     problem = request.problem
     edges = t0 + np.concatenate(([0.0], np.cumsum(problem.step_s)))
     # the planner's flight energy is at the tunables' nominal values (it adds their

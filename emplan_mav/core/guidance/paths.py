@@ -79,6 +79,17 @@ def _ground_speed_along(tn: np.ndarray, te: np.ndarray, airspeed_mps: float,
     return ground_speed_mps
 
 
+def _leg_times_s(pts: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray
+                 ) -> np.ndarray:
+    """The time from each point of a closed polygon to the next, flown straight."""
+    d = np.roll(pts, -1, axis=0) - pts
+    length = np.hypot(d[:, 0], d[:, 1])
+    safe = np.where(length > 0.0, length, 1.0)
+    vg = _ground_speed_along(d[:, 0] / safe, d[:, 1] / safe, airspeed_mps, wind_ne_mps)
+    times_s: np.ndarray = length / vg
+    return times_s
+
+
 def _check_flyable(airspeed_mps: float, wind_ne_mps: np.ndarray) -> bool:
     if not airspeed_mps > 0.0:
         raise ValueError(f"airspeed_mps must be > 0, got {airspeed_mps}")
@@ -133,6 +144,13 @@ class Tee(ABC):
         """Hessian of φ at p as a symmetric (2, 2) array."""
         ev = self.field_eval(float(p[0]), float(p[1]), params)
         return np.array([[ev[3], ev[4]], [ev[4], ev[5]]])
+
+    def lap_points(self, params: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray,
+                   n: int = 64) -> tuple[np.ndarray, np.ndarray] | None:
+        """``n`` points of one lap in the order of travel (N×2, north and east) and the
+        time flown from each to the next at constant airspeed in the wind (s); None for
+        an open path, or when ``|wind| ≥ airspeed``."""
+        return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,6 +268,19 @@ class Ellipse(Tee):
         tn, te, ds = self._samples(params)
         vg = _ground_speed_along(tn, te, airspeed_mps, wind_ne_mps)
         return float(np.sum(ds / vg) * (2.0 * math.pi / _LAP_SAMPLES))
+
+    def lap_points(self, params: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray,
+                   n: int = 64) -> tuple[np.ndarray, np.ndarray] | None:
+        if not _check_flyable(airspeed_mps, wind_ne_mps):
+            return None
+        a, b = self._ab(params)
+        th = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        if self._s > 0:  # counter-clockwise: θ decreasing
+            th = -th
+        x, y = a * np.cos(th), b * np.sin(th)
+        pts = np.stack([self.centre_n_m + self._cos * x - self._sin * y,
+                        self.centre_e_m + self._sin * x + self._cos * y], axis=1)
+        return pts, _leg_times_s(pts, airspeed_mps, wind_ne_mps)
 
     def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
         """Signed Euclidean distance to the ellipse (positive outside), to ~1e-9 relative.
@@ -377,6 +408,16 @@ class Circle(Tee):
         vg = _ground_speed_along(-sgn * np.sin(th), sgn * np.cos(th), airspeed_mps,
                                  wind_ne_mps)
         return float(np.sum(radius / vg) * (2.0 * math.pi / _LAP_SAMPLES))
+
+    def lap_points(self, params: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray,
+                   n: int = 64) -> tuple[np.ndarray, np.ndarray] | None:
+        if not _check_flyable(airspeed_mps, wind_ne_mps):
+            return None
+        radius = self._r(params)
+        th = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False) * -float(self._s)  # cw: θ up
+        pts = np.stack([self.centre_n_m + radius * np.cos(th),
+                        self.centre_e_m + radius * np.sin(th)], axis=1)
+        return pts, _leg_times_s(pts, airspeed_mps, wind_ne_mps)
 
     def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
         return math.hypot(float(p[0]) - self.centre_n_m,
