@@ -78,7 +78,10 @@ def payload_from_mission(m: Mission) -> tuple[tuple[QosParam, ...], PowerTable]:
 
 
 def scenario_with_mission(sc: Scenario, m: Mission) -> Scenario:
-    """The scenario with the mission's battery, start point and vehicle speeds."""
+    """The scenario with the mission's battery, start point and vehicle speeds, and the
+    autopilot's ROLL_LIMIT_DEG the stricter of the scenario's and the mission's
+    ``bank_limit_deg`` (an autopilot set up for the mission, unless the scenario's is set
+    stricter: docs/ardupilot.md row "The forced roll's limits")."""
     b = sc.battery
     bs = m.battery
     battery = replace(b, cells=bs.cell_count, capacity_ah=bs.capacity_mah / 1000.0)
@@ -97,7 +100,7 @@ def scenario_with_mission(sc: Scenario, m: Mission) -> Scenario:
                     airspeed_mps=m.vehicle.airspeed_mps)
     v = m.vehicle
     vehicle = replace(sc.vehicle, airspeed_cruise_mps=v.airspeed_mps,
-                      ROLL_LIMIT_DEG=v.bank_limit_deg,
+                      ROLL_LIMIT_DEG=min(v.bank_limit_deg, sc.vehicle.ROLL_LIMIT_DEG),
                       airspeed_min_mps=v.airspeed_min_mps or sc.vehicle.airspeed_min_mps,
                       airspeed_max_mps=v.airspeed_max_mps or sc.vehicle.airspeed_max_mps)
     return replace(sc, battery=battery, start=start, vehicle=vehicle)

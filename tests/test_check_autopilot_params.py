@@ -50,8 +50,15 @@ def test_an_unsafe_file_exits_1_naming_both_values(tmp_path: Path) -> None:
             "reserve 4.7 Wh (14.70 V)") in r.stdout
     assert ("stricter: autopilot bank limit 30.0° (ROLL_LIMIT_DEG 30°) below the mission's "
             "bank_limit_deg 45°") in r.stdout
-    # the tightest turn in wind (36°) against the autopilot's 30°
-    assert "more than 80 % of the autopilot's 30.0°" in r.stdout
+    # the tightest turn in wind (36°) against the autopilot's 30°: the planner's box is
+    # tightened (docs/algorithm.md, "Flyable path sizes"), not a saturation warning
+    assert ("warning: the tightest turn needs 36° with wind at half the airspeed, more than "
+            "the autopilot's 30.0°; the planner's path sizes: survey: a_m 180.0-227.8 m (was "
+            "180-240), b_m 152.2-170.0 m (was 140-170)") in r.stdout
+    assert "guidance will saturate there" not in r.stdout
+    j = json.loads(_check("--autopilot-params", str(p), "--json").stdout)["missions"][0]
+    assert j["flyable"] == []  # the mission's own 45° flies its box
+    assert len(j["autopilot"]["flyable"]) == 1
 
 
 def test_a_malformed_file_names_file_and_line(tmp_path: Path) -> None:

@@ -3,19 +3,26 @@ scenario) and the daemon as separate processes over loopback UDP, judged from th
 tlog and its control socket.
 
 docs/ardupilot.md rows: "Parameter handshake", "Parameters served by the SITL",
-"Take-over refused".
+"Take-over refused", "The forced roll's limits" (the planner's path sizes).
 """
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import re
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from sitl_helpers import stop
 from test_daemon_sitl import REPO, Flight, _free_udp_port, _mission_text, _start_sitl
+
+from emplan_mav.core.mission import parse_mission
+from emplan_mav.core.mission.flyable import required_radius_m
 
 pytestmark = pytest.mark.slow
 
@@ -109,3 +116,41 @@ def test_roll_limit_30_is_applied_to_the_roll_command(tmp_path: Path) -> None:
 def _roll_deg(q: list[float]) -> float:
     w, x, y, z = q
     return math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
+
+
+@pytest.mark.timeout(600)
+def test_the_planner_flies_no_ellipse_the_autopilots_bank_limit_cannot_fly(
+        tmp_path: Path) -> None:
+    """agriculture-short on sim/scenarios/roll-limit-30.yaml (ROLL_LIMIT_DEG 30,
+    STALL_PREVENTION 1: 30° is the effective limit at 16 m/s), its objective valuing a
+    narrow ellipse (survey.b_m's weight -0.3), so that the planner goes for the tightest
+    turn it may: the box's b_m 140 with a_m 240, an 81.7 m turn, 35.7° at 1.5 × airspeed,
+    before the planner took the autopilot's limit. Every survey sample's ellipse turns no
+    tighter than the 101.7 m that 30° flies there, and the planner does go to that edge
+    (the limit binds: the test would see the old box)."""
+    text = (REPO / "missions" / "agriculture-short.yaml").read_text()
+    old = "survey.a_m: 0.3, survey.b_m: 0.3}"
+    assert old in text
+    mission = tmp_path / "agriculture-short-narrow.yaml"
+    mission.write_text(text.replace(old, "survey.a_m: 0.3, survey.b_m: -0.3}"))
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "emplan_mav", "sim", str(mission), "--scenario",
+         "roll-limit-30", "--seed", "1", "--baselines", "", "--max-sim-s", "240",
+         "--out", str(out), "--json"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=560, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["clock"] == "lockstep"
+    with (out / "mpc" / "run.csv").open(newline="") as fh:
+        rows = [x for x in csv.DictReader(fh) if x["stage"] == "survey"]
+    planned = [x for x in rows if x["plan_status"] == "optimal"]
+    assert len(planned) > 60, len(planned)
+    need_m = required_radius_m(parse_mission(mission.read_text()), 30.0)
+    assert need_m == pytest.approx(101.73, abs=0.01)
+    tightest = [min(b * b / a, a * a / b) for a, b in (
+        (float(x["tee:survey.a_m"]), float(x["tee:survey.b_m"])) for x in rows)]
+    assert min(tightest) >= need_m * (1.0 - 1e-4), min(tightest)
+    assert min(tightest) <= need_m * 1.005, min(tightest)  # at the edge: the limit binds
+    log = (out / "mpc" / "daemon.log").read_text()
+    assert "path sizes limited by the bank limit" in log
+    assert "b_m 152.2-170.0 m (was 140-170)" in log

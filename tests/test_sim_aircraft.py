@@ -262,3 +262,23 @@ def test_mission_sets_payload_battery_and_start() -> None:
     b = Bridge(sc, power_table=table, qos_params=params)
     b.run_for(5.0)
     assert b.payload_power_w == pytest.approx(table(b.payload.qos), abs=1e-9)
+
+
+@pytest.mark.skipif(not (MISSIONS / "agriculture.yaml").is_file(), reason="no missions/")
+def test_a_mission_sets_roll_limit_deg_unless_the_scenario_s_is_stricter() -> None:
+    """The SITL's autopilot is set up for the mission (ROLL_LIMIT_DEG its bank_limit_deg),
+    unless the scenario's ROLL_LIMIT_DEG is stricter (sim/scenarios/roll-limit-30.yaml).
+    docs/ardupilot.md row: "The forced roll's limits"."""
+    import dataclasses
+
+    from emplan_sim.mission import load_mission_file, scenario_with_mission
+
+    m = load_mission_file(MISSIONS / "agriculture.yaml")
+    assert m.vehicle.bank_limit_deg == 45.0
+    loose = load_scenario("calm")
+    loose = dataclasses.replace(loose, vehicle=dataclasses.replace(loose.vehicle,
+                                                                   ROLL_LIMIT_DEG=60.0))
+    assert scenario_with_mission(loose, m).vehicle.ROLL_LIMIT_DEG == 45.0
+    strict = scenario_with_mission(load_scenario("roll-limit-30"), m)
+    assert strict.vehicle.ROLL_LIMIT_DEG == 30.0
+    assert strict.vehicle.STALL_PREVENTION == 1

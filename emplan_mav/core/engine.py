@@ -58,6 +58,7 @@ from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.paths import Tee
 from emplan_mav.core.horizon import remaining_stage_times_s, stage_done, tee_params
 from emplan_mav.core.mission.derived import power_table, qos_corner, qos_vector
+from emplan_mav.core.mission.flyable import Flyable, flyable_tunables, limited
 from emplan_mav.core.mission.model import (
     Mission,
     PathSpec,
@@ -139,6 +140,9 @@ class MissionEngine:
         #: the solver's structures and convex covers, this engine's own: its solves run one
         #: at a time (a worker thread's, or the loop's greedy step), never two engines' at once
         self.plan_cache = PlanCache()
+        #: the autopilot's bank limit where the parameter handshake found it stricter
+        #: (None: the mission's own)
+        self._autopilot_bank_deg: float | None = None
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery, pack_prior))
@@ -172,6 +176,7 @@ class MissionEngine:
     # -- mission and its derived pieces ---------------------------------------------------
     def _set_mission(self, mission: Mission) -> None:
         self.mission = mission
+        self._limit_tunables()
         self.frame = LocalFrame(mission.origin.lat_deg, mission.origin.lon_deg,
                                 mission.origin.alt_amsl_m)
         self.tees: dict[str, Tee] = {name: build_tee(p) for name, p in mission.paths.items()}
@@ -185,6 +190,22 @@ class MissionEngine:
         self._tee_now: dict[str, float] = nominal_tunables(mission)
         self._tee_target = dict(self._tee_now)
         self._apply_fixed(mission.stages[0])
+
+    def limit_bank(self, bank_limit_deg: float) -> Flyable:
+        """The effective bank limit (the stricter of the mission's and the autopilot's,
+        :func:`~emplan_mav.core.autopilot_params.review`) bounds the path sizes the planner
+        and the baselines may pick from now on (:mod:`~emplan_mav.core.mission.flyable`)."""
+        self._autopilot_bank_deg = bank_limit_deg
+        return self._limit_tunables()
+
+    def _limit_tunables(self) -> Flyable:
+        bank = self.mission.vehicle.bank_limit_deg
+        if self._autopilot_bank_deg is not None:
+            bank = min(bank, self._autopilot_bank_deg)
+        self.flyable = flyable_tunables(self.mission, bank)
+        #: the mission as the planner sees it: its tunables within :attr:`flyable`
+        self.plan_mission = limited(self.mission, self.flyable)
+        return self.flyable
 
     @property
     def _plan(self) -> Plan | None:
@@ -395,7 +416,7 @@ class MissionEngine:
 
     def _apply_fixed(self, stage: StageSpec) -> None:
         """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""
-        qos, tee = stage_start_settings(self.rule, self.mission, stage,
+        qos, tee = stage_start_settings(self.rule, self.plan_mission, stage,
                                         planned=self._plan is not None)
         self._qos.update(qos)
         self._tee_target.update(tee)
@@ -404,8 +425,8 @@ class MissionEngine:
         """The greedy baseline's planning step (:func:`emplan_mav.core.policies.greedy_step`)."""
         self._next_plan_t_s = t_s + self.mission.planner.period_s
         inputs = self.plan_inputs(t_s)
-        step = greedy_step(self.mission, self.stage, inputs,
-                           request=build_request(self.mission, self.table, inputs),
+        step = greedy_step(self.plan_mission, self.stage, inputs,
+                           request=build_request(self.plan_mission, self.table, inputs),
                            tee_target=self._tee_target, compute_power_w=self.compute_power_w(),
                            cache=self.plan_cache)
         self._tee_target.update(step.tee_target)
@@ -438,7 +459,7 @@ class MissionEngine:
     def plan_request(self, t_s: float) -> PlanRequest:
         """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and
         hand back with its plan to :meth:`apply_plan`. Nothing of it is kept here."""
-        request = build_request(self.mission, self.table, self.plan_inputs(t_s))
+        request = build_request(self.plan_mission, self.table, self.plan_inputs(t_s))
         return dataclasses.replace(request, epoch_s=self._epoch_s)
 
     def make_problem(self, t_s: float) -> PlanningProblem:

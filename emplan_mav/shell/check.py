@@ -24,6 +24,7 @@ from emplan_mav.core.autopilot_params import ParamFileError, Severity, parse_par
 from emplan_mav.core.energy.pack_logbook import PackPrior, prior_for_flight
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.mission.derived import HOME_ORIGIN_WARN_M, summarize
+from emplan_mav.core.mission.flyable import flyable_tunables
 from emplan_mav.shell import logbook_file
 from emplan_mav.shell.missionfile import load_mission
 
@@ -103,7 +104,9 @@ def _describe(mission: Mission) -> dict[str, Any]:
             "bank_limit_deg": mission.vehicle.bank_limit_deg,
             "origin": [mission.origin.lat_deg, mission.origin.lon_deg],
             "home": None if (h := mission.vehicle.home) is None else [h.lat_deg, h.lon_deg],
-            "stages": stages, "summary": asdict(s)}
+            "stages": stages, "summary": asdict(s),
+            # the path sizes the planner may pick at the mission's own bank limit
+            "flyable": list(flyable_tunables(mission, mission.vehicle.bank_limit_deg).notes)}
 
 
 def _fmt_km(metres: float) -> str:
@@ -149,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
             unsafe |= bool(rv.unsafe)
             d["autopilot"] = {"source": args.autopilot_params, "unsafe": bool(rv.unsafe),
                               "bank_limit_deg": rv.bank_limit_deg,
+                              "flyable": list(flyable_tunables(mission,
+                                                               rv.bank_limit_deg).notes),
                               "findings": [{"param": f.param, "severity": f.severity.value,
                                             "text": f.message} for f in rv.findings]}
         if args.pack is not None:
@@ -203,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
                 out.append("  warning: in strong wind the tightest turn needs more than 80 % of "
                            "the bank limit; guidance will saturate there (larger radii or a "
                            "higher limit)")
+            out.extend(f"  the planner's path sizes: {n}" for n in d["flyable"])
             far_m = s["origin_from_home_m"]
             if far_m is not None and far_m > HOME_ORIGIN_WARN_M:
                 o, h = d["origin"], d["home"]
@@ -222,12 +228,16 @@ def run(args: argparse.Namespace) -> int:
                               if ap["unsafe"] else "no reason to refuse the take-over"))
                 out.extend(f"    {f['severity']}: {f['text']}" for f in ap["findings"]
                            if f["severity"] != Severity.INFO.value)
-                if (ap["bank_limit_deg"] < limit
+                if (ap["bank_limit_deg"] < limit and not ap["flyable"]
                         and s["tightest_turn_bank_in_wind_deg"] > 0.8 * ap["bank_limit_deg"]):
                     out.append(f"    warning: the tightest turn needs "
                                f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half "
                                f"the airspeed, more than 80 % of the autopilot's "
                                f"{ap['bank_limit_deg']:.1f}°: guidance will saturate there")
+                out.extend(f"    warning: the tightest turn needs "
+                           f"{s['tightest_turn_bank_in_wind_deg']:.0f}° with wind at half the "
+                           f"airspeed, more than the autopilot's {ap['bank_limit_deg']:.1f}°; "
+                           f"the planner's path sizes: {n}" for n in ap["flyable"])
             sys.stdout.write("\n".join(out) + "\n")
     for e in errors:
         sys.stderr.write(f"error: {e}\n")

@@ -1690,6 +1690,13 @@ class Daemon:
         for f in rv.mismatches:
             self.statustext(f.message, SEV_ERROR if f.severity is Severity.UNSAFE
                             else SEV_WARNING)
+        fl = self.engine.limit_bank(rv.bank_limit_deg)
+        for note in fl.notes:  # the planner's path sizes the effective bank limit flies
+            log.warning("path sizes limited by the bank limit", extra={
+                "text": note, "bank_limit_deg": fl.bank_limit_deg,
+                "required_radius_m": round(fl.required_radius_m, 1),
+                "pinned": list(fl.pinned)})
+            self.statustext(f"bank limit: {note}", SEV_WARNING)
         return rv
 
     def autopilot_limited(self, cmd: GuidanceCommand) -> GuidanceCommand:

@@ -295,9 +295,24 @@ class Mission:
     #: "loiter" (at the last guided point), "rtl" (switch to RTL) or "land_sequence"
     #: (MAV_CMD_DO_LAND_START: the autopilot's mission's landing sequence, in AUTO)
     end_action: str = "loiter"
+    #: not of the file: the tunables' bounds the effective bank limit leaves flyable, by
+    #: dotted name (:mod:`emplan_mav.core.mission.flyable`); :meth:`bound` keeps every TEE
+    #: bound within them. Empty as parsed
+    flyable: dict[str, Bound] = field(default_factory=dict)
 
     def bound(self, stage: StageSpec, name: str) -> Bound:
-        """The bound of a QoS (``node.qos``) or TEE (``path.param``) variable in ``stage``."""
+        """The bound of a QoS (``node.qos``) or TEE (``path.param``) variable in ``stage``,
+        within :attr:`flyable` (a stage's bounds that miss it entirely: its nearest end)."""
+        b = self._declared_bound(stage, name)
+        lim = self.flyable.get(name)
+        if lim is None:
+            return b
+        lo, hi = max(b.min, lim.min), min(b.max, lim.max)
+        if lo > hi:
+            lo = hi = lim.min if b.max < lim.min else lim.max
+        return Bound(lo, hi)
+
+    def _declared_bound(self, stage: StageSpec, name: str) -> Bound:
         if name in stage.bounds:
             return stage.bounds[name]
         node, _, param = name.partition(".")
