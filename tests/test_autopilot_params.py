@@ -120,11 +120,35 @@ def test_critical_voltage_with_its_action():
     assert [f.param for f in r.unsafe] == ["BATT_CRT_VOLT"]
 
 
-def test_gcs_failsafe_disabled_is_a_warning():
+def test_gcs_failsafe_disabled_is_information_in_roll_mode():
+    """FS_GCS_ENABL 0 (ArduPlane's default) in roll mode: the forced roll times out after
+    GUIDED_TIMEOUT and the aircraft loiters at the guided point, so a daemon that dies is
+    recovered without the GCS failsafe: information, no mismatch (no STATUSTEXT).
+    docs/ardupilot.md rows: "GUIDED_TIMEOUT", "Parameter handshake: the checks"."""
     r = review(MISSION, {**DEFAULTS, "FS_GCS_ENABL": 0.0})
     (f,) = by_param(r, "FS_GCS_ENABL")
-    assert f.severity is Severity.WARNING
+    assert f.severity is Severity.INFO
+    assert "GUIDED_TIMEOUT" in f.message
+    assert r.mismatches == ()
     assert r.unsafe == ()
+    assert by_param(review(MISSION, {**DEFAULTS, "FS_GCS_ENABL": 0.0}, guidance="roll"),
+                    "FS_GCS_ENABL")[0].severity is Severity.INFO
+
+
+def test_gcs_failsafe_disabled_is_a_warning_in_course_mode():
+    """In course mode a heading target has no timeout: a daemon that dies leaves the
+    aircraft on its heading; FS_GCS_ENABL 0 is a warning (a mismatch: STATUSTEXT).
+    docs/ardupilot.md rows: "The heading target has no timeout", "Parameter handshake: the
+    checks"."""
+    r = review(MISSION, {**DEFAULTS, "FS_GCS_ENABL": 0.0}, guidance="course")
+    (f,) = by_param(r, "FS_GCS_ENABL")
+    assert f.severity is Severity.WARNING
+    assert "holds its heading" in f.message
+    assert [m.param for m in r.mismatches] == ["FS_GCS_ENABL"]
+    assert r.unsafe == ()
+    # with the failsafe on, nothing to say in either mode
+    for mode in ("roll", "course"):
+        assert by_param(review(MISSION, DEFAULTS, guidance=mode), "FS_GCS_ENABL") == []
 
 
 def test_absent_parameters_are_info_and_keep_the_missions_limits():

@@ -71,3 +71,15 @@ def test_a_malformed_file_names_file_and_line(tmp_path: Path) -> None:
     missing = _check("--autopilot-params", str(tmp_path / "none.param"))
     assert missing.returncode == 2
     assert f"{tmp_path / 'none.param'}: cannot read" in missing.stderr
+
+
+def test_fs_gcs_enabl_0_is_a_warning_for_course_mode_only(tmp_path: Path) -> None:
+    """docs/ardupilot.md row: "Parameter handshake: the checks" (FS_GCS_ENABL by mode)."""
+    p = tmp_path / "plane.param"
+    p.write_text("FS_GCS_ENABL 0\n")
+    roll = _check("--autopilot-params", str(p))
+    course = _check("--autopilot-params", str(p), "--guidance", "course")
+    assert roll.returncode == course.returncode == 0
+    assert "FS_GCS_ENABL" not in roll.stdout  # information is not listed
+    assert "warning: FS_GCS_ENABL 0: the GCS failsafe is disabled, and in course mode" \
+        in course.stdout

@@ -171,6 +171,26 @@ def test_a_stricter_roll_limit_clamps_the_roll_command(tmp_path: Path) -> None:
     assert any("ROLL_LIMIT_DEG 30" in t and "45" in t for t in _texts(d))
 
 
+@pytest.mark.parametrize(("guidance", "said"), [("roll", False), ("course", True)])
+def test_fs_gcs_enabl_0_is_said_in_course_mode_only(tmp_path: Path, guidance: str,
+                                                     said: bool) -> None:
+    """ArduPlane's default FS_GCS_ENABL 0: in roll mode the daemon's death is recovered by
+    the forced roll's GUIDED_TIMEOUT (a log line at INFO, no STATUSTEXT); in course mode the
+    heading target has no timeout, and the daemon says it (a WARNING STATUSTEXT).
+    docs/ardupilot.md rows: "GUIDED_TIMEOUT", "The heading target has no timeout",
+    "Parameter handshake: the checks"."""
+    d = _daemon(tmp_path, guidance=guidance)
+    d.start_param_handshake()
+    _answer(d, {**NEWER, "FS_GCS_ENABL": 0.0})
+    rv = d.current_review()
+    assert rv is not None
+    (f,) = [f for f in rv.findings if f.param == "FS_GCS_ENABL"]
+    assert f.severity.value == ("warning" if said else "info")
+    assert any("FS_GCS_ENABL 0" in t for t in _texts(d)) is said
+    assert d.status_dict()["autopilot"]["findings"] == (
+        [{"param": "FS_GCS_ENABL", "severity": "warning", "text": f.message}] if said else [])
+
+
 def _roll(m: object) -> float:
     w, x, y, z = m.get("q")  # type: ignore[attr-defined]
     return math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))

@@ -124,9 +124,10 @@ def _airspeed(params: Mapping[str, float], new: str, old: str) -> float | None:
     return params.get(old) if v is None else v
 
 
-def review(mission: Mission, params: Mapping[str, float]) -> Review:
+def review(mission: Mission, params: Mapping[str, float], *,
+           guidance: str = "roll") -> Review:
     """The autopilot's ``params`` (name → value; a name missing is absent on the
-    autopilot) against ``mission``."""
+    autopilot) against ``mission``, flown in ``guidance`` mode ("roll" or "course")."""
     out: list[Finding] = []
     v = mission.vehicle
     bank = v.bank_limit_deg
@@ -146,7 +147,7 @@ def review(mission: Mission, params: Mapping[str, float]) -> Review:
                            f"mission's {bank:g}°", ap_bank, bank))
     out += _airspeed_findings(mission, params)
     out += _battery_findings(mission, params)
-    out += _failsafe_findings(params)
+    out += _failsafe_findings(params, guidance)
     return Review(tuple(out), bank, v.bank_limit_deg)
 
 
@@ -248,7 +249,7 @@ def _battery_findings(mission: Mission, params: Mapping[str, float]) -> list[Fin
 GUIDED_TIMEOUT_WARN_S = 0.5
 
 
-def _failsafe_findings(params: Mapping[str, float]) -> list[Finding]:
+def _failsafe_findings(params: Mapping[str, float], guidance: str) -> list[Finding]:
     out: list[Finding] = []
     gt = params.get("GUIDED_TIMEOUT")
     if gt is not None and gt < GUIDED_TIMEOUT_WARN_S:
@@ -259,10 +260,22 @@ def _failsafe_findings(params: Mapping[str, float]) -> list[Finding]:
                            "advised", gt))
     gcs = params.get("FS_GCS_ENABL")
     if gcs is not None and gcs == 0:
-        out.append(Finding(Severity.WARNING, "FS_GCS_ENABL",
-                           "FS_GCS_ENABL 0: the GCS failsafe is disabled while the daemon "
-                           "guides; if it dies in course mode the aircraft holds its "
-                           "heading (docs/faults.md)", gcs))
+        # in roll mode the forced roll times out (GUIDED_TIMEOUT) and the aircraft loiters
+        # at the guided point: the daemon's death is recovered without the GCS failsafe. A
+        # course-mode heading target has no timeout (docs/ardupilot.md rows)
+        if guidance == "course":
+            out.append(Finding(Severity.WARNING, "FS_GCS_ENABL",
+                               "FS_GCS_ENABL 0: the GCS failsafe is disabled, and in course "
+                               "mode a heading target has no timeout: if the daemon dies the "
+                               "aircraft holds its heading (a fence and the GCS failsafe, "
+                               "docs/faults.md)", gcs))
+        else:
+            out.append(Finding(Severity.INFO, "FS_GCS_ENABL",
+                               "FS_GCS_ENABL 0: the GCS failsafe is disabled; in roll mode a "
+                               "daemon that dies is recovered by the autopilot (the forced "
+                               "roll times out after GUIDED_TIMEOUT, then it loiters at the "
+                               "guided point); the failsafe would guard the ground link only",
+                               gcs))
     long_ = params.get("FS_LONG_ACTN")
     if long_ is not None:
         what = FS_LONG_ACTIONS.get(int(long_), f"action {long_:g}")

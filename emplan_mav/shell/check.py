@@ -35,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autopilot-params", metavar="FILE", default=None,
                         help="check each mission against the autopilot's parameters saved "
                         "by a ground station (.param: NAME VALUE or NAME,VALUE)")
+    parser.add_argument("--guidance", choices=("roll", "course"), default="roll",
+                        help="the daemon's guidance mode the autopilot's parameters are "
+                        "checked for (with --autopilot-params; default roll)")
     parser.add_argument("--pack", metavar="ID", help="plan on this pack's figure in the pack "
                         "logbook (its next flight's prior) instead of the mission's label")
     parser.add_argument("--state-dir", type=Path, metavar="DIR",
@@ -148,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
         d = _describe(mission)
         d["valid"] = True
         if params is not None:
-            rv = review(mission, params)
+            rv = review(mission, params, guidance=args.guidance)
             unsafe |= bool(rv.unsafe)
             d["autopilot"] = {"source": args.autopilot_params, "unsafe": bool(rv.unsafe),
                               "bank_limit_deg": rv.bank_limit_deg,

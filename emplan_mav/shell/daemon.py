@@ -1679,7 +1679,7 @@ class Daemon:
         mission = self.engine.mission
         if self.autopilot_review is not None and self._reviewed_mission is mission:
             return self.autopilot_review
-        rv = review(mission, self.params.values)
+        rv = review(mission, self.params.values, guidance=self.cfg.guidance)
         self.autopilot_review, self._reviewed_mission = rv, mission
         for f in rv.findings:
             log.log(logging.INFO if f.severity is Severity.INFO else logging.WARNING,
