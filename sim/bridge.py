@@ -177,6 +177,9 @@ class Bridge:
         b = sc.battery
         smart = SmartBatteryInfo(b.gauge_capacity_full_mah, b.capacity_ah * 1000.0, b.cells,
                                  f"SITL{sc.seed}") if b.smart else None
+        if not sc.autopilot_smart_battery_info:
+            # mainline: no ap_message for SMART_BATTERY_INFO, the request is FAILED
+            smart = None
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
                                         signing_key=signing_key, smart_battery=smart,

@@ -12,10 +12,13 @@ What it emulates, with ArduPlane's units and sentinels:
   (Wh·36; -1), ``battery_remaining`` % (-1), ``time_remaining`` 0 (unknown).
 * Stream intervals: defaults below; MAV_CMD_SET_MESSAGE_INTERVAL (0 = default, -1 = off),
   MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE; each answered by COMMAND_ACK.
-  With a smart battery (``smart_battery``), MAV_CMD_REQUEST_MESSAGE for SMART_BATTERY_INFO
-  is answered as ArduPilot's ``send_mavlink_smart_battery_info`` does (FAILED without one),
-  and BATTERY_STATUS is an SMBus monitor's (the bridge fills it): no energy counter, the
-  consumed charge the gauge's full-charge less its remaining capacity.
+  With a smart battery (``smart_battery``, given only when the scenario's firmware has the
+  message, ``autopilot_smart_battery_info``), MAV_CMD_REQUEST_MESSAGE for SMART_BATTERY_INFO
+  is answered as ArduPilot's ``send_mavlink_smart_battery_info`` does; without, FAILED, as
+  mainline's ``handle_command_request_message`` answers a message its
+  ``mavlink_id_to_ap_message_id`` does not map. A smart pack's BATTERY_STATUS is an SMBus
+  monitor's either way (the bridge fills it): no energy counter, the consumed charge the
+  gauge's full-charge less its remaining capacity.
 * Modes: SET_MODE (ACKed as ArduPilot does, with ``command`` = 11, the SET_MODE message id) and
   MAV_CMD_DO_SET_MODE. MAV_CMD_DO_LAND_START: ACCEPTED and AUTO when the scenario declares
   the autopilot's mission has a DO_LAND_START item (``autopilot_mission_land_start``), else

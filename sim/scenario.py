@@ -103,6 +103,11 @@ class Scenario:
     #: the autopilot holds a mission with a DO_LAND_START item: MAV_CMD_DO_LAND_START is
     #: ACCEPTED (AUTO), else FAILED (docs/ardupilot.md row: DO_LAND_START)
     autopilot_mission_land_start: bool = False
+    #: the autopilot's firmware answers MAV_CMD_REQUEST_MESSAGE for SMART_BATTERY_INFO with
+    #: a smart pack's gauge (ArduPilot pull request 16167, not merged); False: as mainline,
+    #: which has no ap_message for it and answers FAILED (docs/ardupilot.md row:
+    #: SMART_BATTERY_INFO on request)
+    autopilot_smart_battery_info: bool = False
     start_unix_s: float = 1_780_000_000.0
     start: StartParams = field(default_factory=StartParams)
     wind: WindParams = field(default_factory=WindParams)

@@ -1,6 +1,8 @@
 """The daemon asking a smart battery for its capacity: a refusal ends the asking, a
 "not now" does not, and a reboot starts it afresh (no sockets: the link is not open, so
-frames go nowhere; the flight over MAVLink is in test_sim_end_to_end)."""
+frames go nowhere; the flight over MAVLink is in test_sim_end_to_end).
+
+docs/ardupilot.md row: "SMART_BATTERY_INFO on request" (mainline's FAILED)."""
 
 from __future__ import annotations
 

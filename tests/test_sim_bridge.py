@@ -366,7 +366,7 @@ def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
     gauge's capacity; SMART_BATTERY_INFO on request carries that full-charge capacity."""
     sc = load_scenario("calm")
     client = Client("calm", battery=replace(sc.battery, smart=True, gauge_capacity_error=0.03),
-                    battery_soc0=0.9)
+                    battery_soc0=0.9, autopilot_smart_battery_info=True)
     try:
         c = client.conn.mav
         full_mah = client.bridge.scenario.battery.gauge_capacity_full_mah
@@ -389,6 +389,28 @@ def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
         assert [m.capacity_full for m in infos] == [round(full_mah)]
         b = sc.battery  # the gauge's error is on the pack's true capacity
         assert full_mah == pytest.approx(b.capacity_ah * b.capacity_factor * 1030.0)
+    finally:
+        client.close()
+
+
+def test_mainline_refuses_smart_battery_info_even_for_a_smart_pack() -> None:
+    """Mainline ArduPilot maps no ap_message to SMART_BATTERY_INFO
+    (``mavlink_id_to_ap_message_id``), so ``handle_command_request_message`` answers FAILED
+    and sends nothing, whatever the pack; the pack is still an SMBus monitor in
+    BATTERY_STATUS. docs/ardupilot.md row: "SMART_BATTERY_INFO on request"."""
+    sc = load_scenario("calm")
+    assert sc.autopilot_smart_battery_info is False  # mainline by default
+    client = Client("calm", battery=replace(sc.battery, smart=True))
+    try:
+        c = client.conn.mav
+        c.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                            mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO, 0, 0, 0, 0, 0, 0)
+        got = client.advance(1.0, 0.02)
+        acks = [m.result for m in got if m.get_type() == "COMMAND_ACK"
+                and m.command == mav.MAV_CMD_REQUEST_MESSAGE]
+        assert acks == [mav.MAV_RESULT_FAILED]
+        assert not [m for m in got if m.get_type() == "SMART_BATTERY_INFO"]
+        assert {m.energy_consumed for m in got if m.get_type() == "BATTERY_STATUS"} == {-1}
     finally:
         client.close()
 

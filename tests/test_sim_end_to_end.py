@@ -334,6 +334,54 @@ def test_a_smart_battery_reports_the_pack_over_mavlink(tmp_path: Path) -> None:
     assert all(std > 0.07 for _, std in _capacity_rows(tmp_path / "plain"))
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_mainline_firmware_refuses_the_gauge_and_the_plan_keeps_the_label(
+        tmp_path: Path) -> None:
+    """A smart pack on a mainline firmware (the scenario's ``autopilot_smart_battery_info``
+    false, as ArduPilot without pull request 16167): the one REQUEST_MESSAGE for
+    SMART_BATTERY_INFO is answered FAILED, the daemon does not ask again nor wait for it,
+    says so once, and plans on the label's 8 % all flight. docs/ardupilot.md row:
+    "SMART_BATTERY_INFO on request"."""
+    from emplan_mav.shell.link.codec import Codec
+    from emplan_mav.shell.link.tlog import iter_frames
+
+    scenario = tmp_path / "smart-mainline.yaml"
+    text = (REPO / "sim" / "scenarios" / "campaign-calm-cap090.yaml").read_text()
+    assert "  capacity_factor: 0.9\n" in text
+    scenario.write_text(text.replace("  capacity_factor: 0.9\n",
+                                     "  capacity_factor: 0.9\n  smart: true\n"))
+    trusting = trusting_a_smart_battery(tmp_path / "trusting.yaml")
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "emplan_mav", "sim", str(trusting), "--scenario",
+         str(scenario), "--seed", "3", "--baselines", "", "--max-sim-s", "60",
+         "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=280, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    codec = Codec(datagram=True)
+    msgs = [m for _, f in iter_frames(out / "mpc" / "flight.tlog") for m in codec.feed(f)]
+    # the pack is smart (an SMBus monitor: no energy counter) ...
+    assert {int(m.get("energy_consumed")) for m in msgs if m.name == "BATTERY_STATUS"} == {-1}
+    # ... the firmware has no SMART_BATTERY_INFO: every request FAILED, nothing sent. One
+    # request, and at most the command tracker's retransmissions of it (3 attempts, 1 s of
+    # vehicle time apart: measured, one retransmission went out before the FAILED was
+    # dispatched); not the daemon's own asking again (PACK_INFO_REQUESTS, 5 s apart)
+    asks = [m for m in msgs if m.name == "COMMAND_LONG" and int(m.get("command")) == 512
+            and int(m.get("param1")) == 370]
+    assert 1 <= len(asks) <= 3, asks
+    acks = [int(m.get("result")) for m in msgs if m.name == "COMMAND_ACK"
+            and int(m.get("command")) == 512]
+    assert acks == [4] * len(asks)  # MAV_RESULT_FAILED
+    assert not [m for m in msgs if m.name == "SMART_BATTERY_INFO"]
+    log = (out / "mpc" / "daemon.log").read_text()
+    assert log.count("the vehicle has no smart battery report") == 1
+    assert "smart battery capacity used" not in log
+    rows = _capacity_rows(out)
+    assert rows
+    assert all(std > 0.07 for _, std in rows)
+
+
 def _log_records(log: Path, message: str) -> list[str]:
     return [line for line in log.read_text().splitlines() if f" {message} " in f"{line} "]
 

@@ -14,8 +14,10 @@ discharge test, or a logbook) would declare it: the daemon's copy of the mission
 (``mission-declared.yaml``) states the scenario's true capacity off by a seeded draw from
 N(0, STD), known to ±STD, with the reserve kept in Wh; the SITL and the evaluation keep
 the mission as written. ``--smart-battery STD`` measures the pack the same way, but the
-SITL's smart battery reports it over MAVLink (SMART_BATTERY_INFO) and the daemon's mission
-keeps its label and trusts the gauge to ±STD (``battery.smart_battery``).
+SITL's smart battery reports it over MAVLink (SMART_BATTERY_INFO, on a firmware that has
+the message: the scenario's ``autopilot_smart_battery_info``, which mainline ArduPilot
+lacks) and the daemon's mission keeps its label and trusts the gauge to ±STD
+(``battery.smart_battery``).
 """
 
 from __future__ import annotations
@@ -165,6 +167,9 @@ def declared_mission(source: Path, mission: Mission, scenario: Path, seed: int |
         bat["smart_battery"] = {"capacity_std_fraction": std_fraction}
         flown = yaml.safe_load(scenario.read_text(encoding="utf-8"))
         flown.setdefault("battery", {}).update(smart=True, gauge_capacity_error=eps)
+        # a firmware that has the message (mainline refuses it: docs/ardupilot.md row
+        # "SMART_BATTERY_INFO on request")
+        flown["autopilot_smart_battery_info"] = True
         scenario.write_text(yaml.safe_dump(flown, sort_keys=False), encoding="utf-8")
         load_scenario(scenario)
     else:
@@ -363,7 +368,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "off by a seeded N(0, STD) draw (default: the mission's label)")
     parser.add_argument("--smart-battery", type=float, default=None, metavar="STD",
                         help="fly a smart battery whose gauge reports the pack measured the "
-                             "same way over MAVLink, and a mission that trusts it to ±STD")
+                             "same way over MAVLink (an autopilot firmware with "
+                             "SMART_BATTERY_INFO, which mainline lacks), and a mission that "
+                             "trusts it to ±STD")
     parser.add_argument("--current-scale-std", type=float, default=None, metavar="STD",
                         help="give the SITL's current sensor a scale error drawn from the "
                              "seed, N(0, STD) (a fraction, e.g. 0.03; default: the "
