@@ -183,6 +183,7 @@ class Bridge:
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
                                         signing_key=signing_key, smart_battery=smart,
+                                        channel=sc.autopilot_link_channel,
                                         autopilot_params=autopilot_params(sc))
         #: in step with the companion (:meth:`use_lockstep`); None: paced by the wall clock
         self.lockstep: Lockstep | None = None

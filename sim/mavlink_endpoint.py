@@ -45,9 +45,12 @@ What it emulates, with ArduPlane's units and sentinels:
   PARAM_VALUE (REAL32; index and count within that component).  A refused PARAM_SET (out of
   range) is answered with the value still in force, as a parameter server does.
 
-Signing (``signing_key``, 32 bytes): every frame sent is signed (MAVLink 2, link id 0,
-timestamps from the wall clock as the signing spec asks), and inbound frames that are not
-correctly signed are ignored, as ArduPilot does with a key set.
+Signing (``signing_key``, 32 bytes): every frame sent is signed (MAVLink 2, link id the
+channel, timestamps from the wall clock as the signing spec asks), and inbound frames that
+are not correctly signed are ignored, as ArduPilot does with a key set, with ArduPilot's
+exceptions (``accept_unsigned_callback`` in ``GCS_Signing.cpp``): on channel 0
+(``channel``; USB on a flight controller) every frame is accepted, signed or not, and
+RADIO_STATUS and RADIO are accepted on every channel.
 
 Fault hooks (:mod:`emplan_sim.faults`, used by the bridge): :meth:`VehicleEndpoint.reboot`
 (intervals back to their defaults, pending one-shot requests forgotten),
@@ -78,6 +81,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+#: what ArduPilot takes unsigned on every channel (``accept_list``, GCS_Signing.cpp): the
+#: 3DR/SiK radios' link reports, which radios do not sign
+UNSIGNED_ACCEPTED = frozenset({mav.MAVLINK_MSG_ID_RADIO_STATUS, mav.MAVLINK_MSG_ID_RADIO})
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z (MAVLink signing timestamps)
 UINT16_MAX = 0xFFFF
 INT16_MAX = 0x7FFF
@@ -344,8 +350,11 @@ class VehicleEndpoint:
                  tap: Callable[[bytes], None] | None = None,
                  signing_key: bytes | None = None,
                  smart_battery: SmartBatteryInfo | None = None,
-                 autopilot_params: tuple[ServedParam, ...] = ()) -> None:
+                 autopilot_params: tuple[ServedParam, ...] = (),
+                 channel: int = 1) -> None:
         self._transport = transport
+        #: the autopilot's MAVLink channel this link is (0: SERIAL0, USB)
+        self.channel = channel
         #: the autopilot's parameters (sim/params.py), served from ``component_id``
         self._ap_params = autopilot_params
         self._ap_param_index = {p.name: i for i, p in enumerate(autopilot_params)}
@@ -369,9 +378,10 @@ class VehicleEndpoint:
             ts = int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
             for enc in (self._ap, *self._pl.values(), self._rx):
                 enc.signing.secret_key = signing_key
-                enc.signing.link_id = 0
+                enc.signing.link_id = channel  # ArduPilot: signing.link_id = chan
                 enc.signing.timestamp = ts
                 enc.signing.sign_outgoing = enc is not self._rx
+            self._rx.signing.allow_unsigned_callback = self._accept_unsigned
         self.signing = signing_key is not None
         self.system_id = system_id
         self.component_id = component_id
@@ -392,6 +402,11 @@ class VehicleEndpoint:
         self.datagrams_sent = 0
 
     # ------------------------------------------------------------------ inbound
+    def _accept_unsigned(self, _mav: object, msg_id: int) -> bool:
+        """An unsigned or wrongly signed frame is taken anyway, as ArduPilot's
+        ``accept_unsigned_callback``: on channel 0, and RADIO_STATUS or RADIO on any."""
+        return self.channel == 0 or msg_id in UNSIGNED_ACCEPTED
+
     def feed(self, data: bytes, tel: Telemetry) -> None:
         """Parse bytes from the link and act on each message (also used by tests)."""
         for msg in self._rx.parse_buffer(data) or []:

@@ -108,6 +108,10 @@ class Scenario:
     #: which has no ap_message for it and answers FAILED (docs/ardupilot.md row:
     #: SMART_BATTERY_INFO on request)
     autopilot_smart_battery_info: bool = False
+    #: the autopilot's MAVLink channel the companion's link is on: 0 is SERIAL0 (USB on a
+    #: flight controller, tcp:5760 on ArduPilot's SITL), where a signing key does not stop
+    #: unsigned frames; 1 and up a telemetry port (docs/ardupilot.md row: signing)
+    autopilot_link_channel: int = 1
     start_unix_s: float = 1_780_000_000.0
     start: StartParams = field(default_factory=StartParams)
     wind: WindParams = field(default_factory=WindParams)
@@ -205,6 +209,8 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("start: latitude/longitude out of range")
     if s.start.alt_agl_m < 10 or not 10 <= s.start.airspeed_mps <= 30:
         raise ScenarioError("start: alt_agl_m >= 10, airspeed_mps in [10, 30]")
+    if not 0 <= s.autopilot_link_channel <= 15:  # MAVLINK_COMM_NUM_BUFFERS at most 16
+        raise ScenarioError("autopilot_link_channel: 0..15")
     if not 0 < s.vehicle.esc_efficiency <= 1:
         raise ScenarioError("vehicle.esc_efficiency: in (0, 1]")
     if not 0 < s.vehicle.ROLL_LIMIT_DEG <= 90 or s.vehicle.STALL_PREVENTION not in (0, 1):

@@ -10,6 +10,8 @@ replays recorded genuine frames. The daemon's mode, mission, QoS and energy esti
 not move, the forgeries are dropped and counted one for one, the attacker gets nothing
 back, and every frame the daemon sent verifies with the key. The unsigned baseline (the
 same spoof believed) is the last step of test_faults_sitl's link test.
+
+docs/ardupilot.md row: "Signing: what is accepted unsigned".
 """
 
 from __future__ import annotations
@@ -79,6 +81,42 @@ def test_signed_vehicle_obeys_only_the_key(sender: str) -> None:
     assert (b.nav.mode.name == "GUIDED") is obeyed
     assert (float(b.payload.qos[0]) == 0.0) is obeyed
     assert b.endpoint.rejected == (0 if obeyed else 2)
+
+
+@pytest.mark.parametrize("channel", [1, 0])
+def test_unsigned_frames_on_channel_0_and_radio_status_everywhere(channel: int) -> None:
+    """ArduPilot's ``accept_unsigned_callback`` (GCS_Signing.cpp): with a key, channel 0
+    (SERIAL0, USB) takes every frame, unsigned or signed with another key; any other
+    channel takes only RADIO_STATUS and RADIO unsigned. docs/ardupilot.md row: "Signing:
+    what is accepted unsigned"."""
+    cap = Capture()
+    b = Bridge(replace(load_scenario("default"), seed=5, autopilot_link_channel=channel),
+               cap, signing_key=KEY)
+    cap.bridge = b
+    b.run_for(1.0)
+    assert b.endpoint.channel == channel
+    unsigned, evil = Codec(system_id=255, component_id=190), _signed(EVIL)
+    radio = dict(rssi=200, remrssi=190, txbuf=90, noise=40, remnoise=38, rxerrors=0,
+                 fixed=0)
+    before = b.endpoint.received
+    cap.inbox.append(unsigned.encode_message("RADIO_STATUS", **radio))
+    cap.inbox.append(evil.encode_message("RADIO_STATUS", **radio))
+    b.run_for(0.2)
+    assert b.endpoint.received == before + 2  # on every channel
+    assert b.endpoint.rejected == 0
+    cap.inbox.append(_set_mode_guided(unsigned))
+    cap.inbox.append(evil.param_set(1, 100, "QOS_RATE", 0.0))
+    b.run_for(0.2)
+    on_usb = channel == 0
+    assert (b.nav.mode.name == "GUIDED") is on_usb
+    assert (float(b.payload.qos[0]) == 0.0) is on_usb
+    assert b.endpoint.rejected == (0 if on_usb else 2)
+    # the vehicle signs what it sends on either channel, with the channel as its link id
+    reader = Codec(signing=SigningConfig(key=KEY), datagram=True)
+    msgs = [m for _, d in cap.sent[-20:] for m in reader.feed(d)]
+    assert msgs
+    assert all(m.signed for m in msgs)
+    assert {m.frame[-13] for m in msgs} == {channel}  # the signature block's link id
 
 
 # ------------------------------------------------------------------ the daemon (processes)
