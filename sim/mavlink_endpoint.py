@@ -486,15 +486,21 @@ class VehicleEndpoint:
         if command == mav.MAV_CMD_DO_SET_MODE:
             return self._set_mode(int(p[0]), int(p[1]))
         if command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, us = int(p[0]), p[1]
+            # as GCS_MAVLINK::handle_command_set_message_interval / set_message_interval
+            # (docs/ardupilot.md row: SET_MESSAGE_INTERVAL)
+            if p[2] != 0 or not math.isfinite(p[1]):
+                return deny  # param3 (the response target) must be 0
+            mid, us = int(p[0]), int(p[1])  # the firmware casts both to integers
             if mid not in DEFAULT_INTERVALS_MS:
-                return fail
+                return deny  # no ap_message for it (the SITL streams these only)
             if us == 0:
                 self._intervals_ms[mid] = DEFAULT_INTERVALS_MS[mid]
-            elif us < 0:
+            elif us == -1:
                 self._intervals_ms[mid] = -1
+            elif us < 0:
+                return deny
             else:
-                self._intervals_ms[mid] = max(round(us / 1000.0), 1)
+                self._intervals_ms[mid] = 1 if us < 1000 else min(us // 1000, 60_000)
             self._next_ms[mid] = tel.time_boot_ms
             return acc
         if command == mav.MAV_CMD_GET_MESSAGE_INTERVAL:

@@ -65,6 +65,7 @@ def test_sequence_numbers_wrap(pair: tuple[Codec, Codec]) -> None:
                                                       (0.0, -1.0)])
 def test_set_message_interval(pair: tuple[Codec, Codec], rate_hz: float,
                               interval_us: float) -> None:
+    """docs/ardupilot.md row: SET_MESSAGE_INTERVAL (µs; -1 stops)."""
     tx, rx = pair
     m = one(rx, tx.set_message_interval(1, 1, message_id("BATTERY_STATUS"), rate_hz))
     assert m.name == "COMMAND_LONG"
@@ -99,6 +100,7 @@ def _arduplane_applies(type_mask: int) -> dict[str, bool]:
 @pytest.mark.parametrize("roll_rad", [0.0, 0.35, -0.6, 1.2])
 def test_set_attitude_target_is_roll_only_for_arduplane(pair: tuple[Codec, Codec],
                                                         roll_rad: float) -> None:
+    """docs/ardupilot.md row: SET_ATTITUDE_TARGET's type_mask and quaternion."""
     tx, rx = pair
     m = one(rx, tx.set_attitude_target_roll(1, 1, roll_rad, time_boot_ms=1234))
     assert m.get("type_mask") == ROLL_ONLY_TYPE_MASK == 0xC6
@@ -113,6 +115,7 @@ def test_set_attitude_target_is_roll_only_for_arduplane(pair: tuple[Codec, Codec
 
 
 def test_do_reposition(pair: tuple[Codec, Codec]) -> None:
+    """docs/ardupilot.md row: DO_REPOSITION's radius (param3 > 0, param4 the direction)."""
     tx, rx = pair
     m = one(rx, tx.do_reposition(1, 1, 47.3977419, 8.5455938, 120.0, radius_m=150.0,
                                  ccw=True, change_mode=True))
@@ -131,6 +134,7 @@ def test_do_reposition(pair: tuple[Codec, Codec]) -> None:
 
 
 def test_guided_change_commands(pair: tuple[Codec, Codec]) -> None:
+    """docs/ardupilot.md rows: GUIDED_CHANGE_SPEED, GUIDED_CHANGE_HEADING param2."""
     tx, rx = pair
     s = one(rx, tx.guided_change_speed(1, 1, 18.5, accel_mps2=1.0))
     assert (s.name, s.get("command")) == ("COMMAND_INT", mav.MAV_CMD_GUIDED_CHANGE_SPEED)

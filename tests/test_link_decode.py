@@ -99,6 +99,7 @@ def dec() -> Decoder:
 
 
 def test_battery_status_units(dec: Decoder) -> None:
+    """docs/ardupilot.md row: BATTERY_STATUS units and sentinels."""
     r = decode1(dec, battery())
     assert isinstance(r, BatteryRecord)
     assert r.t_s == 10.0
@@ -127,6 +128,7 @@ def test_battery_status_voltage_split_and_ext_cells(dec: Decoder) -> None:
     ("battery_remaining", -1, "remaining_frac"),
 ])
 def test_battery_status_sentinels(dec: Decoder, field: str, value: Any, attr: str) -> None:
+    """docs/ardupilot.md row: BATTERY_STATUS units and sentinels (-1: unknown)."""
     r = decode1(dec, battery(**{field: value}))
     assert getattr(r, attr) is None
     others = {"voltage_v", "current_a", "current_consumed_mah", "energy_consumed_j",

@@ -104,6 +104,37 @@ def test_heartbeat_and_streams(client: Client) -> None:
     assert wind.direction == pytest.approx(-90.0, abs=45.0)  # default wind FROM the west
 
 
+def test_set_message_interval_as_arduplane(client: Client) -> None:
+    """docs/ardupilot.md row: SET_MESSAGE_INTERVAL. The interval in µs is cast to an
+    integer: 0 is the default, -1 stops, any other negative is DENIED, under 1000 µs is
+    1 ms, over 60 s is 60 s; param3 not 0 and a message with no ap_message are DENIED."""
+    c = client.conn.mav
+    smi = mav.MAV_CMD_SET_MESSAGE_INTERVAL
+    att = mav.MAVLINK_MSG_ID_ATTITUDE
+
+    def ask(mid: int, us: float, p3: float = 0.0) -> int:
+        c.command_long_send(1, 1, smi, 0, mid, us, p3, 0, 0, 0, 0)
+        return client.ack(smi)
+
+    assert ask(att, 40_000.0) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 40
+    got = [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert 45 <= len(got) <= 55  # 25 Hz
+    assert ask(att, 40_000.0, p3=1.0) == mav.MAV_RESULT_DENIED
+    assert ask(att, -2.0) == mav.MAV_RESULT_DENIED
+    assert ask(mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO, 1e6) == mav.MAV_RESULT_DENIED
+    assert ask(att, 500.0) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 1
+    assert ask(att, 9e7) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 60_000
+    assert ask(att, -1.0) == mav.MAV_RESULT_ACCEPTED
+    client.advance(0.3)
+    assert not [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert ask(att, 0.0) == mav.MAV_RESULT_ACCEPTED  # back to the default, 10 Hz
+    got = [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert 17 <= len(got) <= 23
+
+
 def test_mode_change_to_guided_is_acknowledged(client: Client) -> None:
     assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
     assert client.set_mode(99) == mav.MAV_RESULT_FAILED
@@ -157,6 +188,8 @@ def test_roll_only_attitude_target_then_loiter_after_timeout(client: Client) -> 
 
 
 def test_attitude_mask_semantics(client: Client) -> None:
+    """docs/ardupilot.md row: SET_ATTITUDE_TARGET's type_mask and quaternion (ignored
+    outside GUIDED; all angles, roll only; the throttle)."""
     b = client.bridge
     client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK, _q_roll(0.3), 0, 0, 0, 0)
     client.advance(0.1)
@@ -177,6 +210,9 @@ def test_attitude_mask_semantics(client: Client) -> None:
 
 
 def test_guided_commands_ack_like_arduplane(client: Client) -> None:
+    """docs/ardupilot.md rows: GUIDED_CHANGE_SPEED (FAILED outside GUIDED or the airspeed
+    envelope, DENIED for another speed type), DO_REPOSITION's radius (80 m flown),
+    GUIDED_CHANGE_ALTITUDE, GUIDED_CHANGE_HEADING param1-3."""
     c = client.conn.mav
     speed = mav.MAV_CMD_GUIDED_CHANGE_SPEED
     c.command_int_send(1, 1, 0, speed, 0, 0, 0, 20.0, 0, 0, 0, 0, 0)
@@ -305,6 +341,8 @@ def test_change_heading_type_course_over_ground_or_heading(param1: int) -> None:
 
 @pytest.mark.parametrize("scenario", ["calm", "default"])
 def test_battery_status_units_and_energy_integral(scenario: str) -> None:
+    """docs/ardupilot.md row: BATTERY_STATUS units and sentinels (as send_battery_status
+    for a monitor without cell voltages)."""
     client = Client(scenario)
     try:
         _battery_status_checks(client, noisy=scenario != "calm")
