@@ -130,3 +130,28 @@ def test_the_planner_picks_no_ellipse_the_autopilots_bank_limit_cannot_fly() -> 
 def test_a_pinned_path_is_planned_at_its_nominal() -> None:
     sizes = _planned_sizes(_short(), 20.0)
     assert np.allclose(sizes, [220.0, 160.0])
+
+
+def test_a_circles_lower_radius_becomes_the_required_radius() -> None:
+    """A circle's tightest turn is its radius: radius_m's lower bound rises to what the
+    bank limit flies (101.7 m at 30°), or the radius is pinned at a nominal under it."""
+    import dataclasses
+
+    from emplan_mav.core.mission.model import PathKind, TunableSpec
+
+    m = _short()
+    survey = m.paths["survey"]
+
+    def with_circle(nominal: float) -> Mission:
+        circle = dataclasses.replace(
+            survey, kind=PathKind.CIRCLE, radius_m=nominal, a_m=0.0, b_m=0.0,
+            tunables=(TunableSpec("radius_m", nominal, 80.0, 200.0, 1.0, -0.01),))
+        return dataclasses.replace(m, paths={**m.paths, "survey": circle})
+
+    fl = flyable_tunables(with_circle(150.0), 30.0)
+    assert fl.limits["survey.radius_m"] == Bound(pytest.approx(101.733, abs=1e-3), 200.0)
+    assert fl.pinned == ()
+    pinned = flyable_tunables(with_circle(90.0), 30.0)
+    assert pinned.limits["survey.radius_m"] == Bound(90.0, 90.0)
+    assert pinned.pinned == ("survey",)
+    assert flyable_tunables(with_circle(150.0), 45.0).limits == {}  # 80 m flies 45°
