@@ -177,9 +177,13 @@ class Bridge:
         b = sc.battery
         smart = SmartBatteryInfo(b.gauge_capacity_full_mah, b.capacity_ah * 1000.0, b.cells,
                                  f"SITL{sc.seed}") if b.smart else None
+        if not sc.autopilot_smart_battery_info:
+            # mainline: no ap_message for SMART_BATTERY_INFO, the request is FAILED
+            smart = None
         self.endpoint = VehicleEndpoint(transport, self, self.payload,
                                         payload_component_id=sc.payload.component_id, tap=tap,
                                         signing_key=signing_key, smart_battery=smart,
+                                        channel=sc.autopilot_link_channel,
                                         autopilot_params=autopilot_params(sc))
         #: in step with the companion (:meth:`use_lockstep`); None: paced by the wall clock
         self.lockstep: Lockstep | None = None

@@ -104,6 +104,37 @@ def test_heartbeat_and_streams(client: Client) -> None:
     assert wind.direction == pytest.approx(-90.0, abs=45.0)  # default wind FROM the west
 
 
+def test_set_message_interval_as_arduplane(client: Client) -> None:
+    """docs/ardupilot.md row: SET_MESSAGE_INTERVAL. The interval in µs is cast to an
+    integer: 0 is the default, -1 stops, any other negative is DENIED, under 1000 µs is
+    1 ms, over 60 s is 60 s; param3 not 0 and a message with no ap_message are DENIED."""
+    c = client.conn.mav
+    smi = mav.MAV_CMD_SET_MESSAGE_INTERVAL
+    att = mav.MAVLINK_MSG_ID_ATTITUDE
+
+    def ask(mid: int, us: float, p3: float = 0.0) -> int:
+        c.command_long_send(1, 1, smi, 0, mid, us, p3, 0, 0, 0, 0)
+        return client.ack(smi)
+
+    assert ask(att, 40_000.0) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 40
+    got = [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert 45 <= len(got) <= 55  # 25 Hz
+    assert ask(att, 40_000.0, p3=1.0) == mav.MAV_RESULT_DENIED
+    assert ask(att, -2.0) == mav.MAV_RESULT_DENIED
+    assert ask(mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO, 1e6) == mav.MAV_RESULT_DENIED
+    assert ask(att, 500.0) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 1
+    assert ask(att, 9e7) == mav.MAV_RESULT_ACCEPTED
+    assert client.bridge.endpoint._intervals_ms[att] == 60_000
+    assert ask(att, -1.0) == mav.MAV_RESULT_ACCEPTED
+    client.advance(0.3)
+    assert not [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert ask(att, 0.0) == mav.MAV_RESULT_ACCEPTED  # back to the default, 10 Hz
+    got = [m for m in client.advance(2.0) if m.get_type() == "ATTITUDE"]
+    assert 17 <= len(got) <= 23
+
+
 def test_mode_change_to_guided_is_acknowledged(client: Client) -> None:
     assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
     assert client.set_mode(99) == mav.MAV_RESULT_FAILED
@@ -157,6 +188,8 @@ def test_roll_only_attitude_target_then_loiter_after_timeout(client: Client) -> 
 
 
 def test_attitude_mask_semantics(client: Client) -> None:
+    """docs/ardupilot.md row: SET_ATTITUDE_TARGET's type_mask and quaternion (ignored
+    outside GUIDED; all angles, roll only; the throttle)."""
     b = client.bridge
     client.conn.mav.set_attitude_target_send(0, 1, 1, ROLL_ONLY_MASK, _q_roll(0.3), 0, 0, 0, 0)
     client.advance(0.1)
@@ -177,6 +210,9 @@ def test_attitude_mask_semantics(client: Client) -> None:
 
 
 def test_guided_commands_ack_like_arduplane(client: Client) -> None:
+    """docs/ardupilot.md rows: GUIDED_CHANGE_SPEED (FAILED outside GUIDED or the airspeed
+    envelope, DENIED for another speed type), DO_REPOSITION's radius (80 m flown),
+    GUIDED_CHANGE_ALTITUDE, GUIDED_CHANGE_HEADING param1-3."""
     c = client.conn.mav
     speed = mav.MAV_CMD_GUIDED_CHANGE_SPEED
     c.command_int_send(1, 1, 0, speed, 0, 0, 0, 20.0, 0, 0, 0, 0, 0)
@@ -305,6 +341,8 @@ def test_change_heading_type_course_over_ground_or_heading(param1: int) -> None:
 
 @pytest.mark.parametrize("scenario", ["calm", "default"])
 def test_battery_status_units_and_energy_integral(scenario: str) -> None:
+    """docs/ardupilot.md row: BATTERY_STATUS units and sentinels (as send_battery_status
+    for a monitor without cell voltages)."""
     client = Client(scenario)
     try:
         _battery_status_checks(client, noisy=scenario != "calm")
@@ -366,7 +404,7 @@ def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
     gauge's capacity; SMART_BATTERY_INFO on request carries that full-charge capacity."""
     sc = load_scenario("calm")
     client = Client("calm", battery=replace(sc.battery, smart=True, gauge_capacity_error=0.03),
-                    battery_soc0=0.9)
+                    battery_soc0=0.9, autopilot_smart_battery_info=True)
     try:
         c = client.conn.mav
         full_mah = client.bridge.scenario.battery.gauge_capacity_full_mah
@@ -389,6 +427,28 @@ def test_a_smart_battery_reports_like_ardupilots_smbus_monitor() -> None:
         assert [m.capacity_full for m in infos] == [round(full_mah)]
         b = sc.battery  # the gauge's error is on the pack's true capacity
         assert full_mah == pytest.approx(b.capacity_ah * b.capacity_factor * 1030.0)
+    finally:
+        client.close()
+
+
+def test_mainline_refuses_smart_battery_info_even_for_a_smart_pack() -> None:
+    """Mainline ArduPilot maps no ap_message to SMART_BATTERY_INFO
+    (``mavlink_id_to_ap_message_id``), so ``handle_command_request_message`` answers FAILED
+    and sends nothing, whatever the pack; the pack is still an SMBus monitor in
+    BATTERY_STATUS. docs/ardupilot.md row: "SMART_BATTERY_INFO on request"."""
+    sc = load_scenario("calm")
+    assert sc.autopilot_smart_battery_info is False  # mainline by default
+    client = Client("calm", battery=replace(sc.battery, smart=True))
+    try:
+        c = client.conn.mav
+        c.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                            mav.MAVLINK_MSG_ID_SMART_BATTERY_INFO, 0, 0, 0, 0, 0, 0)
+        got = client.advance(1.0, 0.02)
+        acks = [m.result for m in got if m.get_type() == "COMMAND_ACK"
+                and m.command == mav.MAV_CMD_REQUEST_MESSAGE]
+        assert acks == [mav.MAV_RESULT_FAILED]
+        assert not [m for m in got if m.get_type() == "SMART_BATTERY_INFO"]
+        assert {m.energy_consumed for m in got if m.get_type() == "BATTERY_STATUS"} == {-1}
     finally:
         client.close()
 

@@ -1710,7 +1710,7 @@ class Daemon:
         mission = self.engine.mission
         if self.autopilot_review is not None and self._reviewed_mission is mission:
             return self.autopilot_review
-        rv = review(mission, self.params.values)
+        rv = review(mission, self.params.values, guidance=self.cfg.guidance)
         self.autopilot_review, self._reviewed_mission = rv, mission
         for f in rv.findings:
             log.log(logging.INFO if f.severity is Severity.INFO else logging.WARNING,
@@ -1721,6 +1721,13 @@ class Daemon:
         for f in rv.mismatches:
             self.statustext(f.message, SEV_ERROR if f.severity is Severity.UNSAFE
                             else SEV_WARNING)
+        fl = self.engine.limit_bank(rv.bank_limit_deg)
+        for note in fl.notes:  # the planner's path sizes the effective bank limit flies
+            log.warning("path sizes limited by the bank limit", extra={
+                "text": note, "bank_limit_deg": fl.bank_limit_deg,
+                "required_radius_m": round(fl.required_radius_m, 1),
+                "pinned": list(fl.pinned)})
+            self.statustext(f"bank limit: {note}", SEV_WARNING)
         return rv
 
     def autopilot_limited(self, cmd: GuidanceCommand) -> GuidanceCommand:
