@@ -329,6 +329,31 @@ def test_descent_is_credited_and_a_reach_is_timed_in_the_wind() -> None:
                                    rel=0.02)
 
 
+def test_the_status_counts_the_climbs_and_descents_to_come_as_the_planner_does() -> None:
+    """The status's energy to the end (E_END_WH, the margin) is the planner's: from 40 m,
+    the survey's climb to 80 m is still to pay and the landing's descent still to credit;
+    from 80 m, only the credit."""
+    m = _mission(survey_s=300.0, capacity_mah=5000.0)
+    mass = m.vehicle.mass_kg
+    assert mass is not None
+
+    def flown(alt_m: float) -> MissionEngine:  # 30 s at 90 W: a flight power to predict
+        e = _engine_at(m, alt_m)
+        for k in range(31):
+            e.on_battery(BatteryRecord(float(k), 15.0, 6.0, energy_consumed_j=90.0 * k))
+        return e
+
+    low, high = flown(40.0).status(30.0), flown(80.0).status(30.0)
+    climb = mass * G_MPS2 * 40.0 / 0.45
+    assert low.predicted_to_end_j - high.predicted_to_end_j == pytest.approx(climb, rel=1e-6)
+    flat = flown(80.0)
+    est = flat.estimator.estimate(30.0)
+    remaining = sum(d for _, d in flat._remaining_stage_times_s(30.0))
+    assert high.predicted_to_end_j == pytest.approx(
+        est.predict_energy_j(remaining)[0] + flat.compute_power_w() * remaining
+        - DESCENT_CREDIT * mass * G_MPS2 * 40.0, rel=1e-6)
+
+
 def test_static_and_greedy_baselines() -> None:
     survey_s = 600.0
     m = _mission(survey_s, 5000.0)

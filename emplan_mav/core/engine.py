@@ -82,6 +82,7 @@ from emplan_mav.core.planning import (
     ReserveGuard,
     altitude_m,
     build_request,
+    climb_energy_j,
     ends_in_window,
     guard_window_s,
     planned_cut_s,
@@ -591,9 +592,14 @@ class MissionEngine:
     def status(self, t_s: float) -> EngineStatus:
         est = self.estimator.estimate(max(t_s, self._last_t_s))
         p = self._plan
-        remaining = sum(d for _, d in self._remaining_stage_times_s(t_s)) if self.active else 0.0
+        stages = self._remaining_stage_times_s(t_s) if self.active else []
+        remaining = sum(d for _, d in stages)
         flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
-        predicted = flight_j + self.compute_power_w() * remaining
+        # the climbs and descents still to come, as the planner counts them
+        climbs = climb_energy_j(self.mission, [st for st, d in stages if d > 0],
+                                alt_rel_m=None if self._nav is None else self._nav.alt_rel_m,
+                                flown_path=self.stage.path, tee_now=self._tee_now)
+        predicted = max(flight_j + float(climbs.sum()), 0.0) + self.compute_power_w() * remaining
         (usable, std), floor = self._usable_bounds(t_s)
         b = self._battery_state
         return EngineStatus(

@@ -273,7 +273,8 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
     cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
     energy = np.diff(np.concatenate(([0.0], cum)))
     energy = energy + nominal_shift_j(inputs, tee_names, tee_specs, step_s, stage_of)
-    energy = energy + climb_energy_j(m, inputs, stage_of)
+    energy = energy + climb_energy_j(m, stage_of, alt_rel_m=inputs.alt_rel_m,
+                                     flown_path=inputs.flown_path, tee_now=inputs.tee_now)
     recourse = recourse_terms(m, table, inputs, float(step_s[:recourse_steps].sum()))
     floor = inputs.usable_floor
     prev = inputs.previous_plan
@@ -328,7 +329,9 @@ def recourse_terms(mission: Mission, table: ComputePowerTable, inputs: PlanInput
     cum, std = est.predict_cumulative(np.array([window_s, window_s + d_cont]))
     tail_std = float(est.predict_cumulative(np.array([d_cont]))[1][0])
     energy = float(cum[1] - cum[0])
-    climbs = climb_energy_j(m, inputs, [stages[0][0], *(st for st, _ in cont)])
+    climbs = climb_energy_j(m, [stages[0][0], *(st for st, _ in cont)],
+                            alt_rel_m=inputs.alt_rel_m, flown_path=inputs.flown_path,
+                            tee_now=inputs.tee_now)
     energy += float(climbs[1:].sum())
     # the continuation's own models: the reaches' times and the descents' credit
     reach_j = sum(float(est.flight_power_w) * d for st, d in cont
@@ -377,8 +380,8 @@ def nominal_shift_j(inputs: PlanInputs, names: list[str], specs: list[TunableSpe
     return out
 
 
-def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpec]
-                   ) -> np.ndarray:
+def climb_energy_j(mission: Mission, stage_of: list[StageSpec], *, alt_rel_m: float | None,
+                   flown_path: str, tee_now: Mapping[str, float]) -> np.ndarray:
     """m·g·Δh/η charged to the first step of every stage that climbs (known ahead);
     DESCENT_CREDIT·m·g·Δh credited to the first step of every stage that descends.
 
@@ -390,12 +393,12 @@ def climb_energy_j(mission: Mission, inputs: PlanInputs, stage_of: list[StageSpe
     mass = mission.vehicle.mass_kg
     if mass is None:
         return out
-    alt = (inputs.alt_rel_m if inputs.alt_rel_m is not None
-           else altitude_m(mission.paths[inputs.flown_path], inputs.tee_now))
+    alt = (alt_rel_m if alt_rel_m is not None
+           else altitude_m(mission.paths[flown_path], tee_now))
     previous: StageSpec | None = None
     for k, st in enumerate(stage_of):
         if previous is None or st is not previous:
-            target = altitude_m(mission.paths[st.path], inputs.tee_now)
+            target = altitude_m(mission.paths[st.path], tee_now)
             if target > alt:
                 out[k] += mass * G_MPS2 * (target - alt) / CLIMB_EFFICIENCY
             else:
