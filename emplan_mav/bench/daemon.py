@@ -3,11 +3,17 @@
 The SITL bridge and the daemon run as separate processes over loopback UDP, the SITL at a
 speed-up. CPU is read from ``/proc/PID/stat`` (utime + stime of the daemon process) and
 normalised per *simulated* second, so it is the share of one core the daemon would use
-in real time. Cases:
+in real time (a figure of 2 % is 20 ms of CPU per second of flight). The three flights run
+one after the other in one bench run, so they share the host's load; each is ``windows``
+windows of ``window_sim_s`` simulated seconds after 10 s of warm-up. Cases:
 
 * ``cpu-percent`` — guidance on (vehicle in GUIDED, 25 Hz roll stream, planner, sinks);
   baseline ``cpu-percent-idle``: the same daemon, vehicle in LOITER (telemetry decoded and
   estimated, nothing commanded). ``ratio_to_baseline`` = idle / guided.
+* ``cpu-percent-idle``; baseline ``cpu-percent-decode``: the decoding floor
+  (:mod:`emplan_mav.bench.floor`), a process with the daemon's link, codec and decoder only,
+  asking for the daemon's streams, flown against the same SITL. ``ratio_to_baseline`` =
+  floor / idle.
 * ``setpoint-latency`` — from the moment the reader takes a position datagram off the
   link to the SET_ATTITUDE_TARGET it causes being handed to the socket (the daemon's own
   perf_counter ring, read over the control socket); baseline ``decode-position``: the raw
@@ -82,8 +88,10 @@ def _status(sock: Path) -> dict[str, Any]:
     return st
 
 
-def _fly(mode: str, windows: int, window_sim_s: float) -> tuple[np.ndarray, dict[str, Any]]:
-    """CPU % per window of simulated time, and the last status."""
+def _fly(mode: str, windows: int, window_sim_s: float, *,
+         floor: bool = False) -> tuple[np.ndarray, dict[str, Any]]:
+    """CPU % per window of simulated time, and the last status (``{}`` for the floor, whose
+    vehicle time is read from the file it writes)."""
     with tempfile.TemporaryDirectory(prefix="emplan-bench-") as tmp:
         root = Path(tmp)
         (root / "mission.yaml").write_text(sitl_mission_text())
@@ -94,9 +102,18 @@ def _fly(mode: str, windows: int, window_sim_s: float) -> tuple[np.ndarray, dict
         (root / "daemon.yaml").write_text(
             f"connection: udpin:127.0.0.1:{port}\nmission: mission.yaml\nstate_dir: state\n")
         sock = root / "state" / "control.sock"
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "emplan_mav.shell.daemon", "--config",
-             str(root / "daemon.yaml")], stdout=subprocess.DEVNULL,
+        clock_file = root / "floor-clock.txt"
+        cmd = ([sys.executable, "-m", "emplan_mav.bench.floor", f"udpin:127.0.0.1:{port}",
+                str(clock_file)] if floor else
+               [sys.executable, "-m", "emplan_mav.shell.daemon", "--config",
+                str(root / "daemon.yaml")])
+
+        def vehicle_t_s() -> float:
+            if floor:
+                return float(clock_file.read_text() or "0")
+            return float(_status(sock)["t_s"])
+
+        daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL, env=child_env(), cwd=root)
         sitl = subprocess.Popen(
             [sys.executable, "-c", _SITL, "--scenario", str(root / "scenario.yaml"),
@@ -105,24 +122,23 @@ def _fly(mode: str, windows: int, window_sim_s: float) -> tuple[np.ndarray, dict
             env=child_env(), cwd=root)
         try:
             deadline = time.monotonic() + 60
-            st: dict[str, Any] = {}
             while time.monotonic() < deadline:  # warm up: 10 s of flight
                 time.sleep(0.2)
                 try:
-                    st = _status(sock)
-                except OSError:
+                    t = vehicle_t_s()
+                except (OSError, ValueError):
                     continue
-                if st["t_s"] > 10.0:
+                if t > 10.0:
                     break
             else:
                 raise RuntimeError("the daemon never saw 10 s of flight")
             out = []
             for _ in range(windows):
-                c0, t0 = process_cpu_s(daemon.pid), _status(sock)["t_s"]
+                c0, t0 = process_cpu_s(daemon.pid), vehicle_t_s()
                 time.sleep(window_sim_s / SPEEDUP)
-                c1, st = process_cpu_s(daemon.pid), _status(sock)
-                out.append(100.0 * (c1 - c0) / max(st["t_s"] - t0, 1e-9))
-            return np.array(out), st
+                c1, t1 = process_cpu_s(daemon.pid), vehicle_t_s()
+                out.append(100.0 * (c1 - c0) / max(t1 - t0, 1e-9))
+            return np.array(out), ({} if floor else _status(sock))
         finally:
             for p in (daemon, sitl):
                 p.send_signal(signal.SIGTERM)
@@ -154,8 +170,12 @@ def _decode_baseline() -> np.ndarray:
 
 def run(quick: bool) -> list[Case]:
     windows, window_s = (3, 10.0) if quick else (6, 20.0)
+    floor, _ = _fly("LOITER", windows, window_s, floor=True)
+    floor_case = case_from_samples(
+        "cpu-percent-decode", "%", floor,
+        note="the decoding floor: link, codec and decoder only, the daemon's streams")
     idle, _ = _fly("LOITER", windows, window_s)
-    idle_case = case_from_samples("cpu-percent-idle", "%", idle,
+    idle_case = case_from_samples("cpu-percent-idle", "%", idle, baseline=floor_case,
                                   note="vehicle in LOITER: decoding and estimation only")
     guided, st = _fly("GUIDED", windows, window_s)
     if not st.get("guiding"):
@@ -175,7 +195,7 @@ def run(quick: bool) -> list[Case]:
                    ratio_to_baseline=base.p50 / float(lat["p50"]) if lat["p50"] > 0 else None,
                    samples=int(lat["n"]),
                    note="position datagram taken off the link → setpoint handed to the socket")
-    return [cpu, idle_case, latency, base]
+    return [cpu, idle_case, floor_case, latency, base]
 
 
 __all__ = ["free_udp_port", "run", "sitl_mission_text"]
