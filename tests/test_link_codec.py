@@ -243,6 +243,93 @@ def test_unknown_msgid_truncated_and_other_system() -> None:
     assert st.frames_dropped == 3
 
 
+def _v2_frame(cls: type, payload: bytes, seq: int = 0) -> bytes:
+    """A MAVLink 2 frame of ``cls`` around any payload, CRC and all (built by hand, as no
+    encoder would: any length, any bytes)."""
+    mid = cls.id  # type: ignore[attr-defined]
+    head = bytes([0xFD, len(payload), 0, 0, seq, 1, 1]) + mid.to_bytes(3, "little")
+    crc = mav.x25crc(head[1:] + payload)
+    crc.accumulate(bytes((cls.crc_extra,)))  # type: ignore[attr-defined]
+    return head + payload + crc.crc.to_bytes(2, "little")
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(_same, a, b))
+    return type(a) is type(b) and a == b
+
+
+def test_payload_decoding_is_pymavlinks() -> None:
+    """The codec builds each payload's fields itself (no second CRC, no header unpacking):
+    for every message of the dialect, random payloads of every kind of length (trimmed as
+    MAVLink 2 trims trailing zeros, exact, longer than the wire size) decode to the fields
+    pymavlink's own ``MAVLink.decode`` gives, value for value and type for type."""
+    import random
+
+    rng = random.Random(25)
+    ref = mav.MAVLink(None)
+    rx = Codec(1, 191, datagram=True)
+    checked = 0
+    for cls in mav.mavlink_map.values():
+        size = cls.unpacker.size
+        for n in sorted({1, max(size // 2, 1), size, min(size + 7, 255)}):
+            payload = bytes(rng.randrange(256) for _ in range(n))
+            frame = _v2_frame(cls, payload)
+            want = ref.decode(bytearray(frame))
+            (got,) = rx.feed(frame)
+            assert got.name == want.get_type()
+            for k in want.get_fieldnames():
+                assert _same(got.get(k), getattr(want, k)), (cls.msgname, n, k)
+            checked += 1
+    assert checked > 4 * 200  # every message of ardupilotmega, four lengths each
+    assert rx.stats().frames_ok == checked
+
+
+def test_frames_not_in_decode_ids_are_checked_counted_and_not_decoded() -> None:
+    """docs/architecture.md "Where the daemon's CPU goes": what the decoder will drop is not
+    decoded (the id is in the header), but it is framed, CRC-checked and counted as before,
+    and a corrupted one is still dropped as bad_crc."""
+    tx = Codec(1, 1)
+    rx = Codec(1, 191, datagram=True, decode_ids={message_id("ATTITUDE")})
+    bad = bytearray(tx.heartbeat())
+    bad[8] ^= 0x01  # a header byte: the CRC covers it
+    msgs = rx.feed(tx.heartbeat() + attitude(tx) + bytes(bad))
+    assert [(m.name, m.decoded) for m in msgs] == [("HEARTBEAT", False), ("ATTITUDE", True)]
+    assert msgs[1].get("pitch") == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="not decoded"):
+        msgs[0].get("type")
+    st = rx.stats()
+    assert (st.frames_ok, st.bad_crc) == (2, 1)
+    assert st.bytes_in == st.bytes_accepted + st.bytes_dropped
+
+
+def test_the_decoder_reads_only_what_the_codec_decodes() -> None:
+    """The daemon's codec decodes ``Decoder.DECODED_IDS`` only: telemetry outside it (here
+    GPS_RAW_INT and RAW_IMU, which ArduPlane streams by default) is counted ``ignored``, and
+    every record the decoder makes still comes (the decoder never reads an undecoded one)."""
+    from emplan_mav.shell.link.decode import Decoder
+
+    tx = Codec(1, 1)
+    rx = Codec(1, 191, datagram=True, decode_ids=Decoder.DECODED_IDS)
+    dec = Decoder(vehicle_system_id=1)
+    frames = [
+        attitude(tx, 1000),
+        tx.encode_message("GPS_RAW_INT", time_usec=0, fix_type=3, lat=1, lon=2, alt=3,
+                          eph=0, epv=0, vel=0, cog=0, satellites_visible=9),
+        tx.encode_message("RAW_IMU", time_usec=0, xacc=0, yacc=0, zacc=0, xgyro=0, ygyro=0,
+                          zgyro=0, xmag=0, ymag=0, zmag=0),
+        tx.encode_message("WIND", direction=-45.0, speed=4.0, speed_z=0.0),
+    ]
+    items = [it for f in frames for m in rx.feed(f) for it in dec.decode(m)]
+    assert [type(it).__name__ for it in items] == ["AttitudeRecord", "WindRecord"]
+    assert dec.stats().ignored == 2
+    assert {message_id(n) for n in ("HEARTBEAT", "GLOBAL_POSITION_INT", "BATTERY_STATUS",
+                                    "SYS_STATUS", "COMMAND_ACK", "PARAM_VALUE", "TIMESYNC",
+                                    "STATUSTEXT")} <= Decoder.DECODED_IDS
+
+
 # ------------------------------------------------------------------ signing
 
 

@@ -28,7 +28,7 @@ VEHICLE_SYSTEM_ID = 1
 async def _run(url: str, clock_file: Path) -> None:
     link = await open_link(url)
     codec = Codec(system_id=VEHICLE_SYSTEM_ID, accept_systems=[VEHICLE_SYSTEM_ID],
-                  datagram=True)
+                  datagram=True, decode_ids=Decoder.DECODED_IDS)
     decoder = Decoder(vehicle_system_id=VEHICLE_SYSTEM_ID)
     asked = False
 

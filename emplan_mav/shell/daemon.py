@@ -594,9 +594,10 @@ class Daemon:
                              pack_prior=None if self.pack is None else self.pack.prior)
 
     def _make_codec(self, system_id: int) -> Codec:
+        # only what the decoder reads is decoded (the id is in the header)
         return Codec(system_id=system_id, component_id=self.cfg.component_id,
                      accept_systems=[self.vehicle_system_id], signing=self.signing,
-                     datagram=True)
+                     datagram=True, decode_ids=Decoder.DECODED_IDS)
 
     def _make_publisher(self, mission: Mission) -> QosPublisher:
         return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks,

@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import operator
 import os
 import stat
 import time
@@ -162,7 +163,12 @@ class SigningConfig:
 
 @dataclass(frozen=True, slots=True)
 class Message:
-    """A decoded frame. Opaque outside the shell: ``decode.py`` turns it into records."""
+    """A decoded frame. Opaque outside the shell: ``decode.py`` turns it into records.
+
+    A frame whose id the codec was told not to decode (``Codec(decode_ids=...)``) is a
+    Message all the same, checked and counted, with its header and frame but no fields:
+    :attr:`decoded` is False and :meth:`get` raises.
+    """
 
     name: str
     msg_id: int
@@ -173,15 +179,21 @@ class Message:
     frame: bytes = field(repr=False)
     _payload: Any = field(repr=False, compare=False)
 
+    @property
+    def decoded(self) -> bool:
+        return self._payload is not None
+
     def get(self, name: str) -> Any:
         """Field value as pymavlink decoded it (ints, floats, str, lists)."""
+        if self._payload is None:
+            raise ValueError(f"{self.name} was not decoded (not in the codec's decode_ids)")
         return getattr(self._payload, name)
 
     def has(self, name: str) -> bool:
-        return name in self._payload.get_fieldnames()
+        return name in _mav.mavlink_map[self.msg_id].fieldnames
 
     def fields(self) -> dict[str, Any]:
-        return {k: getattr(self._payload, k) for k in self._payload.get_fieldnames()}
+        return {k: self.get(k) for k in _mav.mavlink_map[self.msg_id].fieldnames}
 
 
 @dataclass(frozen=True, slots=True)
@@ -221,6 +233,10 @@ class Codec:
 
     ``accept_systems``: when given, frames from other system ids are dropped (counted
     ``other_system``). ``datagram``: each :meth:`feed` is a whole UDP datagram.
+    ``decode_ids``: when given, only frames with these message ids have their payload
+    decoded; the others are framed, CRC- and signature-checked and counted as before, and
+    returned undecoded (:attr:`Message.decoded` False), so that what the reader will drop
+    costs no payload decoding (the id is in the header).
     ``wall_clock`` (Unix s) feeds the signing timestamp; ``boot_clock`` (monotonic s)
     gives our own ``time_boot_ms`` in the messages that carry one.
     """
@@ -233,6 +249,7 @@ class Codec:
         accept_systems: Iterable[int] | None = None,
         signing: SigningConfig | None = None,
         datagram: bool = False,
+        decode_ids: Iterable[int] | None = None,
         wall_clock: Callable[[], float] = time.time,
         boot_clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -242,13 +259,13 @@ class Codec:
         self.component_id = component_id
         self.datagram = datagram
         self._accept = None if accept_systems is None else frozenset(accept_systems)
+        self._decode_ids = None if decode_ids is None else frozenset(decode_ids)
         self._signing = signing
         self._allow_unsigned_ids = frozenset(
             message_id(n) for n in (signing.allow_unsigned if signing else ()))
         self._wall = wall_clock
         self._boot = boot_clock
         self._boot0 = boot_clock()
-        self._rx = _mav.MAVLink(None)  # payload decoder only: never given the key
         self._tx = _mav.MAVLink(None, system_id, component_id)
         if signing is not None:
             self._tx.signing.secret_key = signing.key
@@ -337,9 +354,8 @@ class Codec:
                 self._drop("unknown_msgid", 1)
                 i += 1
                 continue
-            crc = _mav.x25crc(buf[i + 1:i + hdr + plen])
-            crc.accumulate(bytes((cls.crc_extra,)))
-            if crc.crc != buf[i + hdr + plen] | (buf[i + hdr + plen + 1] << 8):
+            if _crc(buf[i + 1:i + hdr + plen], cls.crc_extra) != (
+                    buf[i + hdr + plen] | (buf[i + hdr + plen + 1] << 8)):
                 self._drop("bad_crc", 1)  # resynchronise inside the bad frame
                 i += 1
                 continue
@@ -361,15 +377,17 @@ class Codec:
                     continue
                 else:
                     c["unsigned_accepted"] += 1
-            try:
-                payload = self._rx.decode(bytearray(frame))
-            except Exception:  # MAVError or a struct error on a hostile payload
-                self._drop("decode_error", flen)
-                continue
+            payload = None
+            if self._decode_ids is None or msgid in self._decode_ids:
+                try:
+                    payload = _unpack(cls, frame[hdr:hdr + plen])
+                except Exception:  # a struct error or a field pymavlink refuses
+                    self._drop("decode_error", flen)
+                    continue
             c["frames_ok"] += 1
             c["bytes_accepted"] += flen
-            out.append(Message(payload.get_type(), msgid, src_sys, src_comp, seq, sig_ok,
-                               frame, payload))
+            out.append(Message(cls.msgname, msgid, src_sys, src_comp, seq, sig_ok, frame,
+                               payload))
         del buf[:i]
 
     def _now_sig_ts(self) -> int:
@@ -571,6 +589,62 @@ class Codec:
             raise ValueError(f"unknown MAVLink message {name!r}")
         return self.encode(fn(**{k: (v.encode() if isinstance(v, str) else v)
                                  for k, v in fields.items()}))
+
+
+_MCRF4XX: Callable[[bytes | bytearray, int], int] | None = getattr(_mav, "mcrf4xx", None)
+
+
+def _crc(data: bytes | bytearray, crc_extra: int) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` then the message's CRC_EXTRA byte: fastcrc's in
+    one call each when pymavlink found it, else pymavlink's own x25crc."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(bytes((crc_extra,)), _MCRF4XX(data, 0xFFFF))
+    crc = _mav.x25crc(data)
+    crc.accumulate(bytes((crc_extra,)))
+    return int(crc.crc)
+
+
+#: message id -> (struct size, the constructor's arguments picked from the unpacked tuple in
+#: one call when the message has no arrays and no strings, else None, and the general plan:
+#: [(index in the unpacked tuple, array length)] in the order of the constructor's arguments)
+_Layout = tuple[int, Callable[[tuple[Any, ...]], tuple[Any, ...]] | None, list[tuple[int, int]]]
+_LAYOUTS: dict[int, _Layout] = {}
+
+
+def _layout(cls: Any) -> _Layout:
+    lay = _LAYOUTS.get(cls.id)
+    if lay is None:
+        lengths = list(cls.lengths)
+        plan = [(sum(lengths[:order]), lengths[order]) for order in cls.orders]
+        simple = (len(plan) > 1 and all(n == 1 for _, n in plan)
+                  and "char" not in cls.fieldtypes)
+        lay = _LAYOUTS[cls.id] = (cls.unpacker.size,
+                                  operator.itemgetter(*(i for i, _ in plan)) if simple
+                                  else None, plan)
+    return lay
+
+
+def _unpack(cls: Any, payload: bytes) -> Any:
+    """The pymavlink message object of ``cls`` for a checked frame's payload, built as
+    ``MAVLink.decode`` builds it (the payload zero-extended or cut to the wire size, unpacked
+    with the class's struct, fields put back in declaration order, arrays as lists, char
+    arrays stripped of NULs, then the class's constructor) without its second CRC, header
+    unpacking and buffer copies: the codec has checked those already."""
+    size, pick, plan = _layout(cls)
+    if len(payload) < size:
+        payload += bytes(size - len(payload))
+    t = cls.unpacker.unpack_from(payload)
+    if pick is not None:
+        return cls(*pick(t))
+    args: list[Any] = []
+    for tip, n in plan:
+        v = t[tip]
+        if n != 1 and not isinstance(v, bytes):
+            v = list(t[tip:tip + n])
+        elif isinstance(v, bytes):
+            v = v.rstrip(b"\x00")
+        args.append(v)
+    return cls(*args)
 
 
 def _finite(**values: float) -> None:

@@ -34,13 +34,18 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
-from emplan_mav.shell.link.codec import Message
+from emplan_mav.shell.link.codec import Message, message_id
 
 Record = (BatteryRecord | NavRecord | LocalPositionRecord | AttitudeRecord | AirDataRecord
           | WindRecord | HeartbeatRecord | SmartBatteryRecord)
 
 _RECORD_TYPES = frozenset({BatteryRecord, NavRecord, LocalPositionRecord, AttitudeRecord,
                            AirDataRecord, WindRecord, HeartbeatRecord, SmartBatteryRecord})
+#: decoded from any component (events), and vehicle telemetry (``Decoder._handlers``)
+_EVENT_NAMES = ("HEARTBEAT", "PARAM_VALUE", "STATUSTEXT", "TIMESYNC")
+_TELEMETRY_NAMES = ("BATTERY_STATUS", "SYS_STATUS", "SMART_BATTERY_INFO", "GLOBAL_POSITION_INT",
+                    "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD", "WIND", "COMMAND_ACK",
+                    "MESSAGE_INTERVAL", "SYSTEM_TIME")
 _U16_MAX = 0xFFFF
 _TWO_PI = 2.0 * math.pi
 
@@ -185,7 +190,12 @@ class Decoder:
     ``vehicle_system_id`` None accepts telemetry from any system (let the codec filter).
     ``sys_status_battery``: "fallback" emits the SYS_STATUS battery only when no
     BATTERY_STATUS (id 0) was seen in the last ``fallback_window_s`` of vehicle time.
+
+    :attr:`DECODED_IDS`: the message ids it reads fields of; every other message is only
+    counted (``ignored``), so a codec need not decode it (``Codec(decode_ids=...)``).
     """
+
+    DECODED_IDS = frozenset(message_id(n) for n in (*_EVENT_NAMES, *_TELEMETRY_NAMES))
 
     def __init__(self, *, vehicle_system_id: int | None = None,
                  autopilot_component_id: int = 1, reboot_threshold_s: float = 3.0,
@@ -213,6 +223,8 @@ class Decoder:
             "MESSAGE_INTERVAL": self._message_interval,
             "SYSTEM_TIME": lambda m, t: None,
         }
+        assert tuple(self._handlers) == _TELEMETRY_NAMES
+        self._timed: dict[int, bool] = {}  # message id -> has time_boot_ms
 
     def stats(self) -> DecodeStats:
         return DecodeStats(**self._c)
@@ -251,13 +263,17 @@ class Decoder:
             return out
         else:
             t_s: float | None
-            if msg.has("time_boot_ms"):
-                event = self.clock.observe(int(msg.get("time_boot_ms")))
+            timed = self._timed.get(msg.msg_id)
+            if timed is None:
+                timed = self._timed[msg.msg_id] = msg.has("time_boot_ms")
+            if timed:
+                boot_ms = int(msg.get("time_boot_ms"))
+                event = self.clock.observe(boot_ms)
                 if event is not None:
                     c["reboots"] += 1
                     self._last_battery_status_t = None
                     out.append(event)
-                t_s = int(msg.get("time_boot_ms")) / 1000.0
+                t_s = boot_ms / 1000.0
             else:
                 t_s = self.clock.t_s
             if t_s is None:
