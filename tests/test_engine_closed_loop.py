@@ -508,3 +508,31 @@ def test_a_smart_battery_report_is_used_once_if_it_fits_the_pack() -> None:
     assert (again.used, again.reason) == (False, "a report of this pack was already used "
                                                  "this flight")
     assert e.status(6.0).capacity_factor == st.capacity_factor
+
+
+def test_the_patterns_period_follows_the_wind_and_the_ellipse() -> None:
+    """The engine computes the survey's lap period again only when the ellipse, its
+    parameters or the wind changed (guidance asks 25 times a second): each wind, each new
+    ellipse and a wind met again give the period the steering function gives for them."""
+    from emplan_mav.core.steering import pattern_period_s
+
+    e = MissionEngine(_mission(600, 5000))
+    e.activate(0.0)
+    path = e.mission.paths["survey"]
+    v = e.mission.vehicle.airspeed_mps
+
+    def fresh(wind: np.ndarray) -> float:
+        p = pattern_period_s(path, e.tees["survey"], e._tee_params(path), v, wind)
+        assert p is not None
+        return p
+
+    seen = []
+    for k, (speed, a_m) in enumerate([(0.0, None), (8.0, None), (8.0, 260.0), (0.0, None)]):
+        if a_m is not None:  # the planner moved the ellipse's semi-axis
+            e._tee_now["survey.a_m"] = a_m
+        e.on_wind(WindRecord(1.0 + k, math.pi / 2, speed, 0.0))
+        want = fresh(np.array([e._wind_ne_mps[0], e._wind_ne_mps[1]]))
+        assert e.estimator.params.period_s == pytest.approx(want, rel=0.03)
+        seen.append(e.estimator.params.period_s)
+    assert seen[1] > seen[0] * 1.03  # each change was seen
+    assert seen[2] != seen[1]

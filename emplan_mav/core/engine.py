@@ -159,6 +159,7 @@ class MissionEngine:
         self._yaw_rad: float | None = None
         self._airspeed_mps: float | None = None
         self._wind_ne_mps = np.zeros(2)
+        self._period_of: tuple[PathSpec, Tee, tuple[object, ...], float | None] | None = None
         self._last_t_s = 0.0
         self._plan_failures = 0
         #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
@@ -370,10 +371,18 @@ class MissionEngine:
         return events
 
     def _update_period(self, t_s: float) -> None:
-        """Period of the flown pattern: one lap at cruise airspeed in the current wind."""
+        """Period of the flown pattern: one lap at cruise airspeed in the current wind
+        (computed again only when the pattern, its parameters or the wind changed: it is a
+        pure function of them, and guidance asks for it 25 times a second)."""
         path = self._path()
-        period = pattern_period_s(path, self.tees[path.name], self._tee_params(path),
-                                  self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
+        params, tee = self._tee_params(path), self.tees[path.name]
+        v, wind = self.mission.vehicle.airspeed_mps, self._wind_ne_mps
+        key = (params.tobytes(), v, wind.tobytes())
+        last = self._period_of
+        if last is None or last[0] is not path or last[1] is not tee or last[2] != key:
+            last = self._period_of = (path, tee, key, pattern_period_s(path, tee, params, v,
+                                                                       wind))
+        period = last[3]
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
