@@ -150,6 +150,13 @@ def test_heartbeat_and_roll_stream(flight: Flight) -> None:
     streams = st["streams_hz"]
     assert streams["GLOBAL_POSITION_INT"] == pytest.approx(25.0, rel=0.1)
     assert streams["BATTERY_STATUS"] >= 5.0
+    # docs/ardupilot.md row: SET_MESSAGE_INTERVAL. A stream no consumer reads is stopped
+    # (-1, acknowledged as above): the SITL's 1 Hz SYSTEM_TIME comes until the daemon's
+    # request after the first heartbeat, and never in the minute after it
+    vehicle = [m for m in frames if m.component_id == 1]
+    sys_time_ms = [m.get("time_boot_ms") for m in vehicle if m.name == "SYSTEM_TIME"]
+    assert len(sys_time_ms) <= 3, sys_time_ms
+    assert t[-1] - t[0] > 55.0
 
 
 def _ellipse_errors_m(flight: Flight, status: dict[str, Any], after_ms: int) -> list[float]:

@@ -65,6 +65,7 @@ def test_sequence_numbers_wrap(pair: tuple[Codec, Codec]) -> None:
                                                       (0.0, -1.0)])
 def test_set_message_interval(pair: tuple[Codec, Codec], rate_hz: float,
                               interval_us: float) -> None:
+    """docs/ardupilot.md row: SET_MESSAGE_INTERVAL (param2 in µs; 0 Hz is -1, stop)."""
     tx, rx = pair
     m = one(rx, tx.set_message_interval(1, 1, message_id("BATTERY_STATUS"), rate_hz))
     assert m.name == "COMMAND_LONG"

@@ -2,7 +2,7 @@
 
 ``python -m emplan_mav.bench.floor CONNECTION CLOCK_FILE`` opens the daemon's link (a
 ``udpin`` URL), asks the vehicle for the daemon's streams at the daemon's rates
-(``STREAM_RATES_HZ``) once it hears its heartbeat, sends a
+(``STREAM_RATES_HZ``, and stops ``STREAMS_STOPPED``) once it hears its heartbeat, sends a
 heartbeat of its own each wall second, and feeds every datagram through the daemon's codec
 and decoder, with nothing behind them: no engine, no guidance, no planner, no logging. Its
 CPU per simulated second is what receiving and decoding the streams the daemon needs costs
@@ -17,7 +17,7 @@ import contextlib
 import sys
 from pathlib import Path
 
-from emplan_mav.shell.daemon import MAV_COMP_ID_AUTOPILOT1, STREAM_RATES_HZ
+from emplan_mav.shell.daemon import MAV_COMP_ID_AUTOPILOT1, STREAM_RATES_HZ, STREAMS_STOPPED
 from emplan_mav.shell.link.codec import Codec, message_id
 from emplan_mav.shell.link.decode import Decoder
 from emplan_mav.shell.link.transport import open_link
@@ -47,7 +47,8 @@ async def _run(url: str, clock_file: Path) -> None:
                 if not asked and msg.name == "HEARTBEAT" and decoder.is_autopilot(msg):
                     link.accept_sender()
                     asked = True
-                    for name, hz in STREAM_RATES_HZ.items():
+                    stopped = ((n, 0.0) for n in STREAMS_STOPPED)
+                    for name, hz in [*STREAM_RATES_HZ.items(), *stopped]:
                         link.send(codec.set_message_interval(
                             VEHICLE_SYSTEM_ID, MAV_COMP_ID_AUTOPILOT1, message_id(name), hz))
     finally:

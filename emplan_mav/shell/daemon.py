@@ -162,7 +162,11 @@ MAV_COMP_ID_AUTOPILOT1 = 1
 GUIDANCE_RATE_HZ = 25.0
 SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 3, 4, 5, 6
 
-#: what we ask the vehicle for (message name → Hz)
+#: what we ask the vehicle for (message name → Hz), each for its consumer: the position
+#: wakes guidance (25 Hz) and feeds the stage logic; the attitude's pitch and yaw enter each
+#: guidance step; the battery feeds the energy filters; the wind the pattern's period and
+#: guidance; VFR_HUD the airspeed. HEARTBEAT (1 Hz) and SYS_STATUS (1 Hz, the battery's
+#: fallback) come at the autopilot's own rates.
 STREAM_RATES_HZ: dict[str, float] = {
     "GLOBAL_POSITION_INT": 25.0,
     "ATTITUDE": 25.0,
@@ -170,6 +174,14 @@ STREAM_RATES_HZ: dict[str, float] = {
     "WIND": 2.0,
     "VFR_HUD": 5.0,
 }
+#: what we ask the vehicle to stop (SET_MESSAGE_INTERVAL -1): what ArduPlane and the SITL
+#: send by default and no consumer reads (docs/ardupilot.md row: SET_MESSAGE_INTERVAL).
+#: LOCAL_POSITION_NED (4 Hz) is not read either, but its time_boot_ms moves the vehicle clock
+#: at instants no other stream has (x.25 s, x.75 s), on which the 0.25 s retry ticker fires:
+#: stopping it moves those retries by up to 30 ms and changes the greedy baseline's
+#: prediction error in the 7th digit in the reference flight, so it stays until a change of
+#: behaviour is wanted (docs/architecture.md, "Where the daemon's CPU goes")
+STREAMS_STOPPED: tuple[str, ...] = ("SYSTEM_TIME",)
 #: a stream below this fraction of the requested rate is "not honoured"
 RATE_TOLERANCE = 0.7
 RATE_WINDOW_S = 5.0
@@ -1284,11 +1296,12 @@ class Daemon:
 
     def request_streams(self) -> None:
         self._rate_requests += 1
-        for name, hz in STREAM_RATES_HZ.items():
+        for name, hz in [*STREAM_RATES_HZ.items(), *((n, 0.0) for n in STREAMS_STOPPED)]:
             mid = message_id(name)
             self.commands.send(CMD_SET_MESSAGE_INTERVAL,
                                functools.partial(self._interval_frame, mid, hz),
-                               f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz", replace=False)
+                               f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz" if hz > 0 else
+                               f"SET_MESSAGE_INTERVAL {name} off", replace=False)
         self.rates.restart(self.clock.t_s)
 
     def _request_pack_info(self) -> None:
