@@ -113,6 +113,37 @@ def test_set_attitude_target_is_roll_only_for_arduplane(pair: tuple[Codec, Codec
         tx.set_attitude_target_roll(1, 1, math.nan)
 
 
+def test_roll_setpoint_frames_are_pymavlinks_byte_for_byte() -> None:
+    """The 25 Hz SET_ATTITUDE_TARGET is packed by the codec itself (no message object): its
+    frames are those pymavlink's encoder makes, byte for byte, through a sequence wrap, for
+    rolls of either sign and zero, and the counters count them; a payload ending in zero
+    bytes (type_mask 0, which the daemon never sends) is trimmed as pymavlink trims it; with
+    signing the codec keeps pymavlink's encoder (which signs)."""
+    fast, ref = Codec(7, 191), Codec(7, 191)
+    for k in range(300):
+        roll = (-1.0) ** k * 0.004 * k
+        t_ms = 1000 * k + 7
+        got = fast.set_attitude_target_roll(1, 1, roll, time_boot_ms=t_ms)
+        q = [math.cos(roll / 2.0), math.sin(roll / 2.0), 0.0, 0.0]
+        want = ref.encode(ref._tx.set_attitude_target_encode(
+            t_ms, 1, 1, ROLL_ONLY_TYPE_MASK, q, 0.0, 0.0, 0.0, 0.0))
+        assert got == want, k
+    assert fast.stats().frames_sent == ref.stats().frames_sent == 300
+    assert fast.stats().bytes_sent == ref.stats().bytes_sent
+    cls = mav.MAVLink_set_attitude_target_message
+    trimmed = fast._frame(cls, cls.unpacker.pack(5, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                 0, 0, 0))
+    assert trimmed == ref.encode(ref._tx.set_attitude_target_encode(
+        5, 0, 0, 0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0))
+    assert trimmed[1] < cls.unpacker.size
+    signer = Codec(7, 191, signing=SigningConfig(key=KEY), wall_clock=lambda: T0)
+    frame = signer.set_attitude_target_roll(1, 1, 0.1, time_boot_ms=5)
+    rx = Codec(1, 1, signing=SigningConfig(key=KEY), wall_clock=lambda: T0)
+    (m,) = rx.feed(frame)
+    assert m.signed
+    assert m.get("type_mask") == ROLL_ONLY_TYPE_MASK
+
+
 def test_do_reposition(pair: tuple[Codec, Codec]) -> None:
     tx, rx = pair
     m = one(rx, tx.do_reposition(1, 1, 47.3977419, 8.5455938, 120.0, radius_m=150.0,

@@ -32,6 +32,7 @@ import math
 import operator
 import os
 import stat
+import struct
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
@@ -476,8 +477,29 @@ class Codec:
         _finite(roll_rad=roll_rad)
         q = [math.cos(roll_rad / 2.0), math.sin(roll_rad / 2.0), 0.0, 0.0]
         t = self.time_boot_ms() if time_boot_ms is None else time_boot_ms
+        if self._signing is None and _SAT_WIRE:  # the 25 Hz stream: packed here
+            payload: bytes = _SAT.pack(t, *q, 0.0, 0.0, 0.0, 0.0, target_system,
+                                       target_component, ROLL_ONLY_TYPE_MASK)
+            return self._frame(_mav.MAVLink_set_attitude_target_message, payload)
         return self.encode(self._tx.set_attitude_target_encode(
             t, target_system, target_component, ROLL_ONLY_TYPE_MASK, q, 0.0, 0.0, 0.0, 0.0))
+
+    def _frame(self, cls: Any, payload: bytes) -> bytes:
+        """An unsigned MAVLink 2 frame of ``cls`` around its packed payload, byte for byte as
+        pymavlink's ``pack`` makes it (trailing zero bytes trimmed, at least one kept; the
+        header; CRC with CRC_EXTRA), without building the message object first."""
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:
+            n -= 1
+        tx = self._tx
+        msg_id: int = cls.id
+        body = (bytes((_MAGIC_V2, n, 0, 0, tx.seq, tx.srcSystem, tx.srcComponent))
+                + msg_id.to_bytes(3, "little") + payload[:n])
+        frame = body + _crc(body[1:], cls.crc_extra).to_bytes(2, "little")
+        tx.seq = (tx.seq + 1) % 256
+        self._c["frames_sent"] += 1
+        self._c["bytes_sent"] += len(frame)
+        return frame
 
     def do_reposition(self, target_system: int, target_component: int, lat_deg: float,
                       lon_deg: float, alt_m: float, *, alt_frame: AltFrame = "relative",
@@ -591,6 +613,11 @@ class Codec:
                                  for k, v in fields.items()}))
 
 
+#: SET_ATTITUDE_TARGET's wire layout, as the dialect packs it (time_boot_ms, q[4], the three
+#: body rates, thrust, target system and component, type_mask); another layout (a newer
+#: dialect's) takes pymavlink's own encoder
+_SAT: struct.Struct = _mav.MAVLink_set_attitude_target_message.unpacker
+_SAT_WIRE = _SAT.format == "<I4fffffBBB"
 _MCRF4XX: Callable[[bytes | bytearray, int], int] | None = getattr(_mav, "mcrf4xx", None)
 
 
