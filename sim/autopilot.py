@@ -12,7 +12,9 @@ point unless an external roll (SET_ATTITUDE_TARGET) is fresher than ``guided_tim
 is how ArduPlane's ``guided_state.last_forced_rpy_ms`` behaves; without one, a heading target
 (GUIDED_CHANGE_HEADING) is flown as ArduPlane's ``ModeGuided::update`` flies it: roll
 ``GUIDED_P``·(heading error), clamped at atan(accel limit/g) and the bank limit, with no
-timeout (docs/ardupilot.md rows: GUIDED_CHANGE_HEADING).  Sign conventions: positive
+timeout (docs/ardupilot.md rows: GUIDED_CHANGE_HEADING). A GUIDED_CHANGE_SPEED target is
+slewed to at param3 m/s² as ``Plane::calc_airspeed_errors`` does, and cleared by a mode
+change (row: GUIDED_CHANGE_SPEED).  Sign conventions: positive
 elevator is trailing edge down (nose down), positive aileron rolls right.
 """
 
@@ -299,6 +301,49 @@ class NavState:
     #: once set, GUIDED flies it instead of the guided point's altitude (a later DO_REPOSITION's
     #: included) until a mode change clears it (docs/ardupilot.md row: GUIDED_CHANGE_ALTITUDE)
     alt_target_m: float | None = None
+    #: GUIDED_CHANGE_SPEED's target (ArduPlane's ``guided_state.target_airspeed_cm``; None is
+    #: its -1, "not set"), the signed slew rate towards it (m/s², negative when it is below
+    #: the current target) and the time the slew last moved ``airspeed_target_mps``
+    #: (docs/ardupilot.md row: GUIDED_CHANGE_SPEED)
+    airspeed_guided_mps: float | None = None
+    airspeed_accel_mps2: float = 0.0
+    airspeed_slew_t_s: float = 0.0
+
+
+#: ArduPlane's "as fast as allowed" for GUIDED_CHANGE_SPEED's param3 of 0 (m/s²)
+AIRSPEED_ACCEL_MAX_MPS2 = 1000.0
+
+
+def change_airspeed(t_s: float, x: NavState, airspeed_mps: float, accel_param3: float,
+                    params: AutopilotParams) -> NavState | None:
+    """GUIDED_CHANGE_SPEED as ``ModeGuided::handle_change_airspeed``: None (FAILED) outside
+    [AIRSPEED_MIN, AIRSPEED_MAX]; the same target again changes nothing; else the new
+    target, the slew rate |param3| (0: 1000 m/s², a step) signed towards it from the current
+    target, and the slew's clock restarted."""
+    if airspeed_mps > params.airspeed_max_mps or airspeed_mps < params.airspeed_min_mps:
+        return None
+    if x.airspeed_guided_mps is not None and airspeed_mps == x.airspeed_guided_mps:
+        return x
+    accel = AIRSPEED_ACCEL_MAX_MPS2 if accel_param3 == 0 else abs(accel_param3)
+    if airspeed_mps < x.airspeed_target_mps:
+        accel = -accel
+    return replace(x, airspeed_guided_mps=airspeed_mps, airspeed_accel_mps2=accel,
+                   airspeed_slew_t_s=t_s)
+
+
+def airspeed_target_step(t_s: float, x: NavState, params: AutopilotParams) -> NavState:
+    """The airspeed target TECS flies, as ``Plane::calc_airspeed_errors``: in GUIDED with a
+    GUIDED_CHANGE_SPEED target, the current target moved by (signed rate)·(time since the
+    last move), not past the guided target, within [AIRSPEED_MIN, AIRSPEED_MAX]; otherwise
+    AIRSPEED_CRUISE (at most AIRSPEED_MAX)."""
+    if x.mode == PlaneMode.GUIDED and x.airspeed_guided_mps is not None:
+        v = x.airspeed_target_mps + (t_s - x.airspeed_slew_t_s) * x.airspeed_accel_mps2
+        v = min(x.airspeed_guided_mps, v) if x.airspeed_accel_mps2 > 0 else max(
+            x.airspeed_guided_mps, v)
+        v = _clip(v, params.airspeed_min_mps, params.airspeed_max_mps)
+        return replace(x, airspeed_target_mps=v, airspeed_slew_t_s=t_s)
+    v = min(params.airspeed_cruise_mps, params.airspeed_max_mps)
+    return x if v == x.airspeed_target_mps else replace(x, airspeed_target_mps=v)
 
 
 def nav_step(t_s: float, x: NavState, nav: NavInput, params: AutopilotParams) -> InnerTarget:
@@ -338,5 +383,7 @@ def enter_mode(x: NavState, mode: PlaneMode, nav: NavInput) -> NavState:
                 PlaneMode.MANUAL):
         return replace(x, mode=mode, guided_ne_m=(nav.north_m, nav.east_m),
                        guided_alt_m=nav.alt_m, forced_roll_t_s=-1e9, forced_pitch_t_s=-1e9,
-                       forced_throttle_t_s=-1e9, heading_target_rad=None, alt_target_m=None)
-    return replace(x, mode=mode, heading_target_rad=None, alt_target_m=None)
+                       forced_throttle_t_s=-1e9, heading_target_rad=None, alt_target_m=None,
+                       airspeed_guided_mps=None)
+    return replace(x, mode=mode, heading_target_rad=None, alt_target_m=None,
+                   airspeed_guided_mps=None)

@@ -261,11 +261,14 @@ class Bridge:
         log.info("landing sequence start", extra={"t_s": self.t_s})
         return self.set_mode(int(ap.PlaneMode.AUTO))
 
-    def change_airspeed(self, airspeed_mps: float) -> bool:
-        p = self.params
-        if not p.airspeed_min_mps <= airspeed_mps <= p.airspeed_max_mps:
+    def change_airspeed(self, airspeed_mps: float, accel_mps2: float = 0.0) -> bool:
+        """GUIDED_CHANGE_SPEED accepted in GUIDED: False (FAILED) outside AIRSPEED_MIN..MAX;
+        the target is slewed to at ``accel_mps2`` (param3; 0 a step) and cleared by a mode
+        change (docs/ardupilot.md row: GUIDED_CHANGE_SPEED)."""
+        nav = ap.change_airspeed(self.t_s, self.nav, airspeed_mps, accel_mps2, self.params)
+        if nav is None:
             return False
-        self.nav = replace(self.nav, airspeed_target_mps=airspeed_mps)
+        self.nav = nav
         return True
 
     def change_altitude(self, alt_amsl_m: float) -> None:
@@ -366,6 +369,7 @@ class Bridge:
         if self.lockstep is not None and tel is not None:
             self.lockstep.after_tick(tel)
         s = self.state
+        self.nav = ap.airspeed_target_step(self.t_s, self.nav, self.params)
         target = ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
         meas = ap.Measurement(s.roll_rad, s.pitch_rad, s.p_radps, s.q_radps, s.airspeed_mps,
                               s.alt_agl_m, -s.vd_mps)
@@ -444,12 +448,17 @@ class Bridge:
 
     TRUTH_FIELDS = ("t_s", "mode", "lat_deg", "lon_deg", "alt_m", "rel_alt_m", "north_m",
                     "east_m", "airspeed_mps", "groundspeed_mps", "roll_deg", "power_w",
-                    "motor_w", "payload_w", "voltage_v", "current_a", "energy_j", "soc",
-                    "remaining_wh", "usable_wh", "wind_n_mps", "wind_e_mps", "failsafe",
-                    "setpoint_age_s")
+                    "motor_w", "payload_w", "flight_w", "airspeed_target_mps", "voltage_v",
+                    "current_a", "energy_j", "soc", "remaining_wh", "usable_wh", "wind_n_mps",
+                    "wind_e_mps", "failsafe", "setpoint_age_s")
 
     def truth_row(self) -> dict[str, float | str]:
         """Ground truth for logs: true power and energy, not what the sensors report.
+
+        ``flight_w`` is the flight's own electrical power (propulsion through the ESC, plus
+        the avionics): the battery's power less the payload's, what the daemon's airspeed
+        curve learns as a function of ``airspeed_mps`` (the FDM's true airspeed);
+        ``airspeed_target_mps`` the target TECS flies (row: GUIDED_CHANGE_SPEED).
 
         ``remaining_wh`` is the open-circuit energy left in the pack (Q·∫OCV dSoC);
         ``usable_wh`` what it can still deliver at the recent mean power before the loaded
@@ -463,6 +472,8 @@ class Bridge:
             "groundspeed_mps": math.hypot(s.vn_mps, s.ve_mps),
             "roll_deg": math.degrees(s.roll_rad), "power_w": self.total_power_w,
             "motor_w": self.motor_power_w, "payload_w": self.payload_power_w,
+            "flight_w": self.motor_power_w + self.scenario.vehicle.avionics_power_w,
+            "airspeed_target_mps": self.nav.airspeed_target_mps,
             "voltage_v": b.voltage_v, "current_a": b.current_a, "energy_j": b.energy_used_j,
             "soc": b.soc,
             "remaining_wh": bat.open_circuit_energy_j(self.scenario.battery, b.soc) / 3600.0,

@@ -752,3 +752,44 @@ def test_battery_failsafe_follows_batt_low_volt_and_its_action() -> None:
                 assert client.bridge.custom_mode == mode
         finally:
             client.close()
+
+
+def test_change_speed_slews_at_param3_and_a_mode_change_clears_it(client: Client) -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_SPEED. param3 is the slew rate (m/s²) of the
+    target TECS flies (0: a step); the same target again changes nothing; a mode change
+    clears the target and AIRSPEED_CRUISE is flown again. Over MAVLink, real JSBSim."""
+    b = client.bridge
+    c = client.conn.mav
+    speed = mav.MAV_CMD_GUIDED_CHANGE_SPEED
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED
+    cruise = b.params.airspeed_cruise_mps
+    client.advance(5.0)
+    assert b.nav.airspeed_target_mps == cruise
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, cruise - 3.0, 0.5, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_ACCEPTED
+    t0, v0 = b.t_s, b.nav.airspeed_target_mps
+    client.advance(2.0)
+    # 0.5 m/s² for the 2 s since: 1 m/s down, not yet the 3 m/s asked
+    assert v0 - b.nav.airspeed_target_mps == pytest.approx(0.5 * (b.t_s - t0), abs=0.03)
+    client.advance(5.0)
+    assert b.nav.airspeed_target_mps == cruise - 3.0  # not past the guided target
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, cruise - 3.0, 0.0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_ACCEPTED
+    assert b.nav.airspeed_accel_mps2 == pytest.approx(-0.5)  # the same target: unchanged
+    client.advance(30.0)
+    assert b.state.airspeed_mps == pytest.approx(cruise - 3.0, abs=0.7)  # TECS flew it
+    c.command_int_send(1, 1, 0, speed, 0, 0, 0, cruise + 2.0, 0.0, 0, 0, 0, 0)
+    assert client.ack(speed) == mav.MAV_RESULT_ACCEPTED
+    client.advance(0.1)
+    assert b.nav.airspeed_target_mps == cruise + 2.0  # param3 0: a step
+    assert client.set_mode(12) == mav.MAV_RESULT_ACCEPTED  # LOITER: target cleared
+    client.advance(0.1)
+    assert b.nav.airspeed_target_mps == cruise
+    assert client.set_mode(15) == mav.MAV_RESULT_ACCEPTED  # back in GUIDED: still cruise
+    client.advance(0.1)
+    assert b.nav.airspeed_guided_mps is None
+    assert b.nav.airspeed_target_mps == cruise
+    row = b.truth_row()
+    assert row["airspeed_target_mps"] == cruise
+    assert row["flight_w"] == pytest.approx(float(row["motor_w"])
+                                            + b.scenario.vehicle.avionics_power_w)
