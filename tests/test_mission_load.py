@@ -199,3 +199,33 @@ def test_powprofiler_csv_table(tmp_path: Path) -> None:
     (tmp_path / "table.csv").write_text("2,4.8\n4,five\n")
     with pytest.raises(MissionError, match=r"table\.csv"):
         load_mission(tmp_path / "m.yaml")
+
+
+def test_airspeed_tunable_and_identification_manoeuvre_load() -> None:
+    """The vehicle's airspeed tunable, a stage's own, and the identification manoeuvre the
+    stage permits (missions/README.md, "Airspeed")."""
+    text = (REPO / "missions" / "agriculture-short.yaml").read_text(encoding="utf-8")
+    text = text.replace(
+        "  airspeed_max_mps: 22.0\n",
+        "  airspeed_max_mps: 22.0\n"
+        "  airspeed: {min: 13.0, max: 20.0, max_rate_mps_per_s: 0.5}\n", 1)
+    text = text.replace(
+        "    end: {duration_s: 600}\n",
+        "    end: {duration_s: 600}\n"
+        "    airspeed: {min: 14.0, max: 19.0, max_rate_mps_per_s: 1.0, value_weight: 0.2}\n"
+        "    identify_airspeed: {speeds_mps: [14, 16, 19], dwell_s: 60, settle_s: 20}\n", 1)
+    m = parse_mission(text, source="airspeed.yaml")
+    assert m.vehicle.airspeed is not None
+    assert (m.vehicle.airspeed.min_mps, m.vehicle.airspeed.max_mps) == (13.0, 20.0)
+    assert m.vehicle.airspeed.value_weight is None
+    survey, landing = m.stages
+    own = m.airspeed_tunable(survey)
+    assert own is not None
+    assert (own.min_mps, own.max_mps, own.max_rate_mps_per_s, own.value_weight) == (
+        14.0, 19.0, 1.0, 0.2)
+    assert m.airspeed_tunable(landing) is m.vehicle.airspeed
+    ident = survey.identify_airspeed
+    assert ident is not None
+    assert (ident.speeds_mps, ident.dwell_s, ident.settle_s, ident.duration_s) == (
+        (14.0, 16.0, 19.0), 60.0, 20.0, 180.0)
+    assert landing.identify_airspeed is None

@@ -37,6 +37,36 @@ class GuidanceGainsSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class AirspeedTunableSpec:
+    """Airspeed as a tunable (of the vehicle, or of one stage): bounds within the vehicle's
+    ``airspeed_min_mps``..``airspeed_max_mps``, the rate limit of a change (sent as
+    GUIDED_CHANGE_SPEED's param3), and an optional value weight for missions whose value
+    grows with speed. This slice's planner does not choose airspeed: the engine flies the
+    cruise ``airspeed_mps`` (missions/README.md)."""
+
+    min_mps: float
+    max_mps: float
+    max_rate_mps_per_s: float
+    #: weight of airspeed in the objective (per m/s); None: airspeed is free (spent on energy)
+    value_weight: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class AirspeedIdentSpec:
+    """The airspeed identification manoeuvre a stage permits: at the stage's start the
+    engine flies each of ``speeds_mps`` for ``dwell_s`` (the first ``settle_s`` after each
+    change are not used by the curve's fit), then goes back to cruise."""
+
+    speeds_mps: tuple[float, ...]
+    dwell_s: float
+    settle_s: float = 15.0
+
+    @property
+    def duration_s(self) -> float:
+        return self.dwell_s * len(self.speeds_mps)
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleSpec:
     airspeed_mps: float
     bank_limit_deg: float
@@ -49,6 +79,8 @@ class VehicleSpec:
     #: where the vehicle is based (optional): ``check`` warns when the mission's origin is
     #: implausibly far from it (a latitude/longitude swap, another site's mission)
     home: GeoPoint | None = None
+    #: airspeed as a tunable for every stage (a stage's own ``airspeed`` replaces it)
+    airspeed: AirspeedTunableSpec | None = None
 
     @property
     def bank_limit_rad(self) -> float:
@@ -255,6 +287,10 @@ class StageSpec:
     end: StageEnd
     #: per-stage bounds, by dotted name (QoS or TEE); absent names use the global bounds
     bounds: dict[str, Bound] = field(default_factory=dict)
+    #: the stage's airspeed tunable (None: the vehicle's, if any)
+    airspeed: AirspeedTunableSpec | None = None
+    #: the identification manoeuvre this stage permits and flies at its start (None: none)
+    identify_airspeed: AirspeedIdentSpec | None = None
 
 
 class PlannerMode(Enum):
@@ -295,6 +331,10 @@ class Mission:
     #: "loiter" (at the last guided point), "rtl" (switch to RTL) or "land_sequence"
     #: (MAV_CMD_DO_LAND_START: the autopilot's mission's landing sequence, in AUTO)
     end_action: str = "loiter"
+
+    def airspeed_tunable(self, stage: StageSpec) -> AirspeedTunableSpec | None:
+        """The airspeed tunable in force in ``stage``: its own, else the vehicle's."""
+        return stage.airspeed if stage.airspeed is not None else self.vehicle.airspeed
 
     def bound(self, stage: StageSpec, name: str) -> Bound:
         """The bound of a QoS (``node.qos``) or TEE (``path.param``) variable in ``stage``."""
