@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.airspeed_ident import AirspeedIdent
 from emplan_mav.core.assembly import (
     battery_params,
     build_tee,
@@ -158,6 +159,7 @@ class MissionEngine:
         self._pitch_rad = 0.0
         self._yaw_rad: float | None = None
         self._airspeed_mps: float | None = None
+        self._climb_mps = 0.0
         self._wind_ne_mps = np.zeros(2)
         self._last_t_s = 0.0
         self._plan_failures = 0
@@ -185,6 +187,8 @@ class MissionEngine:
         self._tee_now: dict[str, float] = nominal_tunables(mission)
         self._tee_target = dict(self._tee_now)
         self._apply_fixed(mission.stages[0])
+        #: the airspeed identification manoeuvre and its curve (inert without one)
+        self.airspeed_ident = AirspeedIdent(mission)
 
     @property
     def _plan(self) -> Plan | None:
@@ -226,6 +230,12 @@ class MissionEngine:
 
     def _battery_sample(self, rec: BatteryRecord) -> None:
         self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
+        if self.airspeed_ident.enabled and self.active and not self.complete:
+            ident, p = self.airspeed_ident, rec.power_w
+            ident.start_if_ready(rec.t_s, self.estimator_ready(rec.t_s))
+            ident.on_sample(rec.t_s, self._airspeed_mps,
+                            None if p is None else p - self.compute_power_w(),
+                            self._climb_mps, self.estimator.params.period_s)
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
@@ -258,6 +268,8 @@ class MissionEngine:
         self._tick(rec.t_s)
         if math.isfinite(rec.airspeed_mps) and rec.airspeed_mps > 0:
             self._airspeed_mps = rec.airspeed_mps
+        if math.isfinite(rec.climb_mps):
+            self._climb_mps = rec.climb_mps
 
     def on_wind(self, rec: WindRecord) -> None:
         self._tick(rec.t_s)
@@ -292,6 +304,7 @@ class MissionEngine:
         self._activated_t_s = t_s
         self._next_plan_t_s = t_s
         self._update_period(t_s)
+        self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
         return [MissionStarted(t_s, self.mission.name)]
 
     def set_pack_prior(self, prior: PackPrior | None) -> bool:
@@ -319,6 +332,8 @@ class MissionEngine:
         same_pack = battery_params(self._pending.battery, self.pack_prior) == self.battery.params
         self._set_mission(self._pending)
         self._pending = None
+        if self.active:
+            self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
         self.estimator.params = dataclasses.replace(
             self.estimator.params, measurement_var_w2=estimator_params(
                 self.mission).measurement_var_w2)
@@ -361,19 +376,23 @@ class MissionEngine:
             if self.stage_index >= len(self.mission.stages):
                 self.complete = True
                 self.stage_index = len(self.mission.stages) - 1
+                self.airspeed_ident.end(t_s, self.estimator.params.period_s)
                 events.append(MissionComplete(t_s, self.mission.name))
             else:
                 events.append(StageChanged(t_s, previous, self.stage.name))
                 self._apply_fixed(self.stage)
                 self._next_plan_t_s = t_s  # re-plan at once for the new stage
+                self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
                 self._update_period(t_s)
         return events
 
     def _update_period(self, t_s: float) -> None:
-        """Period of the flown pattern: one lap at cruise airspeed in the current wind."""
+        """Period of the flown pattern: one lap at the commanded airspeed (the cruise, or
+        the identification manoeuvre's) in the current wind."""
         path = self._path()
+        v = self.airspeed_ident.airspeed_mps(t_s) or self.mission.vehicle.airspeed_mps
         period = pattern_period_s(path, self.tees[path.name], self._tee_params(path),
-                                  self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
+                                  v, self._wind_ne_mps)
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
@@ -534,6 +553,14 @@ class MissionEngine:
             pos_ne_m=self._nav.pos_ne_m, vel_ne_mps=self._nav.vel_ne_mps,
             pitch_rad=self._pitch_rad, yaw_rad=self._yaw_rad, airspeed_mps=self._airspeed_mps,
             wind_ne_mps=self._wind_ne_mps, altitude_m=self._altitude_m(path))
+        v = self.airspeed_ident.airspeed_mps(t_s)
+        tun = self.mission.airspeed_tunable(self.stage)
+        if v is not None or tun is not None:
+            # the identification manoeuvre's speed (else the cruise), changed at the airspeed
+            # tunable's rate limit (GUIDED_CHANGE_SPEED's param3; no tunable: a step)
+            cmd = dataclasses.replace(
+                cmd, airspeed_mps=cmd.airspeed_mps if v is None else v,
+                airspeed_accel_mps2=0.0 if tun is None else tun.max_rate_mps_per_s)
         self._update_period(t_s)
         return cmd
 
@@ -575,7 +602,22 @@ class MissionEngine:
                              self.battery_records_empty),
             flight_slow_std_w=est.model.slow_std_w,
             usable_floor_j=None if floor is None else floor[0],
-            usable_floor_std_j=None if floor is None else floor[1])
+            usable_floor_std_j=None if floor is None else floor[1],
+            airspeed_curve=self.airspeed_curve(t_s))
+
+    def airspeed_curve(self, t_s: float) -> dict[str, Any] | None:
+        """The learnt power–airspeed curve now (``airspeed_power.CurveEstimate``) as plain
+        values, None without an identification manoeuvre in the mission."""
+        est = self.airspeed_ident.estimate(max(t_s, self._last_t_s))
+        if est is None:
+            return None
+        c, cov = est.coefficients()
+        return {"v_ref_mps": est.v_ref_mps, "theta_w": [float(x) for x in est.theta_w],
+                "cov_w2": [[float(x) for x in r] for r in est.cov_w2],
+                "c3_w_per_mps3": float(c[0]), "c_1_w_mps": float(c[1]), "c0_w": float(c[2]),
+                "coefficients_std": [math.sqrt(max(float(cov[i, i]), 0.0)) for i in range(3)],
+                "segments": est.segments,
+                "segment_points": [list(pt) for pt in est.segment_points]}
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

@@ -8,6 +8,7 @@ reacts to them (the daemon's dispatch table by event type).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,6 +111,9 @@ class GuidanceCommand:
     #: it as GUIDED_CHANGE_HEADING's param3, which ArduPlane turns back into its bank limit
     #: atan(param3/g) (docs/ardupilot.md row: GUIDED_CHANGE_HEADING param3)
     lateral_accel_limit_mps2: float
+    #: the rate of an airspeed change (GUIDED_CHANGE_SPEED's param3, m/s²; 0: a step, as
+    #: fast as ArduPlane allows; docs/ardupilot.md row: GUIDED_CHANGE_SPEED)
+    airspeed_accel_mps2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,3 +158,6 @@ class EngineStatus:
     #: (None: no floor, or the learnt capacity is below it)
     usable_floor_j: float | None = None
     usable_floor_std_j: float | None = None
+    #: the learnt power–airspeed curve (``MissionEngine.airspeed_curve``), None without an
+    #: identification manoeuvre in the mission
+    airspeed_curve: dict[str, Any] | None = None

@@ -1609,9 +1609,9 @@ class Daemon:
         self._last_cmd = cmd
         if self._sent_speed is None or abs(cmd.airspeed_mps - self._sent_speed) > 0.1:
             self._sent_speed = cmd.airspeed_mps
-            v = cmd.airspeed_mps
+            v, accel = cmd.airspeed_mps, cmd.airspeed_accel_mps2
             self.commands.send(CMD_GUIDED_CHANGE_SPEED, lambda: self.codec.guided_change_speed(
-                tgt, MAV_COMP_ID_AUTOPILOT1, v), f"GUIDED_CHANGE_SPEED {v:.1f}")
+                tgt, MAV_COMP_ID_AUTOPILOT1, v, accel_mps2=accel), f"GUIDED_CHANGE_SPEED {v:.1f}")
         if self._sent_alt is None or abs(cmd.altitude_m - self._sent_alt) > 0.5:
             self._sent_alt = cmd.altitude_m
             a = cmd.altitude_m

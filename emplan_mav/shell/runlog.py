@@ -6,7 +6,10 @@ prediction NEES can be read from the log and the SITL's truth.
 
 Read by ``emplan-mav sim`` (``lab/runreport.py``) and ``emplan-mav replay``; columns
 ``qos:<node.qos>`` and ``tee:<path.param>`` carry the decisions; ``confidence_margin_j`` the
-margin the plan in force keeps against the uncertainty (empty without a plan).
+margin the plan in force keeps against the uncertainty (empty without a plan). A mission
+with an airspeed identification manoeuvre adds ``CURVE_COLUMNS``: the commanded airspeed
+and the learnt power–airspeed curve (its θ and covariance, ``core/energy/airspeed_power``),
+which ``replay --airspeed-curve`` and the sim report compare with the SITL's truth.
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ FIXED_COLUMNS = ("t_s", "stage", "active", "complete", "measured_power_w", "flig
                  "confidence_margin_j")
 
 
+#: a manoeuvre's columns: θ's three coefficients and the upper triangle of its covariance
+CURVE_COLUMNS = ("airspeed_cmd_mps", "curve_v_ref_mps", "curve_theta0_w", "curve_theta1_w",
+                 "curve_theta2_w", "curve_cov00_w2", "curve_cov01_w2", "curve_cov02_w2",
+                 "curve_cov11_w2", "curve_cov12_w2", "curve_cov22_w2", "curve_segments")
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
 #: the horizons of ``predicted_60s_j`` and ``predicted_300s_j``
 _HORIZONS_S = np.array([60.0, 300.0])
 
@@ -42,9 +51,11 @@ class RunLog:
         self._fh: IO[str] = path.open("w", newline="", encoding="utf-8")
         self._qos = tuple(engine.qos_now())
         self._tee = tuple(engine.status(0.0).tee)
+        self._curve = engine.airspeed_ident.enabled
         self._writer = csv.writer(self._fh)
         self._writer.writerow([*FIXED_COLUMNS, *(f"qos:{n}" for n in self._qos),
-                               *(f"tee:{n}" for n in self._tee)])
+                               *(f"tee:{n}" for n in self._tee),
+                               *(CURVE_COLUMNS if self._curve else ())])
 
     def write(self, t_s: float, engine: MissionEngine, measured_power_w: float | None,
               cmd: GuidanceCommand | None, confidence_margin_j: float | None = None) -> None:
@@ -65,6 +76,14 @@ class RunLog:
             _num(s.usable_floor_std_j), _num(confidence_margin_j)]
         row += [_num(s.qos.get(n)) for n in self._qos]
         row += [_num(s.tee.get(n)) for n in self._tee]
+        if self._curve:
+            c = s.airspeed_curve
+            row.append(_num(None if cmd is None else cmd.airspeed_mps))
+            if c is None:
+                row += [""] * (len(CURVE_COLUMNS) - 1)
+            else:
+                row += [_num(c["v_ref_mps"]), *(_num(x) for x in c["theta_w"]),
+                        *(_num(c["cov_w2"][i][j]) for i, j in _UPPER), str(c["segments"])]
         self._writer.writerow(row)
         self._fh.flush()
 

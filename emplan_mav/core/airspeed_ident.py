@@ -1,0 +1,125 @@
+"""The airspeed identification manoeuvre and the power–airspeed curve it teaches (pure).
+
+A stage that declares ``identify_airspeed`` (missions/README.md, "Airspeed") flies, once the
+energy estimator is ready (its learning window is then flown at cruise, undisturbed), each
+of the manoeuvre's speeds for ``dwell_s`` counted from its command, then the cruise again.
+The engine's guidance command carries the speed (:meth:`AirspeedIdent.airspeed_mps`) and
+the airspeed tunable's rate limit, which the daemon sends as GUIDED_CHANGE_SPEED (param3).
+
+The curve (:mod:`emplan_mav.core.energy.airspeed_power`) learns, in that stage only, from
+the samples ``settle_s`` after each speed's ramp (the change at the rate limit) until the
+next command: each dwell is one segment, and after the manoeuvre the cruise is one segment
+per ``CRUISE_SEGMENT_S``. A mission without the manoeuvre learns nothing and flies as it
+did: nothing here runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from emplan_mav.core.energy.airspeed_power import CurveEstimate, CurveParams, PowerCurveLearner
+from emplan_mav.core.mission.derived import flight_power_guess_w
+from emplan_mav.core.mission.model import AirspeedIdentSpec, Mission, StageSpec
+
+#: after the manoeuvre, the cruise's segments are this long (whole laps of it are used)
+CRUISE_SEGMENT_S = 180.0
+
+
+@dataclass(frozen=True, slots=True)
+class Leg:
+    """One commanded airspeed of the manoeuvre, from ``t0_s``; steady from ``steady_s``."""
+
+    index: int  # -1: the cruise after the manoeuvre
+    airspeed_mps: float
+    t0_s: float
+    steady_s: float
+    t1_s: float  # the next command (inf for the cruise after)
+
+
+def legs(spec: AirspeedIdentSpec, start_t_s: float, cruise_mps: float,
+         rate_mps_per_s: float | None) -> tuple[Leg, ...]:
+    """The manoeuvre's legs from ``start_t_s``, and the cruise after it. A change at
+    ``rate_mps_per_s`` (None: a step) ramps for |ΔV|/rate before ``settle_s`` counts."""
+    out: list[Leg] = []
+    prev, t = cruise_mps, start_t_s
+    speeds = [*spec.speeds_mps, cruise_mps]
+    for i, v in enumerate(speeds):
+        ramp = 0.0 if not rate_mps_per_s else abs(v - prev) / rate_mps_per_s
+        last = i == len(speeds) - 1
+        out.append(Leg(-1 if last else i, v, t, t + ramp + spec.settle_s,
+                       math.inf if last else t + spec.dwell_s))
+        prev, t = v, t + spec.dwell_s
+    return tuple(out)
+
+
+class AirspeedIdent:
+    """The engine's manoeuvre and curve; inert (no learner) for a mission without one."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.mission = mission
+        self.enabled = any(s.identify_airspeed is not None for s in mission.stages)
+        self.learner: PowerCurveLearner | None = None
+        if self.enabled:
+            guess, _ = flight_power_guess_w(mission)
+            self.learner = PowerCurveLearner(CurveParams.for_cruise(
+                mission.vehicle.airspeed_mps, guess))
+        self._stage: StageSpec | None = None
+        self._legs: tuple[Leg, ...] = ()
+        self._pending = False
+
+    def on_stage(self, t_s: float, stage: StageSpec, period_s: float) -> None:
+        """A stage starts: the manoeuvre is pending if it declares one; the previous
+        stage's segment is closed (the curve learns only in a manoeuvre's stage)."""
+        if self.learner is None:
+            return
+        self.learner.close(t_s, period_s)
+        self._stage = stage
+        self._legs = ()
+        self._pending = stage.identify_airspeed is not None
+
+    def end(self, t_s: float, period_s: float) -> None:
+        """The mission is complete: the segment in progress is fitted, nothing more."""
+        if self.learner is not None:
+            self.learner.close(t_s, period_s)
+        self._stage, self._legs, self._pending = None, (), False
+
+    def start_if_ready(self, t_s: float, ready: bool) -> None:
+        """Start the pending manoeuvre once the energy estimator is ready."""
+        stage = self._stage
+        if not self._pending or not ready or stage is None or stage.identify_airspeed is None:
+            return
+        self._pending = False
+        tun = self.mission.airspeed_tunable(stage)
+        self._legs = legs(stage.identify_airspeed, t_s, self.mission.vehicle.airspeed_mps,
+                          None if tun is None else tun.max_rate_mps_per_s)
+
+    def leg(self, t_s: float) -> Leg | None:
+        """The leg flown at ``t_s`` (None: no manoeuvre in this stage, or not yet)."""
+        for lg in self._legs:
+            if lg.t0_s <= t_s < lg.t1_s:
+                return lg
+        return None
+
+    def airspeed_mps(self, t_s: float) -> float | None:
+        """The airspeed the manoeuvre commands now (None: nothing to command)."""
+        lg = self.leg(t_s)
+        return None if lg is None else lg.airspeed_mps
+
+    def on_sample(self, t_s: float, airspeed_mps: float | None, flight_power_w: float | None,
+                  climb_mps: float, period_s: float) -> None:
+        """A battery sample's flight power (measured less the compute power)."""
+        lg = self.leg(t_s)
+        if self.learner is None or lg is None:
+            return
+        if t_s < lg.steady_s:
+            # still ramping or settling: the previous leg's segment, if any, is over
+            self.learner.close(t_s, period_s)
+            return
+        if lg.index < 0 and self.learner.segment_age_s() >= CRUISE_SEGMENT_S:
+            self.learner.close(t_s, period_s)
+        self.learner.sample(t_s, airspeed_mps, flight_power_w, lg.airspeed_mps,
+                            climb_mps=climb_mps)
+
+    def estimate(self, t_s: float) -> CurveEstimate | None:
+        return None if self.learner is None else self.learner.estimate(t_s)
