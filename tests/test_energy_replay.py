@@ -177,3 +177,44 @@ def test_a_binary_log_replay_cannot_read_says_so(tmp_path: Path,
         f"emplan-mav replay: {ulg}: not a log replay reads (a PX4 battery_status CSV, a "
         "MAVLink .tlog or an ArduPilot DataFlash .bin); a PX4 .ulg must first be exported "
         "with ulog2csv\n")
+
+
+def test_airspeed_curve_against_the_truth(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """replay --airspeed-curve: the run log's last curve at each airspeed target flown
+    steadily in the stage, against the truth log's mean flight power there (transients
+    after a change, other modes and other stages left out)."""
+    from emplan_mav.shell.runlog import CURVE_COLUMNS
+
+    theta = (60.0, 20.0, 10.0)  # P(16) = 90 W; P(V) = 60 (V/16)³ + 20·16/V + 10
+    cov = ("4", "0", "0", "4", "0", "4")
+    with (tmp_path / "run.csv").open("w") as f:
+        f.write("t_s,stage,active," + ",".join(CURVE_COLUMNS) + "\n")
+        for t in range(0, 400, 10):
+            stage = "survey" if t < 300 else "landing"
+            f.write(f"{t},{stage},1,16,16,{theta[0]},{theta[1]},{theta[2]},"
+                    + ",".join(cov) + ",3\n")
+
+    def p(v: float) -> float:
+        return theta[0] * (v / 16) ** 3 + theta[1] * 16 / v + theta[2]
+    with (tmp_path / "truth.csv").open("w") as f:
+        f.write("t_s,mode,airspeed_mps,airspeed_target_mps,flight_w\n")
+        for t in range(400):
+            target = 14.0 if t < 150 else 19.0
+            power = p(target) + (50.0 if t % 150 < 10 else 0.0)  # the change's transient
+            mode = "GUIDED" if t != 100 else "RTL"
+            power += 1000.0 if mode == "RTL" or t >= 300 else 0.0  # not counted
+            f.write(f"{t},{mode},{target},{target},{power}\n")
+    args = _args(tmp_path, airspeed_curve=True, stage="survey", settle_s=10, json=True)
+    assert replay.run(args) == 0
+    doc = json.loads(capsys.readouterr().out)
+    pts = {q["airspeed_mps"]: q for q in doc["points"]}
+    assert sorted(pts) == [14.0, 19.0]
+    for v, q in pts.items():
+        assert q["truth_w"] == pytest.approx(p(v))
+        assert q["learnt_w"] == pytest.approx(p(v))
+        assert q["within_1sigma"]
+    assert pts[14.0]["truth_rows"] == 150 - 10 - 1  # settled, GUIDED
+    assert doc["coefficients"]["c0_w"] == pytest.approx(10.0)
+    assert replay.run(_args(tmp_path, airspeed_curve=True, stage="survey")) == 0
+    assert "| 19.0 |" in capsys.readouterr().out

@@ -3,7 +3,9 @@
 Formats: a PX4 ``battery_status`` CSV exported from a ULog (``timestamp`` µs,
 ``voltage_v``, ``current_a``, …), a MAVLink telemetry log (``.tlog``: BATTERY_STATUS,
 fallback SYS_STATUS) and an ArduPilot DataFlash log (``.bin``: BAT, battery instance 0).
-Our own run logs: not yet (format to be agreed).
+Our own run logs: not yet (format to be agreed). ``--airspeed-curve FOLDER`` reads a
+simulated flight's folder instead (the daemon's ``run.csv`` and the SITL's ``truth.csv``)
+and prints the learnt power–airspeed curve against the truth (``lab/airspeed_report.py``).
 
 Every ``--every-s`` (10 s) from ``--start-s`` (120 s) after the first sample it predicts the
 energy over the next H = 60 s and 300 s and compares with the actual trapezoidal ∫V·I, next
@@ -237,7 +239,17 @@ def evaluate(trace: Trace, params: EstimatorParams, horizons_s: tuple[float, ...
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG",
-                        help="PX4 battery_status CSV, MAVLink .tlog or ArduPilot DataFlash .bin")
+                        help="PX4 battery_status CSV, MAVLink .tlog or ArduPilot DataFlash "
+                             ".bin; with --airspeed-curve, a simulated flight's folder")
+    parser.add_argument("--airspeed-curve", action="store_true",
+                        help="LOG is a flight folder of emplan-mav sim (run.csv, truth.csv): "
+                             "print the learnt power-airspeed curve against the SITL's truth")
+    parser.add_argument("--stage", default=None,
+                        help="with --airspeed-curve: the stage that flew the manoeuvre "
+                             "(default: every active row)")
+    parser.add_argument("--settle-s", type=float, default=15.0, metavar="S",
+                        help="with --airspeed-curve: truth rows from S s after each airspeed "
+                             "change (default 15)")
     parser.add_argument("--predictions", metavar="OUT.csv",
                         help="write t_s,horizon_s,predicted_j")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -263,7 +275,35 @@ def _period_from_log(trace: Trace, start_s: float) -> float:
     return ff.estimate_period_s(trace.t_s[m], p[m], 30.0, 300.0)
 
 
+def _airspeed_curve(args: argparse.Namespace) -> int:
+    from emplan_mav.lab.airspeed_report import compare, table
+
+    curve, points = compare(Path(args.log), settle_s=args.settle_s, stage=args.stage)
+    if curve is None:
+        sys.stderr.write(f"emplan-mav replay: {args.log}: no learnt airspeed curve in its "
+                         "run.csv (a mission without identify_airspeed?)\n")
+        return 1
+    if args.json:
+        c, cov = curve.coefficients()
+        sys.stdout.write(json.dumps({
+            "coefficients": {"c3_w_per_mps3": float(c[0]), "c_1_w_mps": float(c[1]),
+                             "c0_w": float(c[2])},
+            "coefficients_cov": cov.tolist(), "segments": curve.segments,
+            "points": [{"airspeed_mps": p.airspeed_mps, "learnt_w": p.learnt_w,
+                        "learnt_std_w": p.learnt_std_w, "truth_w": p.truth_w,
+                        "error_frac": p.error_frac, "within_1sigma": p.within_1sigma,
+                        "truth_rows": p.truth_samples} for p in points]}) + "\n")
+        return 0
+    sys.stdout.write(table(curve, points) + "\n")
+    sys.stdout.write("learnt: the daemon's curve at the flight's end, mean ± 1σ; truth: the "
+                     "SITL's flight power (ESC plus avionics), averaged over the steady "
+                     "flight at that airspeed target.\n")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.airspeed_curve:
+        return _airspeed_curve(args)
     try:
         trace = load(args.log)
     except (OSError, ValueError) as exc:

@@ -478,6 +478,7 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
                   f"{_fmt(gains['gain_min_per_h'])} min/h, the tables' bound (`floor`) "
                   f"{_fmt(gains['bound_gain_min_per_h'])} min/h, fraction of the bound "
                   f"{_fmt(gains['fraction_of_bound'])}."]
+    lines += airspeed_curve_lines(mission, flights)
     figs = _figures(mission, flights, out_dir)
     if figs:
         lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
@@ -486,6 +487,31 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     path = out_dir / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def airspeed_curve_lines(mission: Mission, flights: list[FlightLogs]) -> list[str]:
+    """The section on the learnt power–airspeed curve against the truth, for each flight
+    whose run log has one (a mission with an identification manoeuvre)."""
+    from emplan_mav.lab.airspeed_report import compare, table
+
+    ident = [s for s in mission.stages if s.identify_airspeed is not None]
+    if not ident:
+        return []
+    stage = ident[0]
+    assert stage.identify_airspeed is not None
+    out: list[str] = []
+    for f in flights:
+        curve, points = compare(f.folder, settle_s=stage.identify_airspeed.settle_s,
+                                stage=stage.name)
+        if curve is None:
+            continue
+        out += ["", f"## Power against airspeed ({f.policy}, stage {stage.name})", "",
+                table(curve, points), "",
+                "learnt: the daemon's curve at the flight's end (mean ± 1σ of its "
+                "prediction); truth: the SITL's flight power (ESC plus avionics) averaged "
+                "over the steady flight at that airspeed target in the stage "
+                "(docs/algorithm.md, \"Power against airspeed\")."]
+    return out
 
 
 #: less energy left than the planner by more than this is a margin not kept, in the
