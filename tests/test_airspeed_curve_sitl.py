@@ -50,10 +50,10 @@ def test_the_learnt_curve_meets_the_truth_at_the_speeds_flown(tmp_path: Path) ->
     assert curve.segments >= 3
     assert [p.airspeed_mps for p in points] == list(SPEEDS)
     for p in points:
-        # within 5 % of the truth, with a σ that says something (under 8 % itself), and
+        # within 5 % of the truth, with a σ that says something (under 15 % itself), and
         # the truth inside 2σ (the issue's ±1σ is reported by replay: docs/algorithm.md)
         assert abs(p.error_frac) < TARGET_ERROR_FRAC, p
-        assert p.learnt_std_w < 0.08 * p.truth_w, p
+        assert p.learnt_std_w < 0.15 * p.truth_w, p
         assert abs(p.learnt_w - p.truth_w) < 2.0 * p.learnt_std_w, p
     # the manoeuvre's changes were flown at the tunable's 0.5 m/s² (GUIDED_CHANGE_SPEED
     # param3), not as steps

@@ -139,3 +139,19 @@ def test_manoeuvre_legs_ramp_at_the_rate_limit_then_settle() -> None:
         (-1, 16.0, 250.0, 250.0 + 6.0 + 10.0, math.inf)]
     step = legs(spec, 0.0, 16.0, None)
     assert step[0].steady_s == 10.0
+
+
+def test_the_slow_component_widens_a_segment() -> None:
+    """The flight power's slow component (the energy estimator's slow_std_w, slow_tau_s)
+    adds the variance of its mean over the segment: 2τ(T − τ(1 − e^(−T/τ)))·σ²/T²."""
+    def one(slow_std_w: float) -> float:
+        learner = PowerCurveLearner(CurveParams.for_cruise(V_REF, 90.0))
+        for k in range(241):  # 120 s at 2 Hz, constant power: no spread of its own
+            learner.sample(0.5 * k, 16.0, 90.0, 16.0)
+        assert learner.close(120.0, None, slow_std_w=slow_std_w, slow_tau_s=60.0)
+        return learner.points[-1][2]
+
+    assert one(0.0) == pytest.approx(0.5)  # the floor
+    span, tau = 120.0, 60.0
+    gain = 2 * tau * (span + tau * math.expm1(-span / tau)) / span ** 2
+    assert one(10.0) == pytest.approx(math.sqrt(0.25 + 100.0 * gain))

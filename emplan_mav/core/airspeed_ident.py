@@ -3,6 +3,8 @@
 A stage that declares ``identify_airspeed`` (missions/README.md, "Airspeed") flies, once the
 energy estimator is ready (its learning window is then flown at cruise, undisturbed), each
 of the manoeuvre's speeds for ``dwell_s`` counted from its command, then the cruise again.
+The stage's cruise before the manoeuvre (from ``settle_s`` after the stage's start) is a
+segment of the curve too.
 The engine's guidance command carries the speed (:meth:`AirspeedIdent.airspeed_mps`) and
 the airspeed tunable's rate limit, which the daemon sends as GUIDED_CHANGE_SPEED (param3).
 
@@ -19,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 from emplan_mav.core.energy.airspeed_power import CurveEstimate, CurveParams, PowerCurveLearner
+from emplan_mav.core.energy.fourier_model import FourierParams
 from emplan_mav.core.mission.derived import flight_power_guess_w
 from emplan_mav.core.mission.model import AirspeedIdentSpec, Mission, StageSpec
 
@@ -67,28 +70,45 @@ class AirspeedIdent:
         self._stage: StageSpec | None = None
         self._legs: tuple[Leg, ...] = ()
         self._pending = False
+        #: the flight power's slow component (std, τ) as the energy estimator had matched
+        #: it when the manoeuvre started: its later matching sees the manoeuvre's own
+        #: speed changes as unmodelled power and grows with them
+        self._slow: tuple[float, float] | None = None
 
-    def on_stage(self, t_s: float, stage: StageSpec, period_s: float) -> None:
-        """A stage starts: the manoeuvre is pending if it declares one; the previous
-        stage's segment is closed (the curve learns only in a manoeuvre's stage)."""
+    def _close(self, t_s: float, model: FourierParams) -> None:
+        assert self.learner is not None
+        std, tau = (model.slow_std_w, model.slow_tau_s) if self._slow is None else self._slow
+        self.learner.close(t_s, model.period_s, slow_std_w=std, slow_tau_s=tau)
+
+    def on_stage(self, t_s: float, stage: StageSpec, model: FourierParams) -> None:
+        """A stage starts: the manoeuvre is pending if it declares one (until it starts,
+        the stage's cruise is a segment too); the previous stage's segment is closed (the
+        curve learns only in a manoeuvre's stage)."""
         if self.learner is None:
             return
-        self.learner.close(t_s, period_s)
+        self._close(t_s, model)
         self._stage = stage
         self._legs = ()
+        self._slow = None
         self._pending = stage.identify_airspeed is not None
+        if stage.identify_airspeed is not None:
+            v = self.mission.vehicle.airspeed_mps
+            self._legs = (Leg(-2, v, t_s, t_s + stage.identify_airspeed.settle_s, math.inf),)
 
-    def end(self, t_s: float, period_s: float) -> None:
+    def end(self, t_s: float, model: FourierParams) -> None:
         """The mission is complete: the segment in progress is fitted, nothing more."""
         if self.learner is not None:
-            self.learner.close(t_s, period_s)
+            self._close(t_s, model)
         self._stage, self._legs, self._pending = None, (), False
 
-    def start_if_ready(self, t_s: float, ready: bool) -> None:
-        """Start the pending manoeuvre once the energy estimator is ready."""
+    def start_if_ready(self, t_s: float, ready: bool, model: FourierParams) -> None:
+        """Start the pending manoeuvre once the energy estimator is ready (``model``: its
+        model then, whose slow component is kept for the manoeuvre's segments)."""
         stage = self._stage
         if not self._pending or not ready or stage is None or stage.identify_airspeed is None:
             return
+        self._close(t_s, model)  # the cruise before it
+        self._slow = (model.slow_std_w, model.slow_tau_s)
         self._pending = False
         tun = self.mission.airspeed_tunable(stage)
         self._legs = legs(stage.identify_airspeed, t_s, self.mission.vehicle.airspeed_mps,
@@ -107,17 +127,18 @@ class AirspeedIdent:
         return None if lg is None else lg.airspeed_mps
 
     def on_sample(self, t_s: float, airspeed_mps: float | None, flight_power_w: float | None,
-                  climb_mps: float, period_s: float) -> None:
-        """A battery sample's flight power (measured less the compute power)."""
+                  climb_mps: float, model: FourierParams) -> None:
+        """A battery sample's flight power (measured less the compute power); ``model``:
+        the energy estimator's (its lap period and slow component)."""
         lg = self.leg(t_s)
         if self.learner is None or lg is None:
             return
         if t_s < lg.steady_s:
             # still ramping or settling: the previous leg's segment, if any, is over
-            self.learner.close(t_s, period_s)
+            self._close(t_s, model)
             return
         if lg.index < 0 and self.learner.segment_age_s() >= CRUISE_SEGMENT_S:
-            self.learner.close(t_s, period_s)
+            self._close(t_s, model)
         self.learner.sample(t_s, airspeed_mps, flight_power_w, lg.airspeed_mps,
                             climb_mps=climb_mps)
 

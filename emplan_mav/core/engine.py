@@ -232,10 +232,10 @@ class MissionEngine:
         self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
         if self.airspeed_ident.enabled and self.active and not self.complete:
             ident, p = self.airspeed_ident, rec.power_w
-            ident.start_if_ready(rec.t_s, self.estimator_ready(rec.t_s))
+            ident.start_if_ready(rec.t_s, self.estimator_ready(rec.t_s), self.estimator.model)
             ident.on_sample(rec.t_s, self._airspeed_mps,
                             None if p is None else p - self.compute_power_w(),
-                            self._climb_mps, self.estimator.params.period_s)
+                            self._climb_mps, self.estimator.model)
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
@@ -304,7 +304,7 @@ class MissionEngine:
         self._activated_t_s = t_s
         self._next_plan_t_s = t_s
         self._update_period(t_s)
-        self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
+        self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.model)
         return [MissionStarted(t_s, self.mission.name)]
 
     def set_pack_prior(self, prior: PackPrior | None) -> bool:
@@ -333,7 +333,7 @@ class MissionEngine:
         self._set_mission(self._pending)
         self._pending = None
         if self.active:
-            self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
+            self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.model)
         self.estimator.params = dataclasses.replace(
             self.estimator.params, measurement_var_w2=estimator_params(
                 self.mission).measurement_var_w2)
@@ -376,13 +376,13 @@ class MissionEngine:
             if self.stage_index >= len(self.mission.stages):
                 self.complete = True
                 self.stage_index = len(self.mission.stages) - 1
-                self.airspeed_ident.end(t_s, self.estimator.params.period_s)
+                self.airspeed_ident.end(t_s, self.estimator.model)
                 events.append(MissionComplete(t_s, self.mission.name))
             else:
                 events.append(StageChanged(t_s, previous, self.stage.name))
                 self._apply_fixed(self.stage)
                 self._next_plan_t_s = t_s  # re-plan at once for the new stage
-                self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.params.period_s)
+                self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.model)
                 self._update_period(t_s)
         return events
 

@@ -5,9 +5,10 @@ The learnt curve is the daemon's last in its run log (``run.csv``, ``shell/runlo
 ``CURVE_COLUMNS``). The truth at each airspeed flown is the SITL's ``flight_w`` (the ESC's
 electrical power plus the avionics: the battery's power less the payload's) averaged over
 the truth log's rows (``truth.csv``, 1 Hz) in GUIDED at that airspeed target, from
-``settle_s`` after the target last changed (and the airspeed within 1 m/s of it), while the
-run log's stage is the one that flew the manoeuvre: the same steady flight the curve learnt
-from, measured without the sensors.
+``settle_s`` after the target last changed, the airspeed within 1 m/s of it and the climb
+rate (from the truth's altitude) within 0.5 m/s, while the run log's stage is the one that
+flew the manoeuvre: steady flight at that airspeed, as the curve learns it, measured without
+the sensors.
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ import numpy as np
 from emplan_mav.core.energy.airspeed_power import CurveEstimate
 from emplan_mav.lab.runreport import floats, read_csv
 
-#: truth rows within this of the target count as steady
+#: truth rows within this of the target, and climbing or sinking at most this, count as
+#: steady (the learner's own rules: ``CurveParams``)
 STEADY_AIRSPEED_MPS = 1.0
+STEADY_CLIMB_MPS = 0.5
 #: the issue's target: the learnt mean within 5 % of the truth
 TARGET_ERROR_FRAC = 0.05
 
@@ -80,7 +83,10 @@ def truth_by_airspeed(truth: dict[str, list[str]], run: dict[str, list[str]], *,
         if changed[i]:
             last = t[i]
         since[i] = t[i] - last
-    sel = guided & (since >= settle_s) & (np.abs(v - target) <= STEADY_AIRSPEED_MPS)
+    alt = floats(truth, "alt_m")
+    climb = np.gradient(alt, t) if alt.size == t.size and t.size > 1 else np.zeros_like(t)
+    sel = (guided & (since >= settle_s) & (np.abs(v - target) <= STEADY_AIRSPEED_MPS)
+           & (np.abs(climb) <= STEADY_CLIMB_MPS))
     if stage is not None:
         rt = floats(run, "t_s")
         in_stage = np.array([s == stage for s in run.get("stage", [])]) & (

@@ -22,7 +22,10 @@ segment is trimmed to a whole number of the flown pattern's laps when it holds a
 (the lap-periodic part of the flight power, the wind's effect along the path, then averages
 out), and its variance is that of the mean of its ``block_s`` block means (the turbulence and
 throttle activity within the segment: the block means' spread over their number), floored
-at ``floor_std_w``². Wind enters only
+at ``floor_std_w``², plus the variance of the segment's mean of the flight power's slow
+component (the energy estimator's covariance-matched ``slow_std_w`` and ``slow_tau_s``: in
+the SITL's turbulence the power at one airspeed moves by ±15 % between 30 s windows, the
+vertical gusts TECS climbs through, and one visit's mean carries that). Wind enters only
 through the airspeed (the features use airspeed, not ground speed) and through the lap
 averaging.
 """
@@ -174,9 +177,14 @@ class PowerCurveLearner:
         s = self._segment
         return 0.0 if s is None or not s.t_s else s.t_s[-1] - s.t_s[0]
 
-    def close(self, t_s: float, period_s: float | None) -> bool:
+    def close(self, t_s: float, period_s: float | None, *, slow_std_w: float = 0.0,
+              slow_tau_s: float = 60.0) -> bool:
         """End the segment in progress; fit it if it is long enough (True when it was).
-        ``period_s``: the flown pattern's lap, to trim the segment to whole laps."""
+        ``period_s``: the flown pattern's lap, to trim the segment to whole laps;
+        ``slow_std_w``, ``slow_tau_s``: the flight power's slow component (the energy
+        estimator's, covariance-matched: vertical turbulence held by TECS at minutes'
+        scale), whose mean over the segment adds to the segment's variance (the
+        manoeuvre passes the one matched before its first speed change)."""
         seg, self._segment = self._segment, None
         if seg is None or len(seg.t_s) < 2:
             return False
@@ -200,6 +208,12 @@ class PowerCurveLearner:
         bp = np.array([pw[blocks == i].mean() for i in ids])
         var = float(bp.var(ddof=1)) / bp.size if bp.size >= 3 else math.inf
         r = max(var if math.isfinite(var) else float(pw.var()), p.floor_std_w ** 2)
+        span = float(t[-1] - t[0])
+        if slow_std_w > 0 and slow_tau_s > 0 and span > 0:
+            # Var of the mean over the span of a Gauss–Markov process (fourier_model's
+            # slow_energy_var_gain / span²)
+            gain = 2.0 * slow_tau_s * (span + slow_tau_s * math.expm1(-span / slow_tau_s))
+            r += slow_std_w ** 2 * gain / span ** 2
         self._predict_to(float(t[-1]))
         ph = self.cov @ h
         s = float(h @ ph) + r
