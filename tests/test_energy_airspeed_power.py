@@ -155,3 +155,14 @@ def test_the_slow_component_widens_a_segment() -> None:
     span, tau = 120.0, 60.0
     gain = 2 * tau * (span + tau * math.expm1(-span / tau)) / span ** 2
     assert one(10.0) == pytest.approx(math.sqrt(0.25 + 100.0 * gain))
+
+
+def test_the_prior_is_recentred_on_the_measured_cruise_power_before_any_segment() -> None:
+    learner = PowerCurveLearner(CurveParams.for_cruise(V_REF, 60.0))  # the mission's guess
+    learner.reset_prior(95.0)  # the energy estimator's flight power at cruise
+    mean, std = learner.estimate(0.0).predict(V_REF)
+    assert mean == pytest.approx(95.0)
+    assert std == pytest.approx(math.sqrt(3) * 47.5)
+    _fly(learner, [16.0])
+    with pytest.raises(ValueError, match="before any segment"):
+        learner.reset_prior(80.0)

@@ -101,12 +101,23 @@ class AirspeedIdent:
             self._close(t_s, model)
         self._stage, self._legs, self._pending = None, (), False
 
-    def start_if_ready(self, t_s: float, ready: bool, model: FourierParams) -> None:
+    @property
+    def pending(self) -> bool:
+        """A manoeuvre waits for the energy estimator to be ready."""
+        return self._pending
+
+    def start_if_ready(self, t_s: float, ready: bool, model: FourierParams,
+                       cruise_power_w: float) -> None:
         """Start the pending manoeuvre once the energy estimator is ready (``model``: its
-        model then, whose slow component is kept for the manoeuvre's segments)."""
+        model then, whose slow component is kept for the manoeuvre's segments;
+        ``cruise_power_w``: its flight power then, at cruise, which re-centres the curve's
+        prior while no segment has been fitted)."""
         stage = self._stage
         if not self._pending or not ready or stage is None or stage.identify_airspeed is None:
             return
+        assert self.learner is not None
+        if self.learner.segments == 0:
+            self.learner.reset_prior(cruise_power_w)
         self._close(t_s, model)  # the cruise before it
         self._slow = (model.slow_std_w, model.slow_tau_s)
         self._pending = False

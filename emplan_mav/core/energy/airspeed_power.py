@@ -33,7 +33,7 @@ averaging.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -149,6 +149,18 @@ class PowerCurveLearner:
         self.segments = 0
         self.points: list[tuple[float, float, float]] = []
         self.rejected_samples = 0
+
+    def reset_prior(self, power_ref_w: float) -> None:
+        """The prior again, for P(V_ref) = ``power_ref_w`` (``CurveParams.for_cruise``'s
+        split and spread), before any segment (the measured cruise power replaces the
+        mission's guess)."""
+        if self.segments:
+            raise ValueError("the prior can only be reset before any segment is fitted")
+        p = CurveParams.for_cruise(self.params.v_ref_mps, power_ref_w)
+        self.params = replace(self.params, prior_mean_w=p.prior_mean_w,
+                              prior_std_w=p.prior_std_w)
+        self.theta = np.asarray(p.prior_mean_w, dtype=np.float64)
+        self.cov = np.diag(np.asarray(p.prior_std_w, dtype=np.float64) ** 2)
 
     def sample(self, t_s: float, airspeed_mps: float | None, flight_power_w: float | None,
                target_mps: float, *, climb_mps: float = 0.0) -> bool:
