@@ -166,3 +166,26 @@ def test_the_prior_is_recentred_on_the_measured_cruise_power_before_any_segment(
     _fly(learner, [16.0])
     with pytest.raises(ValueError, match="before any segment"):
         learner.reset_prior(80.0)
+
+
+def test_segments_that_disagree_with_the_curve_widen_it() -> None:
+    """Four segments, three coefficients: a 16 m/s visit 15 W off the others' curve scales
+    the covariance by χ²/(n − 3); consistent segments leave it alone."""
+    def learn(offset_w: float) -> PowerCurveLearner:
+        learner = PowerCurveLearner(CurveParams.for_cruise(V_REF, 90.0))
+        for i, v in enumerate((16.0, 14.0, 16.0, 19.0)):
+            for k in range(121):
+                t = 200.0 * i + 0.5 * k
+                p = float(true_power_w(v)) + (offset_w if i == 0 else 0.0)
+                learner.sample(t, v, p + (1.0 if k % 2 else -1.0), v)
+            learner.close(200.0 * i + 60.0, None)
+        return learner
+
+    good, bad = learn(0.0), learn(15.0)
+    assert good.consistency() < 1.0
+    assert bad.consistency() > 4.0
+    _, s_good = good.estimate(800.0).predict(16.0)
+    _, s_bad = bad.estimate(800.0).predict(16.0)
+    raw = math.sqrt(float(features(16.0, V_REF) @ bad.cov @ features(16.0, V_REF)))
+    assert s_bad == pytest.approx(raw * math.sqrt(bad.consistency()), rel=1e-3)
+    assert s_bad > 2 * s_good

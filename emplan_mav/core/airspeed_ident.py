@@ -17,6 +17,7 @@ did: nothing here runs.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -24,6 +25,8 @@ from emplan_mav.core.energy.airspeed_power import CurveEstimate, CurveParams, Po
 from emplan_mav.core.energy.fourier_model import FourierParams
 from emplan_mav.core.mission.derived import flight_power_guess_w
 from emplan_mav.core.mission.model import AirspeedIdentSpec, Mission, StageSpec
+
+_log = logging.getLogger(__name__)
 
 #: after the manoeuvre, the cruise's segments are this long (whole laps of it are used)
 CRUISE_SEGMENT_S = 180.0
@@ -78,7 +81,11 @@ class AirspeedIdent:
     def _close(self, t_s: float, model: FourierParams) -> None:
         assert self.learner is not None
         std, tau = (model.slow_std_w, model.slow_tau_s) if self._slow is None else self._slow
-        self.learner.close(t_s, model.period_s, slow_std_w=std, slow_tau_s=tau)
+        if self.learner.close(t_s, model.period_s, slow_std_w=std, slow_tau_s=tau):
+            v, p, sd = self.learner.points[-1]
+            _log.info("airspeed curve segment", extra={
+                "t_s": t_s, "airspeed_mps": round(v, 2), "power_w": round(p, 2),
+                "std_w": round(sd, 2), "segments": self.learner.segments})
 
     def on_stage(self, t_s: float, stage: StageSpec, model: FourierParams) -> None:
         """A stage starts: the manoeuvre is pending if it declares one (until it starts,
@@ -106,18 +113,18 @@ class AirspeedIdent:
         """A manoeuvre waits for the energy estimator to be ready."""
         return self._pending
 
-    def start_if_ready(self, t_s: float, ready: bool, model: FourierParams,
-                       cruise_power_w: float) -> None:
+    def start_if_ready(self, t_s: float, ready: bool, model: FourierParams) -> None:
         """Start the pending manoeuvre once the energy estimator is ready (``model``: its
-        model then, whose slow component is kept for the manoeuvre's segments;
-        ``cruise_power_w``: its flight power then, at cruise, which re-centres the curve's
-        prior while no segment has been fitted)."""
+        model then, whose slow component is kept for the manoeuvre's segments). While no
+        segment has been fitted, the mean power of the stage's cruise so far re-centres the
+        curve's prior (the mission's guess is a guess)."""
         stage = self._stage
         if not self._pending or not ready or stage is None or stage.identify_airspeed is None:
             return
         assert self.learner is not None
-        if self.learner.segments == 0:
-            self.learner.reset_prior(cruise_power_w)
+        cruise_w = self.learner.segment_mean_w()
+        if self.learner.segments == 0 and cruise_w is not None and cruise_w > 0:
+            self.learner.reset_prior(cruise_w)
         self._close(t_s, model)  # the cruise before it
         self._slow = (model.slow_std_w, model.slow_tau_s)
         self._pending = False

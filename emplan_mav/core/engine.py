@@ -233,8 +233,7 @@ class MissionEngine:
         if self.airspeed_ident.enabled and self.active and not self.complete:
             ident, p = self.airspeed_ident, rec.power_w
             if ident.pending and self.estimator_ready(rec.t_s):
-                ident.start_if_ready(rec.t_s, True, self.estimator.model,
-                                     self.estimator.estimate(rec.t_s).flight_power_w)
+                ident.start_if_ready(rec.t_s, True, self.estimator.model)
             ident.on_sample(rec.t_s, self._airspeed_mps,
                             None if p is None else p - self.compute_power_w(),
                             self._climb_mps, self.estimator.model)

@@ -25,7 +25,9 @@ throttle activity within the segment: the block means' spread over their number)
 at ``floor_std_w``², plus the variance of the segment's mean of the flight power's slow
 component (the energy estimator's covariance-matched ``slow_std_w`` and ``slow_tau_s``: in
 the SITL's turbulence the power at one airspeed moves by ±15 % between 30 s windows, the
-vertical gusts TECS climbs through, and one visit's mean carries that). Wind enters only
+vertical gusts TECS climbs through, and one visit's mean carries that). With more segments
+than coefficients, the handed-out covariance is scaled by χ²/(n − 3) of the segments
+against the curve when that exceeds 1 (:meth:`PowerCurveLearner.consistency`). Wind enters only
 through the airspeed (the features use airspeed, not ground speed) and through the lap
 averaging.
 """
@@ -185,6 +187,11 @@ class PowerCurveLearner:
         seg.p_w.append(flight_power_w)
         return True
 
+    def segment_mean_w(self) -> float | None:
+        """The mean power of the segment in progress (None: none, or no sample)."""
+        s = self._segment
+        return None if s is None or not s.p_w else float(np.mean(s.p_w))
+
     def segment_age_s(self) -> float:
         s = self._segment
         return 0.0 if s is None or not s.t_s else s.t_s[-1] - s.t_s[0]
@@ -244,9 +251,24 @@ class PowerCurveLearner:
                                                 * (t_s - self._t_s))
         self._t_s = t_s if self._t_s is None else max(self._t_s, t_s)
 
+    def consistency(self) -> float:
+        """χ²/(n − 3) of the fitted segments against the curve (their own σ), with n the
+        segments; 1 with fewer than four (no degree of freedom to judge by)."""
+        n = len(self.points)
+        if n <= _N:
+            return 1.0
+        v = np.array([pt[0] for pt in self.points])
+        z = np.array([pt[1] for pt in self.points])
+        sd = np.array([pt[2] for pt in self.points])
+        r = (z - features(v, self.params.v_ref_mps) @ self.theta) / sd
+        return float(r @ r) / (n - _N)
+
     def estimate(self, t_s: float) -> CurveEstimate:
-        """The curve now (the random walk since the last segment included)."""
-        cov = self.cov
+        """The curve now (the random walk since the last segment included). When the
+        segments disagree with the curve by more than their σ say (:meth:`consistency`
+        above 1: in turbulence, one visit's mean moves with the slow gusts more than its
+        own spread shows), the covariance is scaled by that ratio (the Birge ratio²)."""
+        cov = self.cov * max(1.0, self.consistency())
         if self._t_s is not None and t_s > self._t_s:
             cov = cov + np.eye(_N) * self.params.walk_w_per_sqrt_s ** 2 * (t_s - self._t_s)
         return CurveEstimate(t_s, self.params.v_ref_mps, self.theta.copy(), cov.copy(),
