@@ -44,6 +44,7 @@ from emplan_mav.core.energy.battery import (
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator
 from emplan_mav.core.energy.pack_logbook import PackPrior
+from emplan_mav.core.engine_checkpoint import read_engine_checkpoint
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
     EngineStatus,
@@ -106,9 +107,9 @@ from emplan_mav.core.records import (
     WindRecord,
 )
 from emplan_mav.core.steering import (
+    PatternPeriod,
     guidance_command,
     guided_point,
-    pattern_period_s,
     slewed_tunables,
 )
 from emplan_mav.core.usable import GapDraw, UsableBounds, battery_status, usable_bounds
@@ -170,7 +171,7 @@ class MissionEngine:
         self._airspeed_mps: float | None = None
         self._climb_mps = 0.0
         self._wind_ne_mps = np.zeros(2)
-        self._period_of: tuple[PathSpec, Tee, tuple[object, ...], float | None] | None = None
+        self._period = PatternPeriod()
         self._last_t_s = 0.0
         self._plan_failures = 0
         #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
@@ -416,19 +417,11 @@ class MissionEngine:
 
     def _update_period(self, t_s: float) -> None:
         """Period of the flown pattern: one lap at the commanded airspeed (the cruise, or
-        the identification manoeuvre's) in the current wind (computed again only when the
-        pattern, its parameters, the airspeed or the wind changed: it is a pure function of
-        them, and guidance asks for it 25 times a second)."""
+        the identification manoeuvre's) in the current wind."""
         path = self._path()
-        params, tee = self._tee_params(path), self.tees[path.name]
-        v = self.airspeed_ident.airspeed_mps(t_s) or self.mission.vehicle.airspeed_mps
-        wind = self._wind_ne_mps
-        key = (params.tobytes(), v, wind.tobytes())
-        last = self._period_of
-        if last is None or last[0] is not path or last[1] is not tee or last[2] != key:
-            last = self._period_of = (path, tee, key, pattern_period_s(path, tee, params, v,
-                                                                       wind))
-        period = last[3]
+        period = self._period(path, self.tees[path.name], self._tee_params(path),
+                              self.airspeed_ident.airspeed_mps(t_s)
+                              or self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
@@ -436,6 +429,13 @@ class MissionEngine:
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
         return t_s >= self.planning_wake_t_s()
+
+    def estimator_ready(self, t_s: float) -> bool:
+        """Whether the energy estimate can be planned on at ``t_s`` (as
+        :meth:`planning_wake_t_s` counts it)."""
+        em = self.mission.energy_model
+        return (not em.learn or self.estimator.learned
+                or t_s - self._activated_t_s >= em.learn_window_s)
 
     def planning_wake_t_s(self) -> float:
         """The vehicle time from which planning is due, as far as the engine's state says
@@ -655,18 +655,10 @@ class MissionEngine:
             airspeed_curve=self.airspeed_curve(t_s))
 
     def airspeed_curve(self, t_s: float) -> dict[str, Any] | None:
-        """The learnt power–airspeed curve now (``airspeed_power.CurveEstimate``) as plain
-        values, None without an identification manoeuvre in the mission."""
+        """The learnt power–airspeed curve now (``CurveEstimate.summary``), None without an
+        identification manoeuvre in the mission."""
         est = self.airspeed_ident.estimate(max(t_s, self._last_t_s))
-        if est is None:
-            return None
-        c, cov = est.coefficients()
-        return {"v_ref_mps": est.v_ref_mps, "theta_w": [float(x) for x in est.theta_w],
-                "cov_w2": [[float(x) for x in r] for r in est.cov_w2],
-                "c3_w_per_mps3": float(c[0]), "c_1_w_mps": float(c[1]), "c0_w": float(c[2]),
-                "coefficients_std": [math.sqrt(max(float(cov[i, i]), 0.0)) for i in range(3)],
-                "segments": est.segments,
-                "segment_points": [list(pt) for pt in est.segment_points]}
+        return None if est is None else est.summary()
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -681,36 +673,18 @@ class MissionEngine:
             "plan": None if self._adopted is None else self._adopted.to_checkpoint()}
 
     def restore(self, data: dict[str, Any]) -> None:
-        """Resume from :meth:`checkpoint` output (raises ``ValueError`` if it does not fit)."""
-        if data.get("mission") != self.mission.name:
-            raise ValueError(f"checkpoint is for mission {data.get('mission')!r}, "
-                             f"not {self.mission.name!r}")
-        est = EnergyEstimator.from_checkpoint(self.estimator.params, data["estimator"])
-        # a checkpoint written before the battery filter was kept: it starts afresh
-        battery = (BatteryEstimator.from_checkpoint(self.battery.params, data["battery"])
-                   if data.get("battery") is not None
-                   else BatteryEstimator(self.battery.params))
-        stage_index = int(data["stage_index"])
-        if not 0 <= stage_index < len(self.mission.stages):
-            raise ValueError("checkpoint stage index out of range")
-        qos = {k: float(v) for k, v in data["qos"].items()}
-        if set(qos) != set(self._qos):
-            raise ValueError("checkpoint QoS names do not match the mission")
-        self.estimator = est
-        self.battery = battery
-        self._battery_state = battery.state()
+        """Resume from :meth:`checkpoint` output (raises ``ValueError`` if it does not fit,
+        having changed nothing)."""
+        cp = read_engine_checkpoint(data, self.mission, self.estimator.params,
+                                    self.battery.params, set(self._qos))
+        self.estimator, self.battery = cp.estimator, cp.battery
+        self._battery_state = cp.battery.state()
         self._gap = None
-        self.active = bool(data["active"])
-        self.complete = bool(data["complete"])
-        self.stage_index = stage_index
-        self.stage_start_t_s = float(data["stage_start_t_s"])
-        self.stages_cut = int(data.get("stages_cut", 0))
-        self._qos = qos
-        for src, dst in (("tee_now", self._tee_now), ("tee_target", self._tee_target)):
-            for k, v in data[src].items():
-                if k in dst:
-                    dst[k] = float(v)
-        p = data.get("plan")
-        if p is not None:
-            self._adopted = AdoptedPlan.from_checkpoint(p)
+        self.active, self.complete = cp.active, cp.complete
+        self.stage_index, self.stage_start_t_s = cp.stage_index, cp.stage_start_t_s
+        self.stages_cut, self._qos = cp.stages_cut, cp.qos
+        for src, dst in ((cp.tee_now, self._tee_now), (cp.tee_target, self._tee_target)):
+            dst.update({k: v for k, v in src.items() if k in dst})
+        if cp.plan is not None:
+            self._adopted = cp.plan
         self._next_plan_t_s = -math.inf

@@ -85,3 +85,21 @@ def pattern_period_s(path: PathSpec, tee: Tee, params: np.ndarray, airspeed_mps:
     if not math.isfinite(period) or period <= 0:
         return None
     return period
+
+
+class PatternPeriod:
+    """:func:`pattern_period_s`, computed again only when its inputs changed (it is a pure
+    function of them, and guidance asks for it 25 times a second)."""
+
+    def __init__(self) -> None:
+        self._last: tuple[PathSpec, Tee, tuple[bytes, float, bytes], float | None] | None = None
+
+    def __call__(self, path: PathSpec, tee: Tee, params: np.ndarray, airspeed_mps: float,
+                 wind_ne_mps: np.ndarray) -> float | None:
+        key = (params.tobytes(), airspeed_mps, wind_ne_mps.tobytes())
+        last = self._last
+        if last is None or last[0] is not path or last[1] is not tee or last[2] != key:
+            last = self._last = (path, tee, key, pattern_period_s(path, tee, params,
+                                                                  airspeed_mps, wind_ne_mps))
+        return last[3]
+

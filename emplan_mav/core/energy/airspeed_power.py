@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -98,6 +99,16 @@ class CurveEstimate:
         h = features(np.asarray(airspeeds_mps, dtype=np.float64), self.v_ref_mps)
         var = np.einsum("ij,jk,ik->i", h, self.cov_w2, h)
         return h @ self.theta_w, np.sqrt(np.maximum(var, 0.0))
+
+    def summary(self) -> dict[str, Any]:
+        """The estimate as plain values (the status's ``airspeed_curve``, the run log's)."""
+        c, cov = self.coefficients()
+        return {"v_ref_mps": self.v_ref_mps, "theta_w": [float(x) for x in self.theta_w],
+                "cov_w2": [[float(x) for x in r] for r in self.cov_w2],
+                "c3_w_per_mps3": float(c[0]), "c_1_w_mps": float(c[1]), "c0_w": float(c[2]),
+                "coefficients_std": [math.sqrt(max(float(cov[i, i]), 0.0)) for i in range(3)],
+                "segments": self.segments,
+                "segment_points": [list(pt) for pt in self.segment_points]}
 
     def coefficients(self) -> tuple[np.ndarray, np.ndarray]:
         """θ in physical units, (c₃ in W/(m/s)³, c₋₁ in W·m/s, c₀ in W), and its covariance:
