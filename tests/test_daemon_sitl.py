@@ -426,10 +426,17 @@ def test_end_action_land_sequence_asks_the_autopilot_and_reports_its_answer(
             s["mode"] == "AUTO" or any("landing sequence refused" in w["text"]
                                        for w in s["warnings"])), 120,
             "the mission complete and the autopilot's answer reported")
-        sent = [m for m in f.messages() if m.name == "COMMAND_LONG"
-                and m.get("command") == 189 and m.component_id == 191]
+        # the tlog is flushed once a wall-clock second: wait for the frames to be in it
+        deadline = time.monotonic() + 5.0
+        while True:
+            msgs = f.messages()
+            sent = [m for m in msgs if m.name == "COMMAND_LONG"
+                    and m.get("command") == 189 and m.component_id == 191]
+            acks = [m for m in msgs if m.name == "COMMAND_ACK" and m.get("command") == 189]
+            if (sent and acks) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
         assert sent
-        acks = [m for m in f.messages() if m.name == "COMMAND_ACK" and m.get("command") == 189]
         assert acks
         if has_land_start:
             assert acks[-1].get("result") == 0
