@@ -90,8 +90,8 @@ def test_an_unknown_key_with_no_near_match_lists_the_valid_keys(tmp_path: Path) 
     path, line = _edited(tmp_path, "  mass_kg: 2.5\n", "  mass_kg: 2.5\n  max_g: 3.0\n")
     assert _error(path) == (
         f"{path}:{line + 1}:3: vehicle.max_g: unknown key 'max_g' (expected one of: "
-        "airspeed, airspeed_max_mps, airspeed_min_mps, airspeed_mps, altitude_max_m, altitude_min_m, "
-        "bank_limit_deg, guidance, home, mass_kg)")
+        "airspeed, airspeed_max_mps, airspeed_min_mps, airspeed_mps, altitude_max_m, "
+        "altitude_min_m, bank_limit_deg, guidance, home, mass_kg)")
 
 
 CONFIG = """\
