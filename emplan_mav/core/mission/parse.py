@@ -23,8 +23,6 @@ import yaml
 from emplan_mav.core.mission.model import (
     CAPACITY_STD_FRACTION_RANGE,
     SMART_CAPACITY_STD_FRACTION_RANGE,
-    AirspeedIdentSpec,
-    AirspeedTunableSpec,
     BatterySpec,
     Bound,
     EndKind,
@@ -51,6 +49,7 @@ from emplan_mav.core.mission.model import (
     TunableSpec,
     VehicleSpec,
 )
+from emplan_mav.core.mission.parse_airspeed import airspeed_tunable, identify_airspeed
 from emplan_mav.core.mission.plausibility import (
     check_endurance,
     check_reachable,
@@ -145,79 +144,13 @@ def _vehicle(n: Node) -> VehicleSpec:
             f"expected airspeed_min_mps <= airspeed_mps <= airspeed_max_mps ({lo:g}..{hi:g})")
     a = n.get("airspeed")
     if a is not None:
-        tun = _airspeed_tunable(a, v)
+        tun = airspeed_tunable(a, v)
         if not tun.min_mps <= v.airspeed_mps <= tun.max_mps:
             a.fail(f"expected the cruise airspeed_mps ({v.airspeed_mps:g}) within the "
                    f"vehicle's airspeed tunable [{tun.min_mps:g}, {tun.max_mps:g}]")
         v = replace(v, airspeed=tun)
     n.done()
     return v
-
-
-#: the accepted range of an airspeed tunable's rate limit (m/s per s)
-AIRSPEED_RATE_RANGE = (0.05, 10.0)
-
-
-def _airspeed_tunable(n: Node, v: VehicleSpec) -> AirspeedTunableSpec:
-    """``airspeed: {min, max, max_rate_mps_per_s, value_weight?}`` within the vehicle's
-    declared ``airspeed_min_mps``..``airspeed_max_mps`` (both needed)."""
-    if v.airspeed_min_mps is None or v.airspeed_max_mps is None:
-        n.fail("an airspeed tunable needs vehicle.airspeed_min_mps and "
-               "vehicle.airspeed_max_mps to bound it")
-    lo_node, hi_node = n.req("min"), n.req("max")
-    lo, hi = lo_node.float_(min=1.0, max=100.0), hi_node.float_(min=1.0, max=100.0)
-    if lo >= hi:
-        hi_node.fail(f"expected max > min ({lo:g})")
-    if lo < v.airspeed_min_mps:
-        lo_node.fail(f"expected at least vehicle.airspeed_min_mps ({v.airspeed_min_mps:g})")
-    if hi > v.airspeed_max_mps:
-        hi_node.fail(f"expected at most vehicle.airspeed_max_mps ({v.airspeed_max_mps:g})")
-    rlo, rhi = AIRSPEED_RATE_RANGE
-    rate = n.req("max_rate_mps_per_s").float_(min=rlo, max=rhi)
-    w = n.get("value_weight")
-    weight = None if w is None or w.is_null() else w.float_(min=-100.0, max=100.0)
-    n.done()
-    return AirspeedTunableSpec(min_mps=lo, max_mps=hi, max_rate_mps_per_s=rate,
-                               value_weight=weight)
-
-
-def _identify_airspeed(n: Node, v: VehicleSpec, tun: AirspeedTunableSpec | None,
-                       end: StageEnd) -> AirspeedIdentSpec:
-    """``identify_airspeed: {speeds_mps: [...], dwell_s, settle_s?}``: 2 to 6 distinct
-    speeds inside the stage's airspeed tunable (else the vehicle's airspeed bounds), a
-    dwell long enough to settle, and a duration-ended stage long enough to fly it."""
-    speeds_node = n.req("speeds_mps")
-    speeds = speeds_node.floats()
-    if not 2 <= len(speeds) <= 6:
-        speeds_node.fail(f"expected 2 to 6 airspeeds, got {len(speeds)}")
-    if len(set(speeds)) != len(speeds):
-        speeds_node.fail("expected distinct airspeeds")
-    if min(speeds) == max(speeds) or max(speeds) - min(speeds) < 1.0:
-        speeds_node.fail("expected airspeeds at least 1 m/s apart in all (the curve needs "
-                         "a spread to tell its terms apart)")
-    if tun is not None:
-        lo, hi, what = tun.min_mps, tun.max_mps, "the stage's airspeed tunable"
-    elif v.airspeed_min_mps is not None and v.airspeed_max_mps is not None:
-        lo, hi, what = v.airspeed_min_mps, v.airspeed_max_mps, "the vehicle's airspeed bounds"
-    else:
-        speeds_node.fail("an identification manoeuvre needs airspeed bounds: "
-                         "vehicle.airspeed_min_mps and airspeed_max_mps, or an airspeed "
-                         "tunable")
-    for i, sp in enumerate(speeds):
-        if not lo <= sp <= hi:
-            speeds_node.seq()[i].fail(f"expected an airspeed within {what} "
-                                      f"[{lo:g}, {hi:g}], got {sp:g}")
-    dwell = n.req("dwell_s").float_(min=20.0, max=1800.0)
-    settle_node = n.get("settle_s")
-    settle = 15.0 if settle_node is None else settle_node.float_(min=0.0)
-    if settle >= 0.5 * dwell:
-        (settle_node or n).fail(f"expected settle_s below half the dwell ({0.5 * dwell:g} s)")
-    spec = AirspeedIdentSpec(speeds_mps=tuple(speeds), dwell_s=dwell, settle_s=settle)
-    if end.kind is EndKind.DURATION and spec.duration_s > end.duration_s:
-        n.fail(f"the manoeuvre ({spec.duration_s:g} s) is longer than the stage "
-               f"({end.duration_s:g} s)")
-    n.done()
-    return spec
 
 
 def _battery(n: Node, mass_kg: float | None = None) -> BatterySpec:
@@ -597,9 +530,9 @@ def _stage(n: Node, paths: dict[str, PathSpec], variables: dict[str, Bound],
                         f"got [{lo:g}, {hi:g}]")
             bounds[key] = Bound(lo, hi)
     a = n.get("airspeed")
-    airspeed = None if a is None else _airspeed_tunable(a, vehicle)
+    airspeed = None if a is None else airspeed_tunable(a, vehicle)
     ident_node = n.get("identify_airspeed")
-    ident = None if ident_node is None else _identify_airspeed(
+    ident = None if ident_node is None else identify_airspeed(
         ident_node, vehicle, airspeed if airspeed is not None else vehicle.airspeed, end)
     n.done()
     return StageSpec(name=name, path=path, end=end, bounds=bounds, airspeed=airspeed,
