@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
-from test_lifecycle import _hb, _start
+from test_lifecycle import _hb, _Link, _start
 
 from emplan_mav.core.events import StageChanged
 from emplan_mav.core.records import BatteryRecord, NavRecord
@@ -58,14 +58,6 @@ def test_each_plan_is_made_at_the_first_sample_it_is_due(tmp_path: Path) -> None
     cfg = DaemonConfig(connection="udpin:127.0.0.1:0", mission=mission, state_dir=tmp_path,
                        control_socket=tmp_path / "c.sock")
     d = Daemon(cfg, load_mission(mission), read_mission_text(mission))
-
-    class _Link:
-        def accept_sender(self) -> None:
-            pass
-
-        def send(self, frame: bytes) -> None:
-            pass
-
     d.link = _Link()  # type: ignore[assignment]
     lags: list[tuple[float, float]] = []  # (plan time, plan time - first sample due)
     due_since: list[float] = []  # the first sample at which planning was due, until planned

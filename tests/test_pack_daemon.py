@@ -11,11 +11,12 @@ import json
 from pathlib import Path
 
 import pytest
+from test_lifecycle import _fly, _hb, _Link
 
 from emplan_mav.core.energy.pack_logbook import FlightSummary, record_flight
-from emplan_mav.core.lifecycle import MAV_STATE_ACTIVE, MAV_STATE_STANDBY
+from emplan_mav.core.lifecycle import MAV_STATE_STANDBY
 from emplan_mav.core.mission import MissionError
-from emplan_mav.core.records import BatteryRecord, HeartbeatRecord, NavRecord
+from emplan_mav.core.records import BatteryRecord
 from emplan_mav.shell import logbook_file
 from emplan_mav.shell.config import DaemonConfig, parse_config
 from emplan_mav.shell.daemon import CHECKPOINT_NAME, Daemon, read_checkpoint
@@ -24,17 +25,6 @@ from emplan_mav.shell.missionfile import load_mission, read_mission_text
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "agriculture.yaml"  # 4 cells, 5000 mAh, ±5 %
 T0 = 1_800_000_000.0
-
-
-class _Link:
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def accept_sender(self) -> None:
-        pass
-
-    def send(self, frame: bytes) -> None:
-        self.sent.append(frame)
 
 
 def _daemon(state: Path, pack_id: str | None = "B07") -> Daemon:
@@ -46,26 +36,6 @@ def _daemon(state: Path, pack_id: str | None = "B07") -> Daemon:
     d.restore_checkpoint()
     d.mode, d.link_up = 15, True
     return d
-
-
-def _hb(t_s: float, armed: bool, status: int = MAV_STATE_ACTIVE) -> HeartbeatRecord:
-    return HeartbeatRecord(t_s, 1, 1, 1, 3, 1 | (128 if armed else 0), 15, status)
-
-
-def _fly(d: Daemon, t0: float, seconds: float, amps: float = 12.0) -> None:
-    o = d.mission.origin
-    for k in range(int(seconds * 10)):
-        t = t0 + k / 10.0
-        if k % 10 == 0:
-            d._dispatch(_hb(t, True), 0.0)
-        d._dispatch(NavRecord(t, o.lat_deg + 0.001, o.lon_deg, o.alt_amsl_m + 80, 80.0, 16.0,
-                              0.0, 0.0), 0.0)
-        i = amps + 0.5 * (k % 7)
-        d._dispatch(BatteryRecord(t, 15.6 - 0.01 * (k % 5), i,
-                                  energy_consumed_j=15.6 * amps * (t - t0)), 0.0)
-        d.clock.advance(t)
-        d.nav_clock.advance(t)
-        d.guidance_step(t)
 
 
 def _logbook(state: Path, g: float = 0.92, rest_v: float = 16.70) -> None:
