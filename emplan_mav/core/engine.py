@@ -431,27 +431,28 @@ class MissionEngine:
         return t_s >= self.planning_wake_t_s()
 
     def estimator_ready(self, t_s: float) -> bool:
-        """Whether the energy estimate can be planned on at ``t_s`` (as
-        :meth:`planning_wake_t_s` counts it)."""
+        """Whether the energy estimate can be planned on at ``t_s``."""
+        return t_s >= self._estimator_ready_t_s()
+
+    def _estimator_ready_t_s(self) -> float:
+        """From when the energy estimate can be planned on: at once when it is given in the
+        mission or learned, else when the first ``learn_window_s`` of flight are over
+        (until then the QoS stays at its defaults: a plan on the first few samples would be
+        noise)."""
         em = self.mission.energy_model
-        return (not em.learn or self.estimator.learned
-                or t_s - self._activated_t_s >= em.learn_window_s)
+        if not em.learn or self.estimator.learned:
+            return -math.inf
+        return self._activated_t_s + em.learn_window_s
 
     def planning_wake_t_s(self) -> float:
         """The vehicle time from which planning is due, as far as the engine's state says
-        now (``inf``: not while nothing flies, or the policy never plans). The state can
+        now (``inf``: not while nothing flies, or the policy never plans): one planning
+        period after the last plan, once the estimate can be planned on. The state can
         move it earlier: a start, a new stage, a swap, the estimator having learned, a
-        vehicle reboot; a caller that waits for it looks again after each of those.
-
-        The estimate is planned on once it is given in the mission, or learned from the
-        first ``learn_window_s`` of flight (until then the QoS stays at its defaults: a plan
-        on the first few samples would be noise)."""
+        vehicle reboot; a caller that waits for it looks again after each of those."""
         if self.rule.planning is Planning.NONE or not self.active or self.complete:
             return math.inf
-        em = self.mission.energy_model
-        if not em.learn or self.estimator.learned:
-            return self._next_plan_t_s
-        return max(self._next_plan_t_s, self._activated_t_s + em.learn_window_s)
+        return max(self._next_plan_t_s, self._estimator_ready_t_s())
 
     def _apply_fixed(self, stage: StageSpec) -> None:
         """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""

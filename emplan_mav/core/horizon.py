@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.guidance.paths import Tee, ground_speed_along
 from emplan_mav.core.mission.model import (
     LINE_PASS_WIDTH_M,
     EndKind,
@@ -58,6 +58,7 @@ def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_
         path = mission.paths[st.path]
         tee = tees[path.name]
         params = tee_params(tee, path.name, tee_now)
+        following = mission.stages[i + 1] if i + 1 < len(mission.stages) else None
         if st.end.kind is EndKind.DURATION:
             dur = st.end.duration_s
         elif st.end.kind is EndKind.LAPS:
@@ -75,7 +76,8 @@ def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_
         out.append((st, max(dur, 0.0)))
         if st.end.point is not None:
             starts = (((st.end.point.north_m, st.end.point.east_m),), (1.0,))
-        else:
+        elif following is not None and following.end.kind is EndKind.REACH:
+            # only a reach that follows needs to know where this stage may end
             starts = _start_points(tee, params, v, wind_ne_mps, pos_ne_m,
                                    current=i == stage_index, cut_within_s=cut_within_s)
     return out
@@ -140,14 +142,13 @@ def reach_time_s(stage: StageSpec, path: PathSpec, start_ne_m: tuple[float, floa
 
 
 def _ground_speed(course: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray) -> float:
-    """Ground speed along the unit vector ``course`` while crabbing into the wind, at least
-    0.3 × airspeed (and that when the cross wind exceeds the airspeed)."""
-    w = np.asarray(wind_ne_mps, dtype=np.float64)
-    w_along = float(w @ course)
-    w_cross = float(w[0] * course[1] - w[1] * course[0])
-    v2 = airspeed_mps * airspeed_mps - w_cross * w_cross
-    g = w_along + math.sqrt(v2) if v2 > 0.0 else 0.0
-    return max(g, 0.3 * airspeed_mps)
+    """Ground speed along the unit vector ``course`` while crabbing into the wind
+    (:func:`~emplan_mav.core.guidance.paths.ground_speed_along`), at least 0.3 × airspeed
+    (and that when the cross wind exceeds the airspeed)."""
+    with np.errstate(invalid="ignore"):  # a cross wind above the airspeed: no solution
+        g = float(ground_speed_along(course[:1], course[1:], airspeed_mps,
+                                     np.asarray(wind_ne_mps, dtype=np.float64))[0])
+    return max(g, 0.3 * airspeed_mps) if math.isfinite(g) else 0.3 * airspeed_mps
 
 
 def stage_aligned_steps(stages: list[tuple[StageSpec, float]], step_s: float, total_s: float,

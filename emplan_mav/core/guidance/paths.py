@@ -66,7 +66,7 @@ def _sign_of(direction: str) -> int:
     raise ValueError(f"direction must be 'cw' or 'ccw', got {direction!r}")
 
 
-def _ground_speed_along(tn: np.ndarray, te: np.ndarray, airspeed_mps: float,
+def ground_speed_along(tn: np.ndarray, te: np.ndarray, airspeed_mps: float,
                         wind_ne_mps: np.ndarray) -> np.ndarray:
     """Ground speed along unit tangents (tn, te) at constant airspeed in constant wind.
 
@@ -85,7 +85,7 @@ def _leg_times_s(pts: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray
     d = np.roll(pts, -1, axis=0) - pts
     length = np.hypot(d[:, 0], d[:, 1])
     safe = np.where(length > 0.0, length, 1.0)
-    vg = _ground_speed_along(d[:, 0] / safe, d[:, 1] / safe, airspeed_mps, wind_ne_mps)
+    vg = ground_speed_along(d[:, 0] / safe, d[:, 1] / safe, airspeed_mps, wind_ne_mps)
     times_s: np.ndarray = length / vg
     return times_s
 
@@ -266,7 +266,7 @@ class Ellipse(Tee):
         if not _check_flyable(airspeed_mps, wind_ne_mps):
             return math.inf
         tn, te, ds = self._samples(params)
-        vg = _ground_speed_along(tn, te, airspeed_mps, wind_ne_mps)
+        vg = ground_speed_along(tn, te, airspeed_mps, wind_ne_mps)
         return float(np.sum(ds / vg) * (2.0 * math.pi / _LAP_SAMPLES))
 
     def lap_points(self, params: np.ndarray, airspeed_mps: float, wind_ne_mps: np.ndarray,
@@ -405,7 +405,7 @@ class Circle(Tee):
         radius = self._r(params)
         th = np.linspace(0.0, 2.0 * math.pi, _LAP_SAMPLES, endpoint=False)
         sgn = -float(self._s)
-        vg = _ground_speed_along(-sgn * np.sin(th), sgn * np.cos(th), airspeed_mps,
+        vg = ground_speed_along(-sgn * np.sin(th), sgn * np.cos(th), airspeed_mps,
                                  wind_ne_mps)
         return float(np.sum(radius / vg) * (2.0 * math.pi / _LAP_SAMPLES))
 
@@ -473,7 +473,7 @@ class Line(Tee):
         unbounded line or when ``|wind| ≥ airspeed``."""
         if self.segment_length_m is None or not _check_flyable(airspeed_mps, wind_ne_mps):
             return math.inf
-        vg = _ground_speed_along(np.array([self._ne]), np.array([-self._nn]),
+        vg = ground_speed_along(np.array([self._ne]), np.array([-self._nn]),
                                  airspeed_mps, wind_ne_mps)
         return float(self.segment_length_m / vg[0])
 
