@@ -202,9 +202,15 @@ def test_the_sitl_answers_a_timesync_request_as_ardupilot_does(companion: Compan
     bridge = Bridge(load_scenario("calm"), transport)
     try:
         bridge.run_for(0.5)  # the companion learns the vehicle's address
-        companion.conn.mav.timesync_send(0, 123456789)
-        deadline = time.monotonic() + 2.0
+        # Asked again every 0.2 s, as a requester would: under load the companion's
+        # thread may not have heard the vehicle yet, and pymavlink's ``udpin`` then
+        # drops what it is asked to send (it has no address to send it to).
+        deadline = time.monotonic() + 10.0
+        next_ask = 0.0
         while companion.vehicle_answer is None and time.monotonic() < deadline:
+            if time.monotonic() >= next_ask:
+                companion.conn.mav.timesync_send(0, 123456789)
+                next_ask = time.monotonic() + 0.2
             bridge.run_for(0.02)
             time.sleep(0.01)
         m = companion.vehicle_answer
