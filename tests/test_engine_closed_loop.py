@@ -441,10 +441,10 @@ def test_endurance_flies_the_floor_from_the_start(policy: Policy) -> None:
     engine = MissionEngine(m, policy=policy)
     assert engine.qos_now() == {"detector.fps": 2.0}
     # energy_w_per_unit < 0 for both semi-axes: the largest ellipse costs least
-    assert engine._tee_target == {"survey.a_m": 240.0, "survey.b_m": 170.0}
+    assert engine.steering.tee_target == {"survey.a_m": 240.0, "survey.b_m": 170.0}
     static = MissionEngine(m, policy="static")
     assert static.qos_now() == {"detector.fps": 10.0}
-    assert static._tee_target == {"survey.a_m": 220.0, "survey.b_m": 160.0}
+    assert static.steering.tee_target == {"survey.a_m": 220.0, "survey.b_m": 160.0}
     # a finish_mission mission is not affected: mpc starts at the QoS defaults
     agri = MissionEngine(_mission(600.0, 5000.0), policy="mpc")
     assert agri.qos_now() == {"detector.fps": 10.0}
@@ -552,9 +552,9 @@ def test_the_patterns_period_follows_the_wind_and_the_ellipse() -> None:
     seen = []
     for k, (speed, a_m) in enumerate([(0.0, None), (8.0, None), (8.0, 260.0), (0.0, None)]):
         if a_m is not None:  # the planner moved the ellipse's semi-axis
-            e._tee_now["survey.a_m"] = a_m
+            e.steering.tee_now["survey.a_m"] = a_m
         e.on_wind(WindRecord(1.0 + k, math.pi / 2, speed, 0.0))
-        want = fresh(np.array([e._wind_ne_mps[0], e._wind_ne_mps[1]]))
+        want = fresh(np.array([e.view.wind_ne_mps[0], e.view.wind_ne_mps[1]]))
         assert e.estimator.params.period_s == pytest.approx(want, rel=0.03)
         seen.append(e.estimator.params.period_s)
     assert seen[1] > seen[0] * 1.03  # each change was seen

@@ -92,6 +92,25 @@ def test_the_daemon_imports_no_private_name_of_the_core(path: Path) -> None:
     assert not bad, f"{path} imports {bad}; use the core's public names"
 
 
+#: issue #27's sizes: no core module over this many lines, and the engine's class under
+#: ``ENGINE_CLASS_LINES`` (it keeps intake, stages, swap, status and checkpoint)
+CORE_MODULE_LINES = 700
+ENGINE_CLASS_LINES = 500
+
+
+def test_core_modules_and_the_engine_stay_within_their_sizes() -> None:
+    core = sorted((REPO / "emplan_mav" / "core").rglob("*.py"))
+    long = {str(p.relative_to(REPO)): n for p in core
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > CORE_MODULE_LINES}
+    assert not long, f"core modules over {CORE_MODULE_LINES} lines: {long}"
+    path = REPO / "emplan_mav" / "core" / "engine.py"
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    engine = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "MissionEngine")
+    assert engine.end_lineno is not None
+    lines = engine.end_lineno - engine.lineno + 1
+    assert lines < ENGINE_CLASS_LINES, f"MissionEngine is {lines} lines"
+
+
 def test_no_print_in_library_code() -> None:
     offenders = []
     for path in sorted((REPO / "emplan_mav").rglob("*.py")) + sorted((REPO / "sim").rglob("*.py")):

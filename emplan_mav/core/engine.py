@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -44,7 +43,7 @@ from emplan_mav.core.energy.battery import (
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator
 from emplan_mav.core.energy.pack_logbook import PackPrior
-from emplan_mav.core.engine_checkpoint import read_engine_checkpoint
+from emplan_mav.core.engine_checkpoint import EngineCheckpoint, read_engine_checkpoint
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
     EngineStatus,
@@ -54,14 +53,13 @@ from emplan_mav.core.events import (
     MissionComplete,
     MissionStarted,
     MissionSwapped,
-    PlanFallback,
     PlanInfeasible,
     StageChanged,
     StageCut,
 )
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.paths import Tee
-from emplan_mav.core.horizon import remaining_stage_times_s, stage_done, tee_params
+from emplan_mav.core.horizon import remaining_stage_times_s, stage_done
 from emplan_mav.core.mission.derived import power_table, qos_corner, qos_vector
 from emplan_mav.core.mission.flyable import Flyable, flyable_tunables, limited
 from emplan_mav.core.mission.model import (
@@ -70,7 +68,7 @@ from emplan_mav.core.mission.model import (
     StageSpec,
 )
 from emplan_mav.core.pack_report import PackReports
-from emplan_mav.core.planner.fly_fraction import recourse_shortfall_j
+from emplan_mav.core.plan_keeper import PlanKeeper
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -78,14 +76,11 @@ from emplan_mav.core.planner.problem import (
     PlanStatus,
 )
 from emplan_mav.core.planning import (
-    AdoptedPlan,
     PlanInputs,
     PlanRequest,
-    ReserveGuard,
-    altitude_m,
     build_request,
-    climb_energy_j,
     ends_in_window,
+    energy_to_end_j,
     guard_window_s,
     planned_cut_s,
 )
@@ -106,26 +101,10 @@ from emplan_mav.core.records import (
     SmartBatteryRecord,
     WindRecord,
 )
-from emplan_mav.core.steering import (
-    PatternPeriod,
-    guidance_command,
-    guided_point,
-    slewed_tunables,
-)
+from emplan_mav.core.steering import PatternPeriod, Steering
 from emplan_mav.core.usable import GapDraw, UsableBounds, battery_status, usable_bounds
+from emplan_mav.core.vehicle_view import VehicleView
 
-
-@dataclass(slots=True)
-class _Nav:
-    t_s: float
-    pos_ne_m: np.ndarray
-    vel_ne_mps: np.ndarray
-    alt_rel_m: float
-
-
-
-#: more than this many consecutive late/failed solves: fall back to the minimum-energy plan
-MAX_PLAN_FAILURES = 3
 #: the vehicle clock going back by more than this is a restart (reboot), not jitter
 CLOCK_RESTART_S = 10.0
 #: relative change of the flown pattern's period that rebuilds the Fourier model
@@ -142,14 +121,16 @@ class MissionEngine:
         #: what the policy does, from the one table (core/policies.py)
         self.rule: PolicyRule = policy_rule(policy)
         self.policy: Policy = policy
-        #: the plan in force (None: none)
-        self._adopted: AdoptedPlan | None = None
+        #: the plan in force, the next plan's time, the failures in a row, the guard's count
+        self.plans = PlanKeeper()
         #: the solver's structures and convex covers, this engine's own: its solves run one
         #: at a time (a worker thread's, or the loop's greedy step), never two engines' at once
         self.plan_cache = PlanCache()
         #: the autopilot's bank limit where the parameter handshake found it stricter
         #: (None: the mission's own)
         self._autopilot_bank_deg: float | None = None
+        #: the tunables flown now and their targets, by dotted name, and the guidance
+        self.steering = Steering({})
         self._set_mission(mission)
         self.estimator = EnergyEstimator(estimator_params(mission))
         self.battery = BatteryEstimator(battery_params(mission.battery, pack_prior))
@@ -159,27 +140,19 @@ class MissionEngine:
         self.frozen_gate = FrozenReadingGate()
         self.stages_cut = 0
         self._cut_requested = False
-        self._guard = ReserveGuard()
         self._activated_t_s = 0.0
         self.active = False
         self.complete = False
         self.stage_index = 0
         self.stage_start_t_s = 0.0
-        self._nav: _Nav | None = None
-        self._pitch_rad = 0.0
-        self._yaw_rad: float | None = None
-        self._airspeed_mps: float | None = None
-        self._climb_mps = 0.0
-        self._wind_ne_mps = np.zeros(2)
+        #: the vehicle as the latest telemetry shows it
+        self.view = VehicleView()
         self._period = PatternPeriod()
         self._last_t_s = 0.0
-        self._plan_failures = 0
         #: the vehicle clock's total shift by restarts (see :meth:`_rebase`)
         self._epoch_s = 0.0
-        self._next_plan_t_s = -math.inf
         self._pending: Mission | None = None
         self._pending_now = False
-        self._guidance_t_s: float | None = None
         self._pack_reports = PackReports()
 
     # -- mission and its derived pieces ---------------------------------------------------
@@ -195,9 +168,7 @@ class MissionEngine:
         self._compute_power: tuple[ComputePowerTable, bytes, float] | None = None
         self.qos_names: tuple[str, ...] = mission.payload.qos_names()
         self._qos: dict[str, float] = default_qos(mission)
-        # current (slewed) and target values of every tunable, by dotted name
-        self._tee_now: dict[str, float] = nominal_tunables(mission)
-        self._tee_target = dict(self._tee_now)
+        self.steering.reset(nominal_tunables(mission))
         self._apply_fixed(mission.stages[0])
         #: the airspeed identification manoeuvre and its curve (inert without one)
         self.airspeed_ident = AirspeedIdent(mission)
@@ -221,7 +192,7 @@ class MissionEngine:
     @property
     def _plan(self) -> Plan | None:
         """The plan in force (None: none)."""
-        return None if self._adopted is None else self._adopted.plan
+        return self.plans.plan
 
     @property
     def stage(self) -> StageSpec:
@@ -231,10 +202,7 @@ class MissionEngine:
         return self.mission.paths[self.stage.path]
 
     def _tee_params(self, path: PathSpec) -> np.ndarray:
-        return tee_params(self.tees[path.name], path.name, self._tee_now)
-
-    def _altitude_m(self, path: PathSpec) -> float:
-        return altitude_m(path, self._tee_now)
+        return self.steering.params(self.tees[path.name], path)
 
     def compute_power_w(self) -> float:
         """g(QoS) of the QoS in use now, from the mission's table."""
@@ -260,11 +228,11 @@ class MissionEngine:
         self.estimator.update(rec.t_s, rec.power_w, self.compute_power_w())
         if self.airspeed_ident.enabled and self.active and not self.complete:
             ident, p = self.airspeed_ident, rec.power_w
-            if ident.pending and self.estimator_ready(rec.t_s):
+            if ident.pending and rec.t_s >= self._estimator_ready_t_s():
                 ident.start_if_ready(rec.t_s, True, self.estimator.model)
-            ident.on_sample(rec.t_s, self._airspeed_mps,
+            ident.on_sample(rec.t_s, self.view.airspeed_mps,
                             None if p is None else p - self.compute_power_w(),
-                            self._climb_mps, self.estimator.model)
+                            self.view.climb_mps, self.estimator.model)
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
@@ -283,26 +251,20 @@ class MissionEngine:
 
     def on_nav(self, rec: NavRecord) -> list[Event]:
         self._tick(rec.t_s)
-        ned = self.frame.to_ned(rec.lat_deg, rec.lon_deg, rec.alt_amsl_m)
-        self._nav = _Nav(rec.t_s, np.array([ned[0], ned[1]]),
-                         np.array([rec.vn_mps, rec.ve_mps]), rec.relative_alt_m)
+        self.view.see_nav(rec, self.frame)
         return self._advance_stage(rec.t_s)
 
     def on_attitude(self, rec: AttitudeRecord) -> None:
         self._tick(rec.t_s)
-        self._pitch_rad = rec.pitch_rad
-        self._yaw_rad = rec.yaw_rad
+        self.view.see_attitude(rec)
 
     def on_air(self, rec: AirDataRecord) -> None:
         self._tick(rec.t_s)
-        if math.isfinite(rec.airspeed_mps) and rec.airspeed_mps > 0:
-            self._airspeed_mps = rec.airspeed_mps
-        if math.isfinite(rec.climb_mps):
-            self._climb_mps = rec.climb_mps
+        self.view.see_air(rec)
 
     def on_wind(self, rec: WindRecord) -> None:
         self._tick(rec.t_s)
-        self._wind_ne_mps = np.array([rec.wind_n_mps, rec.wind_e_mps])
+        self.view.see_wind(rec)
         self._update_period(rec.t_s)
 
     def _tick(self, t_s: float) -> None:
@@ -314,13 +276,10 @@ class MissionEngine:
         """The vehicle clock restarted (autopilot reboot): shift every time the engine keeps
         by ``delta_s`` (the estimator re-bases itself: it treats the restart as a gap)."""
         self.stage_start_t_s += delta_s
-        self._next_plan_t_s += delta_s
+        self.plans.shift(delta_s)
         self._activated_t_s += delta_s
-        if self._adopted is not None:
-            self._adopted = self._adopted.shifted(delta_s)
         self._epoch_s += delta_s
-        if self._guidance_t_s is not None:
-            self._guidance_t_s += delta_s
+        self.steering.shift(delta_s)
         self._last_t_s += delta_s
 
     # -- mission control ------------------------------------------------------------------
@@ -331,7 +290,7 @@ class MissionEngine:
         self.active = True
         self.stage_start_t_s = t_s
         self._activated_t_s = t_s
-        self._next_plan_t_s = t_s
+        self.plans.due_at(t_s)
         self._update_period(t_s)
         self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.model)
         return [MissionStarted(t_s, self.mission.name)]
@@ -375,8 +334,8 @@ class MissionEngine:
         self.stage_index = 0
         self.stage_start_t_s = t_s
         self.complete = False
-        self._adopted = None
-        self._next_plan_t_s = t_s
+        self.plans.drop()
+        self.plans.due_at(t_s)
         self._update_period(t_s)
         return [MissionSwapped(t_s, previous, self.mission.name)]
 
@@ -386,7 +345,7 @@ class MissionEngine:
             events += self._swap(t_s)
         if not self.active or self.complete:
             return events
-        a = self._adopted
+        a = self.plans.adopted
         if (not self._cut_requested and self.rule.follows_plan and a is not None
                 and a.cut_due(t_s, self.stage.name)
                 and self.stage_index < len(self.mission.stages) - 1):
@@ -394,7 +353,7 @@ class MissionEngine:
         if self._cut_requested or stage_done(
                 self.stage, self._path(), elapsed_s=t_s - self.stage_start_t_s,
                 lap_period_s=self.estimator.params.period_s,
-                pos_ne_m=None if self._nav is None else self._nav.pos_ne_m):
+                pos_ne_m=self.view.pos_ne_m):
             self._cut_requested = False
             previous = self.stage.name
             if self._pending is not None:
@@ -410,7 +369,7 @@ class MissionEngine:
             else:
                 events.append(StageChanged(t_s, previous, self.stage.name))
                 self._apply_fixed(self.stage)
-                self._next_plan_t_s = t_s  # re-plan at once for the new stage
+                self.plans.due_at(t_s)  # re-plan at once for the new stage
                 self.airspeed_ident.on_stage(t_s, self.stage, self.estimator.model)
                 self._update_period(t_s)
         return events
@@ -421,7 +380,7 @@ class MissionEngine:
         path = self._path()
         period = self._period(path, self.tees[path.name], self._tee_params(path),
                               self.airspeed_ident.airspeed_mps(t_s)
-                              or self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
+                              or self.mission.vehicle.airspeed_mps, self.view.wind_ne_mps)
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
@@ -429,10 +388,6 @@ class MissionEngine:
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
         return t_s >= self.planning_wake_t_s()
-
-    def estimator_ready(self, t_s: float) -> bool:
-        """Whether the energy estimate can be planned on at ``t_s``."""
-        return t_s >= self._estimator_ready_t_s()
 
     def _estimator_ready_t_s(self) -> float:
         """From when the energy estimate can be planned on: at once when it is given in the
@@ -452,24 +407,24 @@ class MissionEngine:
         vehicle reboot; a caller that waits for it looks again after each of those."""
         if self.rule.planning is Planning.NONE or not self.active or self.complete:
             return math.inf
-        return max(self._next_plan_t_s, self._estimator_ready_t_s())
+        return max(self.plans.next_plan_t_s, self._estimator_ready_t_s())
 
     def _apply_fixed(self, stage: StageSpec) -> None:
         """The policy's settings at the start of ``stage`` (:func:`stage_start_settings`)."""
         qos, tee = stage_start_settings(self.rule, self.plan_mission, stage,
                                         planned=self._plan is not None)
         self._qos.update(qos)
-        self._tee_target.update(tee)
+        self.steering.tee_target.update(tee)
 
     def greedy_step(self, t_s: float) -> list[Event]:
         """The greedy baseline's planning step (:func:`emplan_mav.core.policies.greedy_step`)."""
-        self._next_plan_t_s = t_s + self.mission.planner.period_s
+        self.plans.due_at(t_s + self.mission.planner.period_s)
         inputs = self.plan_inputs(t_s)
         step = greedy_step(self.plan_mission, self.stage, inputs,
                            request=build_request(self.plan_mission, self.table, inputs),
-                           tee_target=self._tee_target, compute_power_w=self.compute_power_w(),
-                           cache=self.plan_cache)
-        self._tee_target.update(step.tee_target)
+                           tee_target=self.steering.tee_target,
+                           compute_power_w=self.compute_power_w(), cache=self.plan_cache)
+        self.steering.tee_target.update(step.tee_target)
         self._qos.update(step.qos)
         p = step.plan
         return [PlanInfeasible(t_s, p.shortfall_j)] if p.status is PlanStatus.INFEASIBLE_MIN_PLAN \
@@ -479,12 +434,11 @@ class MissionEngine:
                                  ) -> list[tuple[StageSpec, float]]:
         """(stage, remaining duration) for the current and every later stage (the current
         one cut within ``cut_within_s``: :func:`horizon.remaining_stage_times_s`)."""
-        n = self._nav
-        pos = (0.0, 0.0) if n is None else (float(n.pos_ne_m[0]), float(n.pos_ne_m[1]))
         return remaining_stage_times_s(
             self.mission, self.tees, stage_index=self.stage_index,
-            elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
-            wind_ne_mps=self._wind_ne_mps, cut_within_s=cut_within_s)
+            elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=self.view.position_ne_m(),
+            tee_now=self.steering.tee_now,
+            wind_ne_mps=self.view.wind_ne_mps, cut_within_s=cut_within_s)
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
@@ -492,9 +446,9 @@ class MissionEngine:
         return PlanInputs(
             t_s=t_s, stages=tuple(self._remaining_stage_times_s(t_s)),
             flown_path=self.stage.path,
-            alt_rel_m=None if self._nav is None else self._nav.alt_rel_m,
+            alt_rel_m=self.view.alt_rel_m,
             qos_now=tuple(self._qos[nm] for nm in self.qos_names),
-            tee_now=dict(self._tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
+            tee_now=dict(self.steering.tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
             usable_floor=floor, estimate=self.estimator.estimate(t_s),
             previous_plan=self._plan, stages_if_cut=tuple(self._remaining_stage_times_s(
                 t_s, cut_within_s=guard_window_s(self.mission))))
@@ -524,15 +478,10 @@ class MissionEngine:
     def plan_failed(self, t_s: float) -> list[Event]:
         """No plan this period (a late or failed solve, or no problem): the previous plan
         shifted, or after ``MAX_PLAN_FAILURES`` in a row the minimum-energy QoS."""
-        self._next_plan_t_s = t_s + self.mission.planner.period_s
-        self._plan_failures += 1
-        if self._plan is not None and self._plan_failures < MAX_PLAN_FAILURES:
-            reason = "late or failed solve: previous plan shifted"
-        else:
-            self._adopted = None
-            reason = "repeated planner failure: minimum-energy QoS"
+        event, minimum = self.plans.failed(t_s, period_s=self.mission.planner.period_s)
+        if minimum:
             self._qos.update(qos_corner(self.mission, self.stage, "min"))
-        return [PlanFallback(t_s, self._plan_failures, reason)]
+        return [event]
 
     def apply_plan(self, t_s: float, request: PlanRequest, plan_: Plan | None
                    ) -> list[Event]:
@@ -543,16 +492,8 @@ class MissionEngine:
         events = [] if ends_in_window(request, cut_s) else self._reserve_guard(t_s, request)
         if plan_ is None:
             return events + self.plan_failed(t_s)
-        self._next_plan_t_s = t_s + self.mission.planner.period_s
-        self._plan_failures = 0
-        # the request's times, shifted by any clock restart since it was built
-        self._adopted = AdoptedPlan(plan_, request.t_s + (self._epoch_s - request.epoch_s),
-                                    request.edges_s, request.tee_names, cut_s,
-                                    None if cut_s is None else request.stage_of[0].name)
-        if plan_.status is PlanStatus.INFEASIBLE_MIN_PLAN:
-            events.append(PlanInfeasible(t_s, plan_.shortfall_j))
-        elif plan_.status in (PlanStatus.PREVIOUS_SHIFTED, PlanStatus.FAILED_MIN_PLAN):
-            events.append(PlanFallback(t_s, 0, plan_.message or plan_.status.value))
+        events += self.plans.adopt(t_s, request, plan_, cut_s=cut_s, epoch_s=self._epoch_s,
+                                   period_s=self.mission.planner.period_s)
         self._follow_plan(t_s)
         return events
 
@@ -565,8 +506,8 @@ class MissionEngine:
                 or self.stage_index >= len(self.mission.stages) - 1
                 or request.stage_of[0] is not self.stage):
             return []
-        short_j = recourse_shortfall_j(request.problem)
-        return self._cut(t_s, short_j) if self._guard.confirmed(short_j) else []
+        short_j = self.plans.guard_shortfall_j(request)
+        return [] if short_j is None else self._cut(t_s, short_j)
 
     def _cut(self, t_s: float, short_j: float, *, planned: bool = False) -> list[Event]:
         """End the current stage at the next step (by the plan, or by the reserve guard)."""
@@ -576,44 +517,31 @@ class MissionEngine:
 
     def _follow_plan(self, t_s: float) -> None:
         """Set the QoS and tunable targets from the plan's step that covers ``t_s``."""
-        if self._adopted is None or not self.rule.follows_plan:
+        a = self.plans.adopted
+        if a is None or not self.rule.follows_plan:
             return
-        qos, tee = self._adopted.targets_at(t_s, self.mission, self.stage)
+        qos, tee = a.targets_at(t_s, self.mission, self.stage)
         self._qos.update(qos)
-        self._tee_target.update(tee)
+        self.steering.tee_target.update(tee)
 
     # -- decisions out ----------------------------------------------------------------------
     def guidance(self, t_s: float) -> GuidanceCommand | None:
         """The guidance command now (:mod:`.steering`), the flown path's tunables first
         slewed towards the plan's targets; None before a position or a start."""
-        if self._nav is None or not self.active:
+        if self.view.pos_ne_m is None or not self.active:
             return None
         self._follow_plan(t_s)
-        path = self._path()
-        last = t_s if self._guidance_t_s is None else self._guidance_t_s
-        self._tee_now.update(slewed_tunables(path, self._tee_now, self._tee_target, t_s, last))
-        self._guidance_t_s = t_s
-        cmd = guidance_command(
-            self.mission, self.stage, self.tees[path.name], self._tee_params(path), t_s=t_s,
-            pos_ne_m=self._nav.pos_ne_m, vel_ne_mps=self._nav.vel_ne_mps,
-            pitch_rad=self._pitch_rad, yaw_rad=self._yaw_rad, airspeed_mps=self._airspeed_mps,
-            wind_ne_mps=self._wind_ne_mps, altitude_m=self._altitude_m(path))
-        v = self.airspeed_ident.airspeed_mps(t_s)
-        tun = self.mission.airspeed_tunable(self.stage)
-        if v is not None or tun is not None:
-            # the identification manoeuvre's speed (else the cruise), changed at the airspeed
-            # tunable's rate limit (GUIDED_CHANGE_SPEED's param3; no tunable: a step)
-            cmd = dataclasses.replace(
-                cmd, airspeed_mps=cmd.airspeed_mps if v is None else v,
-                airspeed_accel_mps2=0.0 if tun is None else tun.max_rate_mps_per_s)
+        # at the identification manoeuvre's speed, else the cruise
+        cmd = self.steering.command(t_s, self.mission, self.stage, self.tees[self.stage.path],
+                                    view=self.view,
+                                    airspeed_mps=self.airspeed_ident.airspeed_mps(t_s))
         self._update_period(t_s)
         return cmd
 
     def guided_point(self) -> GuidedPoint:
-        """The loiter point of the stage flown (:func:`~emplan_mav.core.steering.guided_point`)."""
+        """The loiter point of the stage flown (:meth:`Steering.guided_point`)."""
         path = self._path()
-        return guided_point(self.frame, self.stage, path, self._tee_params(path),
-                            self._altitude_m(path))
+        return self.steering.guided_point(self.frame, self.stage, path, self.tees[path.name])
 
     def predict_energy_j(self, t_s: float, horizons_s: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -630,14 +558,10 @@ class MissionEngine:
     def status(self, t_s: float) -> EngineStatus:
         est = self.estimator.estimate(max(t_s, self._last_t_s))
         p = self._plan
-        stages = self._remaining_stage_times_s(t_s) if self.active else []
-        remaining = sum(d for _, d in stages)
-        flight_j, _ = est.predict_energy_j(max(remaining, 0.0)) if remaining > 0 else (0.0, 0.0)
-        # the climbs and descents still to come, as the planner counts them
-        climbs = climb_energy_j(self.mission, [st for st, d in stages if d > 0],
-                                alt_rel_m=None if self._nav is None else self._nav.alt_rel_m,
-                                flown_path=self.stage.path, tee_now=self._tee_now)
-        predicted = max(flight_j + float(climbs.sum()), 0.0) + self.compute_power_w() * remaining
+        predicted = energy_to_end_j(
+            self.mission, est, self._remaining_stage_times_s(t_s) if self.active else [],
+            alt_rel_m=self.view.alt_rel_m, flown_path=self.stage.path,
+            tee_now=self.steering.tee_now, compute_power_w=self.compute_power_w())
         (usable, std), floor = self._usable_bounds(t_s)
         b = self._battery_state
         return EngineStatus(
@@ -647,7 +571,7 @@ class MissionEngine:
             margin_j=usable - self.mission.battery.reserve_j - predicted,
             flight_power_w=est.flight_power_w, period_s=est.period_s,
             plan_status="none" if p is None else p.status.value,
-            qos=dict(self._qos), tee=dict(self._tee_now), stages_cut=self.stages_cut,
+            qos=dict(self._qos), tee=dict(self.steering.tee_now), stages_cut=self.stages_cut,
             **battery_status(b, self.battery.params, self.frozen_gate,  # type: ignore[arg-type]
                              self.battery_records_empty),
             flight_slow_std_w=est.model.slow_std_w,
@@ -664,14 +588,10 @@ class MissionEngine:
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
         """JSON-serialisable state (estimators, stage, plan, QoS and tunables)."""
-        return {
-            "mission": self.mission.name, "estimator": self.estimator.to_checkpoint(),
-            "battery": self.battery.to_checkpoint(), "active": self.active,
-            "complete": self.complete, "stage_index": self.stage_index,
-            "stage_start_t_s": self.stage_start_t_s, "stages_cut": self.stages_cut,
-            "qos": dict(self._qos), "tee_now": dict(self._tee_now),
-            "tee_target": dict(self._tee_target),
-            "plan": None if self._adopted is None else self._adopted.to_checkpoint()}
+        return EngineCheckpoint(
+            self.estimator, self.battery, self.active, self.complete, self.stage_index,
+            self.stage_start_t_s, self.stages_cut, self._qos, self.steering.tee_now,
+            self.steering.tee_target, self.plans.adopted).to_dict(self.mission.name)
 
     def restore(self, data: dict[str, Any]) -> None:
         """Resume from :meth:`checkpoint` output (raises ``ValueError`` if it does not fit,
@@ -684,8 +604,9 @@ class MissionEngine:
         self.active, self.complete = cp.active, cp.complete
         self.stage_index, self.stage_start_t_s = cp.stage_index, cp.stage_start_t_s
         self.stages_cut, self._qos = cp.stages_cut, cp.qos
-        for src, dst in ((cp.tee_now, self._tee_now), (cp.tee_target, self._tee_target)):
+        st = self.steering
+        for src, dst in ((cp.tee_now, st.tee_now), (cp.tee_target, st.tee_target)):
             dst.update({k: v for k, v in src.items() if k in dst})
         if cp.plan is not None:
-            self._adopted = cp.plan
-        self._next_plan_t_s = -math.inf
+            self.plans.adopted = cp.plan
+        self.plans.due_at(-math.inf)

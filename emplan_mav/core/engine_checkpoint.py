@@ -1,5 +1,6 @@
-"""The mission engine's checkpoint read back: validated into a value before the engine takes
-it (:meth:`~emplan_mav.core.engine.MissionEngine.restore`), so a checkpoint that does not fit
+"""The mission engine's checkpoint, written from a value (:meth:`EngineCheckpoint.to_dict`)
+and read back into one, validated before the engine takes it
+(:meth:`~emplan_mav.core.engine.MissionEngine.restore`), so a checkpoint that does not fit
 the mission changes nothing."""
 
 from __future__ import annotations
@@ -29,6 +30,17 @@ class EngineCheckpoint:
     tee_now: dict[str, float]
     tee_target: dict[str, float]
     plan: AdoptedPlan | None
+
+    def to_dict(self, mission: str) -> dict[str, Any]:
+        """JSON-serialisable, for ``mission``: what :func:`read_engine_checkpoint` reads."""
+        return {
+            "mission": mission, "estimator": self.estimator.to_checkpoint(),
+            "battery": self.battery.to_checkpoint(), "active": self.active,
+            "complete": self.complete, "stage_index": self.stage_index,
+            "stage_start_t_s": self.stage_start_t_s, "stages_cut": self.stages_cut,
+            "qos": dict(self.qos), "tee_now": dict(self.tee_now),
+            "tee_target": dict(self.tee_target),
+            "plan": None if self.plan is None else self.plan.to_checkpoint()}
 
 
 def read_engine_checkpoint(data: Mapping[str, Any], mission: Mission,

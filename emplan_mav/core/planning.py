@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -406,6 +406,21 @@ def climb_energy_j(mission: Mission, stage_of: list[StageSpec], *, alt_rel_m: fl
             alt = target
         previous = st
     return out
+
+
+def energy_to_end_j(mission: Mission, estimate: EnergyEstimate,
+                    stages: Sequence[tuple[StageSpec, float]], *, alt_rel_m: float | None,
+                    flown_path: str, tee_now: Mapping[str, float],
+                    compute_power_w: float) -> float:
+    """The mean energy from now to the mission's end as the planner counts it (the status's
+    figure): the flight's prediction over the ``stages``' remaining times, the climbs and
+    descents still to come (:func:`climb_energy_j`), and the payload at ``compute_power_w``
+    throughout."""
+    remaining = sum(d for _, d in stages)
+    flight_j = estimate.predict_energy_j(remaining)[0] if remaining > 0 else 0.0
+    climbs = climb_energy_j(mission, [st for st, d in stages if d > 0], alt_rel_m=alt_rel_m,
+                            flown_path=flown_path, tee_now=tee_now)
+    return max(flight_j + float(climbs.sum()), 0.0) + compute_power_w * remaining
 
 
 def planned_cut_s(request: PlanRequest, plan: Plan) -> float | None:

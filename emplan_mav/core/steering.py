@@ -1,11 +1,14 @@
 """Guidance from the engine's state: the tunables slewed towards their targets, the
 guidance command for the flown path, and the loiter point of the stage flown.
 
-Pure functions; :class:`~emplan_mav.core.engine.MissionEngine` calls them with its state.
+:class:`Steering` keeps the tunables flown now and their targets, and gives the command;
+the rest are pure functions. :class:`~emplan_mav.core.engine.MissionEngine` holds one
+:class:`Steering` and calls them with its state.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -15,8 +18,63 @@ from emplan_mav.core.events import GuidanceCommand, GuidedPoint
 from emplan_mav.core.guidance.frames import LocalFrame
 from emplan_mav.core.guidance.gvf import GuidanceGains, guidance_step, slew_params
 from emplan_mav.core.guidance.paths import Tee
+from emplan_mav.core.horizon import tee_params
 from emplan_mav.core.maths import G_MPS2
 from emplan_mav.core.mission.model import Mission, PathKind, PathSpec, StageSpec
+from emplan_mav.core.planning import altitude_m
+from emplan_mav.core.vehicle_view import VehicleView
+
+
+class Steering:
+    """The tunables of every path flown now and their targets, by dotted name, and the
+    guidance command on the flown path (:meth:`command`)."""
+
+    def __init__(self, tunables: Mapping[str, float]) -> None:
+        self.tee_now: dict[str, float] = dict(tunables)
+        self.tee_target: dict[str, float] = dict(tunables)
+        self._last_t_s: float | None = None
+
+    def reset(self, tunables: Mapping[str, float]) -> None:
+        """Another mission: its tunables at ``tunables``, no slew under way."""
+        self.tee_now, self.tee_target = dict(tunables), dict(tunables)
+
+    def shift(self, delta_s: float) -> None:
+        """The vehicle clock restarted: the last command's time moves by ``delta_s``."""
+        if self._last_t_s is not None:
+            self._last_t_s += delta_s
+
+    def params(self, tee: Tee, path: PathSpec) -> np.ndarray:
+        """``tee``'s parameters (path ``path``) at the tunables' values now."""
+        return tee_params(tee, path.name, self.tee_now)
+
+    def altitude_m(self, path: PathSpec) -> float:
+        """The altitude flown on ``path`` now."""
+        return altitude_m(path, self.tee_now)
+
+    def command(self, t_s: float, mission: Mission, stage: StageSpec, tee: Tee, *,
+                view: VehicleView, airspeed_mps: float | None) -> GuidanceCommand:
+        """The command on ``stage``'s path (``tee``) at ``t_s``, its tunables first slewed
+        towards their targets since the last command. The airspeed is ``airspeed_mps``
+        (None: the cruise), changed at the mission's airspeed tunable's rate limit
+        (GUIDED_CHANGE_SPEED's param3; without a tunable, a step)."""
+        path = mission.paths[stage.path]
+        last = t_s if self._last_t_s is None else self._last_t_s
+        self.tee_now.update(slewed_tunables(path, self.tee_now, self.tee_target, t_s, last))
+        self._last_t_s = t_s
+        cmd = guidance_command(mission, stage, tee, self.params(tee, path), t_s=t_s,
+                               view=view, altitude_m=self.altitude_m(path))
+        tun = mission.airspeed_tunable(stage)
+        if airspeed_mps is None and tun is None:
+            return cmd
+        return dataclasses.replace(
+            cmd, airspeed_mps=cmd.airspeed_mps if airspeed_mps is None else airspeed_mps,
+            airspeed_accel_mps2=0.0 if tun is None else tun.max_rate_mps_per_s)
+
+    def guided_point(self, frame: LocalFrame, stage: StageSpec, path: PathSpec, tee: Tee
+                     ) -> GuidedPoint:
+        """The loiter point of ``stage`` (flying ``path``, ``tee``) at the tunables now
+        (:func:`guided_point`)."""
+        return guided_point(frame, stage, path, self.params(tee, path), self.altitude_m(path))
 
 
 def slewed_tunables(path: PathSpec, tee_now: Mapping[str, float],
@@ -34,16 +92,16 @@ def slewed_tunables(path: PathSpec, tee_now: Mapping[str, float],
 
 
 def guidance_command(mission: Mission, stage: StageSpec, tee: Tee, params: np.ndarray, *,
-                     t_s: float, pos_ne_m: np.ndarray, vel_ne_mps: np.ndarray,
-                     pitch_rad: float, yaw_rad: float | None, airspeed_mps: float | None,
-                     wind_ne_mps: np.ndarray, altitude_m: float) -> GuidanceCommand:
+                     t_s: float, view: VehicleView, altitude_m: float) -> GuidanceCommand:
     """The guiding vector field's command on ``tee`` (tuned ``params``) for the vehicle's
-    state, with the stage's altitude and the cruise airspeed."""
+    state (``view``, with a position), with the stage's altitude and the cruise airspeed."""
     v = mission.vehicle
-    sp = guidance_step(t_s, pos_ne_m, vel_ne_mps, pitch_rad, tee,
+    assert view.pos_ne_m is not None
+    pos_ne_m, wind_ne_mps = view.pos_ne_m, view.wind_ne_mps
+    sp = guidance_step(t_s, pos_ne_m, view.vel_ne_mps, view.pitch_rad, tee,
                        params, GuidanceGains(v.guidance.k_e, v.guidance.k_d),
-                       airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
-                       yaw_rad=yaw_rad,
+                       view.airspeed_mps or v.airspeed_mps, v.bank_limit_rad,
+                       yaw_rad=view.yaw_rad,
                        wind_ne_mps=wind_ne_mps if np.any(wind_ne_mps) else None)
     return GuidanceCommand(
         t_s=t_s, roll_rad=sp.roll_rad, course_rad=sp.course_rad,

@@ -76,7 +76,7 @@ from emplan_mav.core.autopilot_params import (
     review,
 )
 from emplan_mav.core.energy.battery import BatteryEstimator
-from emplan_mav.core.engine import MAX_PLAN_FAILURES, MissionEngine
+from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
     Event,
@@ -101,6 +101,7 @@ from emplan_mav.core.lifecycle import (
 from emplan_mav.core.mission import Mission, MissionError
 from emplan_mav.core.mission.derived import great_circle_m
 from emplan_mav.core.mission.model import GeoPoint
+from emplan_mav.core.plan_keeper import MAX_PLAN_FAILURES
 from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
 from emplan_mav.core.policies import Planning
 from emplan_mav.core.records import (
