@@ -15,8 +15,8 @@ from emplan_mav.core.energy.battery import (
     BatteryEstimator,
     BatteryParams,
     BatteryState,
-    FrozenReadingGate,
 )
+from emplan_mav.core.energy.reading_gate import FrozenReadingGate
 from emplan_mav.core.records import BatteryRecord
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

@@ -35,14 +35,11 @@ from emplan_mav.core.assembly import (
     estimator_params,
     nominal_tunables,
 )
-from emplan_mav.core.energy.battery import (
-    BatteryEstimator,
-    BatteryState,
-    FrozenReadingGate,
-)
+from emplan_mav.core.energy.battery import BatteryEstimator, BatteryState
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimator import EnergyEstimator
 from emplan_mav.core.energy.pack_logbook import PackPrior
+from emplan_mav.core.energy.reading_gate import FrozenReadingGate
 from emplan_mav.core.engine_checkpoint import EngineCheckpoint, read_engine_checkpoint
 from emplan_mav.core.events import (
     BatteryMonitorStuck,

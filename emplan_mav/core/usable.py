@@ -9,8 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emplan_mav.core.energy.battery import BatteryParams, BatteryState, FrozenReadingGate
+from emplan_mav.core.energy.battery import BatteryParams, BatteryState
 from emplan_mav.core.energy.estimator import EnergyEstimator
+from emplan_mav.core.energy.reading_gate import FrozenReadingGate
 
 #: (mean, std) of the usable energy, and the same at the pack's capacity floor (or None)
 UsableBounds = tuple[tuple[float, float], tuple[float, float] | None]

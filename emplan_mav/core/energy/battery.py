@@ -33,8 +33,8 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   adopted, the voltage admitted with the state's variance widened by the innovation².
   ``current_gated`` and ``voltage_gated`` count what was held out.
 
-:class:`FrozenReadingGate` (used in front of the estimators by the engine) turns a stuck
-monitor, the same voltage and current repeated bit for bit under load, into a dropout.
+:class:`~emplan_mav.core.energy.reading_gate.FrozenReadingGate` (used in front of the
+estimators by the engine) turns a stuck monitor into a dropout.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ import numpy as np
 from emplan_mav.core.records import BatteryRecord
 
 __all__ = ["LIPO_OCV_SOC", "LIPO_OCV_V_PER_CELL", "BatteryEstimator", "BatteryParams",
-           "BatteryState", "FrozenReadingGate"]
+           "BatteryState"]
 
 #: a typical LiPo open-circuit voltage per cell vs state of charge (3.3–4.2 V)
 LIPO_OCV_SOC: tuple[float, ...] = (0.0, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70,
@@ -645,54 +645,3 @@ class BatteryEstimator:
         dk = usable / sensor
         var = var_s * scale**2 + var_k * dk**2 - 2.0 * cov_sk * scale * dk
         return usable, math.sqrt(max(var, 0.0))
-
-
-class FrozenReadingGate:
-    """A stuck battery monitor becomes a dropout.
-
-    A real sensor under load is noisy: the same voltage *and* current, bit for bit, sample
-    after sample, means the monitor froze. Records that repeat the last distinct reading
-    (under load, ``|I| >= min_current_a``) are held back; if a different reading comes
-    within ``hold_s`` they were genuine and are released in order, with it; if the repeats
-    last ``hold_s`` they are discarded, and so is every further repeat, until the reading
-    changes. The estimators then see a gap from the first repeat on, as in a dropout, and
-    widen their uncertainty (a frozen value would have made them more confident). Records
-    with an unknown voltage or current pass through.
-    """
-
-    def __init__(self, hold_s: float = 2.0, min_current_a: float = 0.5) -> None:
-        if not hold_s > 0 or min_current_a < 0:
-            raise ValueError("hold_s must be > 0 and min_current_a >= 0")
-        self.hold_s = hold_s
-        self.min_current_a = min_current_a
-        self._last: tuple[float, float] | None = None
-        self._held: list[BatteryRecord] = []
-        self._frozen = False
-        self.stuck_events = 0
-        self.dropped = 0
-
-    @property
-    def frozen(self) -> bool:
-        return self._frozen
-
-    def admit(self, rec: BatteryRecord) -> list[BatteryRecord]:
-        """The records to process now, in order (possibly none)."""
-        v, i = rec.voltage_v, rec.current_a
-        if v is None or i is None:
-            return [rec]
-        key = (v, i)
-        if key == self._last and abs(i) >= self.min_current_a:
-            if self._frozen:
-                self.dropped += 1
-                return []
-            self._held.append(rec)
-            if rec.t_s - self._held[0].t_s >= self.hold_s:
-                self._frozen = True
-                self.stuck_events += 1
-                self.dropped += len(self._held)
-                self._held = []
-            return []
-        self._last = key
-        self._frozen = False
-        out, self._held = [*self._held, rec], []
-        return out
