@@ -49,7 +49,9 @@ def test_energy_counting_and_voltage_sag() -> None:
     # draw 50 kJ (a quarter) at 10 A; voltage consistent with OCV(0.75) − I·R
     ocv = PACK.ocv_v(0.75)
     s = b.update(rec(600.0, ocv - 10 * 0.05, 10.0, 50_000.0))
-    assert s.consumed_j == pytest.approx(50_000.0)
+    # the counter is floored (hJ): after a gap, what was drawn past it is somewhere in the
+    # step, and its middle is counted (BatteryEstimator._ticked)
+    assert s.consumed_j == pytest.approx(50_000.0 + 50.0)
     assert s.soc == pytest.approx(0.75, abs=0.01)
     # more current → higher cut-off SoC → less usable energy (sag and I²R loss)
     low = BatteryEstimator(PACK)
@@ -118,10 +120,9 @@ def test_usable_energy_is_at_the_mean_load() -> None:
     assert mean_a == pytest.approx(8.0, abs=0.5)
     swing, swing_present = np.ptp(usable), np.ptp(at_present)
     assert swing_present > 2000.0  # the effect is real at this pack size …
-    # … the mean load takes out the upward half (the higher of the mean and the present
-    # current is used, so never more than the present load would leave)
-    assert swing < 0.65 * swing_present
-    assert np.all(np.array(usable) <= np.array(at_present) + 1.0)
+    # … and the mean load takes it out: 0.076 of it here (the earlier rule, the higher of
+    # the mean and the present current, left the upward half: 0.63)
+    assert swing < 0.1 * swing_present, (swing, swing_present)
 
 
 def test_voltage_spike_is_gated_and_a_persistent_shift_is_admitted() -> None:
@@ -186,15 +187,39 @@ def test_integrates_power_when_no_energy_counter() -> None:
     assert s2.soc_std > std_before
 
 
+def test_a_floored_counter_is_filled_in_between_its_steps() -> None:
+    """ArduPilot floors BATTERY_STATUS's counters (hJ, whole mAh: the float's conversion
+    to the int32 field, docs/ardupilot.md row "BATTERY_STATUS units and sentinels"). The
+    count follows the energy drawn between the steps, by ∫V·I; the counter alone lags it
+    by up to a step in a sawtooth (50 J on average)."""
+    for field, step_j in (("energy", 100.0), ("mah", 3.6 * 15.0)):
+        b = BatteryEstimator(PACK)
+        drawn_j, err = 0.0, []
+        for k in range(3000):
+            t, i = 0.1 * k, 8.0 + 2.0 * math.sin(0.1 * k)  # 120 W ± 30 W at 15 V
+            if k:
+                drawn_j += 15.0 * i * 0.1  # the same rectangle rule as the SITL's tick
+            counter = math.floor(drawn_j / step_j)
+            st = b.update(rec(t, 15.0, i, counter * 100.0 if field == "energy" else None,
+                              counter * 1.0 if field == "mah" else None))
+            if k > 10:
+                err.append(st.consumed_j - drawn_j)
+        err_a = np.abs(np.array(err))
+        # within a tenth of a step, where the counter alone is off by a step's half on average
+        assert float(np.mean(err_a)) < 0.1 * step_j, (field, float(np.mean(err_a)))
+        assert float(np.max(err_a)) < 0.5 * step_j, (field, float(np.max(err_a)))
+
+
 def test_charge_counter_when_no_energy_counter() -> None:
     b = BatteryEstimator(PACK)
     b.update(rec(0.0, 16.0, 5.0, None, 0.0))
     s = b.update(rec(3600.0, 16.0, 5.0, None, 1000.0))  # 1 Ah at 16 V = 57.6 kJ
-    assert s.consumed_j == pytest.approx(57_600.0)
+    # … and half a floored mAh's step (57.6 J) after the hour unintegrated
+    assert s.consumed_j == pytest.approx(57_600.0 + 28.8)
     assert s.consumed_mah == 1000.0
     s2 = b.update(rec(3601.0, 16.0, 5.0, None, 3.0))  # reboot of the charge counter
     assert s2.resets == 1
-    assert s2.consumed_j == pytest.approx(57_600.0)
+    assert s2.consumed_j == pytest.approx(s.consumed_j)
 
 
 def test_counter_reset_is_detected_and_widens_uncertainty() -> None:
@@ -211,7 +236,9 @@ def test_counter_reset_is_detected_and_widens_uncertainty() -> None:
     assert s2.consumed_j == pytest.approx(s1.consumed_j)
     assert s2.soc_std > 1.2 * t2.soc_std
     s3 = b.update(rec(201.0, 16.2, 5.0, 8_050.0))
-    assert s3.consumed_j == pytest.approx(s1.consumed_j + 8_000.0)
+    # 8 kJ counted from the reboot's record, and what was drawn past the step the counter
+    # shows now: its middle (100 s unintegrated)
+    assert s3.consumed_j == pytest.approx(s1.consumed_j + 8_000.0 + 50.0)
 
 
 def test_near_cutoff_nothing_usable() -> None:
@@ -281,7 +308,9 @@ def test_a_take_off_current_is_not_the_mean_load() -> None:
         st = b.update(rec(t, PACK.ocv_v(1.0) - 9.0 * PACK.r_internal_ohm, 9.0, 0.0))
     assert st is not None
     assert st.mean_current_a < 10.5
-    assert st.usable_energy_j > 0.9 * PACK.capacity_j
+    # 0.89 of the capacity: the mean power (147 W) drawn down to the cut-off, at 10.8 A
+    # there (with the take-off's 140 A kept as the mean load it is nil)
+    assert st.usable_energy_j > 0.85 * PACK.capacity_j
 
 
 def test_a_full_pack_reading_above_the_table_stays_full_not_fuller() -> None:
@@ -344,10 +373,12 @@ def test_checkpoint_resumes_the_filter() -> None:
         a, b = steady.update(r), after_gap.update(r)
         stds.append(b.usable_std_j)
         assert b.consumed_j == pytest.approx(a.consumed_j, rel=1e-12)
-        # its mean load missed the 30 s, and the voltage samples that teach it the ratio
-        # of the sensor's scale to the capacity: within 1 % at once, 0.3 % two minutes on
+        # its mean load missed the 30 s (the first record after them weighs one sample's
+        # interval in it, not the gap's), and the voltage samples that teach it the ratio
+        # of the sensor's scale to the capacity: within 2 % at once (1.85 % here), 0.3 %
+        # two minutes on
         assert b.usable_energy_j == pytest.approx(a.usable_energy_j,
-                                                  rel=1e-2 if k < 120 else 3e-3)
+                                                  rel=2e-2 if k < 120 else 3e-3)
         assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=0.05)
         assert b.capacity_factor == pytest.approx(a.capacity_factor, abs=2e-3)
     # what a restart without the checkpoint costs: a fresh filter is less sure of the pack

@@ -168,8 +168,18 @@ def test_dropout_end_of_mission_budget_is_tighter_during_the_dropout() -> None:
     assert p.faulty.sigma_j[-1] > p.clean.sigma_j[-1] + 100.0
 
 
+#: what 40 s of samples the fault hid move the fault-free filter's estimate by: about a
+#: joule each either way (test_voltage_spikes_are_conservative), √400 ≈ 20 J. Measured
+#: over seeds 1–6 at QUERIES_S[1:], the faulty budget is at most 9.3 J above the
+#: fault-free one after a dropout or a stuck monitor; the faults these tests are for
+#: moved it by hundreds of joules (the stuck monitor ungated, the gap re-taken at a new
+#: rate, a counter's 100 J step at the dropout's start)
+HIDDEN_SAMPLES_J = 25.0
+
+
 def test_dropout_every_step_is_conservative() -> None:
     _assert_conservative(_fly("dropout", QUERIES_S[1]), sigma=True)
+    _assert_conservative(_fly("dropout", QUERIES_S[2]), sigma=True, tol_j=HIDDEN_SAMPLES_J)
 
 
 def test_a_model_that_changes_during_a_dropout_never_gives_energy_back() -> None:
@@ -207,7 +217,7 @@ def test_stuck_reading_widens_sigma() -> None:
     # one 20 s in) and the budget was ~240 J above it 1 s after the fault.
     _assert_conservative(_fly("stuck", QUERIES_S[1]), sigma=True)
     p = _fly("stuck", QUERIES_S[2])
-    _assert_conservative(p, sigma=True)
+    _assert_conservative(p, sigma=True, tol_j=HIDDEN_SAMPLES_J)
     gate = p.engine.frozen_gate  # the engine as it is at the end of the flight
     assert gate.stuck_events == 1
     assert not gate.frozen

@@ -5,7 +5,9 @@ fraction of the pack's true *energy* g·``capacity_j`` (∫ N·OCV dQ over the f
 cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity_std_frac``.
 
 * Counting: the delivered energy ΔE comes from ``energy_consumed_j`` when the autopilot
-  reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt (trapezoid); the
+  reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt (trapezoid); a
+  counter's step (100 J, 1 mAh) is filled in between its moves by ∫V·I, at most one step,
+  so the count does not lag the draw by up to a step; the
   cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by
   (1 + k) times that over g·``capacity_j``: k is the current sensor's scale error, a
   constant state of prior ±``counting_error_frac`` (not white noise per sample, which
@@ -18,9 +20,8 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
 * Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
   learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV))
   over 1 + k (in the sensor's units, as the planner's predicted power is), at the mean
-  load Ī (averaged over ``load_mean_tc_s``), or at the present current when it is higher:
-  the present current swings with every climb, turn and gust (±40 W on a survey), and
-  the higher of the two keeps the estimate never above what the present load would leave.
+  load Ī (averaged over ``load_mean_tc_s``): the present current swings with every climb,
+  turn and gust (±40 W on a survey), which the rest of the flight does not draw.
   The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
@@ -59,6 +60,9 @@ LIPO_OCV_V_PER_CELL: tuple[float, ...] = (3.30, 3.50, 3.60, 3.68, 3.73, 3.77, 3.
 
 
 N_STATES = 5  #: [s, g, b, r, k] (BatteryEstimator)
+#: the resolution of BATTERY_STATUS's counters: energy_consumed in hJ, current_consumed in mAh
+ENERGY_TICK_J = 100.0
+MAH_TICK = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +84,7 @@ class BatteryParams:
     resistance_std_frac: float = 0.5      # R known to ±50 % (at least ±0.01 Ω)
     resistance_walk_ohm_per_sqrt_s: float = 1e-4  # R drifts (temperature, state of charge)
     load_mean_tc_s: float = 60.0          # the usable energy is at the load averaged this long
+    load_sample_max_s: float = 2.5        # … a record weighing at most this interval in it
     init_window_s: float = 60.0           # s is re-initialised from a sample in this window …
     init_current_step_a: float = 2.0      # … whose current is this much below the first's
     reset_soc_std: float = 0.05           # added when the consumed counter jumps back
@@ -183,6 +188,17 @@ class _Persistence:
         return False
 
 
+def _current_for_power(power_w: float, ocv_v: float, r_ohm: float) -> float:
+    """The current I with I·(OCV − I·R) = ``power_w`` (the lower root; the maximum power's
+    current where the pack cannot deliver it)."""
+    if power_w <= 0.0:
+        return 0.0
+    if r_ohm <= 0.0:
+        return power_w / ocv_v
+    disc = ocv_v * ocv_v - 4.0 * r_ohm * power_w
+    return (ocv_v - math.sqrt(max(disc, 0.0))) / (2.0 * r_ohm)
+
+
 class BatteryEstimator:
     """Extended Kalman filter on x = [s, g, b, r, k] (docs/algorithm.md §1, "Battery").
 
@@ -205,10 +221,12 @@ class BatteryEstimator:
         self._p = np.zeros((N_STATES, N_STATES))
         self._t: float | None = None
         self._last_counter_j: float | None = None
+        self._sub_j = 0.0  # drawn since the counter last moved (``_ticked``)
         self._consumed_j = 0.0
         self._last_power_w: float | None = None
         self._current_a = 0.0
         self._mean_current_a: float | None = None  # the load, averaged (load_mean_tc_s)
+        self._mean_power_w = 0.0  # … and its power (with the mean current: set together)
         self._resets = 0
         self._mah: float | None = None
         self._current_run = _Persistence(params)
@@ -239,14 +257,25 @@ class BatteryEstimator:
             self._current_run.clear()
             self._current_a = i
 
+    def _load_power_w(self, i_a: float) -> float:
+        """The power the pack delivers at current ``i_a`` as the model has it: I·(N·OCV(s) −
+        I·(R + r)) (the current gated, the voltage model's; not the sample's V·I, which a
+        spike of either would carry)."""
+        i = max(i_a, 0.0)
+        return i * max(self.params.ocv_v(min(max(self._soc, 0.0), 1.0)) - i * self._r_ohm, 0.0)
+
     def _average_load(self, t_s: float, i_now: float) -> None:
-        """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), from the (last) initialisation's current on."""
+        """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), and the same for the load's power P̄, from the
+        (last) initialisation's current on. Δt is the record's interval, at most
+        ``load_sample_max_s``: after a dropout the first record is one sample of the load,
+        not the gap's mean (at a 40 s gap it would weigh 0.49)."""
         if self._mean_current_a is None or self._t is None:
-            self._mean_current_a = i_now
+            self._mean_current_a, self._mean_power_w = i_now, self._load_power_w(i_now)
             return
-        dt = max(t_s - self._t, 0.0)
+        dt = min(max(t_s - self._t, 0.0), self.params.load_sample_max_s)
         a = 1.0 - math.exp(-dt / self.params.load_mean_tc_s)
         self._mean_current_a += a * (i_now - self._mean_current_a)
+        self._mean_power_w += a * (self._load_power_w(i_now) - self._mean_power_w)
 
     def _init_from_voltage(self, v: float, i_now: float) -> None:
         """First voltage: s by inverting the OCV. Its error (b + w − I·r)/slope comes from
@@ -394,6 +423,8 @@ class BatteryEstimator:
             last = self._last_counter_j
             went_back = self._energy_counter_back(counter)
             self._last_counter_j = counter
+            if last is None or went_back:
+                self._sub_j = 0.0
             if last is None:
                 return 0.0
             if went_back:
@@ -401,26 +432,48 @@ class BatteryEstimator:
                 self._resets += 1
                 self._p[0, 0] += p.reset_soc_std**2
                 return 0.0
-            return max(counter - last, 0.0)
+            return self._ticked(max(counter - last, 0.0), rec, ENERGY_TICK_J)
         if mah is not None and math.isfinite(mah) and rec.voltage_v is not None:
             last_mah = self._mah
             went_back = self._mah_counter_back(mah)
             self._mah = mah
+            if last_mah is None or went_back:
+                self._sub_j = 0.0
             if last_mah is None:
                 return 0.0
             if went_back:
                 self._resets += 1
                 self._p[0, 0] += p.reset_soc_std**2
                 return 0.0
-            return max(mah - last_mah, 0.0) * 3.6 * rec.voltage_v
-        pw = rec.power_w
+            mah_j = 3.6 * rec.voltage_v
+            return self._ticked(max(mah - last_mah, 0.0) * mah_j, rec, MAH_TICK * mah_j)
         if self._t is not None and rec.t_s - self._t > p.max_dt_s:
             self._p[0, 0] += p.reset_soc_std**2  # unobserved gap
             return 0.0
-        if pw is not None and self._last_power_w is not None and self._t is not None \
-                and rec.t_s > self._t:
-            return max(0.5 * (pw + self._last_power_w) * (rec.t_s - self._t), 0.0)
-        return 0.0
+        return self._integrated_j(rec) or 0.0
+
+    def _integrated_j(self, rec: BatteryRecord) -> float | None:
+        """∫V·I since the last record (trapezoid); None over a gap or without two powers."""
+        pw, last = rec.power_w, self._last_power_w
+        if (pw is None or last is None or self._t is None
+                or not 0.0 < rec.t_s - self._t <= self.params.max_dt_s):
+            return None
+        return max(0.5 * (pw + last) * (rec.t_s - self._t), 0.0)
+
+    def _ticked(self, moved_j: float, rec: BatteryRecord, tick_j: float) -> float:
+        """The energy delivered since the last record by a counter of resolution ``tick_j``
+        that moved by ``moved_j``. The counter is floored (ArduPilot's hJ, whole mAh): the
+        energy drawn since it last moved (``_sub_j``) is ∫V·I since then, at most a step;
+        when it moves, what was drawn past its new value is somewhere in this record's
+        ∫V·I (a whole step after a gap), and its middle is taken. The count then follows
+        the draw within the integration's error, where the counter alone lags it by up to
+        a step (100 J) in a sawtooth."""
+        old, since = self._sub_j, self._integrated_j(rec)
+        if moved_j > 0.0:
+            self._sub_j = 0.5 * (tick_j if since is None else min(since, tick_j))
+            return max(moved_j - old + self._sub_j, 0.0)
+        self._sub_j = min(old + (since or 0.0), tick_j)
+        return self._sub_j - old
 
     def update(self, rec: BatteryRecord) -> BatteryState:
         if self._restored:
@@ -456,7 +509,8 @@ class BatteryEstimator:
             # the window runs from the first initialisation; the current is the latest's
             self._init = (rec.t_s if self._init is None else self._init[0], i_now)
             self._init_from_voltage(v, i_now)
-            self._mean_current_a = i_now  # nor is a take-off current the mean load
+            # nor is a take-off current the mean load
+            self._mean_current_a, self._mean_power_w = i_now, self._load_power_w(i_now)
             used_v = True
         else:
             self._average_load(rec.t_s, i_now)
@@ -491,8 +545,10 @@ class BatteryEstimator:
             "x": [None if math.isnan(v) else float(v) for v in self._x],
             "P": [float(v) for v in self._p.reshape(-1)],
             "t_s": num(self._t), "last_counter_j": num(self._last_counter_j),
+            "sub_j": self._sub_j,
             "consumed_j": self._consumed_j, "last_power_w": num(self._last_power_w),
             "current_a": self._current_a, "mean_current_a": num(self._mean_current_a),
+            "mean_power_w": self._mean_power_w,
             "resets": self._resets, "mah": num(self._mah),
             "init": None if self._init is None else [float(v) for v in self._init],
             "current_gated": self._current_run.gated, "voltage_gated": self._voltage_run.gated,
@@ -532,10 +588,14 @@ class BatteryEstimator:
         est._p = p.reshape(N_STATES, N_STATES)
         est._t = opt("t_s")
         est._last_counter_j = opt("last_counter_j")
+        est._sub_j = float(data.get("sub_j", 0.0))  # absent in older checkpoints
         est._consumed_j = float(data["consumed_j"])
         est._last_power_w = opt("last_power_w")
         est._current_a = float(data["current_a"])
         est._mean_current_a = opt("mean_current_a")
+        mean_w = data.get("mean_power_w")  # absent in older checkpoints: at the mean current
+        est._mean_power_w = (float(mean_w) if mean_w is not None and math.isfinite(float(mean_w))
+                             else est._load_power_w(est._mean_current_a or 0.0))
         est._resets = int(data["resets"])
         est._mah = opt("mah")
         init = data["init"]
@@ -590,12 +650,18 @@ class BatteryEstimator:
         scale = 1.0 + float(self._x[4])
         ocv = p.ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
-        # the mean load, or the present one when it is higher (never above what the present
-        # load would leave: a faulted or stale sample must not look better than a fresh one)
-        load_a = current_a if self._mean_current_a is None else max(self._mean_current_a,
-                                                                    current_a)
-        s_cut = self._cutoff_soc(load_a)
-        eff = max(0.0, 1.0 - max(load_a, 0.0) * self._r_ohm / ocv)
+        # the mean load, not this sample's gust, as a power P̄ (as the SITL's truth defines
+        # the usable energy): the rest of the flight draws about the same power, so its
+        # current rises as the voltage falls, from P̄ at the loaded voltage now to P̄/V_cut
+        # at the cut-off; the I²R loss is the mean of its fractions at the two
+        r = self._r_ohm
+        mean_w = (self._load_power_w(current_a) if self._mean_current_a is None
+                  else self._mean_power_w)
+        now_a = _current_for_power(mean_w, ocv, r)
+        cut_a = max(mean_w / p.cutoff_v, now_a)
+        s_cut = self._cutoff_soc(cut_a)
+        eff = max(0.0, 1.0 - 0.5 * (now_a * r / ocv + cut_a * r / (p.cutoff_v + cut_a * r)))
+        load_a = current_a if self._mean_current_a is None else self._mean_current_a
         span = max(soc - s_cut, 0.0)
         usable = span * g * p.capacity_j * eff / scale
         # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised
