@@ -304,6 +304,11 @@ class Bridge:
         return "loiter"
 
     # ---------------------------------------------------------------- the loop
+    def nav_target(self) -> ap.InnerTarget:
+        """The inner loop's targets this tick: ArduPlane's modes (``autopilot.nav_step``);
+        the Paparazzi profile (:mod:`emplan_sim.paparazzi_bridge`) flies its flight plan."""
+        return ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
+
     def _set_wind(self, t_s: float) -> None:
         self.fdm.set_wind_ned(*self.gusts.wind_ned(t_s))
 
@@ -374,7 +379,7 @@ class Bridge:
             self.lockstep.after_tick(tel)
         s = self.state
         self.nav = ap.airspeed_target_step(self.t_s, self.nav, self.params)
-        target = ap.nav_step(self.t_s, self.nav, self._nav_input(), self.params)
+        target = self.nav_target()
         meas = ap.Measurement(s.roll_rad, s.pitch_rad, s.p_radps, s.q_radps, s.airspeed_mps,
                               s.alt_agl_m, -s.vd_mps)
         self.inner, self.controls = ap.inner_step(TICK_S, self.inner, meas, target,

@@ -116,6 +116,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="mission file (its compute-power table drives the payload)")
     parser.add_argument("--scenario", metavar="FILE", default=str(SCENARIO_DIR / "default.yaml"),
                         help="scenario YAML, or a bundled name: default, calm, windy")
+    parser.add_argument("--autopilot", choices=("ardupilot", "paparazzi"), default="ardupilot",
+                        help="the firmware the SITL speaks as: ArduPlane (default) or a "
+                             "Paparazzi fixed-wing's mavlink module flying its own GVF "
+                             "(docs/paparazzi.md)")
+    parser.add_argument("--flight-plan", type=Path, metavar="FILE",
+                        help="with --autopilot paparazzi: the flight plan YAML (default: "
+                             "block 0 standby, block 1 survey; sim/paparazzi_nav.py)")
     parser.add_argument("--speedup", type=float, default=1.0, metavar="X",
                         help="simulated seconds per wall second; 0 = as fast as possible")
     link = parser.add_mutually_exclusive_group()
@@ -239,6 +246,24 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write("emplan-mav sitl: --lockstep needs --speedup > 0 (the pace while "
                          "the companion is silent) and --lockstep-timeout > 0\n")
         return 2
+    paparazzi = getattr(args, "autopilot", "ardupilot") == "paparazzi"
+    plan = None
+    if paparazzi:
+        from emplan_sim.paparazzi_nav import DEFAULT_FLIGHT_PLAN, load_flight_plan
+        if signing_key is not None:
+            sys.stderr.write("emplan-mav sitl: the Paparazzi profile does not sign (its "
+                             "module's signing is not modelled)\n")
+            return 2
+        plan = DEFAULT_FLIGHT_PLAN
+        if args.flight_plan is not None:
+            try:
+                plan = load_flight_plan(args.flight_plan)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                sys.stderr.write(f"emplan-mav sitl: {args.flight_plan}: {exc}\n")
+                return 2
+    elif getattr(args, "flight_plan", None) is not None:
+        sys.stderr.write("emplan-mav sitl: --flight-plan needs --autopilot paparazzi\n")
+        return 2
     transport: Transport
     if args.tcp is not None:
         server = TcpServer(args.tcp)
@@ -259,9 +284,15 @@ def run(args: argparse.Namespace) -> int:
     truth_file = None
     made: list[Bridge] = []
     try:
-        bridge = Bridge(scenario, transport, power_table=power_table, qos_params=qos_params,
-                        signing_key=signing_key,
-                        cutoff_v=cutoff_v)
+        if paparazzi:
+            from emplan_sim.paparazzi_bridge import PaparazziBridge
+            assert plan is not None
+            bridge: Bridge = PaparazziBridge(scenario, transport, flight_plan=plan,
+                                             power_table=power_table,
+                                             qos_params=qos_params, cutoff_v=cutoff_v)
+        else:
+            bridge = Bridge(scenario, transport, power_table=power_table,
+                            qos_params=qos_params, signing_key=signing_key, cutoff_v=cutoff_v)
         made.append(bridge)
         if args.lockstep:
             bridge.use_lockstep(timeout_s=args.lockstep_timeout, free_speedup=args.speedup,
@@ -269,9 +300,12 @@ def run(args: argparse.Namespace) -> int:
         clock = "lockstep" if args.lockstep else f"speed-up {args.speedup:g}"
         log.info("sitl_started", extra={"link": where, "scenario": scenario.name,
                                            "seed": scenario.seed, "speedup": args.speedup,
-                                           "lockstep": args.lockstep})
+                                           "lockstep": args.lockstep,
+                                           "autopilot": getattr(args, "autopilot",
+                                                                "ardupilot")})
+        as_what = " as Paparazzi" if paparazzi else ""
         sys.stderr.write(f"emplan-mav sitl: scenario {scenario.name}, seed {scenario.seed}, "
-                         f"MAVLink on {where}, {clock}\n")
+                         f"MAVLink on {where}{as_what}, {clock}\n")
         every = None
         if args.truth_log is not None:
             truth_file = open(args.truth_log, "w", newline="", encoding="utf-8")  # noqa: SIM115
