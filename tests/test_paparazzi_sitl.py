@@ -401,3 +401,28 @@ def test_cli_sitl_speaks_as_paparazzi() -> None:
         sock.close()
     assert kinds[("HEARTBEAT", ppz.MAV_AUTOPILOT_PPZ)] >= 10
     assert kinds[("HEARTBEAT", ppz.MAV_AUTOPILOT_ARDUPILOTMEGA)] == 0
+
+
+def test_flight_plan_from_yaml(tmp_path: Any) -> None:
+    """docs/paparazzi.md row: The flight plan (``--flight-plan FILE``: blocks by name, in
+    order, each a circle or a gvf_ellipse on a waypoint given in ENU metres)."""
+    from emplan_sim.paparazzi_nav import load_flight_plan
+
+    good = tmp_path / "plan.yaml"
+    good.write_text("waypoints: {HOME: {x_m: 0, y_m: 0}, FIELD: {x_m: 250, y_m: -100}}\n"
+                    "blocks:\n  - {name: wait, circle: HOME, radius_m: 70}\n"
+                    "  - {name: field, gvf_ellipse: FIELD}\n  - {name: home, circle: HOME}\n",
+                    encoding="utf-8")
+    plan = load_flight_plan(good)
+    assert plan.block_names == ("wait", "field", "home")
+    assert [(b.kind, b.wp, b.radius_m) for b in plan.blocks] == [
+        ("circle", "HOME", 70.0), ("gvf_ellipse", "FIELD", 80.0), ("circle", "HOME", 80.0)]
+    assert (plan.waypoint("FIELD").x_m, plan.waypoint("FIELD").y_m) == (250.0, -100.0)
+    for text, why in (("blocks: [{name: a, circle: NOWHERE}]\n", "no waypoint"),
+                      ("waypoints: {A: {x_m: 0, y_m: 0}}\nblocks: [{name: a}]\n", "one of"),
+                      ("waypoints: {A: {x_m: 0, y_m: 0}}\nblocks: []\n", "at least one"),
+                      ("wayponts: {}\n", "keys")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text, encoding="utf-8")
+        with pytest.raises(ValueError, match=why):
+            load_flight_plan(bad)

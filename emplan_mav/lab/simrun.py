@@ -87,6 +87,8 @@ class FlightSpec:
     #: copied into its state directory before the flight and back after it
     pack_id: str | None = None
     logbook: Path | None = None
+    #: the SITL's ``--autopilot``: the firmware it speaks as (the daemon is started alike)
+    autopilot: str = "ardupilot"
 
 
 class ParentGoneError(Exception):
@@ -296,6 +298,8 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
                 "--truth-log", str(out / "truth.csv"), "--stop-on-failsafe"]
     if spec.seed is not None:
         sitl_cmd += ["--seed", str(spec.seed)]
+    if spec.autopilot != "ardupilot":
+        sitl_cmd += ["--autopilot", spec.autopilot]
     daemon_cmd = [py, "-m", "emplan_mav", "run", "--connection", f"udpin:127.0.0.1:{port}",
                   "--mission", str(spec.daemon_mission_path or spec.mission_path),
                   "--state-dir", str(out / "state"),
@@ -379,6 +383,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the daemon's guidance: roll setpoints (default) or course "
                              "(GUIDED_CHANGE_HEADING, flown by the autopilot's heading "
                              "controller)")
+    parser.add_argument("--autopilot", choices=("ardupilot", "paparazzi"), default="ardupilot",
+                        help="the firmware the SITL speaks as (its --autopilot; "
+                             "docs/paparazzi.md); the daemon is started as for ArduPlane: "
+                             "its own profile is its configuration's, not this flag's")
     parser.add_argument("--pack-id", metavar="ID", default=None,
                         help="the planner's flight flies this pack from --logbook (the pack "
                              "logbook, README 'Pack logbook'), copied into its state directory "
@@ -544,7 +552,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
                         args.speedup, max_sim, out_dir, daemon_mission, args.parent_pid,
                         args.guidance,
                         pack_id=args.pack_id if policy == PRODUCT else None,
-                        logbook=logbook if policy == PRODUCT else None)
+                        logbook=logbook if policy == PRODUCT else None,
+                        autopilot=args.autopilot)
              for policy in policies]
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         flights = list(pool.map(lambda spec: fly(spec, show_progress=not args.json), specs))
@@ -558,6 +567,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         summary["current_scale_error"] = scale_error
     if args.guidance != "roll":
         summary["guidance"] = args.guidance
+    if args.autopilot != "ardupilot":
+        summary["autopilot"] = args.autopilot
     if logbook is not None:
         summary["pack"] = _pack_summary(args.pack_id, logbook)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
