@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.energy.deliverable import discharge_at_power, usable_at_floor
 from emplan_mav.core.records import BatteryRecord
 
 __all__ = ["LIPO_OCV_SOC", "LIPO_OCV_V_PER_CELL", "BatteryEstimator", "BatteryParams",
@@ -186,17 +187,6 @@ class _Persistence:
             return True
         self.gated += 1
         return False
-
-
-def _current_for_power(power_w: float, ocv_v: float, r_ohm: float) -> float:
-    """The current I with I·(OCV − I·R) = ``power_w`` (the lower root; the maximum power's
-    current where the pack cannot deliver it)."""
-    if power_w <= 0.0:
-        return 0.0
-    if r_ohm <= 0.0:
-        return power_w / ocv_v
-    disc = ocv_v * ocv_v - 4.0 * r_ohm * power_w
-    return (ocv_v - math.sqrt(max(disc, 0.0))) / (2.0 * r_ohm)
 
 
 class BatteryEstimator:
@@ -403,14 +393,6 @@ class BatteryEstimator:
         if s != bound and self._p[0, 0] > 0.0:
             self._x = self._x - self._p[:, 0] * ((s - bound) / self._p[0, 0])
         self._x[0] = bound
-
-    def _cutoff_soc(self, current_a: float) -> float:
-        p = self.params
-        target = p.cutoff_v + max(current_a, 0.0) * self._r_ohm
-        lo_v = p.ocv_v(p.ocv_soc[0])
-        if target <= lo_v:
-            return float(p.ocv_soc[0])
-        return p.soc_from_ocv(target)
 
     def _count(self, rec: BatteryRecord) -> float:
         """Energy delivered since the last record: energy counter > mAh counter > ∫V·I."""
@@ -650,24 +632,18 @@ class BatteryEstimator:
         scale = 1.0 + float(self._x[4])
         ocv = p.ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
-        # the mean load, not this sample's gust, as a power P̄ (as the SITL's truth defines
-        # the usable energy): the rest of the flight draws about the same power, so its
-        # current rises as the voltage falls, from P̄ at the loaded voltage now to P̄/V_cut
-        # at the cut-off; the I²R loss is the mean of its fractions at the two
-        r = self._r_ohm
+        # at the mean load, not this sample's gust, as a power (core/energy/deliverable.py)
         mean_w = (self._load_power_w(current_a) if self._mean_current_a is None
                   else self._mean_power_w)
-        now_a = _current_for_power(mean_w, ocv, r)
-        cut_a = max(mean_w / p.cutoff_v, now_a)
-        s_cut = self._cutoff_soc(cut_a)
-        eff = max(0.0, 1.0 - 0.5 * (now_a * r / ocv + cut_a * r / (p.cutoff_v + cut_a * r)))
+        rest = discharge_at_power(p, ocv_v=ocv, r_ohm=self._r_ohm, power_w=mean_w)
+        s_cut, eff = rest.cutoff_soc, rest.efficiency
         load_a = current_a if self._mean_current_a is None else self._mean_current_a
         span = max(soc - s_cut, 0.0)
         usable = span * g * p.capacity_j * eff / scale
         # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised
         grad = np.array([g, span, 0.0, 0.0, -span * g / scale]) * p.capacity_j * eff / scale
         std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
-        floor_j, floor_std = self._usable_at_floor(soc, g, s_cut, eff)
+        floor_j, floor_std = usable_at_floor(p, self._x, self._p, soc=soc, discharge=rest)
         return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
                             ocv_v=ocv, loaded_voltage_v=loaded, cutoff_soc=s_cut,
                             usable_energy_j=usable, usable_std_j=std,
@@ -680,34 +656,3 @@ class BatteryEstimator:
                             mean_current_a=load_a, usable_floor_j=floor_j,
                             usable_floor_std_j=floor_std,
                             resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)))
-
-    def _usable_at_floor(self, soc: float, g: float, s_cut: float,
-                         eff: float) -> tuple[float, float]:
-        """(usable, std) at g = g_min, the rest of the state conditioned on it.
-
-        With x ~ N(x̂, P), s given g is N(ŝ + P_sg/P_gg·(g_min − ĝ), P_ss − P_sg²/P_gg), and
-        the usable energy (s − s_cut)·g_min·C·eff. It grows with g, so if no pack is below
-        the floor, the usable energy's quantile is at least this one's (docs/algorithm.md
-        §1, "Battery", the capacity floor). The sensor's scale error k is conditioned on
-        g = g_min the same way (the voltage observes (1 + k)/g, so the two are correlated),
-        and its spread given g is added to the std.
-        """
-        p = self.params
-        g_min = p.capacity_min_frac
-        if g_min is None or g < g_min:
-            return math.nan, math.nan
-        p_ss, p_sg, p_gg = float(self._p[0, 0]), float(self._p[0, 1]), float(self._p[1, 1])
-        gain = p_sg / p_gg if p_gg > 0 else 0.0
-        s_floor = min(max(soc + gain * (g_min - g), 0.0), 1.0)
-        var_s = max(p_ss - gain * p_sg, 0.0)
-        p_kk, p_gk, p_sk = float(self._p[4, 4]), float(self._p[1, 4]), float(self._p[0, 4])
-        gain_k = p_gk / p_gg if p_gg > 0 else 0.0
-        sensor = 1.0 + float(self._x[4]) + gain_k * (g_min - g)
-        var_k = max(p_kk - gain_k * p_gk, 0.0)
-        cov_sk = p_sk - gain * p_gk
-        scale = g_min * p.capacity_j * eff / sensor
-        usable = max(s_floor - s_cut, 0.0) * scale
-        # d usable / d s = scale, d usable / d k = −usable/(1 + k)
-        dk = usable / sensor
-        var = var_s * scale**2 + var_k * dk**2 - 2.0 * cov_sk * scale * dk
-        return usable, math.sqrt(max(var, 0.0))
