@@ -111,10 +111,10 @@ def test_config_typos_get_did_you_mean(tmp_path: Path) -> None:
         "c.yaml:1:1: conection: unknown key 'conection' (did you mean 'connection'?)")
     assert err(CONFIG + "control_sockt: x.sock\n") == (
         "c.yaml:4:1: control_sockt: unknown key 'control_sockt' (did you mean "
-        "'control_socket'? expected one of: battery, checkpoint_period_s, component_id, "
-        "connection, control_socket, guidance, link_timeout_s, mission, planner_deadline_s, "
-        "policy, run_log, signing, sinks, state_dir, system_id, takeover_max_distance_m, "
-        "tlog, vehicle_system_id)")
+        "'control_socket'? expected one of: autopilot, battery, checkpoint_period_s, "
+        "component_id, connection, control_socket, guidance, link_timeout_s, mission, "
+        "planner_deadline_s, policy, run_log, signing, sinks, state_dir, system_id, "
+        "takeover_max_distance_m, tlog, vehicle_system_id)")
     assert err(CONFIG + "signing: {key_fle: k}\n") == (
         "c.yaml:4:11: signing.key_fle: unknown key 'key_fle' (did you mean 'key_file'?)")
 

@@ -108,6 +108,9 @@ def _describe(mission: Mission) -> dict[str, Any]:
             "origin": [mission.origin.lat_deg, mission.origin.lon_deg],
             "home": None if (h := mission.vehicle.home) is None else [h.lat_deg, h.lon_deg],
             "stages": stages, "summary": asdict(s),
+            "paparazzi": None if (pz := mission.paparazzi) is None else {
+                "blocks": {k: asdict(b) for k, b in pz.blocks.items()},
+                "settings": dict(pz.settings), "centres": dict(pz.centres)},
             # the path sizes the planner may pick at the mission's own bank limit
             "flyable": list(flyable_tunables(mission, mission.vehicle.bank_limit_deg).notes)}
 
@@ -212,6 +215,16 @@ def run(args: argparse.Namespace) -> int:
                            "the bank limit; guidance will saturate there (larger radii or a "
                            "higher limit)")
             out.extend(f"  the planner's path sizes: {n}" for n in d["flyable"])
+            pz = d["paparazzi"]
+            if pz is not None:
+                out.append("  paparazzi: blocks " + ", ".join(
+                    f"{k} -> " + "/".join(str(v) for v in (b["name"], b["index"])
+                                         if v is not None) for k, b in pz["blocks"].items())
+                    + "; settings " + (", ".join(f"{k} -> {v}" for k, v
+                                                 in pz["settings"].items()) or "none")
+                    + "; centres " + (", ".join(f"{k} at waypoint {v}" for k, v
+                                                in pz["centres"].items()) or "none")
+                    + " (fixed by the flight plan)")
             far_m = s["origin_from_home_m"]
             if far_m is not None and far_m > HOME_ORIGIN_WARN_M:
                 o, h = d["origin"], d["home"]

@@ -13,6 +13,8 @@ Example (``systemd/emplan-mav.yaml``)::
     component_id: 191             # MAV_COMP_ID_ONBOARD_COMPUTER
     mission: /etc/emplan-mav/mission.yaml
     guidance: roll                # roll (SET_ATTITUDE_TARGET) | course (GUIDED_CHANGE_HEADING)
+    autopilot: ardupilot          # ardupilot | paparazzi (the on-board GVF's settings and
+                                  # blocks, the mission's paparazzi: section; docs/paparazzi.md)
     sinks:                        # optional per-node override of the mission's publish:
       detector: {udp_json: {host: 127.0.0.1, port: 9100}}
     state_dir: /var/lib/emplan-mav
@@ -41,6 +43,9 @@ from emplan_mav.shell.link.transport import LinkError, parse_url
 
 MAX_CONFIG_BYTES = 64 * 1024
 GUIDANCE_MODES = ("roll", "course")
+#: ardupilot: the daemon guides in GUIDED; paparazzi: it writes the on-board GVF's settings
+#: and switches flight-plan blocks (shell/paparazzi.py, docs/paparazzi.md)
+AUTOPILOTS = ("ardupilot", "paparazzi")
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +70,7 @@ class DaemonConfig:
     vehicle_system_id: int = 1
     component_id: int = 191
     guidance: str = "roll"
+    autopilot: str = "ardupilot"
     sinks: dict[str, PublishSpec] = field(default_factory=dict)
     signing: SigningSpec | None = None
     tlog: Path | None = None
@@ -158,6 +164,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
     control_socket = state_dir / "control.sock" if sock_node is None else _path(sock_node, base)
     comp = root.get("component_id")
     guidance = root.get("guidance")
+    autopilot = root.get("autopilot")
     sinks: dict[str, PublishSpec] = {}
     sinks_node = root.get("sinks")
     if sinks_node is not None:
@@ -181,6 +188,7 @@ def parse_config(text: str, *, source: str = "<config>", base_dir: Path | None =
         vehicle_system_id=_opt_int(root, "vehicle_system_id", 1, 255) or 1,
         component_id=191 if comp is None else comp.int_(min=1, max=255),
         guidance="roll" if guidance is None else guidance.choice(GUIDANCE_MODES),
+        autopilot="ardupilot" if autopilot is None else autopilot.choice(AUTOPILOTS),
         sinks=sinks,
         signing=None if sig is None or sig.is_null() else _signing(sig, base),
         tlog=None if tlog is None or tlog.is_null() else _path(tlog, base),
@@ -249,6 +257,9 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--vehicle-system-id", type=int, metavar="N")
     g.add_argument("--component-id", type=int, metavar="N")
     g.add_argument("--guidance", choices=GUIDANCE_MODES)
+    g.add_argument("--autopilot", choices=AUTOPILOTS,
+                   help="ardupilot (guidance in GUIDED, the default) or paparazzi (the "
+                        "on-board GVF's settings and flight-plan blocks)")
     g.add_argument("--tlog", metavar="FILE", type=Path)
     g.add_argument("--signing-key-file", metavar="FILE", type=Path)
     g.add_argument("--checkpoint-period", dest="checkpoint_period_s", type=float,
@@ -295,7 +306,7 @@ def apply_overrides(cfg: DaemonConfig | None, args: argparse.Namespace) -> Daemo
                            source="<command line>")
     changes: dict[str, object] = {}
     for k in ("connection", "mission", "state_dir", "control_socket", "system_id",
-              "vehicle_system_id", "component_id", "guidance", "tlog",
+              "vehicle_system_id", "component_id", "guidance", "autopilot", "tlog",
               "checkpoint_period_s", "policy", "run_log", "exit_on_complete", "pack_id"):
         v = get(k)
         if v is not None:

@@ -293,6 +293,30 @@ class StageSpec:
     identify_airspeed: AirspeedIdentSpec | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class PaparazziBlock:
+    """The flight-plan block a stage flies on a Paparazzi autopilot: its name and/or its
+    index (SCRIPT_ITEM's ``seq``; docs/paparazzi.md row SCRIPT_ITEM)."""
+
+    name: str | None = None
+    index: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PaparazziSpec:
+    """The mission's ``paparazzi:`` section (:mod:`.parse_paparazzi`): what the daemon's
+    ``autopilot: paparazzi`` profile writes, and where the flight plan holds the rest."""
+
+    #: each stage's block, by stage name (every stage has one)
+    blocks: dict[str, PaparazziBlock]
+    #: each tunable the planner moves → the autopilot setting's parameter name (by dotted
+    #: name, ``survey.a_m``)
+    settings: dict[str, str]
+    #: each ellipse or circle path flown → the flight plan's waypoint that is its centre
+    #: (fixed on board: MAVLink cannot move it)
+    centres: dict[str, str]
+
+
 class PlannerMode(Enum):
     FINISH_MISSION = "finish_mission"
     MAX_ENDURANCE = "max_endurance"
@@ -331,6 +355,8 @@ class Mission:
     #: "loiter" (at the last guided point), "rtl" (switch to RTL) or "land_sequence"
     #: (MAV_CMD_DO_LAND_START: the autopilot's mission's landing sequence, in AUTO)
     end_action: str = "loiter"
+    #: the ``paparazzi:`` section (None: none; a Paparazzi autopilot's daemon needs one)
+    paparazzi: PaparazziSpec | None = None
     #: not of the file: the tunables' bounds the effective bank limit leaves flyable, by
     #: dotted name (:mod:`emplan_mav.core.mission.flyable`); :meth:`bound` keeps every TEE
     #: bound within them. Empty as parsed

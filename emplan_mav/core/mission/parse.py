@@ -50,6 +50,7 @@ from emplan_mav.core.mission.model import (
     VehicleSpec,
 )
 from emplan_mav.core.mission.parse_airspeed import airspeed_tunable, identify_airspeed
+from emplan_mav.core.mission.parse_paparazzi import paparazzi_section
 from emplan_mav.core.mission.plausibility import (
     check_endurance,
     check_reachable,
@@ -628,10 +629,12 @@ def parse_mission(text: str, *, source: str = "<mission>",
     planner = _planner(root.req("planner"))
     end_node = root.get("end_action")
     end_action = "loiter" if end_node is None else end_node.choice(END_ACTIONS)
+    ppz_node = root.get("paparazzi")
+    paparazzi = None if ppz_node is None else paparazzi_section(ppz_node, paths, stages)
     root.done()
     mission = Mission(schema=schema, name=name, source=source, origin=origin, vehicle=vehicle,
                       battery=battery, energy_model=energy, payload=payload, paths=paths,
                       stages=stages, objective=objective, planner=planner,
-                      end_action=end_action)
+                      end_action=end_action, paparazzi=paparazzi)
     check_endurance(root.req("battery"), mission)
     return mission
