@@ -689,3 +689,10 @@ class MissionEngine:
         if cp.plan is not None:
             self._adopted = cp.plan
         self._next_plan_t_s = -math.inf
+
+    def fly_confirmed_tunables(self, flown: dict[str, float]) -> dict[str, float]:
+        """An autopilot that flies the tunables itself (Paparazzi's on-board GVF) confirmed
+        these values (by dotted name): they are the flown tunables from now on. Returns
+        the targets the plan wants, for the writes' next steps (shell/paparazzi.py)."""
+        self._tee_now.update({k: float(v) for k, v in flown.items() if k in self._tee_now})
+        return dict(self._tee_target)

@@ -13,6 +13,10 @@ One :class:`asyncio.TaskGroup` owns every task; nothing is fire-and-forget:
   and on stage changes; in course mode also at mission complete and on a clean stop (the
   heading target has no timeout on ArduPlane; the DO_REPOSITION clears it). Outside GUIDED
   the vehicle is never commanded.
+  With ``autopilot: paparazzi`` the task runs ``shell/paparazzi.py``'s output instead
+  (the on-board GVF's settings and the flight plan's blocks, only while the flight plan is
+  in the mission's blocks); ArduPlane's streams, parameter handshake and smart-battery
+  request are not asked for.
 * **planner**: every planning period of vehicle time, ``plan_request`` in the loop,
   ``solve`` of its problem in a worker thread until the request's vehicle-time deadline;
   ``apply_plan(t, request, plan)``, a late or failed solve's plan None. QoS changes go to
@@ -134,6 +138,7 @@ from emplan_mav.shell.link.decode import (
     LinkMonitor,
     MessageInterval,
     ParamValue,
+    ScriptCurrent,
     StatusText,
     TimesyncRequest,
     VehicleRebooted,
@@ -150,6 +155,7 @@ from emplan_mav.shell.logchange import (
 )
 from emplan_mav.shell.missionfile import load_mission, parse_uploaded, read_mission_text
 from emplan_mav.shell.pack_use import PackInUse, prior_from_dict
+from emplan_mav.shell.paparazzi import PaparazziOutput, require_section
 from emplan_mav.shell.runlog import RunLog
 from emplan_mav.shell.service import Notifier
 from emplan_mav.shell.sinks import QosPublisher, SinkReport
@@ -555,8 +561,11 @@ class Daemon:
         self.control: ControlServer | None = None
         self.publisher = self._make_publisher(mission)
         self.commands = CommandTracker(self._send, clock=self.vehicle_elapsed_s)
-        ids = {message_id(n): n for n in STREAM_RATES_HZ}
-        self.rates = RateMonitor({message_id(n): hz for n, hz in STREAM_RATES_HZ.items()}, ids)
+        #: ArduPlane's streams, GUIDED, handshake; else Paparazzi's profile (shell/paparazzi.py)
+        self.ardupilot = cfg.autopilot == "ardupilot"
+        ids = {message_id(n): n for n in STREAM_RATES_HZ} if self.ardupilot else {}
+        self.rates = RateMonitor({message_id(n): hz for n, hz in STREAM_RATES_HZ.items()}
+                                 if self.ardupilot else {}, ids)
         self._rate_requests = 0
         self._pack_info_requests = 0
         self._pack_info_asked_s = -math.inf
@@ -614,6 +623,8 @@ class Daemon:
         self._infeasible = Spell(tolerance=INFEASIBLE_RELOG_J, rel_tolerance=0.5)
         #: end_action land_sequence: DO_LAND_START sent, its answer not yet reported
         self._land_start_asked = False
+        #: the guidance output of ``autopilot: paparazzi`` (None: ArduPlane's, in this class)
+        self.paparazzi = None if self.ardupilot else PaparazziOutput(self)
 
     # -------------------------------------------------------------- construction helpers
 
@@ -626,7 +637,9 @@ class Daemon:
         # only what the decoder reads is decoded (the id is in the header)
         return Codec(system_id=system_id, component_id=self.cfg.component_id,
                      accept_systems=[self.vehicle_system_id], signing=self.signing,
-                     datagram=True, decode_ids=Decoder.DECODED_IDS)
+                     datagram=True, decode_ids=Decoder.DECODED_IDS,
+                     dialect="ardupilotmega" if self.cfg.autopilot == "ardupilot"
+                     else "paparazzi")
 
     def _make_publisher(self, mission: Mission) -> QosPublisher:
         return QosPublisher(mission, self._send_param_set, overrides=self.cfg.sinks,
@@ -1166,7 +1179,7 @@ class Daemon:
             HeartbeatRecord: self._on_heartbeat, CommandAck: self._on_command_ack,
             ParamValue: self._on_param_value, MessageInterval: self._on_message_interval,
             StatusText: self._on_status_text, TimesyncRequest: self._on_timesync_request,
-            VehicleRebooted: self._on_vehicle_rebooted,
+            VehicleRebooted: self._on_vehicle_rebooted, ScriptCurrent: self._on_script_current,
         }
 
     def _on_nav(self, item: NavRecord, wall_s: float) -> bool:
@@ -1235,10 +1248,17 @@ class Daemon:
         return False
 
     def _on_param_value(self, item: ParamValue, _wall_s: float) -> bool:
+        if self.paparazzi is not None and self.paparazzi.on_param_value(item):
+            return False
         if self._autopilot_param(item):
             return False
         for r in self.publisher.on_param_value(item):
             self._sink_report(r)
+        return False
+
+    def _on_script_current(self, item: ScriptCurrent, _wall_s: float) -> bool:
+        if self.paparazzi is not None:
+            self.paparazzi.on_script_current(item)
         return False
 
     def _on_message_interval(self, item: MessageInterval, _wall_s: float) -> bool:
@@ -1269,7 +1289,7 @@ class Daemon:
         self._pack_info_requests = 0
         self._pack_info_seen = self._pack_info_refused = False
         self._reboot_unjudged = self.decided
-        if self.link is not None:
+        if self.link is not None and self.ardupilot:
             self.request_streams()
         return False
 
@@ -1292,10 +1312,13 @@ class Daemon:
             self.end_flight("vehicle disarmed")
         if first or restored is not None:
             self.link_up = True
-            self.request_streams()
-        self._request_pack_info()
-        if first:
+            if self.ardupilot:  # Paparazzi's module sends at its own rates
+                self.request_streams()
+        if self.ardupilot:
+            self._request_pack_info()
+        if first and self.ardupilot:
             self.start_param_handshake()
+        if first:
             log.info("vehicle heartbeat", extra={"mode": plane_mode_name(hb.custom_mode),
                                                  "armed": hb.armed})
             self.notifier.status(f"vehicle {self.vehicle_system_id} in "
@@ -1559,6 +1582,9 @@ class Daemon:
         """The last stage has ended: the mission's ``end_action`` with the vehicle in GUIDED
         (RTL: MAV_CMD_DO_SET_MODE; loiter: at the last guided point, where course mode sends
         it once more to clear the heading target)."""
+        if self.paparazzi is not None:
+            self.paparazzi.end_action()
+            return
         in_guided = self._guided and self.link_up and self.mode == PLANE_MODE_GUIDED
         if self.mission.end_action == "land_sequence" and in_guided:
             # loitering at the guided point first (course mode): what the aircraft is left
@@ -1598,9 +1624,10 @@ class Daemon:
 
     async def _guidance(self) -> None:
         ticker = Ticker(self.nav_clock, 1.0 / GUIDANCE_RATE_HZ)
+        step = self.guidance_step if self.paparazzi is None else self.paparazzi.step
         while True:
             t = await ticker.tick()
-            self.guidance_step(t)
+            step(t)
 
     def guidance_step(self, t_s: float) -> None:
         if self._stopping:
@@ -1923,7 +1950,9 @@ class Daemon:
         vehicle time, as their clocks are (:meth:`vehicle_elapsed_s`)."""
         ticker = Ticker(self.clock, 0.25)
         while True:
-            await ticker.tick()
+            t = await ticker.tick()
+            if self.paparazzi is not None:
+                self.paparazzi.poll(t)
             self.commands.poll()
             self.poll_param_handshake()
             for r in self.publisher.poll():
@@ -2019,6 +2048,12 @@ class Daemon:
         except MissionError as exc:
             log.warning("mission rejected", extra={"source": source, "error": str(exc)})
             return False, str(exc)
+        if not self.ardupilot:
+            try:
+                require_section(mission)
+            except ValueError as exc:
+                log.warning("mission rejected", extra={"source": source, "error": str(exc)})
+                return False, str(exc)
         if mission_digest(text) == mission_digest(self.mission_text) and self._pending_swap is None:
             if self.engine.complete:
                 return True, (f"{mission.name} is the mission just completed: it flies again "
@@ -2068,6 +2103,8 @@ class Daemon:
                                           "n": len(lat)}
         out["warnings"] = list(self.warnings)
         out["autopilot"] = self.autopilot_status()
+        if self.paparazzi is not None:
+            out["paparazzi"] = self.paparazzi.status()
         out["pack"] = None if self.pack is None else self.pack.status()
         try:
             s = self.engine.status(t)

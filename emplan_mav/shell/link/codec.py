@@ -1,9 +1,12 @@
 """MAVLink 2 codec: the only module in emplan_mav that imports pymavlink.
 
 pymavlink (dialect ``ardupilotmega``, wire protocol 2.0, chosen explicitly so that no
-environment variable changes it) supplies the message definitions, payload packing and
-payload unpacking. Framing, CRC checking, system filtering and signature verification are
-done here, because pymavlink's parser gets three things wrong for an aircraft link:
+environment variable changes it; ``paparazzi`` for a Paparazzi autopilot, whose module is
+built with it: its ids 180-184 are SCRIPT_ITEM .. SCRIPT_CURRENT, where ardupilotmega has
+CAMERA_FEEDBACK .. REMOTE_LOG_DATA_BLOCK; docs/paparazzi.md) supplies the message
+definitions, payload packing and payload unpacking. Framing, CRC checking, system
+filtering and signature verification are done here, because pymavlink's parser gets
+three things wrong for an aircraft link:
 
 * after a bad CRC it discards the whole claimed frame, so one corrupted length byte eats
   the valid frames behind it; we resynchronise at the byte after the bad magic byte;
@@ -40,6 +43,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as _mav
+from pymavlink.dialects.v20 import paparazzi as _ppz
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +88,17 @@ _ALT_FRAMES: dict[str, int] = {
 }
 
 
+#: the dialects a codec speaks: ArduPilot's, and Paparazzi's (common + SCRIPT_*)
+DIALECTS: dict[str, Any] = {"ardupilotmega": _mav, "paparazzi": _ppz}
+
+
 def message_id(name: str) -> int:
-    """MAVLink message id for a message name such as ``"BATTERY_STATUS"``."""
-    value = getattr(_mav, f"MAVLINK_MSG_ID_{name.upper()}", None)
+    """MAVLink message id for a message name such as ``"BATTERY_STATUS"`` (ardupilotmega's,
+    else paparazzi's: ``"SCRIPT_CURRENT"``)."""
+    key = f"MAVLINK_MSG_ID_{name.upper()}"
+    value = getattr(_mav, key, None)
+    if value is None:
+        value = getattr(_ppz, key, None)
     if not isinstance(value, int):
         raise ValueError(f"unknown MAVLink message {name!r}")
     return value
@@ -191,10 +203,18 @@ class Message:
         return getattr(self._payload, name)
 
     def has(self, name: str) -> bool:
-        return name in _mav.mavlink_map[self.msg_id].fieldnames
+        return name in _message_class(self.name, self.msg_id).fieldnames
 
     def fields(self) -> dict[str, Any]:
-        return {k: self.get(k) for k in _mav.mavlink_map[self.msg_id].fieldnames}
+        return {k: self.get(k) for k in _message_class(self.name, self.msg_id).fieldnames}
+
+
+def _message_class(name: str, msg_id: int) -> Any:
+    """The dialect class of a message by its name and id (the two dialects share ids)."""
+    cls = _mav.mavlink_map.get(msg_id)
+    if cls is None or cls.msgname != name:
+        cls = _ppz.mavlink_map[msg_id]
+    return cls
 
 
 @dataclass(frozen=True, slots=True)
@@ -239,7 +259,8 @@ class Codec:
     returned undecoded (:attr:`Message.decoded` False), so that what the reader will drop
     costs no payload decoding (the id is in the header).
     ``wall_clock`` (Unix s) feeds the signing timestamp; ``boot_clock`` (monotonic s)
-    gives our own ``time_boot_ms`` in the messages that carry one.
+    gives our own ``time_boot_ms`` in the messages that carry one. ``dialect``:
+    ``ardupilotmega`` or ``paparazzi`` (:data:`DIALECTS`).
     """
 
     def __init__(
@@ -253,7 +274,13 @@ class Codec:
         decode_ids: Iterable[int] | None = None,
         wall_clock: Callable[[], float] = time.time,
         boot_clock: Callable[[], float] = time.monotonic,
+        dialect: str = "ardupilotmega",
     ) -> None:
+        if dialect not in DIALECTS:
+            raise ValueError(f"unknown dialect {dialect!r} (expected one of: "
+                             f"{', '.join(DIALECTS)})")
+        self.dialect = dialect
+        self._map: dict[int, Any] = DIALECTS[dialect].mavlink_map
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError("system_id must be 1..255 and component_id 0..255")
         self.system_id = system_id
@@ -267,7 +294,7 @@ class Codec:
         self._wall = wall_clock
         self._boot = boot_clock
         self._boot0 = boot_clock()
-        self._tx = _mav.MAVLink(None, system_id, component_id)
+        self._tx = DIALECTS[dialect].MAVLink(None, system_id, component_id)
         if signing is not None:
             self._tx.signing.secret_key = signing.key
             self._tx.signing.link_id = signing.link_id
@@ -348,7 +375,7 @@ class Codec:
                 self._drop("truncated", 1)
                 i += 1
                 continue
-            cls = _mav.mavlink_map.get(msgid)
+            cls = self._map.get(msgid)
             if cls is None:
                 # Its CRC cannot be checked, so its length cannot be trusted either: it may be
                 # a false start inside a damaged frame. Resynchronise one byte on.
@@ -580,6 +607,18 @@ class Codec:
         return self.encode(self._tx.param_set_encode(
             target_system, target_component, raw, float(value), param_type))
 
+    def script_item(self, target_system: int, target_component: int, seq: int,
+                    name: str = "") -> bytes:
+        """SCRIPT_ITEM: Paparazzi's module goes to flight-plan block ``seq`` when the target
+        is its system id and no list transaction is under way; it has no answer of its own
+        (its SCRIPT_CURRENT says the block changed; docs/paparazzi.md row SCRIPT_ITEM)."""
+        if not 0 <= seq <= 0xFFFF:
+            raise ValueError("SCRIPT_ITEM seq must be 0..65535")
+        if self.dialect != "paparazzi":
+            raise ValueError("SCRIPT_ITEM is Paparazzi's: a codec of dialect paparazzi")
+        return self.encode(self._tx.script_item_encode(
+            target_system, target_component, seq, name.encode("ascii")[:50]))
+
     def statustext(self, text: str, severity: int = _mav.MAV_SEVERITY_INFO) -> list[bytes]:
         """STATUSTEXT; text over 50 bytes is split into chunks (MAVLink 2 ``id``/``chunk_seq``),
         at most 4 chunks."""
@@ -635,17 +674,18 @@ def _crc(data: bytes | bytearray, crc_extra: int) -> int:
 #: one call when the message has no arrays and no strings, else None, and the general plan:
 #: [(index in the unpacked tuple, array length)] in the order of the constructor's arguments)
 _Layout = tuple[int, Callable[[tuple[Any, ...]], tuple[Any, ...]] | None, list[tuple[int, int]]]
-_LAYOUTS: dict[int, _Layout] = {}
+#: by class, not id: the two dialects have other messages at the same ids (180-184)
+_LAYOUTS: dict[Any, _Layout] = {}
 
 
 def _layout(cls: Any) -> _Layout:
-    lay = _LAYOUTS.get(cls.id)
+    lay = _LAYOUTS.get(cls)
     if lay is None:
         lengths = list(cls.lengths)
         plan = [(sum(lengths[:order]), lengths[order]) for order in cls.orders]
         simple = (len(plan) > 1 and all(n == 1 for _, n in plan)
                   and "char" not in cls.fieldtypes)
-        lay = _LAYOUTS[cls.id] = (cls.unpacker.size,
+        lay = _LAYOUTS[cls] = (cls.unpacker.size,
                                   operator.itemgetter(*(i for i, _ in plan)) if simple
                                   else None, plan)
     return lay

@@ -42,7 +42,7 @@ Record = (BatteryRecord | NavRecord | LocalPositionRecord | AttitudeRecord | Air
 _RECORD_TYPES = frozenset({BatteryRecord, NavRecord, LocalPositionRecord, AttitudeRecord,
                            AirDataRecord, WindRecord, HeartbeatRecord, SmartBatteryRecord})
 #: decoded from any component (events), and vehicle telemetry (``Decoder._handlers``)
-_EVENT_NAMES = ("HEARTBEAT", "PARAM_VALUE", "STATUSTEXT", "TIMESYNC")
+_EVENT_NAMES = ("HEARTBEAT", "PARAM_VALUE", "STATUSTEXT", "TIMESYNC", "SCRIPT_CURRENT")
 _TELEMETRY_NAMES = ("BATTERY_STATUS", "SYS_STATUS", "SMART_BATTERY_INFO", "GLOBAL_POSITION_INT",
                     "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD", "WIND", "COMMAND_ACK",
                     "MESSAGE_INTERVAL", "SYSTEM_TIME")
@@ -116,6 +116,15 @@ class TimesyncRequest:
 
 
 @dataclass(frozen=True, slots=True)
+class ScriptCurrent:
+    """Paparazzi's SCRIPT_CURRENT: the flight plan's block is now ``seq``. Sent only when
+    the block changed (never for block 0 at boot; docs/paparazzi.md row SCRIPT_CURRENT)."""
+
+    t_s: float
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
 class LinkLost:
     """No vehicle heartbeat for ``silence_s`` (wall clock)."""
 
@@ -128,7 +137,7 @@ class LinkRestored:
 
 
 LinkEvent = (VehicleRebooted | CommandAck | ParamValue | MessageInterval | StatusText
-             | TimesyncRequest | LinkLost | LinkRestored)
+             | TimesyncRequest | ScriptCurrent | LinkLost | LinkRestored)
 Item = Record | LinkEvent
 
 
@@ -255,6 +264,9 @@ class Decoder:
         elif name == "TIMESYNC" and self.is_autopilot(msg) and int(msg.get("tc1")) == 0:
             # no clock needed: the lockstep SITL asks before its first tick
             out.append(TimesyncRequest(self.clock.t_s or 0.0, int(msg.get("ts1"))))
+        elif name == "SCRIPT_CURRENT" and self.is_autopilot(msg):
+            # no clock needed: sent once per block change, it must not be lost
+            out.append(ScriptCurrent(self.clock.t_s or 0.0, int(msg.get("seq"))))
         elif name not in self._handlers:
             c["ignored"] += 1
             return out
@@ -453,6 +465,7 @@ __all__ = [
     "MessageInterval",
     "ParamValue",
     "Record",
+    "ScriptCurrent",
     "StatusText",
     "VehicleClock",
     "VehicleRebooted",

@@ -1,0 +1,494 @@
+"""The daemon's ``autopilot: paparazzi`` profile: the guidance output for an autopilot that
+flies its own guiding vector field (issue 28; docs/paparazzi.md).
+
+On a Paparazzi fixed-wing the flight plan's block flies ``gvf_ellipse_wp(WP, a, b, alpha)``
+on board. The daemon streams no roll or course, sends no GUIDED command, SET_MODE or
+ArduPlane parameter handshake. It:
+
+* knows the flight plan's block from SCRIPT_CURRENT (sent by the module only when the block
+  changes), and takes control only while that block is one the mission names
+  (``mission.paparazzi.blocks``); outside them it sends nothing to the autopilot (the
+  estimators go on);
+* on a stage change (and at the take-over) sends SCRIPT_ITEM with the stage's block, once
+  the flight plan is not in it already (a SCRIPT_ITEM to the block flown restarts it),
+  confirmed by the SCRIPT_CURRENT that names it, retried, then reported (:class:`BlockSwitcher`);
+* writes each tunable of the stage's path the plan moves as its autopilot setting
+  (PARAM_SET, REAL32, target the vehicle's system id = AC_ID), in steps that keep the
+  tunable's ``max_rate_per_s``, each confirmed by the PARAM_VALUE read back with the value
+  (within float32 rounding), retried, then reported and never assumed applied
+  (:class:`SettingWriter`); the engine's flown tunables are what the autopilot confirmed
+  (:meth:`MissionEngine.fly_confirmed_tunables`).
+
+The retries run on the vehicle clock (:meth:`Daemon.vehicle_elapsed_s`), as the QoS sinks'
+do (``shell/sinks.py``). Frames are made by the link's codec (``shell/link/codec.py``):
+pymavlink stays behind it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
+
+from emplan_mav.core.events import Event
+from emplan_mav.core.mission.model import Mission, PaparazziSpec
+from emplan_mav.core.mission.parse_paparazzi import GVF_ELLIPSE_NAMES, blocked_by
+from emplan_mav.core.records import ParamValue
+from emplan_mav.shell.link.codec import Codec
+from emplan_mav.shell.link.decode import ScriptCurrent
+
+if TYPE_CHECKING:
+    from emplan_mav.core.engine import MissionEngine
+
+log = logging.getLogger("emplan_mav.paparazzi")
+
+#: the module's component id (``MAV_COMP_ID_AUTOPILOT1`` in the newest copy read)
+AUTOPILOT_COMPONENT = 1
+#: an unanswered PARAM_SET / PARAM_REQUEST_READ / SCRIPT_ITEM is sent again after this
+#: long (vehicle time): the module answers within a 10 Hz cycle or two
+RETRY_S = 1.0
+#: attempts of one write before it is reported unconfirmed
+MAX_ATTEMPTS = 3
+#: writes of a setting that failed in a row before the daemon stops writing it (reported;
+#: tried again when the flight plan next enters the mission's blocks)
+MAX_FAILED_WRITES = 2
+#: the least vehicle time between two steps of a setting
+STEP_MIN_S = 1.0
+#: a target this close to the flown value is not written
+STEP_EPS = 1e-3
+SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
+
+
+def float32(v: float) -> float:
+    """``v`` as the REAL32 the wire carries."""
+    return float(struct.unpack("<f", struct.pack("<f", v))[0])
+
+
+def same_real32(sent: float, echoed: float) -> bool:
+    """The value read back is the one written, within float32 rounding (one ulp)."""
+    a = float32(sent)
+    return abs(a - echoed) <= 2.0 ** -23 * max(abs(a), 1e-30) * 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class WriteReport:
+    """The outcome of one write: ``kind`` setting | block; ``outcome`` confirmed |
+    unconfirmed (no answer after the attempts) | given_up (the setting is no longer
+    written: MAX_FAILED_WRITES writes failed in a row)."""
+
+    kind: str
+    name: str
+    value: float
+    outcome: str
+    attempts: int
+    t_s: float
+
+
+@dataclass(slots=True)
+class _Pending:
+    value: float | None  # None: a PARAM_REQUEST_READ (the value is not known yet)
+    attempts: int
+    sent_t_s: float
+
+
+class SettingWriter:
+    """One autopilot setting (a tunable's): read it, then write steps towards the target,
+    each confirmed by the PARAM_VALUE read back before the next is sent."""
+
+    def __init__(self, tunable: str, setting: str, *,
+                 send_set: Callable[[str, float], None],
+                 send_read: Callable[[str], None]) -> None:
+        self.tunable = tunable
+        self.setting = setting
+        self._send_set = send_set
+        self._send_read = send_read
+        #: the setting's value as the autopilot last read it back (None: not yet known)
+        self.flown: float | None = None
+        self._flown_t_s = -math.inf
+        self._pending: _Pending | None = None
+        self.failed_in_row = 0
+        self.given_up = False
+        self.writes = 0
+        self.confirmed = 0
+
+    @property
+    def pending(self) -> bool:
+        return self._pending is not None
+
+    def resume(self) -> None:
+        """The flight plan entered the mission's blocks again: a given-up setting is tried
+        again; a write in flight is forgotten (no longer sent again)."""
+        self.given_up = False
+        self.failed_in_row = 0
+        self._pending = None
+
+    def on_param_value(self, value: float, t_s: float) -> WriteReport | None:
+        """The module's PARAM_VALUE for this setting: its value read back. It is what is
+        flown; it confirms the write in flight when it carries that write's value."""
+        self.flown, self._flown_t_s = value, t_s
+        p = self._pending
+        if p is None:
+            return None
+        if p.value is None:
+            self._pending = None
+            return None
+        if not same_real32(p.value, value):
+            return None  # an earlier write's late answer: the one in flight still waits
+        self._pending = None
+        self.failed_in_row = 0
+        self.confirmed += 1
+        return WriteReport("setting", self.setting, p.value, "confirmed", p.attempts, t_s)
+
+    def poll(self, t_s: float, target: float | None, max_rate_per_s: float
+             ) -> list[WriteReport]:
+        """Retry what is due; else, once the value is known, write the next step towards
+        ``target`` (None: nothing to write)."""
+        if self.given_up:
+            return []
+        p = self._pending
+        if p is not None:
+            if t_s - p.sent_t_s < RETRY_S:
+                return []
+            if p.attempts < MAX_ATTEMPTS:
+                p.attempts += 1
+                p.sent_t_s = t_s
+                self._send(p.value)
+                return []
+            self._pending = None
+            out = [WriteReport("setting", self.setting, math.nan if p.value is None
+                               else p.value, "unconfirmed", p.attempts, t_s)]
+            self.failed_in_row += 1
+            if self.failed_in_row >= MAX_FAILED_WRITES:
+                self.given_up = True
+                out.append(WriteReport("setting", self.setting, out[0].value, "given_up",
+                                       p.attempts, t_s))
+            return out
+        if self.flown is None:
+            self._start(None, t_s)
+            return []
+        if target is None or abs(target - self.flown) <= STEP_EPS:
+            return []
+        waited = t_s - self._flown_t_s
+        if waited < STEP_MIN_S:
+            return []
+        # the new value takes effect after it is sent, the last one before it was read
+        # back: a step of rate × the time since keeps the rate limit
+        step = max_rate_per_s * waited
+        nxt = self.flown + max(-step, min(step, target - self.flown))
+        self._start(float32(nxt), t_s)
+        return []
+
+    def _start(self, value: float | None, t_s: float) -> None:
+        self._pending = _Pending(value, 1, t_s)
+        if value is not None:
+            self.writes += 1
+        self._send(value)
+
+    def _send(self, value: float | None) -> None:
+        if value is None:
+            self._send_read(self.setting)
+        else:
+            self._send_set(self.setting, value)
+
+    def status(self) -> dict[str, Any]:
+        return {"setting": self.setting, "flown": self.flown, "pending": self.pending,
+                "writes": self.writes, "confirmed": self.confirmed,
+                "given_up": self.given_up}
+
+
+class BlockSwitcher:
+    """The flight plan's block (SCRIPT_CURRENT) and the SCRIPT_ITEM of each stage change."""
+
+    def __init__(self, send_item: Callable[[int], None]) -> None:
+        self._send_item = send_item
+        #: the flight plan's block as the module last said (None: not said yet)
+        self.current: int | None = None
+        #: the stage whose block was asked for (it is asked once per stage)
+        self.asked_stage: str | None = None
+        self._pending: _Pending | None = None
+        self.unconfirmed = 0
+
+    def on_script_current(self, seq: int, t_s: float) -> WriteReport | None:
+        self.current = seq
+        p = self._pending
+        if p is None or p.value is None or int(p.value) != seq:
+            return None
+        self._pending = None
+        return WriteReport("block", str(seq), float(seq), "confirmed", p.attempts, t_s)
+
+    def forget(self) -> None:
+        """The flight plan left the mission's blocks: a SCRIPT_ITEM in flight is not
+        sent again, and the stage is asked for again at the next entry."""
+        self._pending = None
+        self.asked_stage = None
+
+    def poll(self, t_s: float, stage: str, index: int) -> list[WriteReport]:
+        """Ask once per stage for its block (unless the flight plan is in it); retry."""
+        p = self._pending
+        if p is not None:
+            if t_s - p.sent_t_s < RETRY_S:
+                return []
+            if p.attempts < MAX_ATTEMPTS:
+                p.attempts += 1
+                p.sent_t_s = t_s
+                self._send_item(index)
+                return []
+            self._pending = None
+            self.unconfirmed += 1
+            return [WriteReport("block", str(index), float(index), "unconfirmed",
+                                p.attempts, t_s)]
+        if self.asked_stage == stage:
+            return []
+        self.asked_stage = stage
+        if self.current == index:
+            return []
+        self._pending = _Pending(float(index), 1, t_s)
+        self._send_item(index)
+        return []
+
+    @property
+    def pending(self) -> bool:
+        return self._pending is not None
+
+
+class OutputHost(Protocol):
+    """What the profile needs of the daemon (``shell/daemon.py``)."""
+
+    engine: MissionEngine
+    codec: Codec
+    link_up: bool
+    armed: bool
+    decided: bool
+    vehicle_system_id: int
+
+    def _send(self, frame: bytes) -> None: ...
+    def _events(self, events: list[Event]) -> None: ...
+    def _too_far(self) -> str | None: ...
+    def statustext(self, text: str, severity: int = ...) -> None: ...
+    def vehicle_elapsed_s(self) -> float: ...
+
+
+def require_section(mission: Mission) -> PaparazziSpec:
+    """The mission's ``paparazzi:`` section; ``ValueError`` without one."""
+    if mission.paparazzi is None:
+        raise ValueError(f"mission {mission.name!r} has no paparazzi: section (the flight "
+                         "plan's block of each stage, the centre's waypoint): the "
+                         "paparazzi autopilot profile cannot fly it")
+    return mission.paparazzi
+
+
+class PaparazziOutput:
+    """The guidance output for ``autopilot: paparazzi`` (see the module docstring)."""
+
+    def __init__(self, host: OutputHost) -> None:
+        self.host = host
+        self.blocks = BlockSwitcher(self._send_item)
+        self.writers: dict[str, SettingWriter] = {}
+        self._mission: Mission | None = None
+        #: the daemon holds control: the flight plan is in one of the mission's blocks
+        self.in_control = False
+        self.refused: str | None = None
+        self.sent_to_autopilot = 0
+        self._setup()
+
+    # ------------------------------------------------------------------ setup
+
+    def _setup(self) -> None:
+        """The writers of the mission flying (again after a swap)."""
+        mission = self.host.engine.mission
+        if mission is self._mission:
+            return
+        spec = require_section(mission)
+        old = self.writers
+        self.writers = {}
+        for tunable, setting in spec.settings.items():
+            earlier = (GVF_ELLIPSE_NAMES[:GVF_ELLIPSE_NAMES.index(setting)]
+                       if setting in GVF_ELLIPSE_NAMES else ())
+            why = blocked_by(setting, earlier)
+            if why is not None:  # check refuses it; a mission built otherwise is refused here
+                log.error("setting never written", extra={"tunable": tunable,
+                                                          "setting": setting, "why": why})
+                self.host.statustext(f"{tunable}: {setting} is never written: {why}",
+                                     SEV_WARNING)
+                continue
+            w = old.get(tunable)
+            if w is None or w.setting != setting:
+                w = SettingWriter(tunable, setting, send_set=self._send_set,
+                                  send_read=self._send_read)
+            self.writers[tunable] = w
+        self._mission = mission
+        missing = [n for n, b in spec.blocks.items() if b.index is None]
+        if missing:
+            log.warning("stage blocks without an index: the daemon cannot tell or switch "
+                        "to them (give the block's index in paparazzi.blocks)",
+                        extra={"stages": missing})
+
+    def _spec(self) -> PaparazziSpec:
+        self._setup()
+        spec = self.host.engine.mission.paparazzi
+        assert spec is not None
+        return spec
+
+    # ------------------------------------------------------------------ sending
+
+    def _target(self) -> int:
+        return self.host.vehicle_system_id  # PARAM_SET is taken only for AC_ID
+
+    def _send_set(self, setting: str, value: float) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.param_set(self._target(), AUTOPILOT_COMPONENT,
+                                                  setting, value))
+        log.debug("setting written", extra={"setting": setting, "value": value})
+
+    def _send_read(self, setting: str) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.param_request_read(self._target(),
+                                                           AUTOPILOT_COMPONENT, setting))
+
+    def _send_item(self, index: int) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.script_item(self._target(), AUTOPILOT_COMPONENT,
+                                                    index))
+        log.info("flight-plan block asked for", extra={"block": index})
+
+    # ------------------------------------------------------------------ received
+
+    def on_param_value(self, item: ParamValue) -> bool:
+        """A PARAM_VALUE of the autopilot's for a setting written: True when taken."""
+        if (item.system_id != self.host.vehicle_system_id
+                or item.component_id != AUTOPILOT_COMPONENT):
+            return False
+        name = item.name.rstrip("\0")
+        taken = False
+        for w in self.writers.values():
+            if w.setting == name:
+                taken = True
+                r = w.on_param_value(item.value, self.host.vehicle_elapsed_s())
+                # what the autopilot reads back is what it flies: the engine follows it
+                self.host.engine.fly_confirmed_tunables({w.tunable: item.value})
+                if r is not None:
+                    self._report(r)
+        return taken
+
+    def on_script_current(self, item: ScriptCurrent) -> None:
+        prev = self.blocks.current
+        r = self.blocks.on_script_current(item.seq, self.host.vehicle_elapsed_s())
+        if prev != item.seq:
+            log.info("flight-plan block", extra={"block": item.seq, "previous": prev,
+                                                 "mission_block": self._stage_of(item.seq)})
+        if r is not None:
+            self._report(r)
+
+    def _stage_of(self, index: int | None) -> str | None:
+        if index is None:
+            return None
+        for stage, b in self._spec().blocks.items():
+            if b.index == index:
+                return stage
+        return None
+
+    # ------------------------------------------------------------------ decisions
+
+    def mission_block(self) -> bool:
+        """Is the flight plan in one of the mission's blocks (as the module last said)?"""
+        return self._stage_of(self.blocks.current) is not None
+
+    def step(self, t_s: float) -> None:
+        """The guidance tick: take or hand back control by the flight plan's block; while
+        in control, follow the plan (engine) and write the stage's block and settings."""
+        h = self.host
+        inside = h.link_up and h.decided and self.mission_block()
+        if not inside:
+            if self.in_control:
+                log.info("flight plan outside the mission's blocks: not writing",
+                         extra={"block": self.blocks.current, "link_up": h.link_up})
+                self.blocks.forget()
+            self.in_control = False
+            return
+        e = h.engine
+        if not self.in_control:
+            if not e.active and not e.complete:
+                if not h.armed:
+                    return
+                if self.refused is None:
+                    far = h._too_far()
+                    if far is not None:
+                        self.refused = far
+                        log.error("take-over refused", extra={"reasons": [far]})
+                        h.statustext(f"take-over refused: {far}", 3)
+                if self.refused is not None:
+                    return
+                h._events(e.activate(t_s))
+            self.in_control = True
+            for w in self.writers.values():
+                w.resume()
+            log.info("flight plan in the mission's blocks: writing settings and blocks",
+                     extra={"block": self.blocks.current, "stage": e.stage.name})
+        if not e.active or e.complete:
+            return
+        e.guidance(t_s)  # the plan's targets followed (its roll command is not sent)
+        self._write(t_s)
+
+    def _write(self, t_s: float) -> None:
+        e = self.host.engine
+        spec = self._spec()
+        stage = e.stage
+        now = self.host.vehicle_elapsed_s()
+        index = spec.blocks[stage.name].index
+        if index is not None:
+            for r in self.blocks.poll(now, stage.name, index):
+                self._report(r)
+        path = e.mission.paths[stage.path]
+        # the engine's own slew (in guidance) is undone: flown is what was confirmed
+        targets = e.fly_confirmed_tunables(
+            {n: w.flown for n, w in self.writers.items() if w.flown is not None})
+        if index is None or self.blocks.current != index:
+            return  # the settings are the stage's block's: written only inside it
+        for t in path.tunables:
+            name = f"{path.name}.{t.name}"
+            w = self.writers.get(name)
+            if w is None:
+                continue
+            for r in w.poll(now, targets.get(name), t.max_rate_per_s):
+                self._report(r)
+
+    def poll(self, t_s: float) -> None:
+        """The retries tick (4 Hz of vehicle time, whatever the position's rate): the
+        writes in flight retried, the next steps written, while in control."""
+        if self.in_control and self.host.link_up and self.mission_block():
+            e = self.host.engine
+            if e.active and not e.complete:
+                self._write(t_s)
+
+    def end_action(self) -> None:
+        """The last stage ended: the flight plan flies on in the last stage's block; the
+        daemon writes nothing more (it sends no mode change on Paparazzi)."""
+        self.host.statustext("mission complete: the flight plan flies on in its block; "
+                             "take it to landing from the GCS", SEV_NOTICE)
+
+    def _report(self, r: WriteReport) -> None:
+        if r.outcome == "confirmed":
+            log.debug("write confirmed", extra={"kind": r.kind, "item": r.name,
+                                                "value": r.value, "attempts": r.attempts})
+            return
+        log.warning("write not confirmed", extra={
+            "kind": r.kind, "item": r.name, "value": r.value, "outcome": r.outcome,
+            "attempts": r.attempts, "t_s": r.t_s})
+        what = (f"block {r.name}" if r.kind == "block"
+                else f"{r.name}={r.value:g}" if math.isfinite(r.value) else f"read {r.name}")
+        text = (f"autopilot did not confirm {what} ({r.attempts} attempts): not applied"
+                if r.outcome == "unconfirmed" else
+                f"autopilot setting {r.name} not written any more: {MAX_FAILED_WRITES} "
+                "writes unconfirmed")
+        self.host.statustext(text, SEV_WARNING)
+
+    def status(self) -> dict[str, Any]:
+        return {"block": self.blocks.current, "mission_block": self.mission_block(),
+                "in_control": self.in_control, "refused": self.refused,
+                "block_pending": self.blocks.pending,
+                "blocks_unconfirmed": self.blocks.unconfirmed,
+                "settings": {n: w.status() for n, w in self.writers.items()},
+                "sent_to_autopilot": self.sent_to_autopilot}
