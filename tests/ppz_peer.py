@@ -7,7 +7,8 @@ It speaks as docs/paparazzi.md says the module does, on its own 10 Hz cycle of v
 (MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_PPZ, custom_mode 0), SYS_STATUS and GLOBAL_POSITION_INT
 every 5, ATTITUDE every 10, BATTERY_STATUS every 21 (one cell: the pack's voltage in
 voltages[0], the other nine 0), SCRIPT_CURRENT when the block changed. It takes
-PARAM_SET / PARAM_REQUEST_READ (the models' answers, or silence) and SCRIPT_ITEM. The
+PARAM_SET / PARAM_REQUEST_READ (the models' answers, or silence), SCRIPT_ITEM, and the block
+list's SCRIPT_REQUEST_LIST / SCRIPT_REQUEST / MISSION_ACK. The
 aircraft does not move (the daemon flies nothing itself on Paparazzi); what the daemon
 sends is recorded with the vehicle time and the block it came in.
 """
@@ -65,9 +66,9 @@ class PaparazziPeer:
 
     # ---------------------------------------------------------------- module side
 
-    def _send(self, name: str, **fields: Any) -> None:
+    def _send(self, message: str, **fields: Any) -> None:
         assert self.link is not None
-        self.link.send(self.codec.encode_message(name, **fields))
+        self.link.send(self.codec.encode_message(message, **fields))
 
     def _ca(self) -> int:
         """The current (cA): a live monitor's, that moves (12.0 A to 12.6 A)."""
@@ -127,6 +128,21 @@ class PaparazziPeer:
                 self._param_value(pv)
         elif name == "SCRIPT_ITEM":
             self.blocks.script_item(self.t_s, int(m.get("target_system")), int(m.get("seq")))
+        elif name == "SCRIPT_REQUEST_LIST":
+            sc = self.blocks.script_request_list(self.t_s, m.system_id, m.component_id,
+                                                 int(m.get("target_system")))
+            if sc is not None:
+                self._send("SCRIPT_COUNT", target_system=sc.target_system,
+                           target_component=sc.target_component, count=sc.count)
+        elif name == "SCRIPT_REQUEST":
+            si = self.blocks.script_request(self.t_s, int(m.get("target_system")),
+                                            int(m.get("seq")))
+            if si is not None:
+                assert self.link is not None  # SCRIPT_ITEM's field "name": not by keyword
+                self.link.send(self.codec.script_item(si.target_system, si.target_component,
+                                                      si.seq, si.name))
+        elif name == "MISSION_ACK":
+            self.blocks.mission_ack()
 
     def _param_value(self, pv: Any) -> None:
         self._send("PARAM_VALUE", param_id=pv.param_id, param_value=pv.param_value,

@@ -40,8 +40,8 @@ COMMANDS = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "SET_ATTITUDE_TARGET",
             "REQUEST_DATA_STREAM"}
 
 
-def _mission(tmp: Path, survey_s: float = 600.0) -> Path:
-    text = MISSION.read_text().replace("end: {duration_s: 600}",
+def _mission(tmp: Path, survey_s: float = 600.0, source: Path = MISSION) -> Path:
+    text = source.read_text().replace("end: {duration_s: 600}",
                                        f"end: {{duration_s: {survey_s:g}}}")
     path = tmp / "m.yaml"
     path.write_text(text)
@@ -59,8 +59,8 @@ def _peer() -> PaparazziPeer:
 def _fly(tmp: Path, peer: PaparazziPeer, max_s: float, *, survey_s: float = 600.0,
          at: dict[float, Callable[[PaparazziPeer], None]] | None = None,
          until: Callable[[PaparazziPeer], bool] = lambda p: False,
-         edit: Callable[[Daemon], None] | None = None) -> Daemon:
-    path = _mission(tmp, survey_s)
+         edit: Callable[[Daemon], None] | None = None, source: Path = MISSION) -> Daemon:
+    path = _mission(tmp, survey_s, source)
     state = tmp / "state"
     state.mkdir(exist_ok=True)
     cfg = DaemonConfig(connection="udpin:127.0.0.1:0", mission=path, state_dir=state,
@@ -316,3 +316,29 @@ def test_the_two_dialects_share_ids_not_messages() -> None:
     assert apm_rx.stats().bad_crc > 0
     with pytest.raises(ValueError, match="Paparazzi"):
         apm_tx.script_item(AC_ID, 1, 3)
+
+
+def test_blocks_named_only_are_found_in_the_flight_plans_block_list(tmp_path: Path) -> None:
+    """docs/paparazzi.md row SCRIPT_ITEM (SCRIPT_REQUEST_LIST, SCRIPT_REQUEST, MISSION_ACK):
+    a mission naming its blocks without their index has them read from the flight plan's
+    block list once the link is up; the transaction is ended (else it would hold the
+    daemon's own SCRIPT_ITEM off), and the stage change goes to the block found."""
+    text = MISSION.read_text().replace("{name: survey, index: 3}", "{name: survey}").replace(
+        "{name: land, index: 4}", "{name: land}")
+    (tmp_path / "named.yaml").write_text(text)
+    peer = _peer()
+    d = _fly(tmp_path, peer, 30.0, survey_s=12.0, at={5.0: _goto(SURVEY)},
+             source=tmp_path / "named.yaml")
+    names = [r.msg.name for r in peer.received]
+    assert names.count("SCRIPT_REQUEST_LIST") == 1
+    requested = [int(r.msg.get("seq")) for r in peer.received if r.msg.name == "SCRIPT_REQUEST"]
+    assert requested == list(range(5))
+    acks = [r for r in peer.received if r.msg.name == "MISSION_ACK"]
+    assert len(acks) == 1
+    assert acks[0].t_s < 5.0
+    assert d.paparazzi is not None
+    assert d.paparazzi.indices == {"survey": SURVEY, "landing": LAND}
+    items = [int(r.msg.get("seq")) for r in peer.received if r.msg.name == "SCRIPT_ITEM"]
+    assert items == [LAND]
+    assert peer.blocks.nav_block == LAND
+    assert _sets(peer, "gvf_ell_par_a")

@@ -138,7 +138,9 @@ from emplan_mav.shell.link.decode import (
     LinkMonitor,
     MessageInterval,
     ParamValue,
+    ScriptCount,
     ScriptCurrent,
+    ScriptItemName,
     StatusText,
     TimesyncRequest,
     VehicleRebooted,
@@ -1180,6 +1182,7 @@ class Daemon:
             ParamValue: self._on_param_value, MessageInterval: self._on_message_interval,
             StatusText: self._on_status_text, TimesyncRequest: self._on_timesync_request,
             VehicleRebooted: self._on_vehicle_rebooted, ScriptCurrent: self._on_script_current,
+            ScriptCount: self._on_script_list, ScriptItemName: self._on_script_list,
         }
 
     def _on_nav(self, item: NavRecord, wall_s: float) -> bool:
@@ -1259,6 +1262,14 @@ class Daemon:
     def _on_script_current(self, item: ScriptCurrent, _wall_s: float) -> bool:
         if self.paparazzi is not None:
             self.paparazzi.on_script_current(item)
+        return False
+
+    def _on_script_list(self, item: ScriptCount | ScriptItemName, _wall_s: float) -> bool:
+        if self.paparazzi is not None:
+            if isinstance(item, ScriptCount):
+                self.paparazzi.on_script_count(item)
+            else:
+                self.paparazzi.on_script_item(item)
         return False
 
     def _on_message_interval(self, item: MessageInterval, _wall_s: float) -> bool:

@@ -38,7 +38,7 @@ from emplan_mav.core.mission.model import Mission, PaparazziSpec
 from emplan_mav.core.mission.parse_paparazzi import GVF_ELLIPSE_NAMES, blocked_by
 from emplan_mav.core.records import ParamValue
 from emplan_mav.shell.link.codec import Codec
-from emplan_mav.shell.link.decode import ScriptCurrent
+from emplan_mav.shell.link.decode import ScriptCount, ScriptCurrent, ScriptItemName
 
 if TYPE_CHECKING:
     from emplan_mav.core.engine import MissionEngine
@@ -254,6 +254,76 @@ class BlockSwitcher:
         return self._pending is not None
 
 
+class BlockListReader:
+    """The flight plan's block names, read once (SCRIPT_REQUEST_LIST → SCRIPT_COUNT, then
+    SCRIPT_REQUEST → SCRIPT_ITEM for each block, then MISSION_ACK to end the module's list
+    transaction, which holds SCRIPT_ITEM off while it lasts): for stages whose block the
+    mission gives by name only. Each step retried RETRY_S apart, MAX_ATTEMPTS times."""
+
+    def __init__(self, send_list: Callable[[], None], send_request: Callable[[int], None],
+                 send_ack: Callable[[], None]) -> None:
+        self._send_list = send_list
+        self._send_request = send_request
+        self._send_ack = send_ack
+        self.count: int | None = None
+        self.names: dict[int, str] = {}
+        self._next = 0
+        self._attempts = 0
+        self._sent_t_s = -math.inf
+        self.done = False
+        self.failed = False
+
+    def poll(self, t_s: float) -> bool:
+        """Ask (again) what is due; True when it has just failed (no answer)."""
+        if self.done or self.failed or t_s - self._sent_t_s < RETRY_S:
+            return False
+        if self._attempts >= MAX_ATTEMPTS:
+            self.failed = True
+            if self.count is not None:
+                self._send_ack()  # whatever was started is ended
+            return True
+        self._attempts += 1
+        self._sent_t_s = t_s
+        if self.count is None:
+            self._send_list()
+        else:
+            self._send_request(self._next)
+        return False
+
+    def on_count(self, count: int, t_s: float) -> None:
+        if self.done or self.failed or self.count is not None:
+            return
+        self.count = count
+        self._attempts = 0
+        self._sent_t_s = -math.inf
+        if count == 0:
+            self._finish()
+        else:
+            self.poll(t_s)
+
+    def on_item(self, seq: int, name: str, t_s: float) -> None:
+        if self.done or self.failed or self.count is None or seq != self._next:
+            return
+        self.names[seq] = name
+        self._next += 1
+        self._attempts = 0
+        self._sent_t_s = -math.inf
+        if self._next >= self.count:
+            self._finish()
+        else:
+            self.poll(t_s)
+
+    def _finish(self) -> None:
+        self.done = True
+        self._send_ack()
+
+    def index_of(self, name: str) -> int | None:
+        for i, n in self.names.items():
+            if n == name:
+                return i
+        return None
+
+
 class OutputHost(Protocol):
     """What the profile needs of the daemon (``shell/daemon.py``)."""
 
@@ -286,6 +356,9 @@ class PaparazziOutput:
     def __init__(self, host: OutputHost) -> None:
         self.host = host
         self.blocks = BlockSwitcher(self._send_item)
+        self.block_list = BlockListReader(self._send_list, self._send_request, self._send_ack)
+        #: each stage's block index: the mission's, else found by name in the block list
+        self.indices: dict[str, int | None] = {}
         self.writers: dict[str, SettingWriter] = {}
         self._mission: Mission | None = None
         #: the daemon holds control: the flight plan is in one of the mission's blocks
@@ -320,11 +393,32 @@ class PaparazziOutput:
                                   send_read=self._send_read)
             self.writers[tunable] = w
         self._mission = mission
-        missing = [n for n, b in spec.blocks.items() if b.index is None]
-        if missing:
-            log.warning("stage blocks without an index: the daemon cannot tell or switch "
-                        "to them (give the block's index in paparazzi.blocks)",
-                        extra={"stages": missing})
+        self._resolve()
+
+    def _resolve(self) -> None:
+        """Each stage's block index: the mission's, else its name's in the block list (once
+        read); a name the list has at another index than the mission's is said."""
+        mission = self.host.engine.mission
+        spec = mission.paparazzi
+        assert spec is not None
+        read = self.block_list.done
+        for stage, b in spec.blocks.items():
+            found = None if b.name is None or not read else self.block_list.index_of(b.name)
+            if b.index is not None:
+                self.indices[stage] = b.index
+                if read and b.name is not None and found != b.index:
+                    self.host.statustext(f"stage {stage}: block {b.name!r} is at "
+                                         f"{found} in the flight plan, not {b.index}: "
+                                         "flying the mission's index", SEV_WARNING)
+            else:
+                self.indices[stage] = found
+                if read and found is None:
+                    self.host.statustext(f"stage {stage}: no block {b.name!r} in the flight "
+                                         "plan: the daemon cannot switch to it", SEV_WARNING)
+
+    def _names_needed(self) -> bool:
+        spec = self.host.engine.mission.paparazzi
+        return spec is not None and any(b.index is None for b in spec.blocks.values())
 
     def _spec(self) -> PaparazziSpec:
         self._setup()
@@ -347,6 +441,34 @@ class PaparazziOutput:
         self.sent_to_autopilot += 1
         self.host._send(self.host.codec.param_request_read(self._target(),
                                                            AUTOPILOT_COMPONENT, setting))
+
+    def _send_list(self) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.script_request_list(self._target(),
+                                                            AUTOPILOT_COMPONENT))
+        log.info("reading the flight plan's blocks")
+
+    def _send_request(self, seq: int) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.script_request(self._target(), AUTOPILOT_COMPONENT,
+                                                       seq))
+
+    def _send_ack(self) -> None:
+        self.sent_to_autopilot += 1
+        self.host._send(self.host.codec.mission_ack(self._target(), AUTOPILOT_COMPONENT))
+
+    def on_script_count(self, item: ScriptCount) -> None:
+        self.block_list.on_count(item.count, self.host.vehicle_elapsed_s())
+        self._list_progress()
+
+    def on_script_item(self, item: ScriptItemName) -> None:
+        self.block_list.on_item(item.seq, item.name, self.host.vehicle_elapsed_s())
+        self._list_progress()
+
+    def _list_progress(self) -> None:
+        if self.block_list.done:
+            log.info("flight plan's blocks read", extra={"blocks": self.block_list.names})
+            self._resolve()
 
     def _send_item(self, index: int) -> None:
         self.sent_to_autopilot += 1
@@ -385,8 +507,9 @@ class PaparazziOutput:
     def _stage_of(self, index: int | None) -> str | None:
         if index is None:
             return None
-        for stage, b in self._spec().blocks.items():
-            if b.index == index:
+        self._spec()
+        for stage, i in self.indices.items():
+            if i == index:
                 return stage
         return None
 
@@ -437,7 +560,7 @@ class PaparazziOutput:
         spec = self._spec()
         stage = e.stage
         now = self.host.vehicle_elapsed_s()
-        index = spec.blocks[stage.name].index
+        index = self.indices.get(stage.name) if stage.name in spec.blocks else None
         if index is not None:
             for r in self.blocks.poll(now, stage.name, index):
                 self._report(r)
@@ -457,7 +580,16 @@ class PaparazziOutput:
 
     def poll(self, t_s: float) -> None:
         """The retries tick (4 Hz of vehicle time, whatever the position's rate): the
-        writes in flight retried, the next steps written, while in control."""
+        block list read when a stage's block is named only (once the link is up: the one
+        thing sent outside the mission's blocks, a read); the writes in flight retried, the
+        next steps written, while in control."""
+        self._spec()
+        if (self.host.link_up and self._names_needed() and not self.block_list.done
+                and self.block_list.poll(self.host.vehicle_elapsed_s())):
+            log.warning("the flight plan's blocks could not be read",
+                        extra={"read": self.block_list.names})
+            self.host.statustext("flight plan's block list not read: stages named "
+                                 "without an index cannot be flown", SEV_WARNING)
         if self.in_control and self.host.link_up and self.mission_block():
             e = self.host.engine
             if e.active and not e.complete:
@@ -487,6 +619,7 @@ class PaparazziOutput:
 
     def status(self) -> dict[str, Any]:
         return {"block": self.blocks.current, "mission_block": self.mission_block(),
+                "block_indices": dict(self.indices),
                 "in_control": self.in_control, "refused": self.refused,
                 "block_pending": self.blocks.pending,
                 "blocks_unconfirmed": self.blocks.unconfirmed,

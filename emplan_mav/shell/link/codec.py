@@ -614,10 +614,30 @@ class Codec:
         (its SCRIPT_CURRENT says the block changed; docs/paparazzi.md row SCRIPT_ITEM)."""
         if not 0 <= seq <= 0xFFFF:
             raise ValueError("SCRIPT_ITEM seq must be 0..65535")
-        if self.dialect != "paparazzi":
-            raise ValueError("SCRIPT_ITEM is Paparazzi's: a codec of dialect paparazzi")
+        self._paparazzi("SCRIPT_ITEM")
         return self.encode(self._tx.script_item_encode(
             target_system, target_component, seq, name.encode("ascii")[:50]))
+
+    def script_request_list(self, target_system: int, target_component: int) -> bytes:
+        """SCRIPT_REQUEST_LIST: Paparazzi's module answers SCRIPT_COUNT and opens a list
+        transaction (SCRIPT_ITEM to it is ignored until MISSION_ACK or its timeout)."""
+        self._paparazzi("SCRIPT_REQUEST_LIST")
+        return self.encode(self._tx.script_request_list_encode(target_system, target_component))
+
+    def script_request(self, target_system: int, target_component: int, seq: int) -> bytes:
+        """SCRIPT_REQUEST: the block ``seq``'s name, in a SCRIPT_ITEM (during the list)."""
+        self._paparazzi("SCRIPT_REQUEST")
+        return self.encode(self._tx.script_request_encode(target_system, target_component,
+                                                          seq))
+
+    def mission_ack(self, target_system: int, target_component: int) -> bytes:
+        """MISSION_ACK (MAV_MISSION_ACCEPTED): ends Paparazzi's list transaction."""
+        return self.encode(self._tx.mission_ack_encode(target_system, target_component,
+                                                       _mav.MAV_MISSION_ACCEPTED))
+
+    def _paparazzi(self, what: str) -> None:
+        if self.dialect != "paparazzi":
+            raise ValueError(f"{what} is Paparazzi's: a codec of dialect paparazzi")
 
     def statustext(self, text: str, severity: int = _mav.MAV_SEVERITY_INFO) -> list[bytes]:
         """STATUSTEXT; text over 50 bytes is split into chunks (MAVLink 2 ``id``/``chunk_seq``),

@@ -42,7 +42,8 @@ Record = (BatteryRecord | NavRecord | LocalPositionRecord | AttitudeRecord | Air
 _RECORD_TYPES = frozenset({BatteryRecord, NavRecord, LocalPositionRecord, AttitudeRecord,
                            AirDataRecord, WindRecord, HeartbeatRecord, SmartBatteryRecord})
 #: decoded from any component (events), and vehicle telemetry (``Decoder._handlers``)
-_EVENT_NAMES = ("HEARTBEAT", "PARAM_VALUE", "STATUSTEXT", "TIMESYNC", "SCRIPT_CURRENT")
+_EVENT_NAMES = ("HEARTBEAT", "PARAM_VALUE", "STATUSTEXT", "TIMESYNC", "SCRIPT_CURRENT",
+                "SCRIPT_COUNT", "SCRIPT_ITEM")
 _TELEMETRY_NAMES = ("BATTERY_STATUS", "SYS_STATUS", "SMART_BATTERY_INFO", "GLOBAL_POSITION_INT",
                     "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD", "WIND", "COMMAND_ACK",
                     "MESSAGE_INTERVAL", "SYSTEM_TIME")
@@ -125,6 +126,24 @@ class ScriptCurrent:
 
 
 @dataclass(frozen=True, slots=True)
+class ScriptCount:
+    """Paparazzi's SCRIPT_COUNT: the flight plan has ``count`` blocks (the answer to
+    SCRIPT_REQUEST_LIST; docs/paparazzi.md row SCRIPT_ITEM)."""
+
+    t_s: float
+    count: int
+
+
+@dataclass(frozen=True, slots=True)
+class ScriptItemName:
+    """Paparazzi's SCRIPT_ITEM answering SCRIPT_REQUEST: block ``seq`` is ``name``."""
+
+    t_s: float
+    seq: int
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
 class LinkLost:
     """No vehicle heartbeat for ``silence_s`` (wall clock)."""
 
@@ -137,7 +156,8 @@ class LinkRestored:
 
 
 LinkEvent = (VehicleRebooted | CommandAck | ParamValue | MessageInterval | StatusText
-             | TimesyncRequest | ScriptCurrent | LinkLost | LinkRestored)
+             | TimesyncRequest | ScriptCurrent | ScriptCount | ScriptItemName | LinkLost
+             | LinkRestored)
 Item = Record | LinkEvent
 
 
@@ -267,6 +287,11 @@ class Decoder:
         elif name == "SCRIPT_CURRENT" and self.is_autopilot(msg):
             # no clock needed: sent once per block change, it must not be lost
             out.append(ScriptCurrent(self.clock.t_s or 0.0, int(msg.get("seq"))))
+        elif name == "SCRIPT_COUNT" and self.is_autopilot(msg):
+            out.append(ScriptCount(self.clock.t_s or 0.0, int(msg.get("count"))))
+        elif name == "SCRIPT_ITEM" and self.is_autopilot(msg):
+            out.append(ScriptItemName(self.clock.t_s or 0.0, int(msg.get("seq")),
+                                      _text(msg.get("name")) or ""))
         elif name not in self._handlers:
             c["ignored"] += 1
             return out
@@ -465,7 +490,9 @@ __all__ = [
     "MessageInterval",
     "ParamValue",
     "Record",
+    "ScriptCount",
     "ScriptCurrent",
+    "ScriptItemName",
     "StatusText",
     "VehicleClock",
     "VehicleRebooted",
