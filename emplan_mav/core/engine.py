@@ -607,3 +607,8 @@ class MissionEngine:
         if cp.plan is not None:
             self.plans.adopted = cp.plan
         self.plans.due_at(-math.inf)
+
+    def fly_confirmed_tunables(self, flown: dict[str, float]) -> dict[str, float]:
+        """An autopilot that flies the tunables itself confirmed these values
+        (:meth:`Steering.fly_confirmed`); the plan's targets, for its next writes."""
+        return self.steering.fly_confirmed(flown)

@@ -43,6 +43,13 @@ class Steering:
         if self._last_t_s is not None:
             self._last_t_s += delta_s
 
+    def fly_confirmed(self, flown: Mapping[str, float]) -> dict[str, float]:
+        """An autopilot that flies the tunables itself (Paparazzi's on-board GVF) confirmed
+        these values (by dotted name): they are the flown tunables from now on. Returns
+        the targets the plan wants, for the writes' next steps (shell/paparazzi.py)."""
+        self.tee_now.update({k: float(v) for k, v in flown.items() if k in self.tee_now})
+        return dict(self.tee_target)
+
     def params(self, tee: Tee, path: PathSpec) -> np.ndarray:
         """``tee``'s parameters (path ``path``) at the tunables' values now."""
         return tee_params(tee, path.name, self.tee_now)
