@@ -545,7 +545,8 @@ def test_the_patterns_period_follows_the_wind_and_the_ellipse() -> None:
     v = e.mission.vehicle.airspeed_mps
 
     def fresh(wind: np.ndarray) -> float:
-        p = pattern_period_s(path, e.tees["survey"], e._tee_params(path), v, wind)
+        p = pattern_period_s(path, e.tees["survey"], e.steering.params(e.tees["survey"], path), v,
+                             wind)
         assert p is not None
         return p
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from emplan_mav.core.energy.airspeed_power import CurveEstimate, CurveParams, PowerCurveLearner
 from emplan_mav.core.energy.fourier_model import FourierParams
@@ -162,3 +163,9 @@ class AirspeedIdent:
 
     def estimate(self, t_s: float) -> CurveEstimate | None:
         return None if self.learner is None else self.learner.estimate(t_s)
+
+    def summary(self, t_s: float) -> dict[str, Any] | None:
+        """The learnt power–airspeed curve at ``t_s`` (``CurveEstimate.summary``), None
+        without an identification manoeuvre in the mission."""
+        est = self.estimate(t_s)
+        return None if est is None else est.summary()

@@ -36,7 +36,7 @@ from emplan_mav.core.assembly import (
     nominal_tunables,
 )
 from emplan_mav.core.energy.battery import BatteryEstimator, BatteryState
-from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.energy.compute_power import ComputePowerTable, PowerLookup
 from emplan_mav.core.energy.estimator import EnergyEstimator
 from emplan_mav.core.energy.pack_logbook import PackPrior
 from emplan_mav.core.energy.reading_gate import FrozenReadingGate
@@ -160,9 +160,7 @@ class MissionEngine:
                                 mission.origin.alt_amsl_m)
         self.tees: dict[str, Tee] = {name: build_tee(p) for name, p in mission.paths.items()}
         self.table: ComputePowerTable = power_table(mission)
-        #: g(QoS) of the last QoS looked up, by (table, QoS vector): asked at every
-        #: battery sample, it changes only with the plan
-        self._compute_power: tuple[ComputePowerTable, bytes, float] | None = None
+        self._power = PowerLookup(self.table)
         self.qos_names: tuple[str, ...] = mission.payload.qos_names()
         self._qos: dict[str, float] = default_qos(mission)
         self.steering.reset(nominal_tunables(mission))
@@ -198,16 +196,9 @@ class MissionEngine:
     def _path(self) -> PathSpec:
         return self.mission.paths[self.stage.path]
 
-    def _tee_params(self, path: PathSpec) -> np.ndarray:
-        return self.steering.params(self.tees[path.name], path)
-
     def compute_power_w(self) -> float:
         """g(QoS) of the QoS in use now, from the mission's table."""
-        q = qos_vector(self.mission, self._qos)
-        last = self._compute_power
-        if last is None or last[0] is not self.table or last[1] != q.tobytes():
-            last = self._compute_power = (self.table, q.tobytes(), self.table.power_w(q))
-        return last[2]
+        return self._power.power_w(qos_vector(self.mission, self._qos))
 
     # -- telemetry in -------------------------------------------------------------------
     def on_battery(self, rec: BatteryRecord) -> list[Event]:
@@ -375,7 +366,8 @@ class MissionEngine:
         """Period of the flown pattern: one lap at the commanded airspeed (the cruise, or
         the identification manoeuvre's) in the current wind."""
         path = self._path()
-        period = self._period(path, self.tees[path.name], self._tee_params(path),
+        period = self._period(path, self.tees[path.name],
+                              self.steering.params(self.tees[path.name], path),
                               self.airspeed_ident.airspeed_mps(t_s)
                               or self.mission.vehicle.airspeed_mps, self.view.wind_ne_mps)
         now = self.estimator.params.period_s
@@ -574,13 +566,7 @@ class MissionEngine:
             flight_slow_std_w=est.model.slow_std_w,
             usable_floor_j=None if floor is None else floor[0],
             usable_floor_std_j=None if floor is None else floor[1],
-            airspeed_curve=self.airspeed_curve(t_s))
-
-    def airspeed_curve(self, t_s: float) -> dict[str, Any] | None:
-        """The learnt power–airspeed curve now (``CurveEstimate.summary``), None without an
-        identification manoeuvre in the mission."""
-        est = self.airspeed_ident.estimate(max(t_s, self._last_t_s))
-        return None if est is None else est.summary()
+            airspeed_curve=self.airspeed_ident.summary(max(t_s, self._last_t_s)))
 
     # -- checkpoint -------------------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

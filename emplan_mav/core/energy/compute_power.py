@@ -124,6 +124,21 @@ class ComputePowerTable:
         return float(self._interp(pt)[0])
 
 
+class PowerLookup:
+    """g(QoS) of one table, remembering the last QoS looked up: the engine asks at every
+    battery sample, and the QoS changes only with the plan."""
+
+    def __init__(self, table: ComputePowerTable) -> None:
+        self.table = table
+        self._last: tuple[bytes, float] | None = None
+
+    def power_w(self, qos: np.ndarray) -> float:
+        key = qos.tobytes()
+        if self._last is None or self._last[0] != key:
+            self._last = (key, self.table.power_w(qos))
+        return self._last[1]
+
+
 def _split(line: str) -> list[str]:
     return [tok for tok in re.split(r"[,\t; ]+", line.strip()) if tok]
 
