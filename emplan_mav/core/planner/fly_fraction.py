@@ -8,7 +8,9 @@ length; its energy ``phi_k (F_k + dt_k (s·(tee_k − nom) + Σ_m f_m(qos_k))`` 
 
 * energy: ``phi_k (F_k − dt_k s·nom) + dt_k s·z_k + dt_k Σ_m t_km`` with the epigraph
   ``t_km ≥ a_j·y_k + b_j phi_k`` of every piece of the convex cover ``f_m = max_j a_j·x + b_j``
-  (the perspective of a maximum of affine functions is the maximum of their perspectives);
+  (the perspective of a maximum of affine functions is the maximum of their perspectives),
+  and the same ``u_ks ≥ a_j z_k[col] + b_j phi_k`` for every airspeed term s
+  (:class:`~.problem.SpeedPower`), whose energy is ``dt_k weight_sk u_ks``;
 * bounds: ``lo_k phi_k ≤ y_k, z_k ≤ hi_k phi_k``; ``phi_k`` in [0, 1] on cuttable steps,
   fixed at 1 elsewhere, and non-increasing between consecutive cuttable steps;
 * value: ``dt_k/T Σ_i w_i (y_ki − L_i phi_k)/S_i``, the mission value (``core/evaluation.py``)
@@ -32,7 +34,7 @@ import numpy as np
 
 from emplan_mav.core.planner.clarabel_adapter import SolveResult
 from emplan_mav.core.planner.convex_power import ConvexCover, table_power_w
-from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus
+from emplan_mav.core.planner.problem import Plan, PlanningProblem, PlanStatus, speed_energy_j
 from emplan_mav.core.planner.qp_common import (
     BUDGET_GUARD,
     Assembled,
@@ -84,6 +86,9 @@ def continuation_min_j(problem: PlanningProblem, steps: np.ndarray) -> float:
     comp = np.zeros(steps.size)
     for table, cols in zip(problem.power_tables, problem.table_columns(), strict=True):
         comp += table_power_w(table, qos[:, cols])
+    for sp in problem.speed_power:  # the airspeed at its least-power speed
+        c = sp.column
+        comp += sp.weight[steps] * sp.least_w(tv.lower[steps, c], tv.upper[steps, c])
     return float(np.sum(problem.flight_energy_j[steps] + dt * (tee_w + comp)))
 
 
@@ -118,7 +123,9 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,  # noqa: 
 
     multi = [i for i, c in enumerate(covers) if c.n_pieces > 1]
     t_slot = {mi: s for s, mi in enumerate(multi)}
-    m = nv + len(multi) + 1
+    n_speed = len(problem.speed_power)
+    m = nv + len(multi) + n_speed + 1
+    speed_slot = [nv + len(multi) + si for si in range(n_speed)]
     n = n_pad * m
     ks = np.arange(n_pad)
     base = ks * m
@@ -171,6 +178,16 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,  # noqa: 
             -np.ones((n_pad, npc)))
         bs.append(np.zeros(n_pad * npc))
         r += n_pad * npc
+    for sp, slot in zip(problem.speed_power, speed_slot, strict=True):
+        npc = sp.n_pieces
+        rr = r + np.arange(n_pad * npc).reshape(n_pad, npc)
+        add(rr, np.broadcast_to((base + nq + sp.column)[:, None], (n_pad, npc)),
+            np.broadcast_to(sp.slopes_w_per_mps[None, :], (n_pad, npc)))
+        add(rr, np.broadcast_to(iphi[:, None], (n_pad, npc)),
+            np.broadcast_to(sp.offsets_w[None, :], (n_pad, npc)))
+        add(rr, np.broadcast_to((base + slot)[:, None], (n_pad, npc)), -np.ones((n_pad, npc)))
+        bs.append(np.zeros(n_pad * npc))
+        r += n_pad * npc
     # TEE rate limits, relaxed across a cut
     if nt and n_pad > 1:
         big = np.maximum(np.abs(tv.lower).max(axis=0), np.abs(tv.upper).max(axis=0)) + 1.0
@@ -208,6 +225,8 @@ def _assemble(problem: PlanningProblem, st: Setup, qos_lo: FloatArray,  # noqa: 
             e_rows.append((base[:, None] + np.asarray(cols_m)[None, :],
                            step[:, None] * cov.slopes[0][None, :]))
             phi_coef = phi_coef + step * float(cov.offsets_w[0])
+    for sp, slot in zip(problem.speed_power, speed_slot, strict=True):
+        e_rows.append(((base + slot)[:, None], (step * pad(sp.weight))[:, None]))
     e_rows.append((iphi[:, None], phi_coef[:, None]))
     in_window = (ks < problem.recourse_steps).astype(np.float64)
     if not energy_objective:
@@ -309,7 +328,7 @@ def evaluate(problem: PlanningProblem, covers: tuple[ConvexCover, ...], qos: Flo
         f = cov.power_w(qos[:, c])
         power = power + f
         excess += float((phi * step * (f - table_power_w(table, qos[:, c]))).sum())
-    energy = phi * step * power
+    energy = phi * (step * power + speed_energy_j(problem, tee))
     cum = np.cumsum(energy)
     window = float(cum[problem.recourse_steps - 1]) + problem.continuation_j
     margin = min(problem.recourse_budget_j - window, problem.mean_budget_j - float(cum[-1]))
@@ -346,7 +365,7 @@ def _solve(problem: PlanningProblem, st: Setup, cache: PlanCache,  # noqa: PLR09
            energy_objective: bool) -> tuple[SolveResult, FloatArray, FloatArray, FloatArray]:
     key = ("fly_fraction", padded_steps(problem.n_steps), problem.qos.n, problem.tee.n,
            st.cols, tuple(c.n_pieces for c in st.covers), energy_objective,
-           problem.time_limit_s)
+           problem.time_limit_s, tuple((sp.column, sp.n_pieces) for sp in problem.speed_power))
     qp, block = _assemble(problem, st, qos_lo, qos_hi, phi_lo, phi_hi,
                           energy_objective=energy_objective)
     # (the pattern is always built here: one assembly serves both solves)

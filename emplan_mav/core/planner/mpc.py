@@ -2,10 +2,12 @@
 
 Decision vector, step by step (block ``k`` of size ``m = n_qos + n_tee + n_tables + 1``)::
 
-    x_k = [ qos_k (n_qos) | tee_k (n_tee) | t_k (n_tables, W) | c_k (1) ]
+    x_k = [ qos_k (n_qos) | tee_k (n_tee) | t_k (n_tables, W) | u_k (n_speed, W) | c_k (1) ]
 
 ``t_k[m]`` is the epigraph variable of table m's convex cover (``t >= f_m(qos)``, see
-:mod:`convex_power`), ``c_k`` the cumulative predicted energy in units of ``E_s`` J.
+:mod:`convex_power`), ``u_k[s]`` that of the airspeed term s (``u >= a_j V + b_j`` for every
+piece j of :class:`~.problem.SpeedPower`, docs/algorithm.md §3 "Airspeed as a decision"),
+``c_k`` the cumulative predicted energy in units of ``E_s`` J.
 
 Constraints in Clarabel form (zero cone first, then the non-negative cone, ``A x <= b``)::
 
@@ -38,6 +40,7 @@ from emplan_mav.core.planner.problem import (
     PlanMode,
     PlanningProblem,
     PlanStatus,
+    speed_energy_j,
 )
 from emplan_mav.core.planner.qp_common import (
     BUDGET_GUARD,
@@ -88,7 +91,7 @@ def _t_index(st: _Setup) -> list[int | None]:
 def _block(problem: PlanningProblem, st: _Setup, *, accumulate: bool = True) -> int:
     """Variables per step; the cumulative-energy variable ``c_k`` only if ``accumulate``."""
     return (problem.qos.n + problem.tee.n + sum(i is not None for i in _t_index(st))
-            + (1 if accumulate else 0))
+            + len(problem.speed_power) + (1 if accumulate else 0))
 
 
 def _final_budget_suffices(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray,
@@ -117,6 +120,9 @@ def _final_budget_suffices(problem: PlanningProblem, st: _Setup, qos_lo: FloatAr
         plane_min = (np.minimum(lo[:, None, :] * cov.slopes[None], hi[:, None, :]
                                 * cov.slopes[None]).sum(axis=2) + cov.offsets_w[None, :])
         power_min = power_min + plane_min.max(axis=1)
+    for sp in problem.speed_power:
+        power_min = power_min + sp.weight * sp.least_w(st.tee_lo[:, sp.column],
+                                                       st.tee_hi[:, sp.column])
     return bool(np.all(problem.flight_energy_j + step * power_min >= 0.0))
 
 
@@ -190,6 +196,10 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
             folded_offset += step * float(cov.offsets_w[0])
         else:
             add(erow, base + nq + nt + ti, sign * step / es)
+    n_t = sum(i is not None for i in tidx)
+    speed_slot = [nq + nt + n_t + si for si in range(len(problem.speed_power))]
+    for sp, slot in zip(problem.speed_power, speed_slot, strict=True):
+        add(erow, base + slot, sign * step * pad(sp.weight) / es)
     flight = np.concatenate([problem.flight_energy_j, np.zeros(ghosts)])
     const = (flight - step * float(sens @ nom) + folded_offset) / es
     if final_only:
@@ -233,6 +243,16 @@ def _assemble(problem: PlanningProblem, st: _Setup, qos_lo: FloatArray, qos_hi: 
         add((r0 + np.arange(n_steps * npc)).reshape(n_steps, npc),
             (base + nq + nt + ti)[:, None], -np.ones((n_steps, npc)))
         bs.append(np.tile(-cov.offsets_w, n_steps))
+        r += n_steps * npc
+    # Epigraph of each airspeed term: a_j V_k - u_k <= -b_j.
+    for sp, slot in zip(problem.speed_power, speed_slot, strict=True):
+        npc = sp.n_pieces
+        r0 = r
+        rr = (r0 + np.arange(n_steps * npc)).reshape(n_steps, npc)
+        add(rr, (base + nq + sp.column)[:, None],
+            np.broadcast_to(sp.slopes_w_per_mps[None, :], (n_steps, npc)))
+        add(rr, (base + slot)[:, None], -np.ones((n_steps, npc)))
+        bs.append(np.tile(-sp.offsets_w, n_steps))
         r += n_steps * npc
     # Rate limits on TEE parameters between consecutive steps.
     if nt and n_steps > 1:
@@ -294,7 +314,8 @@ def _solve(problem: PlanningProblem, st: _Setup, cache: PlanCache, qos_lo: Float
     final_only = (budget and not energy_objective
                   and _final_budget_suffices(problem, st, qos_lo, qos_hi))
     key = (padded_steps(problem.n_steps), problem.qos.n, problem.tee.n, st.cols,
-           tuple(c.n_pieces for c in st.covers), budget, final_only, problem.time_limit_s)
+           tuple(c.n_pieces for c in st.covers), budget, final_only, problem.time_limit_s,
+           tuple((sp.column, sp.n_pieces) for sp in problem.speed_power))
     res, asm = solve_cached(cache, key, problem.time_limit_s, lambda pattern: _assemble(
         problem, st, qos_lo, qos_hi, budget=budget, energy_objective=energy_objective,
         pattern=pattern, final_only=final_only))
@@ -380,7 +401,7 @@ def evaluate_plan(problem: PlanningProblem, qos: FloatArray, tee: FloatArray, *,
         f = cov.power_w(pts)
         comp += f
         excess += float((step * (f - table_power_w(table, pts))).sum())
-    energy = flight + step * comp
+    energy = flight + step * comp + speed_energy_j(problem, tee)
     cum = np.cumsum(energy)
     margin = float((problem.budget_j - cum).min())
     return energy, cum, margin, excess

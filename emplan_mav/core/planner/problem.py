@@ -22,6 +22,9 @@ Energy of step k (J)::
 where ``flight_energy_j`` is the estimator's prediction at the nominal TEE parameters and
 ``g_m`` is the computational power (W) of table ``m``; several QoS variables (of one or more
 nodes) may share one N-D table, and the total computational power is the sum over tables.
+A TEE column may also carry a convex piecewise-linear power term (:class:`SpeedPower`, the
+airspeed's: docs/algorithm.md §3 "Airspeed as a decision"), which adds
+``step_s[k] * weight[k] * max_j(slope_j * tee[k, column] + offset_j)`` to ``E_k``.
 
 Uncertainty: ``cumulative_std_j[k]`` is the standard deviation of the predicted cumulative
 energy ``sum_{i<=k} E_i`` from the estimator's covariance and ``battery_std_j`` that of the
@@ -145,6 +148,46 @@ class TeeVariables:
 
 
 @dataclass(frozen=True, slots=True)
+class SpeedPower:
+    """A convex piecewise-linear power term of one TEE column (the airspeed's): in step k it
+    adds ``step_s[k] * weight[k] * max_j(slopes_w_per_mps[j] * V_k + offsets_w[j])`` J to the
+    step's energy, ``V_k = tee[k, column]``; in the QP an epigraph variable per step, one
+    row per piece (docs/algorithm.md §3 "Airspeed as a decision")."""
+
+    column: int
+    slopes_w_per_mps: FloatArray  # (n_pieces,)
+    offsets_w: FloatArray  # (n_pieces,)
+    weight: FloatArray  # (N,) 0 where the term does not apply
+
+    @property
+    def n_pieces(self) -> int:
+        return int(self.offsets_w.size)
+
+    def power_w(self, v_mps: FloatArray) -> FloatArray:
+        """The term's power (W, before ``weight``) at airspeeds ``v_mps`` (any shape)."""
+        v = np.asarray(v_mps, dtype=np.float64)
+        out: FloatArray = (v[..., None] * self.slopes_w_per_mps + self.offsets_w).max(axis=-1)
+        return out
+
+    def least_w(self, lo_mps: FloatArray, hi_mps: FloatArray) -> FloatArray:
+        """A lower bound of the term over ``[lo, hi]`` (elementwise): every piece is at
+        least its own minimum at an end, the maximum of pieces at least the largest."""
+        lo = np.asarray(lo_mps, dtype=np.float64)[..., None]
+        hi = np.asarray(hi_mps, dtype=np.float64)[..., None]
+        a, b = self.slopes_w_per_mps, self.offsets_w
+        out: FloatArray = np.minimum(a * lo + b, a * hi + b).max(axis=-1)
+        return out
+
+
+def speed_energy_j(problem: PlanningProblem, tee: FloatArray) -> FloatArray:
+    """(N,) the energy of the problem's :class:`SpeedPower` terms at the TEE values ``tee``."""
+    out = np.zeros(problem.n_steps)
+    for sp in problem.speed_power:
+        out += problem.step_s * sp.weight * sp.power_w(tee[:, sp.column])
+    return out
+
+
+@dataclass(frozen=True, slots=True)
 class Plan:
     """A plan over the problem's N steps (row k = step k)."""
 
@@ -200,6 +243,8 @@ class PlanningProblem:
     continuation_j: float = 0.0
     recourse_std_j: float = 0.0
     tail_std_j: float = 0.0
+    #: convex power terms of TEE columns (the airspeed's); () : none
+    speed_power: tuple[SpeedPower, ...] = ()
     sigma_j: FloatArray = field(init=False)
     #: the tightened cumulative budget (J), (N,): ``usable - reserve - z_alpha * sigma_k``,
     #: or the same at the capacity floor when that is larger
@@ -250,6 +295,8 @@ class PlanningProblem:
                                _frozen(self.tee_now, (self.tee.n,), "tee_now"))
         object.__setattr__(self, "power_tables", tuple(self.power_tables))
         _check_tables(self.power_tables, self.qos)
+        object.__setattr__(self, "speed_power", tuple(
+            _check_speed(sp, n_steps, self.tee.n) for sp in self.speed_power))
         sigma = np.sqrt(std**2 + self.battery_std_j**2)
         sigma.setflags(write=False)
         object.__setattr__(self, "sigma_j", sigma)
@@ -351,6 +398,18 @@ def _check_tee(t: TeeVariables, n_steps: int) -> TeeVariables:
                         _frozen(t.weights, (n,), "tee.weights"),
                         _frozen(t.sensitivity_w_per_unit, (n,), "tee.sensitivity_w_per_unit"),
                         _frozen(t.nominal, (n,), "tee.nominal"), flown)
+
+
+def _check_speed(sp: SpeedPower, n_steps: int, n_tee: int) -> SpeedPower:
+    if not 0 <= int(sp.column) < n_tee:
+        raise ValueError(f"speed_power: column {sp.column} is not a TEE column")
+    a = np.array(sp.slopes_w_per_mps, dtype=np.float64).reshape(-1)
+    b = np.array(sp.offsets_w, dtype=np.float64).reshape(-1)
+    if a.size < 1 or a.shape != b.shape:
+        raise ValueError("speed_power: one offset per slope, at least one piece")
+    return SpeedPower(int(sp.column), _frozen(a, a.shape, "speed_power.slopes"),
+                      _frozen(b, b.shape, "speed_power.offsets_w"),
+                      _frozen(sp.weight, (n_steps,), "speed_power.weight"))
 
 
 def _check_tables(tables: tuple[PowerTable, ...], qos: QosVariables) -> None:

@@ -188,11 +188,30 @@ def fallback_greedy(problem: PlanningProblem, st: Setup) -> tuple[FloatArray, Fl
     qos = value_bounds(problem)[0]
     sens = problem.tee.sensitivity_w_per_unit
     target = np.where(sens[None, :] > 0, st.tee_lo, st.tee_hi)
+    target = least_speed(problem, st.tee_lo, st.tee_hi, target)
     tee = target.copy()
     for k in range(1, problem.n_steps):
         tee[k] = np.clip(target[k], tee[k - 1] - st.rate[k], tee[k - 1] + st.rate[k])
         tee[k] = np.clip(tee[k], st.tee_lo[k], st.tee_hi[k])
     return qos, tee
+
+
+def least_speed(problem: PlanningProblem, lo: FloatArray, hi: FloatArray,
+                target: FloatArray) -> FloatArray:
+    """``target`` with each :class:`~.problem.SpeedPower` column at the value of least
+    power within ``lo..hi`` (per step, on a grid of 65 points: a solver-free fallback)."""
+    if not problem.speed_power:
+        return target
+    out = target.copy()
+    u = np.linspace(0.0, 1.0, 65)
+    for col in {sp.column for sp in problem.speed_power}:
+        v = lo[:, col, None] + (hi[:, col] - lo[:, col])[:, None] * u[None, :]  # (N, 65)
+        w = np.zeros_like(v)
+        for sp in problem.speed_power:
+            if sp.column == col:
+                w += sp.weight[:, None] * sp.power_w(v)
+        out[:, col] = v[np.arange(v.shape[0]), np.argmin(w, axis=1)]
+    return out
 
 
 def fix_integers(problem: PlanningProblem, levels: FloatArray, lo: FloatArray,
