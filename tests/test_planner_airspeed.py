@@ -4,14 +4,19 @@ optima (the cover's grid is GRID_STEP_MPS, the tolerance of every choice)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from mission_helpers import REPO
 from scipy.optimize import brentq, minimize_scalar
+from test_engine_closed_loop import _engine_at
 
-from emplan_mav.core.energy.airspeed_power import features
+from emplan_mav.core.airspeed_ident import AIRSPEED_TEE
+from emplan_mav.core.energy.airspeed_power import CurveEstimate, features
+from emplan_mav.core.mission import parse_mission
 from emplan_mav.core.planner import speed_cover
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
@@ -22,6 +27,7 @@ from emplan_mav.core.planner.problem import (
     SpeedPower,
     TeeVariables,
 )
+from emplan_mav.core.planning import PlanRequest, build_request
 
 V_REF = 16.0
 C3, C1, C0 = 30.0, 50.0, 20.0  # W: an interior minimum-power speed
@@ -253,3 +259,57 @@ def test_the_cut_form_flies_the_minimum_power_speed_too() -> None:
     assert np.all(np.abs(p.tee[flown, 0] - V_MIN_POWER) <= TOL), p.tee[:, 0]
     true = p.fly_fraction * 30.0 * (power_w(p.tee[:, 0]) + 2.0 + 0.8 * p.qos[:, 0])
     assert np.all(p.energy_j >= true - 1e-6)
+
+
+def _curve(v_ref: float, segments: int) -> CurveEstimate:
+    """A learnt curve of C3, C1, C0 (at ``v_ref``'s features) with a small covariance."""
+    s = np.array([(v_ref / V_REF) ** 3, V_REF / v_ref, 1.0])
+    return CurveEstimate(0.0, v_ref, np.array([C3, C1, C0]) * s, np.eye(3) * 0.04, segments)
+
+
+def _short_of_energy(req: PlanRequest, flight_w: float) -> PlanRequest:
+    """The request with a flight power of ``flight_w`` (the engine here has had no battery
+    sample: its estimate is zero)."""
+    prob = dataclasses.replace(req.problem, flight_energy_j=req.problem.step_s * flight_w)
+    return dataclasses.replace(req, problem=prob)
+
+
+def test_the_request_carries_the_airspeed_and_the_guidance_sends_the_plan_s() -> None:
+    """docs/ardupilot.md row: GUIDED_CHANGE_SPEED. With a curve of three segments or more
+    the problem has the airspeed column within the tunable's bounds (14-20 m/s, the survey's
+    upper end lowered by its tightest turn at 45°, 18.9 m/s), a short pack slows it, and
+    the engine's guidance sends the plan's airspeed at the tunable's rate; without a curve
+    (or with two segments) there is no column, and the cruise is flown. The same request
+    with a full pack keeps the cruise (airspeed has no value of its own)."""
+    src = (REPO / "missions" / "agriculture-airspeed.yaml").read_text()
+    e = _engine_at(parse_mission(src), 80.0)
+    assert e.plan_inputs(0.0).airspeed_curve is None  # the manoeuvre has not flown
+    # the curve as if learnt (given below), and no manoeuvre left to fly
+    e = _engine_at(parse_mission(src.replace("    identify_airspeed:", "    # ")), 80.0)
+    inputs = e.plan_inputs(0.0)
+    bare = build_request(e.plan_mission, e.table, inputs)
+    assert AIRSPEED_TEE not in bare.tee_names
+    few = build_request(e.plan_mission, e.table,
+                        dataclasses.replace(inputs, airspeed_curve=_curve(16.0, 2)))
+    assert AIRSPEED_TEE not in few.tee_names
+    req = _short_of_energy(build_request(
+        e.plan_mission, e.table, dataclasses.replace(inputs, airspeed_curve=_curve(16.0, 4))),
+        100.0)
+    j = req.tee_names.index(AIRSPEED_TEE)
+    prob = req.problem
+    survey = np.array([st.name == "survey" for st in req.stage_of])
+    assert np.all(prob.tee.lower[:, j] >= 14.0 - 1e-9)
+    assert np.all(prob.tee.upper[survey, j] == pytest.approx(18.9, abs=0.05))
+    assert np.all(prob.tee.upper[~survey, j] == 20.0)  # a line: no turn to fly
+    assert len(prob.speed_power) == 2  # the survey's time, the landing's distance
+    p = e.solve(prob)
+    assert p.status is PlanStatus.OPTIMAL
+    v = p.tee[:, j]
+    assert float(v[survey].mean()) < 16.0 - 1.0, v  # short of energy: slower
+    e.apply_plan(0.0, req, p)
+    cmd = e.guidance(0.0)
+    assert cmd is not None
+    assert cmd.airspeed_mps == pytest.approx(float(v[0]))
+    assert cmd.airspeed_accel_mps2 == 0.5
+    full = _short_of_energy(req, 60.0)
+    assert np.allclose(e.solve(full.problem).tee[:, j], 16.0, atol=1e-3)

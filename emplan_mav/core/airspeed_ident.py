@@ -19,12 +19,16 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from emplan_mav.core.energy.airspeed_power import CurveEstimate, CurveParams, PowerCurveLearner
 from emplan_mav.core.energy.fourier_model import FourierParams
 from emplan_mav.core.mission.derived import flight_power_guess_w
 from emplan_mav.core.mission.model import AirspeedIdentSpec, Mission, StageSpec
+
+#: the planner's TEE column of the airspeed (m/s), when a curve is learnt
+AIRSPEED_TEE = "vehicle.airspeed_mps"
 
 _log = logging.getLogger(__name__)
 
@@ -144,10 +148,32 @@ class AirspeedIdent:
         lg = self.leg(t_s)
         return None if lg is None else lg.airspeed_mps
 
+    def commanded_mps(self, t_s: float, stage: StageSpec, targets: Mapping[str, float]
+                      ) -> float | None:
+        """The airspeed to command at ``t_s`` in ``stage``: the manoeuvre's, but after its
+        speeds the plan's target (``targets[AIRSPEED_TEE]``) where the stage has an airspeed
+        tunable (docs/algorithm.md §3 "Airspeed as a decision"); None: nothing to command."""
+        planned = (targets.get(AIRSPEED_TEE)
+                   if self.mission.airspeed_tunable(stage) is not None else None)
+        lg = self.leg(t_s)
+        if planned is not None and (lg is None or lg.index == -1):
+            return planned
+        return None if lg is None else lg.airspeed_mps
+
+    def planning_curve(self, t_s: float) -> CurveEstimate | None:
+        """The curve the planner may choose airspeed on at ``t_s``: None while a manoeuvre
+        is pending or flies one of its speeds (its speeds are not the plan's to change)."""
+        lg = self.leg(t_s)
+        if self._pending or (lg is not None and lg.index >= 0):
+            return None
+        return self.estimate(t_s)
+
     def on_sample(self, t_s: float, airspeed_mps: float | None, flight_power_w: float | None,
-                  climb_mps: float, model: FourierParams) -> None:
+                  climb_mps: float, model: FourierParams, *,
+                  commanded_mps: float | None = None) -> None:
         """A battery sample's flight power (measured less the compute power); ``model``:
-        the energy estimator's (its lap period and slow component)."""
+        the energy estimator's (its lap period and slow component); ``commanded_mps``: the
+        airspeed commanded (after the manoeuvre, the plan's: its segments are at it)."""
         lg = self.leg(t_s)
         if self.learner is None or lg is None:
             return
@@ -157,8 +183,10 @@ class AirspeedIdent:
             return
         if lg.index < 0 and self.learner.segment_age_s() >= CRUISE_SEGMENT_S:
             self._close(t_s, model)
-        self.learner.sample(t_s, airspeed_mps, flight_power_w, lg.airspeed_mps,
-                            climb_mps=climb_mps)
+        target = lg.airspeed_mps
+        if lg.index == -1 and commanded_mps is not None:
+            target = commanded_mps
+        self.learner.sample(t_s, airspeed_mps, flight_power_w, target, climb_mps=climb_mps)
 
     def estimate(self, t_s: float) -> CurveEstimate | None:
         return None if self.learner is None else self.learner.estimate(t_s)

@@ -264,7 +264,8 @@ class MissionEngine:
                 ident.start_if_ready(rec.t_s, True, self.estimator.model)
             ident.on_sample(rec.t_s, self._airspeed_mps,
                             None if p is None else p - self.compute_power_w(),
-                            self._climb_mps, self.estimator.model)
+                            self._climb_mps, self.estimator.model,
+                            commanded_mps=self._airspeed_cmd_mps(rec.t_s))
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
@@ -420,11 +421,15 @@ class MissionEngine:
         the identification manoeuvre's) in the current wind."""
         path = self._path()
         period = self._period(path, self.tees[path.name], self._tee_params(path),
-                              self.airspeed_ident.airspeed_mps(t_s)
+                              self._airspeed_cmd_mps(t_s)
                               or self.mission.vehicle.airspeed_mps, self._wind_ne_mps)
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
+
+    def _airspeed_cmd_mps(self, t_s: float) -> float | None:
+        """The airspeed commanded at ``t_s`` (:meth:`AirspeedIdent.commanded_mps`)."""
+        return self.airspeed_ident.commanded_mps(t_s, self.stage, self._tee_target)
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
@@ -484,7 +489,8 @@ class MissionEngine:
         return remaining_stage_times_s(
             self.mission, self.tees, stage_index=self.stage_index,
             elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
-            wind_ne_mps=self._wind_ne_mps, cut_within_s=cut_within_s)
+            wind_ne_mps=self._wind_ne_mps, cut_within_s=cut_within_s,
+            airspeed_mps=self._airspeed_cmd_mps(t_s))
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
@@ -497,7 +503,10 @@ class MissionEngine:
             tee_now=dict(self._tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
             usable_floor=floor, estimate=self.estimator.estimate(t_s),
             previous_plan=self._plan, stages_if_cut=tuple(self._remaining_stage_times_s(
-                t_s, cut_within_s=guard_window_s(self.mission))))
+                t_s, cut_within_s=guard_window_s(self.mission))),
+            airspeed_curve=self.airspeed_ident.planning_curve(t_s),
+            airspeed_now_mps=self._airspeed_cmd_mps(t_s),
+            bank_limit_deg=self.flyable.bank_limit_deg, wind_ne_mps=tuple(self._wind_ne_mps))
 
     def plan_request(self, t_s: float) -> PlanRequest:
         """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and
@@ -598,10 +607,10 @@ class MissionEngine:
             pos_ne_m=self._nav.pos_ne_m, vel_ne_mps=self._nav.vel_ne_mps,
             pitch_rad=self._pitch_rad, yaw_rad=self._yaw_rad, airspeed_mps=self._airspeed_mps,
             wind_ne_mps=self._wind_ne_mps, altitude_m=self._altitude_m(path))
-        v = self.airspeed_ident.airspeed_mps(t_s)
+        v = self._airspeed_cmd_mps(t_s)
         tun = self.mission.airspeed_tunable(self.stage)
         if v is not None or tun is not None:
-            # the identification manoeuvre's speed (else the cruise), changed at the airspeed
+            # the manoeuvre's speed, else the plan's (else the cruise), changed at the airspeed
             # tunable's rate limit (GUIDED_CHANGE_SPEED's param3; no tunable: a step)
             cmd = dataclasses.replace(
                 cmd, airspeed_mps=cmd.airspeed_mps if v is None else v,

@@ -36,10 +36,12 @@ def tee_params(tee: Tee, path_name: str, tee_now: Mapping[str, float]) -> np.nda
 def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_index: int,
                             elapsed_s: float, pos_ne_m: tuple[float, float],
                             tee_now: Mapping[str, float], wind_ne_mps: np.ndarray,
-                            cut_within_s: float | None = None
+                            cut_within_s: float | None = None,
+                            airspeed_mps: float | None = None
                             ) -> list[tuple[StageSpec, float]]:
     """(stage, remaining duration) for stage ``stage_index`` (flown for ``elapsed_s``, the
-    vehicle at ``pos_ne_m``) and every later stage, at cruise airspeed in the wind.
+    vehicle at ``pos_ne_m``) and every later stage, at ``airspeed_mps`` (None: the cruise;
+    the engine's: the airspeed commanded now, the plan's when it chooses one) in the wind.
 
     A duration is what it says; laps take the lap period of the path as tuned now in the
     wind (its length at airspeed if no lap can be flown); a reach is timed by
@@ -51,7 +53,7 @@ def remaining_stage_times_s(mission: Mission, tees: Mapping[str, Tee], *, stage_
     points the vehicle passes meanwhile.
     """
     out: list[tuple[StageSpec, float]] = []
-    v = mission.vehicle.airspeed_mps
+    v = mission.vehicle.airspeed_mps if airspeed_mps is None else airspeed_mps
     starts: _Starts = ((pos_ne_m,), (1.0,))
     for i in range(stage_index, len(mission.stages)):
         st = mission.stages[i]

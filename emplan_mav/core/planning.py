@@ -19,18 +19,23 @@ from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.airspeed_ident import AIRSPEED_TEE
+from emplan_mav.core.energy.airspeed_power import CurveEstimate, features
 from emplan_mav.core.energy.compute_power import ComputePowerTable
 from emplan_mav.core.energy.estimate import EnergyEstimate
 from emplan_mav.core.horizon import stage_aligned_steps
 from emplan_mav.core.maths import G_MPS2, z_for_confidence
+from emplan_mav.core.mission.derived import TURN_CHECK_GROUNDSPEED_FACTOR
 from emplan_mav.core.mission.model import (
     EndKind,
     Mission,
+    PathKind,
     PathSpec,
     PlannerMode,
     StageSpec,
     TunableSpec,
 )
+from emplan_mav.core.planner import speed_cover
 from emplan_mav.core.planner.convex_power import table_power_w
 from emplan_mav.core.planner.problem import (
     Plan,
@@ -38,6 +43,7 @@ from emplan_mav.core.planner.problem import (
     PlanningProblem,
     PlanStatus,
     QosVariables,
+    SpeedPower,
     TeeVariables,
 )
 
@@ -58,6 +64,11 @@ REACH_TIME_STD_FRACTION = 0.05
 #: planning periods, so a cut confirmed at the last instant is still within the window
 #: the previous, passing check covered (docs/algorithm.md §3)
 GUARD_CONFIRMATIONS = 2
+
+
+#: segments the curve needs before the planner chooses airspeed on it (its three
+#: coefficients; the manoeuvre's cruise and three speeds give four)
+CURVE_MIN_SEGMENTS = 3
 
 
 def guard_window_s(mission: Mission) -> float:
@@ -96,6 +107,14 @@ class PlanInputs:
     #: ``stages`` if the current stage is cut inside the recourse window (the next reach
     #: timed from the worst point flown meanwhile); None: as ``stages``
     stages_if_cut: tuple[tuple[StageSpec, float], ...] | None = None
+    #: the learnt power–airspeed curve (None: none; airspeed then stays at the cruise)
+    airspeed_curve: CurveEstimate | None = None
+    #: the airspeed commanded now, at which ``stages`` were timed (None: the cruise)
+    airspeed_now_mps: float | None = None
+    #: the wind estimate (north, east, m/s)
+    wind_ne_mps: tuple[float, ...] = (0.0, 0.0)
+    #: the effective bank limit (None: the mission's)
+    bank_limit_deg: float | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -260,19 +279,35 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
     max_change[crosses] = np.inf  # guidance slews across the stage change anyway
     flown = np.array([[name.partition(".")[0] == st.path for name in tee_names]
                       for st in stage_of], dtype=np.float64).reshape(n, nt)
-    tee = TeeVariables(
-        names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
-        weights=np.array([m.objective.weights.get(name, 0.0) for name in tee_names]),
-        sensitivity_w_per_unit=np.array([
-            0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit for t in tee_specs]),
-        nominal=np.array([t.nominal for t in tee_specs]),
-        flown=flown,
-    )
+    weights = np.array([m.objective.weights.get(name, 0.0) for name in tee_names])
+    sens = np.array([0.0 if t.energy_w_per_unit is None else t.energy_w_per_unit
+                     for t in tee_specs])
+    nominal = np.array([t.nominal for t in tee_specs])
+    tee_now = [inputs.tee_now[nm] for nm in tee_names]
     # flight energy: the estimator's prediction (at the tunables' nominal values, the
     # planner adds the sensitivities), plus the known cost of commanded climbs
     cum, cum_std = est.predict_cumulative(np.cumsum(step_s))
     energy = np.diff(np.concatenate(([0.0], cum)))
-    energy = energy + nominal_shift_j(inputs, tee_names, tee_specs, step_s, stage_of)
+    speed = airspeed_column(m, table, inputs, step_s, stage_of,
+                            z_alpha=z_for_confidence(m.planner.confidence), column=nt)
+    speed_power: tuple[SpeedPower, ...] = ()
+    path_names = list(tee_names)
+    if speed is not None:
+        tee_names.append(AIRSPEED_TEE)
+        t_lo = np.hstack([t_lo, speed.lower[:, None]])
+        t_hi = np.hstack([t_hi, speed.upper[:, None]])
+        max_change = np.append(max_change, speed.max_change)
+        flown = np.hstack([flown, np.ones((n, 1))])
+        weights = np.append(weights, speed.weight)
+        sens, nominal = np.append(sens, 0.0), np.append(nominal, speed.v_ref_mps)
+        tee_now.append(speed.v_ref_mps)
+        speed_power = speed.terms
+        nt += 1
+    tee = TeeVariables(
+        names=tuple(tee_names), lower=t_lo, upper=t_hi, max_change_per_step=max_change,
+        weights=weights, sensitivity_w_per_unit=sens, nominal=nominal, flown=flown,
+    )
+    energy = energy + nominal_shift_j(inputs, path_names, tee_specs, step_s, stage_of)
     energy = energy + climb_energy_j(m, stage_of, alt_rel_m=inputs.alt_rel_m,
                                      flown_path=inputs.flown_path, tee_now=inputs.tee_now)
     recourse = recourse_terms(m, table, inputs, float(step_s[:recourse_steps].sum()))
@@ -288,16 +323,141 @@ def build_request(mission: Mission, table: ComputePowerTable, inputs: PlanInputs
         usable_floor_j=None if floor is None else floor[0],
         battery_floor_std_j=0.0 if floor is None else floor[1],
         qos_now=np.array(inputs.qos_now),
-        tee_now=np.array([inputs.tee_now[nm] for nm in tee_names]) if nt else None,
+        tee_now=np.array(tee_now) if nt else None,
         previous_plan=(prev if prev is not None and prev.qos.shape[1] == nq
                        and prev.tee.shape[1] == nt else None),
         time_limit_s=m.planner.time_limit_s,
         cuttable=cut, recourse_steps=recourse_steps, continuation_j=recourse.continuation_j,
         recourse_std_j=recourse.recourse_std_j, tail_std_j=recourse.tail_std_j,
+        speed_power=speed_power,
     )
     return PlanRequest(t_s=t_s, problem=problem, stage_of=tuple(stage_of),
                        edges_s=np.cumsum(step_s), tee_names=tuple(tee_names),
                        deadline_t_s=t_s + m.planner.period_s)
+
+
+@dataclass(frozen=True, slots=True)
+class AirspeedColumn:
+    """The airspeed's TEE column (docs/algorithm.md §3 "Airspeed as a decision")."""
+
+    lower: np.ndarray  # (N,)
+    upper: np.ndarray  # (N,)
+    max_change: float
+    weight: float
+    v_ref_mps: float
+    terms: tuple[SpeedPower, ...]
+
+
+def curve_usable(curve: CurveEstimate | None) -> bool:
+    """Whether the planner may choose airspeed on ``curve``: it has fitted at least
+    ``CURVE_MIN_SEGMENTS`` segments."""
+    return curve is not None and curve.segments >= CURVE_MIN_SEGMENTS
+
+
+def airspeed_bounds(mission: Mission, stage: StageSpec, *, bank_limit_deg: float,
+                    wind_mps: float, cruise_mps: float) -> tuple[float, float]:
+    """The airspeeds the planner may choose in ``stage``: its airspeed tunable's bounds
+    (none: the cruise), above the wind by the ground-speed floor, and within the speeds at
+    which the tightest turn of its path (over its flyable box) is flown within the bank
+    limit and ArduPlane's stall prevention. None of them: the cruise."""
+    tun = mission.airspeed_tunable(stage)
+    if tun is None:
+        return cruise_mps, cruise_mps
+    lo = max(tun.min_mps, wind_mps + speed_cover.GROUND_SPEED_FLOOR_MPS)
+    hi = tun.max_mps
+    path = mission.paths[stage.path]
+    radius = _tightest_radius_m(mission, stage, path)
+    ok = None if lo > hi else speed_cover.turn_limited_airspeed(
+        lo, hi, radius_m=radius, bank_limit_deg=bank_limit_deg,
+        airspeed_min_mps=mission.vehicle.airspeed_min_mps,
+        groundspeed_factor=TURN_CHECK_GROUNDSPEED_FACTOR, g_mps2=G_MPS2)
+    return (cruise_mps, cruise_mps) if ok is None else ok
+
+
+def _tightest_radius_m(mission: Mission, stage: StageSpec, path: PathSpec) -> float:
+    """The tightest turn of ``path`` over its tunables' bounds in ``stage`` (flyable box
+    included), or at its own size."""
+    if path.kind is PathKind.LINE:
+        return math.inf
+
+    def box(name: str, own: float) -> tuple[float, float]:
+        if not any(t.name == name for t in path.tunables):
+            return own, own
+        b = mission.bound(stage, f"{path.name}.{name}")
+        return b.min, b.max
+
+    if path.kind is PathKind.CIRCLE:
+        return box("radius_m", path.radius_m)[0]
+    a_lo, a_hi = box("a_m", path.a_m)
+    b_lo, b_hi = box("b_m", path.b_m)
+    return min(b_lo ** 2 / a_hi, a_lo ** 2 / b_hi)
+
+
+def airspeed_column(mission: Mission, table: ComputePowerTable, inputs: PlanInputs,
+                    step_s: np.ndarray, stage_of: list[StageSpec], *, z_alpha: float,
+                    column: int) -> AirspeedColumn | None:
+    """The airspeed as a decision per step, or None (no curve learnt yet, or no stage left
+    with an airspeed tunable): airspeed then stays at the cruise. The column sits after
+    the path tunables; its two power terms are the time-ended steps' and the
+    distance-ended steps' (:mod:`~emplan_mav.core.planner.speed_cover`)."""
+    m = mission
+    curve = inputs.airspeed_curve
+    if not curve_usable(curve) or step_s.size != len(stage_of):
+        return None
+    assert curve is not None
+    if not any(m.airspeed_tunable(st) is not None for st in stage_of):
+        return None
+    cruise = m.vehicle.airspeed_mps
+    v_ref = cruise if inputs.airspeed_now_mps is None else inputs.airspeed_now_mps
+    wind = math.hypot(*inputs.wind_ne_mps)
+    bank = m.vehicle.bank_limit_deg if inputs.bank_limit_deg is None else inputs.bank_limit_deg
+    per_stage = {id(st): airspeed_bounds(m, st, bank_limit_deg=bank, wind_mps=wind,
+                                         cruise_mps=cruise) for st in stage_of}
+    lo = np.array([per_stage[id(st)][0] for st in stage_of])
+    hi = np.array([per_stage[id(st)][1] for st in stage_of])
+    box_lo = float(min(lo.min(), v_ref))
+    box_hi = float(max(hi.max(), v_ref))
+    if wind + speed_cover.GROUND_SPEED_FLOOR_MPS >= box_lo:
+        return None  # the wind leaves no airspeed with a ground speed: fly the cruise
+    h_ref = np.asarray(_features_at(curve, v_ref))
+    theta, cov = curve.theta_w, curve.cov_w2
+
+    def delta_w(v: np.ndarray) -> np.ndarray:
+        d = np.asarray(_features_at(curve, v)) - h_ref
+        var = np.einsum("...i,ij,...j->...", d, cov, d)
+        out: np.ndarray = d @ theta + z_alpha * np.sqrt(np.maximum(var, 0.0))
+        return out
+
+    distance = np.array([st.end.kind is not EndKind.DURATION for st in stage_of])
+    terms: list[SpeedPower] = []
+    if (~distance).any():
+        a, b = speed_cover.time_term(delta_w, box_lo, box_hi)
+        terms.append(SpeedPower(column, a, b, (~distance).astype(np.float64)))
+    if distance.any():
+        base = float(inputs.estimate.flight_power_w)
+        g = np.asarray(table.values_w, dtype=np.float64)
+        a, b = speed_cover.distance_term(
+            delta_w, box_lo, box_hi, v_ref_mps=v_ref, wind_mps=wind,
+            base_w=(BASE_POWER_BAND[0] * base + float(g.min()),
+                    BASE_POWER_BAND[1] * base + float(g.max())))
+        terms.append(SpeedPower(column, a, b, distance.astype(np.float64)))
+    tun_rates = [t.max_rate_mps_per_s for st in stage_of
+                 if (t := m.airspeed_tunable(st)) is not None]
+    weights = [t.value_weight for st in stage_of
+               if (t := m.airspeed_tunable(st)) is not None and t.value_weight is not None]
+    # the value weight is per m/s; the planner's weights are per normalised range
+    weight = (max(weights) * (box_hi - box_lo)) if weights else 0.0
+    return AirspeedColumn(lo, hi, min(tun_rates) * float(m.planner.horizon_step_s),
+                          weight, v_ref, tuple(terms))
+
+
+#: the flight power along the path (the Fourier model's lap-periodic part) against its
+#: mean, the band a distance-ended step's time ratio multiplies
+BASE_POWER_BAND = (0.8, 1.2)
+
+
+def _features_at(curve: CurveEstimate, v: np.ndarray | float) -> np.ndarray:
+    return features(v, curve.v_ref_mps)
 
 
 @dataclass(frozen=True, slots=True)
