@@ -313,3 +313,25 @@ def test_the_request_carries_the_airspeed_and_the_guidance_sends_the_plan_s() ->
     assert cmd.airspeed_accel_mps2 == 0.5
     full = _short_of_energy(req, 60.0)
     assert np.allclose(e.solve(full.problem).tee[:, j], 16.0, atol=1e-3)
+
+
+def test_the_manoeuvre_s_speeds_are_not_the_plan_s_nor_the_horizon_s() -> None:
+    """While the manoeuvre flies a speed, it is commanded whatever the plan's target, the
+    planner gets no curve, and the horizon (``manoeuvre=False``) times the later stages at
+    the cruise, not at the manoeuvre's speed, which ends with its stage (the first version
+    of this code timed the landing at 19 m/s while that leg flew, and on the
+    agriculture-airspeed reference flight cut the survey 8 s later); after it, the plan's."""
+    src = (REPO / "missions" / "agriculture-airspeed.yaml").read_text()
+    e = _engine_at(parse_mission(src), 80.0)
+    ident, stage = e.airspeed_ident, e.stage
+    ident.start_if_ready(130.0, True, e.estimator.model)
+    plan_target = {AIRSPEED_TEE: 15.2}
+    t_leg = 130.0 + 3 * 150.0 - 10.0  # the 19 m/s leg
+    assert ident.commanded_mps(t_leg, stage, plan_target) == 19.0
+    assert ident.commanded_mps(t_leg, stage, plan_target, manoeuvre=False) is None
+    assert ident.planning_curve(t_leg) is None
+    t_after = 130.0 + 3 * 150.0 + 5.0
+    assert ident.commanded_mps(t_after, stage, plan_target) == 15.2
+    assert ident.commanded_mps(t_after, stage, plan_target, manoeuvre=False) == 15.2
+    assert ident.commanded_mps(t_after, stage, {}) == 16.0  # no plan target: the cruise
+    assert ident.planning_curve(t_after) is not None

@@ -5,6 +5,9 @@ level) sharing one 5 x 5 power table shaped like the authors' Jetson table (conc
 frame rate), two TEE parameters with rate limits, energy sensitivities and a chance
 constraint. Each timed call is a new planning period: the usable energy, the flight energy
 prediction and its standard deviation change, the shape does not (as within one stage).
+``-airspeed`` adds the airspeed as a third TEE column (14-20 m/s, 0.5 m/s² at 30 s steps)
+with the learnt curve's convex cover, 12 pieces (docs/algorithm.md §3 "Airspeed as a
+decision"), on a budget short enough that it is spent.
 
 ``direct-N*`` times :func:`emplan_mav.core.planner.mpc.plan` end to end (problem assembly,
 Clarabel with cached structure and data updates, plan evaluation). ``cvxpy-N*`` solves the
@@ -23,14 +26,26 @@ import numpy as np
 
 from emplan_mav.bench import Case, case_from_samples, time_calls
 from emplan_mav.core.energy.compute_power import ComputePowerTable
+from emplan_mav.core.planner import speed_cover
 from emplan_mav.core.planner.mpc import PlanCache, plan
 from emplan_mav.core.planner.problem import (
     PlanningProblem,
     PlanStatus,
     QosVariables,
+    SpeedPower,
     TeeVariables,
     z_for_confidence,
 )
+
+#: the benchmark's power–airspeed curve, P(V) = c3 (V/16)³ + c1 (16/V) + c0 (W)
+CURVE_W = (38.0, 11.0, 40.0)
+
+
+def _delta_w(v: np.ndarray) -> np.ndarray:
+    r = np.asarray(v, dtype=np.float64) / 16.0
+    c3, c1, _ = CURVE_W
+    out: np.ndarray = c3 * (r ** 3 - 1.0) + c1 * (1.0 / r - 1.0)
+    return out
 
 
 def _table() -> ComputePowerTable:
@@ -41,8 +56,9 @@ def _table() -> ComputePowerTable:
     return ComputePowerTable(("detector_fps", "encoder_level"), (fps, lvl), vals)
 
 
-def make_problem(n: int, seed: int) -> PlanningProblem:
-    """A benchmark problem (public so tests and the docs can reuse it)."""
+def make_problem(n: int, seed: int, *, airspeed: bool = False) -> PlanningProblem:
+    """A benchmark problem (public so tests and the docs can reuse it); ``airspeed``: with
+    the airspeed column and its curve."""
     rng = np.random.default_rng(seed)
     step = np.full(n, 30.0)
     step[-1] = 12.0
@@ -56,20 +72,33 @@ def make_problem(n: int, seed: int) -> PlanningProblem:
                             + 0.01 * rng.standard_normal(n))
     std = 40.0 * np.sqrt(np.cumsum(step) / 30.0) * (1.0 + 0.1 * rng.random())
     usable = float(flight.sum() + 6.5 * step.sum() + 5000.0) * (1.0 + 0.02 * rng.random())
+    tee_now = np.array([80.0, 50.0])
+    speed: tuple[SpeedPower, ...] = ()
+    if airspeed:
+        tee = TeeVariables(
+            (*tee.names, "vehicle.airspeed_mps"), np.hstack([tee.lower, np.full((n, 1), 14.0)]),
+            np.hstack([tee.upper, np.full((n, 1), 20.0)]),
+            np.append(tee.max_change_per_step, 15.0), np.append(tee.weights, 0.0),
+            np.append(tee.sensitivity_w_per_unit, 0.0), np.append(tee.nominal, 16.0))
+        a, b = speed_cover.time_term(_delta_w, 14.0, 20.0)
+        speed = (SpeedPower(2, a, b, np.ones(n)),)
+        tee_now = np.append(tee_now, 16.0)
+        usable -= 14.0 * float(step.sum())  # short: the airspeed is spent on energy
     return PlanningProblem(step_s=step, qos=qos, tee=tee, flight_energy_j=flight,
                            cumulative_std_j=std, usable_energy_j=usable, reserve_j=5000.0,
                            z_alpha=z_for_confidence(0.95), power_tables=(_table(),),
                            change_penalty=1e-3, battery_std_j=200.0,
-                           tee_now=np.array([80.0, 50.0]), time_limit_s=1.0)
+                           tee_now=tee_now, time_limit_s=1.0, speed_power=speed)
 
 
-def _cvxpy_solver(n: int, cache: PlanCache) -> tuple[Callable[[PlanningProblem], float], Any]:
+def _cvxpy_solver(n: int, cache: PlanCache, *, airspeed: bool = False
+                  ) -> tuple[Callable[[PlanningProblem], float], Any]:
     try:  # test/bench-only dependency, imported lazily (and untyped here on purpose)
         cp: Any = importlib.import_module("cvxpy")
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise RuntimeError("bench planner needs cvxpy for its baseline: "
                            "pip install 'emplan-mav[test]'") from exc
-    p0 = make_problem(n, 0)
+    p0 = make_problem(n, 0, airspeed=airspeed)
     cover = cache.cover(p0.power_tables[0], p0.qos.lower.min(axis=0), p0.qos.upper.max(axis=0))
     nq, nt = p0.qos.n, p0.tee.n
     q = cp.Variable((n, nq))
@@ -86,7 +115,13 @@ def _cvxpy_solver(n: int, cache: PlanCache) -> tuple[Callable[[PlanningProblem],
     rng_q = p0.qos.upper.max(axis=0) - p0.qos.lower.min(axis=0)
     rng_x = p0.tee.upper.max(axis=0) - p0.tee.lower.min(axis=0)
     energy = flight + cp.multiply(step, x @ sens + t)
-    cons = [cp.cumsum(energy) <= budget, q >= q_lo, q <= q_hi, x >= x_lo, x <= x_hi,
+    extra = []
+    for sp in p0.speed_power:
+        u = cp.Variable(n)
+        energy = energy + cp.multiply(step * sp.weight, u)
+        extra += [u >= x[:, sp.column] * sp.slopes_w_per_mps[j] + sp.offsets_w[j]
+                  for j in range(sp.n_pieces)]
+    cons = [*extra, cp.cumsum(energy) <= budget, q >= q_lo, q <= q_hi, x >= x_lo, x <= x_hi,
             cp.abs(cp.diff(x, axis=0)) <= np.tile(p0.tee.max_change_per_step, (n - 1, 1)),
             cp.abs(x[0] - x_now) <= p0.tee.max_change_per_step]
     cons += [t >= q @ cover.slopes[j] + cover.offsets_w[j] for j in range(cover.n_pieces)]
@@ -121,9 +156,10 @@ def _cvxpy_solver(n: int, cache: PlanCache) -> tuple[Callable[[PlanningProblem],
 def run(quick: bool) -> list[Case]:
     repeats = 30 if quick else 300
     cases: list[Case] = []
-    for n in (120, 240):
-        problems = [make_problem(n, s) for s in range(20)]
+    for n, airspeed in ((120, False), (240, False), (120, True)):
+        problems = [make_problem(n, s, airspeed=airspeed) for s in range(20)]
         cache = PlanCache()
+        tag = f"N{n}" + ("-airspeed" if airspeed else "")
         i = 0
 
         def direct(problems: list[PlanningProblem] = problems, cache: PlanCache = cache) -> None:
@@ -133,7 +169,7 @@ def run(quick: bool) -> list[Case]:
             if out.status is not PlanStatus.OPTIMAL:
                 raise RuntimeError(f"planner: {out.status}")
 
-        solve_cvx, _ = _cvxpy_solver(n, cache)
+        solve_cvx, _ = _cvxpy_solver(n, cache, airspeed=airspeed)
         j = 0
 
         def via_cvxpy(problems: list[PlanningProblem] = problems,
@@ -145,11 +181,11 @@ def run(quick: bool) -> list[Case]:
         # Same optimum both ways (sanity check, reported in the note).
         gap = max(abs(plan(p, cache).objective - solve_cvx(p)) for p in problems[:3])
         cvx_samples = time_calls(via_cvxpy, max(10, repeats // 5), warmup=3, unit_scale=1e3)
-        base = case_from_samples(f"cvxpy-N{n}", "ms", cvx_samples,
+        base = case_from_samples(f"cvxpy-{tag}", "ms", cvx_samples,
                                  note="cvxpy DPP parameters + Clarabel")
         direct_samples = time_calls(direct, repeats, warmup=5, unit_scale=1e3)
         cases.append(case_from_samples(
-            f"direct-N{n}", "ms", direct_samples, baseline=base,
+            f"direct-{tag}", "ms", direct_samples, baseline=base,
             note=f"plan() end to end; |objective - cvxpy| max {gap:.1e}"))
         cases.append(base)
     return cases

@@ -148,17 +148,19 @@ class AirspeedIdent:
         lg = self.leg(t_s)
         return None if lg is None else lg.airspeed_mps
 
-    def commanded_mps(self, t_s: float, stage: StageSpec, targets: Mapping[str, float]
-                      ) -> float | None:
+    def commanded_mps(self, t_s: float, stage: StageSpec, targets: Mapping[str, float],
+                      manoeuvre: bool = True) -> float | None:
         """The airspeed to command at ``t_s`` in ``stage``: the manoeuvre's, but after its
         speeds the plan's target (``targets[AIRSPEED_TEE]``) where the stage has an airspeed
-        tunable (docs/algorithm.md §3 "Airspeed as a decision"); None: nothing to command."""
+        tunable (docs/algorithm.md §3 "Airspeed as a decision"); None: nothing to command.
+        Without ``manoeuvre``, the plan's target only (the speed the horizon's later stages
+        are timed at: a manoeuvre's speed ends with its stage)."""
         planned = (targets.get(AIRSPEED_TEE)
                    if self.mission.airspeed_tunable(stage) is not None else None)
         lg = self.leg(t_s)
         if planned is not None and (lg is None or lg.index == -1):
             return planned
-        return None if lg is None else lg.airspeed_mps
+        return None if lg is None or not manoeuvre else lg.airspeed_mps
 
     def planning_curve(self, t_s: float) -> CurveEstimate | None:
         """The curve the planner may choose airspeed on at ``t_s``: None while a manoeuvre

@@ -427,9 +427,9 @@ class MissionEngine:
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
 
-    def _airspeed_cmd_mps(self, t_s: float) -> float | None:
+    def _airspeed_cmd_mps(self, t_s: float, manoeuvre: bool = True) -> float | None:
         """The airspeed commanded at ``t_s`` (:meth:`AirspeedIdent.commanded_mps`)."""
-        return self.airspeed_ident.commanded_mps(t_s, self.stage, self._tee_target)
+        return self.airspeed_ident.commanded_mps(t_s, self.stage, self._tee_target, manoeuvre)
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
@@ -490,7 +490,7 @@ class MissionEngine:
             self.mission, self.tees, stage_index=self.stage_index,
             elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=pos, tee_now=self._tee_now,
             wind_ne_mps=self._wind_ne_mps, cut_within_s=cut_within_s,
-            airspeed_mps=self._airspeed_cmd_mps(t_s))
+            airspeed_mps=self._airspeed_cmd_mps(t_s, manoeuvre=False))
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
@@ -505,7 +505,7 @@ class MissionEngine:
             previous_plan=self._plan, stages_if_cut=tuple(self._remaining_stage_times_s(
                 t_s, cut_within_s=guard_window_s(self.mission))),
             airspeed_curve=self.airspeed_ident.planning_curve(t_s),
-            airspeed_now_mps=self._airspeed_cmd_mps(t_s),
+            airspeed_now_mps=self._airspeed_cmd_mps(t_s, manoeuvre=False),
             bank_limit_deg=self.flyable.bank_limit_deg, wind_ne_mps=tuple(self._wind_ne_mps))
 
     def plan_request(self, t_s: float) -> PlanRequest:

@@ -41,8 +41,9 @@ class AirspeedTunableSpec:
     """Airspeed as a tunable (of the vehicle, or of one stage): bounds within the vehicle's
     ``airspeed_min_mps``..``airspeed_max_mps``, the rate limit of a change (sent as
     GUIDED_CHANGE_SPEED's param3), and an optional value weight for missions whose value
-    grows with speed. This slice's planner does not choose airspeed: the engine flies the
-    cruise ``airspeed_mps`` (missions/README.md)."""
+    grows with speed. The planner chooses airspeed within it once the power–airspeed curve
+    is learnt (docs/algorithm.md §3 "Airspeed as a decision"); until then, and without a
+    manoeuvre to learn it, the engine flies the cruise ``airspeed_mps``."""
 
     min_mps: float
     max_mps: float
