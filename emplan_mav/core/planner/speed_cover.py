@@ -5,7 +5,8 @@ A term is a function ``f(V)`` (W) over an airspeed interval ``[lo, hi]``; the pl
 it convex and never below ``f``. :func:`lifted_cover` samples ``f`` on a grid of
 ``GRID_STEP_MPS``, takes the convex hull from above of the samples (each value raised to the
 largest of the chords through consecutive samples: a convex sequence at least every
-sample), whose chords are the pieces, and lifts every piece by the largest excess of ``f``
+sample), whose chords are the pieces (merged where one chord is within ``MERGE_TOL_W`` of
+several), and lifts every piece by the largest excess of ``f``
 over them on a grid ``REFINE`` times finer (0 when ``f`` is convex: its chords are above
 it), plus ``(L + |a|)·h/2`` with ``h`` the fine grid's step, ``L`` the largest slope of
 ``f`` between fine-grid points and ``|a|`` the pieces' largest: between two fine-grid
@@ -38,6 +39,8 @@ import numpy as np
 FloatArray = np.ndarray
 #: the cover's grid (m/s): the planner's choice is within one interval of the optimum
 GRID_STEP_MPS = 0.5
+#: the largest over-statement (W) a merge of consecutive pieces into one chord may add
+MERGE_TOL_W = 0.15
 #: the check grid's refinement over the cover's grid
 REFINE = 32
 #: the least ground speed (m/s) in the worst wind direction (and V − w above it)
@@ -49,7 +52,9 @@ Curve = Callable[[FloatArray], FloatArray]
 def convex_over(v: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Slopes and offsets of the chords through ``(v, c)``, ``c`` the samples ``u`` each
     raised to the largest chord of consecutive samples there: a convex sequence, so the
-    maximum of its chords is its piecewise-linear interpolation, at least every sample."""
+    maximum of its chords is its piecewise-linear interpolation, at least every sample.
+    Consecutive chords are merged where one chord is within ``MERGE_TOL_W`` of them
+    (:func:`_knots`): fewer pieces, fewer rows in the QP."""
     v = np.asarray(v, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     if v.size < 2:
@@ -57,8 +62,29 @@ def convex_over(v: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray]:
     a = np.diff(u) / np.diff(v)
     b = u[:-1] - a * v[:-1]
     c = np.maximum(np.max(a[None, :] * v[:, None] + b[None, :], axis=1), u)
-    slopes = np.diff(c) / np.diff(v)
-    return slopes, c[:-1] - slopes * v[:-1]
+    knots = _knots(v, c)
+    vk, ck = v[knots], c[knots]
+    slopes = np.diff(ck) / np.diff(vk)
+    return slopes, ck[:-1] - slopes * vk[:-1]
+
+
+def _knots(v: FloatArray, c: FloatArray, tol_w: float | None = None) -> list[int]:
+    """The samples kept as the cover's knots: from each knot, the farthest sample whose
+    chord is within ``MERGE_TOL_W`` above every sample between (a chord of a convex
+    sequence is above it: merging only raises the cover, by at most the tolerance)."""
+    tol = MERGE_TOL_W if tol_w is None else tol_w
+    out, i, n = [0], 0, v.size
+    while i < n - 1:
+        k = i + 1
+        while k + 1 < n:
+            j = np.arange(i + 1, k + 2)
+            chord = c[i] + (c[k + 1] - c[i]) * (v[j] - v[i]) / (v[k + 1] - v[i])
+            if float(np.max(chord[:-1] - c[j[:-1]])) > tol:
+                break
+            k += 1
+        out.append(k)
+        i = k
+    return out
 
 
 def lifted_cover(f: Curve, lo_mps: float, hi_mps: float,
