@@ -27,7 +27,7 @@ from emplan_mav.core.planner.problem import (
     SpeedPower,
     TeeVariables,
 )
-from emplan_mav.core.planning import PlanRequest, build_request
+from emplan_mav.core.planning import PlanRequest, airspeed_bounds, build_request
 
 V_REF = 16.0
 C3, C1, C0 = 30.0, 50.0, 20.0  # W: an interior minimum-power speed
@@ -335,3 +335,15 @@ def test_the_manoeuvre_s_speeds_are_not_the_plan_s_nor_the_horizon_s() -> None:
     assert ident.commanded_mps(t_after, stage, plan_target, manoeuvre=False) == 15.2
     assert ident.commanded_mps(t_after, stage, {}) == 16.0  # no plan target: the cruise
     assert ident.planning_curve(t_after) is not None
+
+
+def test_the_wind_raises_the_least_airspeed_by_the_ground_speed_floor() -> None:
+    """A head wind in the worst direction must leave GROUND_SPEED_FLOOR_MPS of ground
+    speed: at 12 m/s of wind the survey's least airspeed is 16 m/s, not the tunable's 14;
+    the landing's line (no turn) keeps the tunable's 20 m/s at the top."""
+    m = parse_mission((REPO / "missions" / "agriculture-airspeed.yaml").read_text())
+    survey, landing = m.stages
+    calm = airspeed_bounds(m, survey, bank_limit_deg=45.0, wind_mps=0.0, cruise_mps=16.0)
+    assert calm == pytest.approx((14.0, 18.9), abs=0.05)
+    windy = airspeed_bounds(m, landing, bank_limit_deg=45.0, wind_mps=12.0, cruise_mps=16.0)
+    assert windy == pytest.approx((12.0 + speed_cover.GROUND_SPEED_FLOOR_MPS, 20.0))
