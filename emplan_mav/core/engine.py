@@ -220,7 +220,8 @@ class MissionEngine:
                 ident.start_if_ready(rec.t_s, True, self.estimator.model)
             ident.on_sample(rec.t_s, self.view.airspeed_mps,
                             None if p is None else p - self.compute_power_w(),
-                            self.view.climb_mps, self.estimator.model)
+                            self.view.climb_mps, self.estimator.model,
+                            commanded_mps=self._airspeed_cmd_mps(rec.t_s))
         if (rec.voltage_v is None and rec.current_a is None and rec.energy_consumed_j is None
                 and rec.current_consumed_mah is None):
             # every field unknown (a sensor dropout reported as sentinels): nothing to learn,
@@ -368,11 +369,16 @@ class MissionEngine:
         path = self._path()
         period = self._period(path, self.tees[path.name],
                               self.steering.params(self.tees[path.name], path),
-                              self.airspeed_ident.airspeed_mps(t_s)
+                              self._airspeed_cmd_mps(t_s)
                               or self.mission.vehicle.airspeed_mps, self.view.wind_ne_mps)
         now = self.estimator.params.period_s
         if period is not None and abs(period - now) > PERIOD_CHANGE * now:
             self.estimator.set_period(max(t_s, self._last_t_s), period)
+
+    def _airspeed_cmd_mps(self, t_s: float, manoeuvre: bool = True) -> float | None:
+        """The airspeed commanded at ``t_s`` (:meth:`AirspeedIdent.commanded_mps`)."""
+        return self.airspeed_ident.commanded_mps(t_s, self.stage, self.steering.tee_target,
+                                                 manoeuvre)
 
     # -- planning ---------------------------------------------------------------------------
     def planning_due(self, t_s: float) -> bool:
@@ -426,8 +432,8 @@ class MissionEngine:
         return remaining_stage_times_s(
             self.mission, self.tees, stage_index=self.stage_index,
             elapsed_s=t_s - self.stage_start_t_s, pos_ne_m=self.view.position_ne_m(),
-            tee_now=self.steering.tee_now,
-            wind_ne_mps=self.view.wind_ne_mps, cut_within_s=cut_within_s)
+            tee_now=self.steering.tee_now, wind_ne_mps=self.view.wind_ne_mps,
+            cut_within_s=cut_within_s, airspeed_mps=self._airspeed_cmd_mps(t_s, manoeuvre=False))
 
     def plan_inputs(self, t_s: float) -> PlanInputs:
         """What a plan at ``t_s`` is built from (:mod:`emplan_mav.core.planning`)."""
@@ -440,7 +446,10 @@ class MissionEngine:
             tee_now=dict(self.steering.tee_now), usable_j=usable_j, usable_std_j=usable_std_j,
             usable_floor=floor, estimate=self.estimator.estimate(t_s),
             previous_plan=self._plan, stages_if_cut=tuple(self._remaining_stage_times_s(
-                t_s, cut_within_s=guard_window_s(self.mission))))
+                t_s, cut_within_s=guard_window_s(self.mission))),
+            airspeed_curve=self.airspeed_ident.planning_curve(t_s),
+            airspeed_now_mps=self._airspeed_cmd_mps(t_s, manoeuvre=False),
+            bank_limit_deg=self.flyable.bank_limit_deg, wind_ne_mps=tuple(self.view.wind_ne_mps))
 
     def plan_request(self, t_s: float) -> PlanRequest:
         """The planning problem at ``t_s``, to solve (:meth:`solve`, in a worker thread) and
@@ -520,10 +529,9 @@ class MissionEngine:
         if self.view.pos_ne_m is None or not self.active:
             return None
         self._follow_plan(t_s)
-        # at the identification manoeuvre's speed, else the cruise
+        # at the manoeuvre's speed, else the plan's (else the cruise)
         cmd = self.steering.command(t_s, self.mission, self.stage, self.tees[self.stage.path],
-                                    view=self.view,
-                                    airspeed_mps=self.airspeed_ident.airspeed_mps(t_s))
+                                    view=self.view, airspeed_mps=self._airspeed_cmd_mps(t_s))
         self._update_period(t_s)
         return cmd
 
