@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from test_lifecycle import _fly, _hb, _Link
 
-from emplan_mav.core.energy.pack_logbook import FlightSummary, record_flight
+from emplan_mav.core.energy.pack_logbook import AgeingModel, FlightSummary, record_flight
 from emplan_mav.core.lifecycle import MAV_STATE_STANDBY
 from emplan_mav.core.mission import MissionError
 from emplan_mav.core.records import BatteryRecord
@@ -25,6 +25,9 @@ from emplan_mav.shell.missionfile import load_mission, read_mission_text
 REPO = Path(__file__).resolve().parents[1]
 MISSION = REPO / "missions" / "agriculture.yaml"  # 4 cells, 5000 mAh, ±5 %
 T0 = 1_800_000_000.0
+#: the next flight's prior of _logbook's pack: its 92 % less the stated fade of one cycle
+#: (its flights were logged without their prior: no fade is fitted)
+G = 0.92 - AgeingModel().fade_per_cycle
 
 
 def _daemon(state: Path, pack_id: str | None = "B07") -> Daemon:
@@ -88,12 +91,12 @@ def test_a_flight_starts_from_the_logbook_and_writes_its_posterior(tmp_path: Pat
     p = d.engine.pack_prior
     assert p is not None
     assert p.source == "logbook"
-    assert p.capacity_factor == 0.92
+    assert p.capacity_factor == pytest.approx(G)
     assert 0.015 < p.capacity_factor_std < 0.05  # walked one cycle and an hour, not the label
-    assert d.engine.battery.params.capacity_prior_factor == 0.92
+    assert d.engine.battery.params.capacity_prior_factor == p.capacity_factor
     assert d.engine.battery.params.capacity_std_frac == p.capacity_factor_std
     assert d.engine.battery.params.r_internal_ohm == 0.06
-    assert d.status_dict()["pack"]["prior"]["capacity_factor"] == 0.92
+    assert d.status_dict()["pack"]["prior"]["capacity_factor"] == p.capacity_factor
     _fly(d, 0.0, 40.0)
     st = d.engine.status(40.0)
     assert st.capacity_factor == pytest.approx(0.92, abs=0.05)
@@ -109,7 +112,8 @@ def test_a_flight_starts_from_the_logbook_and_writes_its_posterior(tmp_path: Pat
     # the next flight starts from that posterior
     nxt = d.engine.pack_prior
     assert nxt is not None
-    assert nxt.capacity_factor == rec.capacity_factor
+    assert nxt.capacity_factor == pytest.approx(rec.capacity_factor - nxt.fade_per_cycle)
+    assert nxt.fade_per_cycle > 0
     assert nxt.cycles == 4
 
 
@@ -171,7 +175,7 @@ def test_status_shows_the_pack_and_its_prior(tmp_path: Path) -> None:
     d = _daemon(tmp_path)
     st = d.status_dict()
     assert st["pack"]["id"] == "B07"
-    assert st["engine"]["capacity_factor"] == 0.92  # before a sample: the prior
+    assert st["engine"]["capacity_factor"] == pytest.approx(G)  # before a sample: the prior
     text = status.render(st)
     assert "B07: prior 92.0 % ± " in text
     assert "(logbook, 3 cycles)" in text

@@ -58,9 +58,12 @@ def test_the_prior_is_the_posterior_walked_one_cycle() -> None:
     m = AgeingModel()
     rec = _flown()
     p = prior_for_flight(rec, "B07", T0, 0.08, m)
-    assert p.capacity_factor == 0.93
+    # one flight fits no fade: the stated prior's fade is taken off, its σ added
+    assert p.capacity_factor == pytest.approx(0.93 - m.fade_per_cycle)
+    assert (p.fade_per_cycle, p.fade_per_cycle_std) == (m.fade_per_cycle, m.fade_per_cycle_std)
     assert p.source == "logbook"
-    assert p.capacity_factor_std == pytest.approx(math.hypot(0.02, m.capacity_per_sqrt_cycle))
+    assert p.capacity_factor_std == pytest.approx(math.sqrt(
+        0.02**2 + m.capacity_per_sqrt_cycle**2 + m.fade_per_cycle_std**2))
     assert p.resistance_ohm == 0.05
     assert p.resistance_std_ohm == pytest.approx(
         math.hypot(0.005, m.resistance_frac_per_sqrt_cycle * 0.05))
@@ -74,7 +77,8 @@ def test_the_prior_widens_with_idle_time() -> None:
     assert len(set(stds)) == 4
     m = AgeingModel()
     assert stds[2] == pytest.approx(math.sqrt(0.02**2 + m.capacity_per_sqrt_cycle**2
-                                              + m.capacity_per_sqrt_day**2 * 30))
+                                              + m.capacity_per_sqrt_day**2 * 30
+                                              + m.fade_per_cycle_std**2))
     # never looser than the label: the logbook knows at least as much
     assert prior_for_flight(rec, "B07", T0 + 1e4 * DAY, 0.08).capacity_factor_std == 0.08
 

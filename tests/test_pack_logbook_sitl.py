@@ -14,6 +14,7 @@ import pytest
 from sitl_helpers import ENV, SITL, DaemonRun, stop
 
 from emplan_mav.bench.daemon import free_udp_port, sitl_mission_text
+from emplan_mav.core.energy.pack_logbook import AgeingModel
 from emplan_mav.shell import logbook_file
 
 pytestmark = pytest.mark.slow
@@ -81,7 +82,9 @@ def test_a_flight_writes_the_logbook_and_the_next_starts_from_it(tmp_path: Path)
         assert [f.flight_id for f in rec.flights] == [fid]
         prior = st["pack"]["prior"]
         assert prior["source"] == "logbook", st["pack"]
-        assert prior["capacity_factor"] == rec.capacity_factor
+        # less the stated fade of one cycle (one flight fits no fade)
+        assert prior["capacity_factor"] == pytest.approx(rec.capacity_factor
+                                                         - AgeingModel().fade_per_cycle)
         # walked one cycle, never looser than the label's ±5 % (a 40 s survey learns little)
         assert rec.capacity_factor_std < prior["capacity_factor_std"] <= 0.05
         assert st["engine"]["capacity_factor"] == pytest.approx(prior["capacity_factor"],

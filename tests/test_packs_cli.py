@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from emplan_mav.cli import main
-from emplan_mav.core.energy.pack_logbook import FlightSummary, record_flight
+from emplan_mav.core.energy.pack_logbook import AgeingModel, FlightSummary, record_flight
 from emplan_mav.shell import logbook_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -98,13 +98,14 @@ def test_check_plans_on_the_pack_figure(tmp_path: Path,
                         str(MISSION))
     assert rc == 0, err
     m = json.loads(out)["missions"][0]
-    assert m["pack"]["capacity_factor"] == 0.92
+    # the logbook's 92 % less the stated fade of one cycle (one flight fits no fade)
+    assert m["pack"]["capacity_factor"] == pytest.approx(0.92 - AgeingModel().fade_per_cycle)
     packed = m["summary"]
     assert packed["usable_energy_wh"] < label["usable_energy_wh"]
     # the logbook knows the pack better than the label: less margin for its doubt
     assert packed["capacity_margin_wh"] < label["capacity_margin_wh"]
     rc, out, _ = _run(capsys, "check", "--pack", "B07", "--state-dir", sd, str(MISSION))
-    assert "pack B07: capacity 92.0 % of the label" in out
+    assert "pack B07: capacity 92.0 % of the label" in out  # 91.95 %
     rc, _, err = _run(capsys, "check", "--pack", "B99", "--state-dir", sd, str(MISSION))
     assert rc == 2
     assert "'B99' is not in" in err

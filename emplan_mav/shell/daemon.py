@@ -76,6 +76,7 @@ from emplan_mav.core.autopilot_params import (
     review,
 )
 from emplan_mav.core.energy.battery import BatteryEstimator
+from emplan_mav.core.energy.pack_logbook import SERIAL_PREFIX, serial_text, valid_record_id
 from emplan_mav.core.engine import MissionEngine
 from emplan_mav.core.events import (
     BatteryMonitorStuck,
@@ -530,8 +531,12 @@ class Daemon:
         self._unix_time = unix_time
         self.mission = mission
         self.mission_text = mission_text
-        #: the pack flown, when the config names it (``battery.pack_id``): its logbook prior
+        #: the pack flown, when the config names it (``battery.pack_id``), or its smart
+        #: battery's serial does (``sn:<serial>``, :meth:`_pack_identity`): its logbook prior
         self.pack: PackInUse | None = None
+        #: the last battery record before the flight (a pack named by its serial later is
+        #: checked on it at once)
+        self._last_battery: BatteryRecord | None = None
         if cfg.pack_id is not None:
             self.pack = PackInUse(cfg.pack_id, cfg.state_dir,
                                   mission.battery.capacity_std_fraction,
@@ -745,9 +750,24 @@ class Daemon:
         self._pending_at_rest(record)
         return decision
 
+    def _serial_pack(self, pack_id: str) -> PackInUse:
+        """The pack its smart battery's serial names (``sn:<serial>``)."""
+        b = self.mission.battery
+        return PackInUse(pack_id, self.cfg.state_dir, b.capacity_std_fraction, b.cell_count,
+                         by_serial=True)
+
+    def _checkpoint_pack(self, kept: object) -> None:
+        """A checkpoint's pack named by its serial (no config names one): in use again."""
+        pid = kept.get("id") if isinstance(kept, dict) else None
+        if (self.cfg.pack_id is None and self.pack is None and isinstance(pid, str)
+                and pid.startswith(SERIAL_PREFIX) and valid_record_id(pid)):
+            self.pack = self._serial_pack(pid)
+            self.pack.serial_number = pid[len(SERIAL_PREFIX):]
+
     def _resume_pack(self, body: dict[str, Any]) -> None:
         """A resumed flight keeps the pack prior it started from (and its power-on check)."""
         kept = body.get("pack")
+        self._checkpoint_pack(kept)
         if self.pack is None or not isinstance(kept, dict) or kept.get("id") != self.pack.pack_id:
             return
         prior = prior_from_dict(kept.get("prior"))
@@ -756,28 +776,39 @@ class Daemon:
             self.engine = self._new_engine()
         self.pack.checked = True
         self.pack.rest_voltage_v = _opt_float(kept.get("rest_voltage_v"))
+        serial = kept.get("serial_number")
+        self.pack.serial_number = serial if isinstance(serial, str) else None
 
     def _log_retired_pack(self, body: dict[str, Any]) -> None:
         """A flight retired from its checkpoint at start-up: its pack's posterior is the
         checkpoint's battery filter; it goes to the logbook (one cycle: a flight already
         logged at its mission's completion is updated, not counted again), and the next
         flight starts from
-        it, its rested voltage checked anew (another boot: maybe another pack)."""
+        it, its rested voltage checked anew (another boot: maybe another pack). A pack its
+        serial named is named again by this boot's report."""
         kept = body.get("pack")
         fid = _flight_id(body)
+        self._checkpoint_pack(kept)
         if self.pack is None or not isinstance(kept, dict) or kept.get("id") != self.pack.pack_id:
             return
         if fid is not None:
+            prior = prior_from_dict(kept.get("prior"))
             try:
-                params = battery_params(self.mission.battery, prior_from_dict(kept.get("prior")))
+                params = battery_params(self.mission.battery, prior)
                 state = BatteryEstimator.from_checkpoint(
                     params, body["engine"]["battery"]).state()
             except (ValueError, KeyError, TypeError, IndexError) as exc:
                 log.warning("retired flight's battery state unreadable: not logged",
                             extra={"error": str(exc), "flight_id": fid})
                 state = None
+            serial = kept.get("serial_number")
+            self.pack.serial_number = serial if isinstance(serial, str) else None
             self.pack.log_flight(fid, str(body.get("mission")), state, self._unix_time(),
-                                 _opt_float(kept.get("rest_voltage_v")))
+                                 _opt_float(kept.get("rest_voltage_v")), prior=prior)
+        self.pack.serial_number = None
+        if self.pack.by_serial:
+            self.pack = None
+            return
         self.pack.next_prior(self._unix_time())
         self.engine.set_pack_prior(self.pack.prior)
 
@@ -884,6 +915,11 @@ class Daemon:
                                            "record": None if record is None else str(record)})
         self.statustext(f"flight ended: {reason}", SEV_NOTICE)
         self.last_ended = {"reason": reason, "record": None if record is None else str(record)}
+        if reboot and self.pack is not None:
+            # another boot may be another pack: its serial names it again, or the config
+            self.pack.serial_number = None
+            if self.pack.by_serial:
+                self.pack = None
         if self.pack is not None:
             self.pack.next_prior(self._unix_time())
             # a disarm on the same boot: the pack in the vehicle is the one just flown, not
@@ -1182,6 +1218,7 @@ class Daemon:
 
     def _on_battery(self, item: BatteryRecord, _wall_s: float) -> bool:
         self.measured_power_w = item.power_w
+        self._last_battery = item
         if (self.pack is not None and self.decided and not self.engine.active
                 and not self.engine.complete):
             self._pack_power_on(item)
@@ -1203,8 +1240,41 @@ class Daemon:
 
     def _on_smart_battery(self, item: SmartBatteryRecord, _wall_s: float) -> bool:
         self._pack_info_seen = True
+        self._pack_identity(item)  # first: a new prior restarts the filter the report feeds
         self._events(self.engine.on_smart_battery(item))
         return False
+
+    def _pack_identity(self, item: SmartBatteryRecord) -> None:
+        """The smart battery's serial, before the flight (the first battery's; blank or
+        all NUL is none). With no pack named in the config, it names the pack,
+        ``sn:<serial>``: the logbook's prior is taken and the rested voltage checked, as for
+        a named pack. A named pack keeps it for its record; one that differs from the
+        record's is said and widens the prior, as the rested voltage's check does."""
+        serial = serial_text(item.serial_number)
+        if (serial is None or item.battery_id != 0 or not self.decided
+                or self.engine.active or self.engine.complete):
+            return
+        if self.cfg.pack_id is None:
+            pid = SERIAL_PREFIX + serial
+            if self.pack is not None and self.pack.pack_id == pid:
+                return
+            self.pack = self._serial_pack(pid)
+            self.pack.serial_number = serial
+            prior = self.pack.next_prior(self._unix_time())
+            self.engine.set_pack_prior(prior)
+            self.statustext(f"pack {pid}: {prior.source} prior "
+                            f"{100 * prior.capacity_factor:.1f} % ± "
+                            f"{100 * prior.capacity_factor_std:.1f} %")
+            if self._last_battery is not None:
+                self._pack_power_on(self._last_battery)
+            return
+        assert self.pack is not None
+        wider = self.pack.on_serial(serial)
+        if wider is not None:
+            self.engine.set_pack_prior(wider)
+            self.statustext(f"pack {self.pack.pack_id}: {self.pack.serial_disagrees}; "
+                            f"capacity prior widened to "
+                            f"{100 * wider.capacity_factor_std:.1f} %", SEV_WARNING)
 
     def _on_air(self, item: AirDataRecord, _wall_s: float) -> bool:
         self.engine.on_air(item)

@@ -1,5 +1,7 @@
 """The pack flown, as the daemon sees it (issue 30): its identity (``battery.pack_id`` of
-the daemon config), the prior its flight starts from (the pack logbook's,
+the daemon config, else the serial its smart battery reports, ``sn:<serial>``; a named
+pack's reported serial is kept in its record and checked against it), the prior its flight
+starts from (the pack logbook's,
 ``core/energy/pack_logbook.py``), the power-on check of its rested voltage, and the
 end-of-flight write of its posterior to ``state_dir/packs.json``.
 
@@ -25,6 +27,7 @@ from emplan_mav.core.energy.pack_logbook import (
     prior_for_flight,
     record_flight,
     rest_check,
+    serial_check,
     widened,
 )
 from emplan_mav.core.records import BatteryRecord
@@ -49,8 +52,14 @@ class PackInUse:
     """One daemon's pack: ``pack_id`` in ``state_dir``'s logbook."""
 
     def __init__(self, pack_id: str, state_dir: Path, label_std_frac: float,
-                 cell_count: int) -> None:
+                 cell_count: int, *, by_serial: bool = False) -> None:
         self.pack_id = pack_id
+        #: named by its smart battery's serial (``sn:<serial>``), not by the config
+        self.by_serial = by_serial
+        #: the serial its smart battery reported on this boot (None: none yet), kept in the
+        #: record at the flight's end, and why it disagrees with the record's (None: it agrees)
+        self.serial_number: str | None = None
+        self.serial_disagrees: str | None = None
         self.path = logbook_file.logbook_path(state_dir)
         self.label_std_frac = label_std_frac
         self.cell_count = cell_count
@@ -116,16 +125,48 @@ class PackInUse:
                 "pack_id": self.pack_id, "voltage_v": v, "expected_v": self.check.expected_v,
                 "std_v": self.check.std_v})
             return None
-        self.prior = widened(self.prior, self.label_std_frac)
+        self._widen()
         log.warning("pack rested voltage disagrees with the logbook: prior widened", extra={
             "pack_id": self.pack_id, "voltage_v": v, "expected_v": self.check.expected_v,
             "std_v": self.check.std_v, **self._fields(self.prior)})
         return self.prior
 
+    def _widen(self) -> None:
+        """Widen the prior for a pack that may not be the one logged (once a flight: a
+        second reason to doubt it is the same doubt)."""
+        if self.prior.source != "widened":
+            self.prior = widened(self.prior, self.label_std_frac)
+
+    def on_serial(self, serial: str) -> PackPrior | None:
+        """The smart battery's serial (:func:`serial_text`'s), before the flight: kept for
+        the record; a new (widened) prior when it differs from the record's, else None."""
+        if serial == self.serial_number:
+            return None
+        self.serial_number = serial
+        try:
+            rec = self._record()
+        except logbook_file.LogbookFileError:
+            return None  # already said at next_prior
+        self.serial_disagrees = serial_check(rec, serial)
+        if self.serial_disagrees is None:
+            log.info("pack serial", extra={"pack_id": self.pack_id, "serial_number": serial,
+                                           "logged": rec is not None
+                                           and rec.serial_number is not None})
+            return None
+        self._widen()
+        log.warning("pack serial disagrees with the logbook: prior widened", extra={
+            "pack_id": self.pack_id, "serial_number": serial,
+            "logged_serial_number": None if rec is None else rec.serial_number,
+            **self._fields(self.prior)})
+        return self.prior
+
     def log_flight(self, flight_id: str, mission: str, state: BatteryState | None,
-                   unix_s: float, rest_voltage_v: float | None = None) -> bool:
-        """Write the flight's posterior (the battery filter's final state) to the logbook;
-        False when there is nothing to write or it could not be written (logged)."""
+                   unix_s: float, rest_voltage_v: float | None = None, *,
+                   prior: PackPrior | None = None) -> bool:
+        """Write the flight's posterior (the battery filter's final state) to the logbook,
+        beside the prior it started from (``prior``, else this flight's) and the serial
+        reported; False when there is nothing to write or it could not be written (logged)."""
+        start = prior or self.prior
         if state is None or not math.isfinite(state.capacity_factor) or math.isnan(state.soc):
             return False
         summary = FlightSummary(
@@ -136,10 +177,11 @@ class PackInUse:
             consumed_wh=state.consumed_j / 3600.0, end_soc=state.soc,
             end_soc_std=state.soc_std,
             rest_voltage_v=rest_voltage_v if rest_voltage_v is not None
-            else self.rest_voltage_v)
+            else self.rest_voltage_v, prior_capacity_factor=start.capacity_factor,
+            prior_capacity_factor_std=start.capacity_factor_std)
         try:
             recs = logbook_file.update(self.path, lambda r: {**r, self.pack_id: record_flight(
-                r.get(self.pack_id), self.pack_id, summary, unix_s)})
+                r.get(self.pack_id), self.pack_id, summary, unix_s, self.serial_number)})
         except (logbook_file.LogbookFileError, OSError) as exc:
             log.error("pack logbook not written", extra={
                 "path": str(self.path), "error": str(exc), "pack_id": self.pack_id,
@@ -154,7 +196,9 @@ class PackInUse:
 
     def status(self) -> dict[str, Any]:
         c = self.check
-        return {"id": self.pack_id, "prior": self.prior.as_dict(), "logbook": str(self.path),
+        return {"id": self.pack_id, "identity": "serial" if self.by_serial else "config",
+                "serial_number": self.serial_number, "serial_disagrees": self.serial_disagrees,
+                "prior": self.prior.as_dict(), "logbook": str(self.path),
                 "error": self.error, "rest_voltage_v": self.rest_voltage_v,
                 "rest_check": None if c is None else {
                     "agrees": c.agrees, "expected_v": c.expected_v, "std_v": c.std_v,
@@ -164,4 +208,4 @@ class PackInUse:
         """What a checkpoint keeps of the pack: the flight's prior (a resumed flight keeps
         it) and its rested voltage (a flight retired from its checkpoint is logged with it)."""
         return {"id": self.pack_id, "prior": self.prior.as_dict(),
-                "rest_voltage_v": self.rest_voltage_v}
+                "rest_voltage_v": self.rest_voltage_v, "serial_number": self.serial_number}

@@ -128,7 +128,10 @@ def _show_text(r: PackRecord, now_s: float) -> str:
     out = [f"pack      {r.pack_id}, {r.cycles} cycles, updated {_utc(r.updated_unix_s)} UTC",
            f"capacity  {_pct(r.capacity_factor)} of the label ± {_pct(r.capacity_factor_std)}"
            f" (next flight: ± {_pct(p.capacity_factor_std)})",
-           f"R0        {_mohm(r.resistance_ohm)} ± {_mohm(r.resistance_std_ohm)}"]
+           f"R0        {_mohm(r.resistance_ohm)} ± {_mohm(r.resistance_std_ohm)}",
+           f"fade      {100 * p.fade_per_cycle:.2f} % of the label a cycle ± "
+           f"{100 * p.fade_per_cycle_std:.2f} %",
+           f"serial    {r.serial_number or '- (none reported)'}"]
     if r.flights:
         rows = [["flight", "mission", "ended (UTC)", "capacity", "± σ", "R0", "drawn",
                  "end SoC", "rested V", "charged"]]

@@ -33,6 +33,19 @@ last update.
   recent ones beyond ``REST_SIGMAS`` of their spread (with a floor for the monitor's
   noise) means another pack under the same name, or one not charged: it is reported and
   the prior widens to the label's (:func:`widened`).
+* **Fade of the mean** (:func:`fade_estimate`). A pack's capacity falls with its cycles:
+  g(k) = a − d·k, d the fade per cycle (a fraction of the label). Each flight logs the prior
+  it started from beside its posterior, so the flight's own measurement of g at its cycle is
+  their Gaussian quotient (the posterior's information less the prior's); a weighted
+  least-squares line through those, with the stated prior N(d₀, s₀²) on d
+  (:class:`AgeingModel`), gives (d̂, σ_d). The next flight's prior mean is the record's
+  less max(d̂, 0) for its one cycle, and σ_d² is added to its variance: the mean only ever
+  moves down and σ only widens, so the fade cannot make the prior more optimistic than the
+  record's (docs/algorithm.md, "Pack logbook").
+* **Identity by serial** (:func:`serial_pack_id`, :func:`serial_check`). A smart battery's
+  serial (SMART_BATTERY_INFO) names a pack no config names, ``sn:<serial>``; for a named
+  pack it is kept in the record, and one that differs from the kept one is another pack
+  under the same name, or a swapped gauge: reported, and the prior widened.
 """
 
 from __future__ import annotations
@@ -42,14 +55,22 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LOGBOOK_FORMAT", "LOGBOOK_VERSION", "MAX_FLIGHTS", "REST_SIGMAS", "AgeingModel",
-           "ChargeRefusedError", "FlightSummary", "LogbookError", "PackPrior", "PackRecord",
-           "RestCheck", "from_json", "label_prior", "new_record", "prior_for_flight",
-           "record_charge", "record_flight", "rest_check", "to_json", "valid_pack_id",
-           "widened"]
+__all__ = ["LOGBOOK_FORMAT", "LOGBOOK_VERSION", "MAX_FLIGHTS", "REST_SIGMAS", "SERIAL_PREFIX",
+           "AgeingModel", "ChargeRefusedError", "Fade", "FlightSummary", "LogbookError",
+           "PackPrior", "PackRecord", "RestCheck", "fade_estimate", "from_json",
+           "label_prior", "new_record", "prior_for_flight", "record_charge", "record_flight",
+           "rest_check", "serial_check", "serial_pack_id", "serial_text", "to_json",
+           "valid_pack_id", "valid_record_id", "widened"]
 
 LOGBOOK_FORMAT = "emplan-mav pack logbook"
-LOGBOOK_VERSION = 1
+#: 2: the pack's serial and each flight's prior (a version-1 logbook is read, without them)
+LOGBOOK_VERSION = 2
+READ_VERSIONS = (1, 2)
+#: a pack named by its smart battery's serial is ``sn:<serial>``
+SERIAL_PREFIX = "sn:"
+#: a flight whose own measurement of the capacity factor is looser than this (1 σ) is
+#: left out of the fade's fit (it says nothing of a fade of tenths of a percent a cycle)
+FADE_MAX_MEASUREMENT_STD = 0.1
 #: the flights' summaries kept per pack (the oldest dropped)
 MAX_FLIGHTS = 20
 #: a power-on rested voltage this many σ from the pack's recent ones is reported
@@ -93,6 +114,11 @@ class AgeingModel:
     resistance_frac_per_sqrt_day: float = 0.02
     #: the charger's figure, 1 σ as a fraction of its reading (hobby chargers count to a few %)
     charger_std_frac: float = 0.03
+    #: the capacity's fade per cycle, as a fraction of the label: its prior mean (the
+    #: 10-20 % over 200-300 cycles above: 0.03-0.1 % a cycle, 0.05 % taken) and 1 σ (0.3 %
+    #: a cycle, so a pack worn fast, 1 % a cycle, is 3 σ out and learnt within a few flights)
+    fade_per_cycle: float = 0.0005
+    fade_per_cycle_std: float = 0.003
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -119,6 +145,9 @@ class FlightSummary:
     rest_voltage_v: float | None = None
     #: the charger's figure recorded after this flight (None: none)
     charged_mah: float | None = None
+    #: the capacity prior the flight started from (None: not logged, a version-1 record)
+    prior_capacity_factor: float | None = None
+    prior_capacity_factor_std: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +162,8 @@ class PackRecord:
     cycles: int
     updated_unix_s: float
     flights: tuple[FlightSummary, ...] = ()
+    #: the smart battery's serial last reported with this pack (None: none reported)
+    serial_number: str | None = None
 
     @property
     def last_flight(self) -> FlightSummary | None:
@@ -155,6 +186,9 @@ class PackPrior:
     #: know yet), "widened" (the power-on check disagreed), "label (logbook refused)"
     source: str
     cycles: int = 0
+    #: the fade per cycle taken off the mean (max(d̂, 0)) and the fit's σ (added to the σ)
+    fade_per_cycle: float = 0.0
+    fade_per_cycle_std: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.capacity_factor) and 0.5 <= self.capacity_factor <= 1.5):
@@ -198,20 +232,77 @@ def _walked(rec: PackRecord, unix_s: float, cycles: int,
     return math.sqrt(var_g), math.sqrt(var_r)
 
 
+@dataclass(frozen=True, slots=True)
+class Fade:
+    """The capacity's fade per cycle (a fraction of the label), as the pack's flights show
+    it: ``per_cycle`` d̂ (positive: the capacity falls), ``std`` σ_d, from ``flights`` of
+    the logged flights (0: the prior's figures)."""
+
+    per_cycle: float
+    std: float
+    flights: int
+
+
+def _measurement(f: FlightSummary) -> tuple[float, float] | None:
+    """What flight ``f`` alone measured of the capacity factor (mean, variance): its
+    posterior's Gaussian quotient by its prior; None when unknown or too loose."""
+    gp, sp = f.prior_capacity_factor, f.prior_capacity_factor_std
+    if gp is None or sp is None or not sp > 0 or not f.capacity_factor_std > 0:
+        return None
+    info_post, info_prior = f.capacity_factor_std ** -2, sp ** -2
+    info = info_post - info_prior
+    if not info > FADE_MAX_MEASUREMENT_STD ** -2:
+        return None
+    return (f.capacity_factor * info_post - gp * info_prior) / info, 1.0 / info
+
+
+def fade_estimate(rec: PackRecord, model: AgeingModel | None = None) -> Fade:
+    """The fade per cycle d of g(k) = a − d·k, fitted to each logged flight's own
+    measurement of g (:func:`_measurement`) at its cycle k, by weighted least squares
+    with the prior N(``fade_per_cycle``, ``fade_per_cycle_std``²) on d and none on a.
+
+    Each point's variance is its measurement's plus one cycle's random walk
+    (``capacity_per_sqrt_cycle``²): the walk's drift is taken as white scatter about the
+    line (a stated approximation; it keeps a short run of lucky flights from fitting a
+    steep line with confidence)."""
+    m = model or AgeingModel()
+    n = len(rec.flights)
+    pts = []
+    for idx, f in enumerate(rec.flights):
+        meas = _measurement(f)
+        if meas is not None:
+            pts.append((float(rec.cycles - (n - 1 - idx)), meas[0],
+                        1.0 / (meas[1] + m.capacity_per_sqrt_cycle ** 2)))
+    info_prior = m.fade_per_cycle_std ** -2 if m.fade_per_cycle_std > 0 else math.inf
+    if len(pts) < 2 or math.isinf(info_prior):
+        return Fade(m.fade_per_cycle, m.fade_per_cycle_std, len(pts))
+    w_sum = sum(w for _, _, w in pts)
+    k_mean = sum(k * w for k, _, w in pts) / w_sum
+    sxx = sum(w * (k - k_mean) ** 2 for k, _, w in pts)
+    sxz = sum(w * (k - k_mean) * z for k, z, w in pts)
+    info = sxx + info_prior
+    # g = a − d·(k − k̄): the normal equation of d, the intercept's decoupled by centring
+    d = (-sxz + m.fade_per_cycle * info_prior) / info
+    return Fade(d, math.sqrt(1.0 / info), len(pts))
+
+
 def prior_for_flight(rec: PackRecord | None, pack_id: str, unix_s: float,
                      label_std_frac: float, model: AgeingModel | None = None) -> PackPrior:
-    """The next flight's prior: the record walked forward to ``unix_s`` and one cycle;
-    the label's when the pack has no record yet. The capacity σ is never above the
-    label's doubt (the logbook knows at least as much as the label)."""
+    """The next flight's prior: the record walked forward to ``unix_s`` and one cycle, its
+    mean less the fade of that cycle (:func:`fade_estimate`: max(d̂, 0), σ_d² added to the
+    variance); the label's when the pack has no record yet. The capacity σ is never above
+    the label's doubt (the logbook knows at least as much as the label)."""
     m = model or AgeingModel()
     if rec is None or not _known(rec):
         return label_prior(pack_id, label_std_frac)
     s_g, s_r = _walked(rec, unix_s, 1, m)
-    s_g = min(s_g, max(label_std_frac, 1e-6))
+    fade = fade_estimate(rec, m)
+    s_g = min(math.hypot(s_g, fade.std), max(label_std_frac, 1e-6))
     have_r = math.isfinite(rec.resistance_ohm) and math.isfinite(s_r)
-    g = min(max(rec.capacity_factor, 0.5), 1.5)
+    down = max(fade.per_cycle, 0.0)
+    g = min(max(rec.capacity_factor - down, 0.5), 1.5)
     return PackPrior(pack_id, g, s_g, rec.resistance_ohm if have_r else None,
-                     s_r if have_r else None, "logbook", rec.cycles)
+                     s_r if have_r else None, "logbook", rec.cycles, down, fade.std)
 
 
 def widened(prior: PackPrior, label_std_frac: float, source: str = "widened") -> PackPrior:
@@ -224,7 +315,7 @@ def widened(prior: PackPrior, label_std_frac: float, source: str = "widened") ->
 
 
 def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
-                  unix_s: float) -> PackRecord:
+                  unix_s: float, serial_number: str | None = None) -> PackRecord:
     """The record after a flight: the filter's posterior replaces the figures (the flight
     started from the record's prior), the cycle counted, the summary kept (the last
     ``MAX_FLIGHTS``).
@@ -232,7 +323,9 @@ def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
     The last flight logged again (its mission completed, then it landed and disarmed) is
     the same cycle seen later: its summary and the figures are replaced, the cycle not
     counted again, so the end state of charge is the landing's (what the charger refills).
-    An older flight logged again changes nothing."""
+    An older flight logged again changes nothing. ``serial_number`` (the smart battery's,
+    when one was reported this flight) replaces the kept one: the record is now of the
+    pack flown."""
     base = rec or new_record(pack_id, unix_s)
     last = base.last_flight
     again = last is not None and last.flight_id == summary.flight_id
@@ -252,7 +345,8 @@ def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
         capacity_factor_std=summary.capacity_factor_std,
         resistance_ohm=summary.resistance_ohm if r_ok else base.resistance_ohm,
         resistance_std_ohm=summary.resistance_std_ohm if r_ok else base.resistance_std_ohm,
-        cycles=base.cycles + (0 if again else 1), updated_unix_s=unix_s, flights=flights)
+        cycles=base.cycles + (0 if again else 1), updated_unix_s=unix_s, flights=flights,
+        serial_number=serial_number if serial_number is not None else base.serial_number)
 
 
 def record_charge(rec: PackRecord, charged_mah: float, label_mah: float, unix_s: float,
@@ -327,6 +421,35 @@ def rest_check(rec: PackRecord | None, voltage_v: float, cell_count: int) -> Res
                      "not charged")
 
 
+def serial_text(serial: str | None) -> str | None:
+    """A smart battery's reported serial as an identity, None when it is none: absent,
+    blank or NULs, no letter or digit, or only zeros (gauges that were never given one).
+    Characters a pack id does not take become ``_``; at most 29 are kept (``sn:`` + 29)."""
+    if serial is None:
+        return None
+    s = serial.replace("\x00", "").strip()
+    if not any(c.isascii() and c.isalnum() for c in s) or set(s) <= {"0"}:
+        return None
+    return "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_"
+                   for c in s)[:32 - len(SERIAL_PREFIX)]
+
+
+def serial_pack_id(serial: str | None) -> str | None:
+    """The pack id a reported serial names (``sn:<serial>``), None when it is no identity."""
+    text = serial_text(serial)
+    return None if text is None else SERIAL_PREFIX + text
+
+
+def serial_check(rec: PackRecord | None, serial: str) -> str | None:
+    """Why ``serial`` (as :func:`serial_text` gave it) is not the serial the record keeps;
+    None when it is, or the record keeps none."""
+    kept = None if rec is None else rec.serial_number
+    if kept is None or kept == serial:
+        return None
+    return (f"smart battery serial {serial}, the logbook has {kept}: another pack under "
+            "this name, or another gauge")
+
+
 # ------------------------------------------------------------------ JSON form
 
 
@@ -370,7 +493,10 @@ def _flight_from(d: object, where: str) -> FlightSummary:
         consumed_wh=_req(d, "consumed_wh", where), end_soc=_req(d, "end_soc", where),
         end_soc_std=_req(d, "end_soc_std", where),
         rest_voltage_v=_num(d, "rest_voltage_v", where, optional=True),
-        charged_mah=_num(d, "charged_mah", where, optional=True))
+        charged_mah=_num(d, "charged_mah", where, optional=True),
+        prior_capacity_factor=_num(d, "prior_capacity_factor", where, optional=True),
+        prior_capacity_factor_std=_num(d, "prior_capacity_factor_std", where,
+                                       optional=True))
 
 
 def _record_from(pack_id: str, d: object, where: str) -> PackRecord:
@@ -382,13 +508,17 @@ def _record_from(pack_id: str, d: object, where: str) -> PackRecord:
     flights = d.get("flights", [])
     if not isinstance(flights, list):
         raise LogbookError(f"{where}.flights", "expected a list")
+    serial = d.get("serial_number")
+    if serial is not None and (not isinstance(serial, str) or serial_text(serial) != serial):
+        raise LogbookError(f"{where}.serial_number", f"not a serial number: {serial!r}")
     rec = PackRecord(
         pack_id=pack_id, capacity_factor=_req(d, "capacity_factor", where, nan_ok=True),
         capacity_factor_std=_req(d, "capacity_factor_std", where, nan_ok=True),
         resistance_ohm=_req(d, "resistance_ohm", where, nan_ok=True),
         resistance_std_ohm=_req(d, "resistance_std_ohm", where, nan_ok=True),
         cycles=cycles, updated_unix_s=_req(d, "updated_unix_s", where),
-        flights=tuple(_flight_from(f, f"{where}.flights[{k}]") for k, f in enumerate(flights)))
+        flights=tuple(_flight_from(f, f"{where}.flights[{k}]") for k, f in enumerate(flights)),
+        serial_number=serial)
     if _known(rec) and not (0.5 <= rec.capacity_factor <= 1.5
                             and rec.capacity_factor_std > 0):
         raise LogbookError(f"{where}.capacity_factor",
@@ -414,6 +544,7 @@ def to_json(records: dict[str, PackRecord]) -> dict[str, Any]:
                       "resistance_ohm": _safe(r.resistance_ohm),
                       "resistance_std_ohm": _safe(r.resistance_std_ohm),
                       "cycles": r.cycles, "updated_unix_s": r.updated_unix_s,
+                      "serial_number": r.serial_number,
                       "flights": [flight(f) for f in r.flights]}
     return {"format": LOGBOOK_FORMAT, "version": LOGBOOK_VERSION, "packs": packs}
 
@@ -424,21 +555,30 @@ def valid_pack_id(pack_id: str) -> bool:
             and all(c.isalnum() or c in "-_." for c in pack_id))
 
 
+def valid_record_id(pack_id: str) -> bool:
+    """A logbook record's id: a pack id, or ``sn:`` and a serial (:func:`serial_pack_id`)."""
+    if pack_id.startswith(SERIAL_PREFIX):
+        return serial_pack_id(pack_id[len(SERIAL_PREFIX):]) == pack_id
+    return valid_pack_id(pack_id)
+
+
 def from_json(body: object) -> dict[str, PackRecord]:
     """Inverse of :func:`to_json`; :class:`LogbookError` naming the field that does not fit."""
     if not isinstance(body, dict):
         raise LogbookError("", "the logbook is not a JSON object")
     if body.get("format") != LOGBOOK_FORMAT:
         raise LogbookError("format", f"not an emplan-mav pack logbook ({body.get('format')!r})")
-    if body.get("version") != LOGBOOK_VERSION:
-        raise LogbookError("version", f"unsupported version {body.get('version')!r} "
-                           f"(this daemon reads {LOGBOOK_VERSION})")
+    version = body.get("version")
+    if isinstance(version, bool) or version not in READ_VERSIONS:
+        raise LogbookError("version", f"unsupported version {version!r} "
+                           f"(this daemon reads {', '.join(map(str, READ_VERSIONS))})")
     packs = body.get("packs")
     if not isinstance(packs, dict):
         raise LogbookError("packs", "expected an object")
     out = {}
     for pid, d in packs.items():
-        if not valid_pack_id(pid):
-            raise LogbookError(f"packs.{pid}", "not a pack id (1-32 of A-Z a-z 0-9 - _ .)")
+        if not valid_record_id(pid):
+            raise LogbookError(f"packs.{pid}", "not a pack id (1-32 of A-Z a-z 0-9 - _ ., "
+                               "or sn: and a serial)")
         out[pid] = _record_from(pid, d, f"packs.{pid}")
     return out
