@@ -340,14 +340,15 @@ def test_checkpoint_resumes_the_filter() -> None:
     for r in samples[400:430]:  # after_gap's daemon is down for these 30 s
         assert at_once.update(r) == steady.update(r)
     stds = []
-    for k, r in enumerate(samples[430:]):
+    for r in samples[430:]:
         a, b = steady.update(r), after_gap.update(r)
         stds.append(b.usable_std_j)
         assert b.consumed_j == pytest.approx(a.consumed_j, rel=1e-12)
         # its mean load missed the 30 s, and the voltage samples that teach it the ratio
-        # of the sensor's scale to the capacity: within 1 % at once, 0.3 % two minutes on
-        assert b.usable_energy_j == pytest.approx(a.usable_energy_j,
-                                                  rel=1e-2 if k < 120 else 3e-3)
+        # of the sensor's scale to the capacity and the table's error where they were
+        # read: within 1 % (0.8 % at most; 0.3 % two minutes on before the table's error
+        # was a function of the state of charge, which those samples alone had seen)
+        assert b.usable_energy_j == pytest.approx(a.usable_energy_j, rel=1e-2)
         assert b.usable_std_j == pytest.approx(a.usable_std_j, rel=0.05)
         assert b.capacity_factor == pytest.approx(a.capacity_factor, abs=2e-3)
     # what a restart without the checkpoint costs: a fresh filter is less sure of the pack
@@ -442,8 +443,9 @@ def test_a_soc_shaped_table_error_keeps_the_capacity_within_two_sigma(health: fl
     """The SITL's pack has its own OCV curve, off the filter's generic table by a
     SoC-shaped error (+0.05 V a cell at 5 %, +0.08 at 10 %, +0.01-0.04 above 20 %, 0 at
     full): over a near-full discharge, the capacity factor's normalised error stays within
-    ±2σ on 90-110 % packs. (It drifts: on the 90 % pack from +1.25σ to +1.7σ while σ_g
-    falls from 8 % to 5.7 %, the table's error being read, in part, as capacity.)"""
+    ±2σ on 90-110 % packs. (It drifts: on the 90 % pack from +1.25σ to +1.56σ while σ_g
+    falls from 8 % to 6.6 %; +1.7σ and 5.7 % with the table's error as a process in time.
+    More shapes, and a loiter: test_battery_ocv_error.py.)"""
     rows = _fly_sitl_pack_states(health, capacity_std_frac=0.08)
     z = [(s.capacity_factor - health) / s.capacity_factor_std for s, _ in rows]
     assert max(abs(v) for v in z) < 2.0, z
@@ -506,14 +508,18 @@ def test_a_capacity_floor_bounds_the_usable_energy_and_tightens_the_quantile(
         assert max(floor_q, gauss_q) <= truth, (floor_q, gauss_q, truth)
         assert s.usable_floor_j < s.usable_energy_j
     # the floor is the tighter bound on the pack at the floor for most of the flight, and
-    # on every pack until the voltage has taught the filter a capacity well above it (at
-    # the end, 1.05 ± 0.06); near the end the Gaussian bound is the tighter even at the
+    # on every pack for a third of it at least, until the voltage has taught the filter a
+    # capacity well above it; near the end the Gaussian bound is the tighter even at the
     # floor, because the floor's bound keeps the current sensor's scale error (±3 %, not
-    # fixed by knowing g) on the energy left while the voltage has narrowed the Gaussian's
+    # fixed by knowing g) on the energy left while the voltage has narrowed the Gaussian's.
+    # (Before the table's error was a function of the state of charge: on every pack for
+    # the first quarter; now both bounds carry that error at the cut-off, which a floor on
+    # g does not narrow, and in the first 80 s the Gaussian one is the tighter on 100-110 %
+    # packs)
     tighter = [s.usable_floor_j - z * s.usable_floor_std_j > s.usable_energy_j
                - z * s.usable_std_j for s, _ in floored]
-    assert all(tighter[: 3 * len(tighter) // 4] if health == 0.9
-               else tighter[: len(tighter) // 4])
+    assert (all(tighter[: 3 * len(tighter) // 4]) if health == 0.9
+            else sum(tighter) >= len(tighter) // 3)
     # on a pack at the floor, the conditioned estimate is the truth within its own σ
     if health == 0.9:
         errs = [abs(s.usable_floor_j - truth) / s.usable_floor_std_j for s, truth in floored]
@@ -575,15 +581,17 @@ def test_a_smart_battery_report_tightens_the_usable_energy_it_still_covers(
         health: float, gauge_error: float) -> None:
     """With the campaign's prior (8 %) and a gauge good to 2 % reporting 30 s into the
     flight (s and g already correlated by the counting), the usable energy's σ falls to
-    0.35-0.55 of the label-only σ, and its 0.99 bound still lies below the truth all the way
-    to landing (what is left of the error, about 1 σ, is the OCV table's, not the pack's)."""
+    0.39-0.74 of the label-only σ, and its 0.99 bound still lies below the truth all the way
+    to landing (what is left of the error, about 1 σ, is the OCV table's, not the pack's).
+    (0.35-0.55 before the table's error was a function of the state of charge: its share at
+    the cut-off, which the gauge does not tell, is now in the σ.)"""
     z = 2.326
     plain = _fly_sitl_pack_states(health, capacity_std_frac=0.08)
     told = _fly_sitl_pack_states(health, capacity_std_frac=0.08,
                                  report=(30.0, health * (1 + gauge_error), 0.02))
     for (s0, _), (s, truth) in zip(plain[2:], told[2:], strict=True):
         assert s.usable_energy_j - z * s.usable_std_j <= truth
-        assert s.usable_std_j < 0.55 * s0.usable_std_j
+        assert s.usable_std_j < 0.75 * s0.usable_std_j
         assert abs(s.usable_energy_j - truth) < 3.0 * s.usable_std_j
     # the bound moves towards the truth: less margin kept than without the report
     end0, (end, truth) = plain[-1][0], told[-1]

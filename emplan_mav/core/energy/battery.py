@@ -10,11 +10,15 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   (1 + k) times that over g·``capacity_j``: k is the current sensor's scale error, a
   constant state of prior ±``counting_error_frac`` (not white noise per sample, which
   would grow like √N instead of with the energy drawn).
-* Voltage: V = N·OCV(s) − I·(R + r) + b + noise, b the model's slowly varying error (a
-  state, so it is not averaged away) and r the error of the declared resistance. The filter
-  is an EKF on [s, g, b, r, k] (:class:`BatteryEstimator`); only (1 + k)/g is observed
-  (nearly collinear: the filter keeps their correlation). The first sample initialises s
-  from the voltage (again within ``init_window_s`` if the load becomes lighter).
+* Voltage: V = N·OCV(s) + e(s) − I·(R + r) + b + noise: e(s) = φ(s)·c the generic table's
+  error as a function of the state of charge, a linear spline whose coefficients c are
+  states (``ocv_error.py``: readings at the same s see the same error, so they are not
+  independent evidence about the capacity), b a small error in time (the dynamics the Rint
+  model misses; a state, so it is not averaged away) and r the error of the declared
+  resistance. The filter is an EKF on [s, g, b, r, k, c₀…c₄] (:class:`BatteryEstimator`);
+  only (1 + k)/g is observed (nearly collinear: the filter keeps their correlation). The
+  first sample initialises s from the voltage (again within ``init_window_s`` if the load
+  becomes lighter).
 * Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
   learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV))
   over 1 + k (in the sensor's units, as the planner's predicted power is), at the mean
@@ -33,8 +37,9 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   adopted, the voltage admitted with the state's variance widened by the innovation².
   ``current_gated`` and ``voltage_gated`` count what was held out.
 
-:class:`FrozenReadingGate` (used in front of the estimators by the engine) turns a stuck
-monitor, the same voltage and current repeated bit for bit under load, into a dropout.
+:class:`FrozenReadingGate` (``frozen_gate.py``, used in front of the estimators by the
+engine) turns a stuck monitor, the same voltage and current repeated bit for bit under load,
+into a dropout.
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ from typing import Any
 
 import numpy as np
 
+from emplan_mav.core.energy.frozen_gate import FrozenReadingGate, OutlierRun
+from emplan_mav.core.energy.ocv_error import N_KNOTS, OcvErrorModel, basis, basis_slope
 from emplan_mav.core.records import BatteryRecord
 
 __all__ = ["LIPO_OCV_SOC", "LIPO_OCV_V_PER_CELL", "BatteryEstimator", "BatteryParams",
@@ -58,7 +65,8 @@ LIPO_OCV_V_PER_CELL: tuple[float, ...] = (3.30, 3.50, 3.60, 3.68, 3.73, 3.77, 3.
                                           3.90, 3.97, 4.06, 4.20)
 
 
-N_STATES = 5  #: [s, g, b, r, k] (BatteryEstimator)
+N_BASE = 5  #: [s, g, b, r, k] (BatteryEstimator), then the table error's coefficients c
+N_STATES = N_BASE + N_KNOTS
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,8 +81,9 @@ class BatteryParams:
     capacity_prior_factor: float = 1.0    # … around this factor of capacity_j (a logbook's)
     capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
     counting_error_frac: float = 0.03     # current-sensor scale error k, 1 σ (a constant)
-    voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
-    voltage_error_tc_s: float = 120.0     # … and its correlation time
+    voltage_std_v: float = 0.15           # voltage model error in time (dynamics), 1 σ
+    voltage_error_tc_s: float = 60.0      # … and its correlation time
+    ocv_error: OcvErrorModel = dataclasses.field(default_factory=OcvErrorModel)  # ocv_error.py
     voltage_noise_v: float = 0.06         # white noise of one voltage sample (set so that
     #                                     # the innovations on the real flight average χ² ≈ 1)
     resistance_std_frac: float = 0.5      # R known to ±50 % (at least ±0.01 Ω)
@@ -161,37 +170,16 @@ class BatteryState:
     resistance_std_ohm: float = math.nan  # … and its std
 
 
-class _Persistence:
-    """Consecutive outliers of one signal: when they last long enough they are real."""
-
-    def __init__(self, params: BatteryParams) -> None:
-        self._p, self._count, self._since, self.gated = params, 0, 0.0, 0
-
-    def clear(self) -> None:
-        self._count = 0
-
-    def real(self, t_s: float) -> bool:
-        """Record an outlier at ``t_s``; True when the run of outliers is a real change."""
-        if self._count == 0:
-            self._since = t_s
-        self._count += 1
-        if (self._count >= self._p.readmit_min_samples
-                and t_s - self._since >= self._p.readmit_after_s):
-            self._count = 0
-            return True
-        self.gated += 1
-        return False
-
-
 class BatteryEstimator:
-    """Extended Kalman filter on x = [s, g, b, r, k] (docs/algorithm.md §1, "Battery").
+    """Extended Kalman filter on x = [s, g, b, r, k, c] (docs/algorithm.md §1, "Battery").
 
     s: state of charge (fraction of the *true* energy g·``capacity_j``); g: capacity factor
     (prior ``capacity_prior_factor`` ± ``capacity_std_frac``); b: the voltage model's slow
     error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``); r: the resistance's
     error (± ``resistance_std_frac``·R, a slow walk); k: the current sensor's scale error
-    (± ``counting_error_frac``). Counting moves s by −(1 + k)·ΔE/(g·C); the voltage measures
-    N·OCV(s) − I·(R + r) + b (white noise ``voltage_noise_v``). As b is a state, voltage
+    (± ``counting_error_frac``); c: the table's error over s (``ocv_error``). Counting moves
+    s by −(1 + k)·ΔE/(g·C); the voltage measures N·OCV(s) + φ(s)·c − I·(R + r) + b (white
+    noise ``voltage_noise_v``). As b is a state, voltage
     samples do not average it away: g is learnt only as far as the discharge tells it."""
 
     def __init__(self, params: BatteryParams) -> None:
@@ -201,7 +189,8 @@ class BatteryEstimator:
     def _reset(self) -> None:
         """Every state as before the first record."""
         params = self.params
-        self._x = np.array([math.nan, params.capacity_prior_factor, 0.0, 0.0, 0.0])
+        mu, _ = params.ocv_error.prior(params.cell_count)
+        self._x = np.concatenate(([math.nan, params.capacity_prior_factor, 0.0, 0.0, 0.0], mu))
         self._p = np.zeros((N_STATES, N_STATES))
         self._t: float | None = None
         self._last_counter_j: float | None = None
@@ -211,8 +200,8 @@ class BatteryEstimator:
         self._mean_current_a: float | None = None  # the load, averaged (load_mean_tc_s)
         self._resets = 0
         self._mah: float | None = None
-        self._current_run = _Persistence(params)
-        self._voltage_run = _Persistence(params)
+        self._current_run = OutlierRun(params.readmit_min_samples, params.readmit_after_s)
+        self._voltage_run = OutlierRun(params.readmit_min_samples, params.readmit_after_s)
         self._init: tuple[float, float] | None = None  # (time, current) of the s init
         self._nis = math.nan
         self._restored = False  # from a checkpoint, until its first record is checked
@@ -224,6 +213,15 @@ class BatteryEstimator:
     @property
     def _soc(self) -> float:
         return float(self._x[0])
+
+    def _ocv_v(self, soc: float) -> float:
+        """The pack's OCV at ``soc`` as learnt: the table plus its error φ(s)·c."""
+        return self.params.ocv_v(soc) + float(basis(soc) @ self._x[N_BASE:])
+
+    def _slope_v(self, soc: float) -> float:
+        """d(pack OCV)/ds as learnt (never below 1 mV)."""
+        err = float(basis_slope(soc) @ self._x[N_BASE:])
+        return max(self.params.ocv_slope_v(soc) + err, 1e-3)
 
     @property
     def _r_ohm(self) -> float:
@@ -249,21 +247,28 @@ class BatteryEstimator:
         self._mean_current_a += a * (i_now - self._mean_current_a)
 
     def _init_from_voltage(self, v: float, i_now: float) -> None:
-        """First voltage: s by inverting the OCV. Its error (b + w − I·r)/slope comes from
-        the model error, the noise and the resistance error at this current (large at a
-        take-off current), so P starts with those covariances."""
+        """First voltage: s by inverting the OCV as the prior has it (table plus e(s)). Its
+        error −(b + e(s) − I·r + w)/slope comes from the model error, the table's error, the
+        noise and the resistance error at this current (large at a take-off current), so P
+        starts with those covariances."""
         p = self.params
-        soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
-        slope = max(p.ocv_slope_v(soc), 1e-3)
-        vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
-        self._x = np.array([soc, p.capacity_prior_factor, 0.0, 0.0, 0.0])
-        self._p = np.array([
-            [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
-             i_now * vr / slope, 0.0],
-            [0.0, p.capacity_std_frac**2, 0.0, 0.0, 0.0],
-            [-vb / slope, 0.0, vb, 0.0, 0.0],
-            [i_now * vr / slope, 0.0, 0.0, vr, 0.0],
-            [0.0, 0.0, 0.0, 0.0, p.counting_error_frac**2]])
+        mu, cov = p.ocv_error.prior(p.cell_count)
+        self._x = np.concatenate(([math.nan, p.capacity_prior_factor, 0.0, 0.0, 0.0], mu))
+        target = v + i_now * p.r_internal_ohm
+        soc = p.soc_from_ocv(target)
+        for _ in range(3):
+            soc = p.soc_from_ocv(target - float(basis(soc) @ mu))
+        self._x[0] = soc
+        slope = self._slope_v(soc)
+        pr = np.zeros((N_STATES, N_STATES))
+        pr[1, 1], pr[2, 2] = p.capacity_std_frac**2, p.voltage_std_v**2
+        pr[3, 3], pr[4, 4] = self._r_std_ohm() ** 2, p.counting_error_frac**2
+        pr[N_BASE:, N_BASE:] = cov
+        h = np.concatenate(([0.0, 0.0, 1.0, -i_now, 0.0], basis(soc)))
+        ph = pr @ h
+        pr[0, :] = pr[:, 0] = -ph / slope
+        pr[0, 0] = (float(h @ ph) + p.voltage_noise_v**2) / slope**2 + 0.02**2
+        self._p = pr
         # g is back at its prior: a report of the pack is fused into it (again, if this is
         # a re-initialisation, which forgets what the earlier fusion did)
         self._capacity_fused = False
@@ -298,7 +303,8 @@ class BatteryEstimator:
         # g/(1 + k), linearised
         g_meas, std = self._capacity_report
         g, sensor = float(self._x[1]), 1.0 + float(self._x[4])
-        h = np.array([0.0, 1.0 / sensor, 0.0, 0.0, -g / sensor**2])
+        h = np.zeros(N_STATES)
+        h[1], h[4] = 1.0 / sensor, -g / sensor**2
         self._scalar_update(h, g_meas - g / sensor, float(h @ self._p @ h) + std * std,
                             std * std)
         self._capacity_fused = True
@@ -309,7 +315,7 @@ class BatteryEstimator:
 
     def _predict(self, d_cells_j: float, dt_s: float) -> None:
         """Counting step: s −= (1 + k)·ΔE/(g·C); b decays towards 0 (Gauss–Markov); r
-        walks; g and k are constants."""
+        and the table error's coefficients walk; g and k are constants."""
         p = self.params
         g = float(self._x[1])
         scale = 1.0 + float(self._x[4])
@@ -322,16 +328,17 @@ class BatteryEstimator:
         self._x[0] -= scale * d_cells_j / (g * p.capacity_j)
         self._x[2] *= phi
         q = np.diag([0.0, 0.0, (1.0 - phi * phi) * p.voltage_std_v**2,
-                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s, 0.0])
+                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s, 0.0,
+                     *[p.ocv_error.walk_var_v2(dt_s)] * N_KNOTS])
         self._p = f @ self._p @ f.T + q
 
     def _voltage_update(self, t_s: float, v: float, i_now: float) -> bool:
         """Fuse the voltage unless it is a spike; True if it was used."""
         p = self.params
         soc = min(max(self._soc, 0.0), 1.0)
-        slope = max(p.ocv_slope_v(soc), 1e-3)
-        h = np.array([slope, 0.0, 1.0, -i_now, 0.0])
-        nu_v = v - (p.ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
+        slope = self._slope_v(soc)
+        h = np.concatenate(([slope, 0.0, 1.0, -i_now, 0.0], basis(soc)))
+        nu_v = v - (self._ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
         s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
         self._nis = nu_v * nu_v / s_v
         if nu_v * nu_v > p.gate_chi2 * s_v:
@@ -378,10 +385,12 @@ class BatteryEstimator:
     def _cutoff_soc(self, current_a: float) -> float:
         p = self.params
         target = p.cutoff_v + max(current_a, 0.0) * self._r_ohm
-        lo_v = p.ocv_v(p.ocv_soc[0])
-        if target <= lo_v:
+        if target <= self._ocv_v(p.ocv_soc[0]):
             return float(p.ocv_soc[0])
-        return p.soc_from_ocv(target)
+        s = p.soc_from_ocv(target)
+        for _ in range(4):  # on the pack's curve as learnt (a contraction: |e'| < OCV')
+            s = p.soc_from_ocv(target - float(basis(s) @ self._x[N_BASE:]))
+        return s
 
     def _count(self, rec: BatteryRecord) -> float:
         """Energy delivered since the last record: energy counter > mAh counter > ∫V·I."""
@@ -461,7 +470,7 @@ class BatteryEstimator:
         else:
             self._average_load(rec.t_s, i_now)
             # ---- predict: delivered energy plus the I²R loss is what leaves the cells
-            ocv = p.ocv_v(min(max(self._soc, 0.0), 1.0))
+            ocv = self._ocv_v(min(max(self._soc, 0.0), 1.0))
             loss = ocv / max(ocv - max(i_now, 0.0) * self._r_ohm, 0.5 * ocv)
             dt = 0.0 if self._t is None else max(rec.t_s - self._t, 0.0)
             self._predict(d_e * loss, dt)
@@ -470,6 +479,11 @@ class BatteryEstimator:
                 used_v = self._voltage_update(rec.t_s, v, i_now)
         self._t = rec.t_s
         return self._state(rec.t_s, i_now, used_v)
+
+    def ocv_error(self) -> tuple[np.ndarray, np.ndarray]:
+        """The table error's coefficients as learnt (pack volts, at ``ocv_error.KNOTS``) and
+        their covariance: what a pack logbook keeps for the pack's next flight."""
+        return self._x[N_BASE:].copy(), self._p[N_BASE:, N_BASE:].copy()
 
     def state(self) -> BatteryState | None:
         """The estimate as of the last sample (None before the first); what :meth:`update`
@@ -516,13 +530,9 @@ class BatteryEstimator:
         est = cls(params)
         x = np.array([math.nan if v is None else v for v in data["x"]], dtype=np.float64)
         p = np.array(data["P"], dtype=np.float64)
-        if x.shape == (4,) and p.shape == (16,):  # before the scale-error state: add it
-            p4 = p.reshape(4, 4)
-            p = np.zeros((N_STATES, N_STATES))
-            p[:4, :4] = p4
-            p[4, 4] = params.counting_error_frac**2 if not math.isnan(float(x[0])) else 0.0
-            x = np.append(x, 0.0)
-            p = p.reshape(-1)
+        for n in (4, N_BASE):  # before the scale-error state k, the table error's c: add
+            if x.shape == (n,) and p.shape == (n * n,):
+                x, p = cls._grown(params, x, p.reshape(n, n))
         if (x.shape != (N_STATES,) or p.shape != (N_STATES * N_STATES,)
                 or not np.all(np.isfinite(p))):
             raise ValueError("battery checkpoint state has the wrong size or is not finite")
@@ -553,6 +563,22 @@ class BatteryEstimator:
             est._capacity_fused = bool(data.get("capacity_fused", False))
         est._restored = True
         return est
+
+    @staticmethod
+    def _grown(params: BatteryParams, x: np.ndarray,
+               p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """An older checkpoint's state (4: [s, g, b, r]; 5: with k) with the states added
+        since at their priors (none while s is unset)."""
+        mu, cov = params.ocv_error.prior(params.cell_count)
+        n = x.size
+        add = np.array([0.0, *mu]) if n == 4 else mu
+        grown = np.zeros((N_STATES, N_STATES))
+        grown[:n, :n] = p
+        if not math.isnan(float(x[0])):
+            grown[N_BASE:, N_BASE:] = cov
+            if n == 4:
+                grown[4, 4] = params.counting_error_frac**2
+        return np.concatenate((x, add)), grown.reshape(-1)
 
     def _energy_counter_back(self, counter_j: float) -> bool:
         """The energy counter fell below its last value by more than its jitter (a reboot)."""
@@ -588,7 +614,7 @@ class BatteryEstimator:
         soc = min(max(self._soc, 0.0), 1.0)
         g = float(self._x[1])
         scale = 1.0 + float(self._x[4])
-        ocv = p.ocv_v(soc)
+        ocv = self._ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
         # the mean load, or the present one when it is higher (never above what the present
         # load would leave: a faulted or stale sample must not look better than a fresh one)
@@ -598,8 +624,12 @@ class BatteryEstimator:
         eff = max(0.0, 1.0 - max(load_a, 0.0) * self._r_ohm / ocv)
         span = max(soc - s_cut, 0.0)
         usable = span * g * p.capacity_j * eff / scale
-        # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised
-        grad = np.array([g, span, 0.0, 0.0, -span * g / scale]) * p.capacity_j * eff / scale
+        # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised; the
+        # table's error moves s_cut by −φ(s_cut)·dc/slope
+        cut_c = (g * basis(s_cut) / self._slope_v(s_cut) if span > 0 and s_cut > p.ocv_soc[0]
+                 else np.zeros(N_KNOTS))
+        grad = np.concatenate(([g, span, 0.0, 0.0, -span * g / scale], cut_c)) \
+            * p.capacity_j * eff / scale
         std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
         floor_j, floor_std = self._usable_at_floor(soc, g, s_cut, eff)
         return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
@@ -624,75 +654,25 @@ class BatteryEstimator:
         the floor, the usable energy's quantile is at least this one's (docs/algorithm.md
         §1, "Battery", the capacity floor). The sensor's scale error k is conditioned on
         g = g_min the same way (the voltage observes (1 + k)/g, so the two are correlated),
-        and its spread given g is added to the std.
+        and its spread given g is added to the std, as is the table error's at the cut-off.
         """
         p = self.params
         g_min = p.capacity_min_frac
         if g_min is None or g < g_min:
             return math.nan, math.nan
-        p_ss, p_sg, p_gg = float(self._p[0, 0]), float(self._p[0, 1]), float(self._p[1, 1])
-        gain = p_sg / p_gg if p_gg > 0 else 0.0
-        s_floor = min(max(soc + gain * (g_min - g), 0.0), 1.0)
-        var_s = max(p_ss - gain * p_sg, 0.0)
-        p_kk, p_gk, p_sk = float(self._p[4, 4]), float(self._p[1, 4]), float(self._p[0, 4])
-        gain_k = p_gk / p_gg if p_gg > 0 else 0.0
-        sensor = 1.0 + float(self._x[4]) + gain_k * (g_min - g)
-        var_k = max(p_kk - gain_k * p_gk, 0.0)
-        cov_sk = p_sk - gain * p_gk
+        # x | g = g_min: x̂ + P[:, g]/P_gg·(g_min − ĝ), P − P[:, g]·P[g, :]/P_gg
+        col = self._p[:, 1] / self._p[1, 1] if self._p[1, 1] > 0 else np.zeros(N_STATES)
+        x_c = self._x + col * (g_min - g)
+        p_c = self._p - np.outer(col, self._p[1, :])
+        s_floor = min(max(float(x_c[0]), 0.0), 1.0)
+        sensor = 1.0 + float(x_c[4])
         scale = g_min * p.capacity_j * eff / sensor
         usable = max(s_floor - s_cut, 0.0) * scale
-        # d usable / d s = scale, d usable / d k = −usable/(1 + k)
-        dk = usable / sensor
-        var = var_s * scale**2 + var_k * dk**2 - 2.0 * cov_sk * scale * dk
+        # d usable / d s = scale, d usable / d k = −usable/(1 + k), and the table's error
+        # at the cut-off as in _state
+        grad = np.zeros(N_STATES)
+        grad[0], grad[4] = scale, -usable / sensor
+        if usable > 0 and s_cut > p.ocv_soc[0]:
+            grad[N_BASE:] = scale * basis(s_cut) / self._slope_v(s_cut)
+        var = float(grad @ p_c @ grad)
         return usable, math.sqrt(max(var, 0.0))
-
-
-class FrozenReadingGate:
-    """A stuck battery monitor becomes a dropout.
-
-    A real sensor under load is noisy: the same voltage *and* current, bit for bit, sample
-    after sample, means the monitor froze. Records that repeat the last distinct reading
-    (under load, ``|I| >= min_current_a``) are held back; if a different reading comes
-    within ``hold_s`` they were genuine and are released in order, with it; if the repeats
-    last ``hold_s`` they are discarded, and so is every further repeat, until the reading
-    changes. The estimators then see a gap from the first repeat on, as in a dropout, and
-    widen their uncertainty (a frozen value would have made them more confident). Records
-    with an unknown voltage or current pass through.
-    """
-
-    def __init__(self, hold_s: float = 2.0, min_current_a: float = 0.5) -> None:
-        if not hold_s > 0 or min_current_a < 0:
-            raise ValueError("hold_s must be > 0 and min_current_a >= 0")
-        self.hold_s = hold_s
-        self.min_current_a = min_current_a
-        self._last: tuple[float, float] | None = None
-        self._held: list[BatteryRecord] = []
-        self._frozen = False
-        self.stuck_events = 0
-        self.dropped = 0
-
-    @property
-    def frozen(self) -> bool:
-        return self._frozen
-
-    def admit(self, rec: BatteryRecord) -> list[BatteryRecord]:
-        """The records to process now, in order (possibly none)."""
-        v, i = rec.voltage_v, rec.current_a
-        if v is None or i is None:
-            return [rec]
-        key = (v, i)
-        if key == self._last and abs(i) >= self.min_current_a:
-            if self._frozen:
-                self.dropped += 1
-                return []
-            self._held.append(rec)
-            if rec.t_s - self._held[0].t_s >= self.hold_s:
-                self._frozen = True
-                self.stuck_events += 1
-                self.dropped += len(self._held)
-                self._held = []
-            return []
-        self._last = key
-        self._frozen = False
-        out, self._held = [*self._held, rec], []
-        return out
