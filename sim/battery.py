@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
+import random
 from dataclasses import dataclass, field
 
 #: Open-circuit voltage of one LiPo cell vs state of charge (typical public discharge data).
@@ -165,3 +166,34 @@ def endurance_s(params: BatteryParams, power_w: float, cutoff_cell_v: float = 3.
         if x.voltage_v <= cutoff_cell_v * params.cells or x.soc <= 0.0:
             return t
     return t
+
+
+#: the spread of a pack's own curve against its table, V a cell: each of the deviation's
+#: three terms (offset, tilt, curvature) is drawn uniformly within ± this
+PACK_OCV_TERM_SPREAD_V = 0.03
+
+
+def pack_ocv_deviation(seed: int, spread_v: float = PACK_OCV_TERM_SPREAD_V
+                       ) -> tuple[float, float, float]:
+    """A pack's own OCV deviation, seeded: (a₀, a₁, a₂), V a cell, each uniform in
+    ±``spread_v``; the deviation at state of charge s is a₀ + a₁·x + a₂·(3x² − 1)/2 with
+    x = 2s − 1 (Legendre terms: an offset, a tilt, a curvature), so within ±3·``spread_v``
+    (±0.09 V a cell by default, ±0.04 V typically): the size of the SITL's own table's
+    deviation from the daemon's generic one (0 to +0.08 V), with a shape of its own."""
+    rng = random.Random(seed)
+    a0, a1, a2 = (rng.uniform(-spread_v, spread_v) for _ in range(3))
+    return a0, a1, a2
+
+
+def deviated_table(ocv_soc: tuple[float, ...], ocv_cell_v: tuple[float, ...],
+                   terms: tuple[float, float, float]) -> tuple[float, ...]:
+    """``ocv_cell_v`` with the deviation ``terms`` (:func:`pack_ocv_deviation`) added at
+    each of ``ocv_soc``; the curvature is scaled down if the table would no longer rise
+    (a curve that falls with the charge is no LiPo's)."""
+    a0, a1, a2 = terms
+    for shrink in (1.0, 0.5, 0.25, 0.0):
+        out = tuple(v + a0 + a1 * (2 * s - 1) + shrink * a2 * (3 * (2 * s - 1) ** 2 - 1) / 2
+                    for s, v in zip(ocv_soc, ocv_cell_v, strict=True))
+        if all(b > a for a, b in itertools.pairwise(out)):
+            return out
+    raise ValueError("the OCV table does not rise even with the deviation's offset and tilt")

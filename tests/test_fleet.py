@@ -5,12 +5,19 @@ tests/test_pack_logbook_sitl.py)."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import pytest
 
 from emplan_mav.cli import main
-from emplan_mav.lab.fleet import flight_scenario, pack_capacities, sim_command, table_text
+from emplan_mav.lab.fleet import (
+    flight_scenario,
+    pack_capacities,
+    pack_ocv_terms,
+    sim_command,
+    table_text,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,6 +40,37 @@ def test_each_flight_flies_its_pack_capacity(tmp_path: Path) -> None:
     assert sc.battery.capacity_factor == 0.937
     assert sc.battery.capacity_ah == base.battery.capacity_ah
     assert sc.name == base.name
+
+
+def test_each_pack_flies_its_own_ocv_curve(tmp_path: Path) -> None:
+    """Each pack's OCV curve is the scenario's table plus its own seeded SoC-shaped
+    deviation (offset, tilt, curvature, each within ±0.03 V a cell), the same on each of its
+    flights: the SITL's pack reads it (#30: "each pack has its own OCV deviation")."""
+    from emplan_sim import battery as sim_bat
+    from emplan_sim.scenario import load_scenario
+
+    terms = pack_ocv_terms(5, 1)
+    assert terms == pack_ocv_terms(5, 1)
+    assert terms != pack_ocv_terms(5, 2)
+    assert len(set(terms)) == 5
+    src = REPO / "sim" / "scenarios" / "campaign-w5-cap100.yaml"
+    base = load_scenario(src).battery
+    tables = []
+    for p, t in enumerate(terms):
+        sc = load_scenario(flight_scenario(str(src), 0.95, tmp_path / f"P{p}.yaml", t))
+        assert sc.battery.ocv_soc == base.ocv_soc
+        dev = [a - b for a, b in zip(sc.battery.ocv_cell_v, base.ocv_cell_v, strict=True)]
+        assert max(abs(d) for d in dev) <= 0.09 + 1e-9
+        assert all(b > a for a, b in itertools.pairwise(sc.battery.ocv_cell_v))
+        # SoC-shaped, not an offset: the deviation differs along the curve
+        assert max(dev) - min(dev) > 0.005
+        tables.append(sc.battery.ocv_cell_v)
+    assert len(set(tables)) == 5
+    again = load_scenario(flight_scenario(str(src), 0.95, tmp_path / "again.yaml", terms[0]))
+    assert again.battery.ocv_cell_v == tables[0]
+    # a table the deviation's curvature would make fall keeps the offset and tilt only
+    flat = sim_bat.deviated_table((0.0, 0.5, 1.0), (3.5, 3.51, 3.52), (0.0, 0.0, 0.03))
+    assert flat == (3.5, 3.51, 3.52)
 
 
 def test_table_and_argument_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

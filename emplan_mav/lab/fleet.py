@@ -8,8 +8,11 @@ flown. Flight j of pack n flies the campaign's scenarios in rotation, its batter
 ``emplan-mav sim --pack-id Pn --logbook FLEET/packs.json --baselines ''`` process, in
 sequence (a pack's flights must follow each other; the packs do too: the logbook is copied
 whole into each flight's state directory and back). Each pack is taken as recharged to
-full between flights (the SITL starts full); no charger figure is recorded and no per-pack
-OCV deviation is modelled.
+full between flights (the SITL starts full); no charger figure is recorded. Each pack has
+its own OCV curve, fixed for the pack: the scenario's table plus a seeded SoC-shaped
+deviation (``emplan_sim.battery.pack_ocv_deviation``: an offset, a tilt and a curvature,
+each within ±0.03 V a cell), so that the logbook's per-pack OCV correction is put to the
+test.
 
 The table, flight by flight per pack: the true capacity, the prior the flight started
 from, the posterior it left, the normalised error (posterior − truth)/σ, completion,
@@ -47,13 +50,31 @@ def pack_capacities(n: int, seed: int, spread: float = 0.10) -> list[float]:
     return [float(v) for v in rng.uniform(1.0 - spread, 1.0 + spread, size=n)]
 
 
-def flight_scenario(source: str, capacity_factor: float, dest: Path) -> Path:
-    """A copy of ``source`` whose pack is at ``capacity_factor`` of its label."""
+def pack_ocv_terms(n: int, seed: int) -> list[tuple[float, float, float]]:
+    """Each pack's OCV deviation from the scenario's table (seeded, one per pack)."""
+    from emplan_sim import battery as sim_battery
+
+    return [sim_battery.pack_ocv_deviation(seed * 1000 + p) for p in range(n)]
+
+
+def flight_scenario(source: str, capacity_factor: float, dest: Path,
+                    ocv_terms: tuple[float, float, float] | None = None) -> Path:
+    """A copy of ``source`` whose pack is at ``capacity_factor`` of its label and, with
+    ``ocv_terms``, has its own OCV curve (the scenario's table deviated by them)."""
     with Path(source).open(encoding="utf-8") as f:
         raw = yaml.safe_load(f)
     if not isinstance(raw, dict) or not isinstance(raw.get("battery"), dict):
         raise ValueError(f"{source}: no battery section to set the pack's capacity in")
-    raw["battery"]["capacity_factor"] = round(capacity_factor, 6)
+    from emplan_sim import battery as sim_battery
+
+    bat = raw["battery"]
+    bat["capacity_factor"] = round(capacity_factor, 6)
+    if ocv_terms is not None:
+        soc = tuple(float(v) for v in bat.get("ocv_soc", sim_battery.DEFAULT_OCV_SOC))
+        cell_v = tuple(float(v) for v in bat.get("ocv_cell_v", sim_battery.DEFAULT_OCV_CELL_V))
+        bat["ocv_soc"] = list(soc)
+        bat["ocv_cell_v"] = [round(v, 6) for v in
+                             sim_battery.deviated_table(soc, cell_v, ocv_terms)]
     raw.setdefault("name", Path(source).stem)
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
@@ -132,6 +153,7 @@ def run_fleet(args: argparse.Namespace, scenarios: list[str]) -> int:
     label_std = load_mission(mission).battery.capacity_std_fraction
     logbook = out / "packs.json"
     truths = pack_capacities(n, args.first_seed)
+    ocv_terms = pack_ocv_terms(n, args.first_seed)
     rows: list[dict[str, Any]] = []
     for p in range(n):
         pid = f"P{p + 1}"
@@ -139,7 +161,8 @@ def run_fleet(args: argparse.Namespace, scenarios: list[str]) -> int:
             truth = truths[p] * (1.0 - args.fade_per_cycle) ** j
             source = scenarios[(p * k + j) % len(scenarios)]
             folder = out / f"{pid}-flight{j + 1}"
-            scenario = flight_scenario(source, truth, out / "scenarios" / f"{folder.name}.yaml")
+            scenario = flight_scenario(source, truth, out / "scenarios" / f"{folder.name}.yaml",
+                                       ocv_terms[p])
             rec = (logbook_file.load(logbook).get(pid)
                    if logbook.exists() and not args.logbook_off else None)
             prior = prior_for_flight(rec, pid, time.time(), label_std).as_dict()
