@@ -41,8 +41,8 @@ def _declared() -> BatteryParams:
                          capacity_std_frac=0.08)
 
 
-def fly(health: float, shape: str, flight: str,
-        est: BatteryEstimator | None = None) -> tuple[list[float], BatteryEstimator]:
+def fly(health: float, shape: str, flight: str, est: BatteryEstimator | None = None,
+        seed: int = 7) -> tuple[list[float], BatteryEstimator]:
     """A discharge of the SITL's Thevenin pack (RC pair, 1 Hz BATTERY_STATUS with a 100 J
     energy counter), its curve the generic table plus ``SHAPES[shape]``, at ``health`` of the
     label; the capacity factor's normalised error (ĝ − g)/σ_g every 20 s and at the end."""
@@ -56,7 +56,7 @@ def fly(health: float, shape: str, flight: str,
                                  **table)
     est = est or BatteryEstimator(_declared())
     mean_w, swing_w, seconds = FLIGHTS[flight]
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     x, sensed_j, zs = sim_bat.initial_state(pack), 0.0, []
     n = round(seconds / 0.1)
     for k in range(n):

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from emplan_mav.core.energy.ocv_error import KNOTS
 from emplan_mav.core.energy.pack_logbook import (
     AgeingModel,
     ChargeRefusedError,
@@ -102,6 +103,16 @@ def record_dict(rec: PackRecord, now_s: float) -> dict[str, Any]:
     return {"id": rec.pack_id, **d, "prior_now": prior.as_dict()}
 
 
+def _ocv(r: PackRecord) -> str:
+    """The curve's deviation from the generic table at the knots, with its σ."""
+    if r.ocv_error_v is None or r.ocv_error_cov_v2 is None:
+        return "the generic table (no curve learnt yet)"
+    n = len(KNOTS)
+    stds = [math.sqrt(max(r.ocv_error_cov_v2[k * n + k], 0.0)) for k in range(n)]
+    return ", ".join(f"{v:+.2f} ± {s:.2f} V at {100 * k:.0f} %"
+                     for v, s, k in zip(r.ocv_error_v, stds, KNOTS, strict=True))
+
+
 def _table(rows: list[list[str]]) -> str:
     widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()
@@ -128,7 +139,8 @@ def _show_text(r: PackRecord, now_s: float) -> str:
     out = [f"pack      {r.pack_id}, {r.cycles} cycles, updated {_utc(r.updated_unix_s)} UTC",
            f"capacity  {_pct(r.capacity_factor)} of the label ± {_pct(r.capacity_factor_std)}"
            f" (next flight: ± {_pct(p.capacity_factor_std)})",
-           f"R0        {_mohm(r.resistance_ohm)} ± {_mohm(r.resistance_std_ohm)}"]
+           f"R0        {_mohm(r.resistance_ohm)} ± {_mohm(r.resistance_std_ohm)}",
+           f"OCV       {_ocv(r)}"]
     if r.flights:
         rows = [["flight", "mission", "ended (UTC)", "capacity", "± σ", "R0", "drawn",
                  "end SoC", "rested V", "charged"]]

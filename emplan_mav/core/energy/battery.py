@@ -168,6 +168,11 @@ class BatteryState:
     usable_floor_j: float = math.nan
     usable_floor_std_j: float = math.nan
     resistance_std_ohm: float = math.nan  # … and its std
+    #: the OCV table's error as learnt (ocv_error.KNOTS, pack volts) and its covariance
+    #: (row-major): what a pack logbook keeps for the pack's next flight
+    ocv_error_v: tuple[float, ...] = ()
+    ocv_error_cov_v2: tuple[float, ...] = ()
+    ocv_error_cov_g_v: tuple[float, ...] = ()  # … and its covariance with g
 
 
 class BatteryEstimator:
@@ -264,9 +269,14 @@ class BatteryEstimator:
         pr[1, 1], pr[2, 2] = p.capacity_std_frac**2, p.voltage_std_v**2
         pr[3, 3], pr[4, 4] = self._r_std_ohm() ** 2, p.counting_error_frac**2
         pr[N_BASE:, N_BASE:] = cov
+        cross = p.ocv_error.prior_cov_g_v
+        if cross is not None:  # a logbook's joint prior of the capacity and the curve
+            pr[1, N_BASE:] = pr[N_BASE:, 1] = cross
+            if np.min(np.linalg.eigvalsh(pr[1:, 1:])) < 0.0:  # not with this σ_g: drop it
+                pr[1, N_BASE:] = pr[N_BASE:, 1] = 0.0
         h = np.concatenate(([0.0, 0.0, 1.0, -i_now, 0.0], basis(soc)))
         ph = pr @ h
-        pr[0, :] = pr[:, 0] = -ph / slope
+        pr[0, :] = pr[:, 0] = -ph / slope  # (P_sg too, through the curve's covariance with g)
         pr[0, 0] = (float(h @ ph) + p.voltage_noise_v**2) / slope**2 + 0.02**2
         self._p = pr
         # g is back at its prior: a report of the pack is fused into it (again, if this is
@@ -643,7 +653,11 @@ class BatteryEstimator:
                             resistance_ohm=self._r_ohm, voltage_nis=self._nis,
                             mean_current_a=load_a, usable_floor_j=floor_j,
                             usable_floor_std_j=floor_std,
-                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)))
+                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)),
+                            ocv_error_v=tuple(float(v) for v in self._x[N_BASE:]),
+                            ocv_error_cov_v2=tuple(
+                                float(v) for v in self._p[N_BASE:, N_BASE:].reshape(-1)),
+                            ocv_error_cov_g_v=tuple(float(v) for v in self._p[1, N_BASE:]))
 
     def _usable_at_floor(self, soc: float, g: float, s_cut: float,
                          eff: float) -> tuple[float, float]:

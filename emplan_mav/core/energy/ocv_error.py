@@ -41,13 +41,18 @@ class OcvErrorModel:
     """The prior and walk of the table-error coefficients (see the module docstring).
 
     ``prior_mean_v`` / ``prior_cov_v2`` (row-major, ``N_KNOTS``²), both or neither: a pack's
-    own prior (the logbook's), in pack volts; None: the generic prior."""
+    own prior (the logbook's), in pack volts; None: the generic prior. ``prior_cov_g_v``
+    (``N_KNOTS``, optional with them): the coefficients' covariance with the capacity factor
+    g, which one flight's voltage makes strong (the curve's error and the capacity are read
+    together); a logbook that kept the two marginals only would count the same evidence
+    again on the next flight."""
 
     std_v_per_cell: float = 0.06
     length_soc: float = 0.25
     walk_v_per_sqrt_s: float = 2e-4
     prior_mean_v: tuple[float, ...] | None = None
     prior_cov_v2: tuple[float, ...] | None = None
+    prior_cov_g_v: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if not (self.std_v_per_cell > 0 and self.length_soc > 0
@@ -65,6 +70,11 @@ class OcvErrorModel:
             m = cov.reshape(N_KNOTS, N_KNOTS)
             if not np.allclose(m, m.T, atol=1e-12) or np.min(np.linalg.eigvalsh(m)) < -1e-12:
                 raise ValueError("OCV error prior covariance must be symmetric PSD")
+        if self.prior_cov_g_v is not None and (
+                self.prior_mean_v is None or len(self.prior_cov_g_v) != N_KNOTS
+                or not all(math.isfinite(v) for v in self.prior_cov_g_v)):
+            raise ValueError(f"OCV error prior: {N_KNOTS} finite covariances with g, "
+                             "with the mean and covariance")
 
     def generic_cov_v2(self, cell_count: int) -> np.ndarray:
         """Σ of the generic prior, pack volts²."""

@@ -5,15 +5,19 @@ wall clock as the shell read it); the file is the shell's (``shell/logbook_file.
 
 One :class:`PackRecord` per pack: its capacity factor g (true capacity over the label,
 the battery filter's state g) and internal resistance R0 (the filter's R + r), each as a
-Gaussian (mean, std), the cycle count, the last flights' summaries and the time of the
-last update.
+Gaussian (mean, std), its OCV curve's deviation from the generic table (the filter's
+spline coefficients c at ``ocv_error.KNOTS``, pack volts, with their covariance; format
+version 2), the cycle count, the last flights' summaries and the time of the last update.
 
 * **Posterior → next flight's prior** (:func:`prior_for_flight`). A pack does not keep
   its figures between flights: it ages with the cycles and with time on the shelf. The
   record's variances grow as a stated random walk, per day idle and per cycle flown:
   σ²(g) ← σ²(g) + q_g,day·days + q_g,cycle·1 (the flight about to start is one cycle), and
-  the same for R0 (as a fraction of its mean), so an ageing pack is never trusted more than
-  it has been measured lately (:class:`AgeingModel`, the figures stated there).
+  the same for R0 (as a fraction of its mean) and for each OCV coefficient (its covariance
+  grows by q·I: a random walk of each knot, independent), so an ageing pack is never
+  trusted more than it has been measured lately (:class:`AgeingModel`, the figures stated
+  there). A record without OCV coefficients (format version 1, or a flight that did not
+  report them) gives the generic prior (``None``).
 * **End-of-flight update** (:func:`record_flight`). The flight started from the record's
   prior, so the battery filter's final (g, R0) is already the posterior of everything the
   logbook knew plus what the flight showed; it replaces the record's figures (fusing it
@@ -32,7 +36,7 @@ last update.
   the logbook keeps each flight's power-on rested voltage. One that disagrees with the
   recent ones beyond ``REST_SIGMAS`` of their spread (with a floor for the monitor's
   noise) means another pack under the same name, or one not charged: it is reported and
-  the prior widens to the label's (:func:`widened`).
+  the prior widens to the label's (:func:`widened`), the OCV curve back to the generic.
 """
 
 from __future__ import annotations
@@ -42,14 +46,18 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LOGBOOK_FORMAT", "LOGBOOK_VERSION", "MAX_FLIGHTS", "REST_SIGMAS", "AgeingModel",
-           "ChargeRefusedError", "FlightSummary", "LogbookError", "PackPrior", "PackRecord",
-           "RestCheck", "from_json", "label_prior", "new_record", "prior_for_flight",
-           "record_charge", "record_flight", "rest_check", "to_json", "valid_pack_id",
-           "widened"]
+from emplan_mav.core.energy.ocv_error import N_KNOTS, OcvErrorModel
+
+__all__ = ["LOGBOOK_FORMAT", "LOGBOOK_VERSION", "LOGBOOK_VERSIONS_READ", "MAX_FLIGHTS",
+           "REST_SIGMAS", "AgeingModel", "ChargeRefusedError", "FlightSummary", "LogbookError",
+           "PackPrior", "PackRecord", "RestCheck", "from_json", "label_prior", "new_record",
+           "prior_for_flight", "record_charge", "record_flight", "rest_check", "to_json",
+           "valid_pack_id", "widened"]
 
 LOGBOOK_FORMAT = "emplan-mav pack logbook"
-LOGBOOK_VERSION = 1
+LOGBOOK_VERSION = 2
+#: the versions read (1: before the OCV coefficients; its records give the generic curve)
+LOGBOOK_VERSIONS_READ = (1, 2)
 #: the flights' summaries kept per pack (the oldest dropped)
 MAX_FLIGHTS = 20
 #: a power-on rested voltage this many σ from the pack's recent ones is reported
@@ -91,6 +99,11 @@ class AgeingModel:
     capacity_per_sqrt_day: float = 0.003
     resistance_frac_per_sqrt_cycle: float = 0.03
     resistance_frac_per_sqrt_day: float = 0.02
+    #: each OCV coefficient (pack volts) per √cycle and per √day: a curve's shape changes
+    #: as the pack ages, slowly against the generic prior (0.24 V on a 4S pack): 0.02 V per
+    #: √cycle keeps a pack flown daily from being trusted below ±0.02-0.03 V
+    ocv_v_per_sqrt_cycle: float = 0.02
+    ocv_v_per_sqrt_day: float = 0.01
     #: the charger's figure, 1 σ as a fraction of its reading (hobby chargers count to a few %)
     charger_std_frac: float = 0.03
 
@@ -119,6 +132,32 @@ class FlightSummary:
     rest_voltage_v: float | None = None
     #: the charger's figure recorded after this flight (None: none)
     charged_mah: float | None = None
+    #: the OCV coefficients and their covariance (row-major) as the flight ended them
+    #: (None: not reported)
+    ocv_error_v: tuple[float, ...] | None = None
+    ocv_error_cov_v2: tuple[float, ...] | None = None
+    ocv_error_cov_g_v: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        _fix_ocv(self)
+
+
+def _fix_ocv(obj: Any) -> None:
+    """The OCV fields of ``obj`` as tuples (from JSON lists): the coefficients and their
+    covariance both or neither, their covariance with g optional with them; a valid prior
+    (``ValueError`` otherwise)."""
+    mu, cov, cross = obj.ocv_error_v, obj.ocv_error_cov_v2, obj.ocv_error_cov_g_v
+    if mu is None and cov is None and cross is None:
+        return
+    if mu is None or cov is None:
+        raise ValueError("ocv_error_v and ocv_error_cov_v2 go together")
+    mu_t, cov_t = tuple(float(v) for v in mu), tuple(float(v) for v in cov)
+    cross_t = None if cross is None else tuple(float(v) for v in cross)
+    # sizes, finite, symmetric PSD
+    OcvErrorModel(prior_mean_v=mu_t, prior_cov_v2=cov_t, prior_cov_g_v=cross_t)
+    object.__setattr__(obj, "ocv_error_v", mu_t)
+    object.__setattr__(obj, "ocv_error_cov_v2", cov_t)
+    object.__setattr__(obj, "ocv_error_cov_g_v", cross_t)
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +172,13 @@ class PackRecord:
     cycles: int
     updated_unix_s: float
     flights: tuple[FlightSummary, ...] = ()
+    #: the OCV curve's deviation (see :class:`FlightSummary`; None: not learnt yet)
+    ocv_error_v: tuple[float, ...] | None = None
+    ocv_error_cov_v2: tuple[float, ...] | None = None
+    ocv_error_cov_g_v: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        _fix_ocv(self)
 
     @property
     def last_flight(self) -> FlightSummary | None:
@@ -155,8 +201,13 @@ class PackPrior:
     #: know yet), "widened" (the power-on check disagreed), "label (logbook refused)"
     source: str
     cycles: int = 0
+    #: the OCV coefficients' prior (pack volts, walked forward; None: the generic prior)
+    ocv_error_v: tuple[float, ...] | None = None
+    ocv_error_cov_v2: tuple[float, ...] | None = None
+    ocv_error_cov_g_v: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        _fix_ocv(self)
         if not (math.isfinite(self.capacity_factor) and 0.5 <= self.capacity_factor <= 1.5):
             raise ValueError("capacity_factor must be in [0.5, 1.5]")
         if not (math.isfinite(self.capacity_factor_std) and self.capacity_factor_std > 0):
@@ -169,6 +220,15 @@ class PackPrior:
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def ocv_error_model(self, base: OcvErrorModel) -> OcvErrorModel:
+        """``base`` (the battery filter's settings) with this prior of the coefficients, or
+        ``base`` itself when there is none (the generic prior)."""
+        if self.ocv_error_v is None or self.ocv_error_cov_v2 is None:
+            return base
+        return dataclasses.replace(base, prior_mean_v=self.ocv_error_v,
+                                   prior_cov_v2=self.ocv_error_cov_v2,
+                                   prior_cov_g_v=self.ocv_error_cov_g_v)
 
 
 def label_prior(pack_id: str, capacity_std_frac: float, source: str = "label") -> PackPrior:
@@ -211,7 +271,20 @@ def prior_for_flight(rec: PackRecord | None, pack_id: str, unix_s: float,
     have_r = math.isfinite(rec.resistance_ohm) and math.isfinite(s_r)
     g = min(max(rec.capacity_factor, 0.5), 1.5)
     return PackPrior(pack_id, g, s_g, rec.resistance_ohm if have_r else None,
-                     s_r if have_r else None, "logbook", rec.cycles)
+                     s_r if have_r else None, "logbook", rec.cycles, rec.ocv_error_v,
+                     _walked_ocv(rec, unix_s, 1, m), rec.ocv_error_cov_g_v)
+
+
+def _walked_ocv(rec: PackRecord, unix_s: float, cycles: int,
+                model: AgeingModel) -> tuple[float, ...] | None:
+    """The OCV coefficients' covariance of ``rec`` walked like :func:`_walked`: q·I added,
+    q = q_cycle·cycles + q_day·days (None: the record has none)."""
+    if rec.ocv_error_cov_v2 is None:
+        return None
+    days = max(unix_s - rec.updated_unix_s, 0.0) / SECONDS_PER_DAY
+    q = model.ocv_v_per_sqrt_cycle ** 2 * cycles + model.ocv_v_per_sqrt_day ** 2 * days
+    return tuple(v + (q if k % (N_KNOTS + 1) == 0 else 0.0)
+                 for k, v in enumerate(rec.ocv_error_cov_v2))
 
 
 def widened(prior: PackPrior, label_std_frac: float, source: str = "widened") -> PackPrior:
@@ -220,7 +293,8 @@ def widened(prior: PackPrior, label_std_frac: float, source: str = "widened") ->
     mission's declaration."""
     std = math.hypot(prior.capacity_factor_std, label_std_frac)
     return dataclasses.replace(prior, capacity_factor_std=std, resistance_ohm=None,
-                               resistance_std_ohm=None, source=source)
+                               resistance_std_ohm=None, source=source, ocv_error_v=None,
+                               ocv_error_cov_v2=None, ocv_error_cov_g_v=None)
 
 
 def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
@@ -247,8 +321,12 @@ def record_flight(rec: PackRecord | None, pack_id: str, summary: FlightSummary,
     else:
         flights = (*base.flights, summary)[-MAX_FLIGHTS:]
     r_ok = math.isfinite(summary.resistance_ohm) and math.isfinite(summary.resistance_std_ohm)
+    ocv_ok = summary.ocv_error_v is not None
     return dataclasses.replace(
-        base, capacity_factor=summary.capacity_factor,
+        base, ocv_error_v=summary.ocv_error_v if ocv_ok else base.ocv_error_v,
+        ocv_error_cov_v2=summary.ocv_error_cov_v2 if ocv_ok else base.ocv_error_cov_v2,
+        ocv_error_cov_g_v=summary.ocv_error_cov_g_v if ocv_ok else base.ocv_error_cov_g_v,
+        capacity_factor=summary.capacity_factor,
         capacity_factor_std=summary.capacity_factor_std,
         resistance_ohm=summary.resistance_ohm if r_ok else base.resistance_ohm,
         resistance_std_ohm=summary.resistance_std_ohm if r_ok else base.resistance_std_ohm,
@@ -370,7 +448,32 @@ def _flight_from(d: object, where: str) -> FlightSummary:
         consumed_wh=_req(d, "consumed_wh", where), end_soc=_req(d, "end_soc", where),
         end_soc_std=_req(d, "end_soc_std", where),
         rest_voltage_v=_num(d, "rest_voltage_v", where, optional=True),
-        charged_mah=_num(d, "charged_mah", where, optional=True))
+        charged_mah=_num(d, "charged_mah", where, optional=True), **_ocv_from(d, where))
+
+
+def _ocv_from(d: dict[str, Any], where: str) -> dict[str, Any]:
+    """The OCV fields of a record or flight (absent in format version 1: None)."""
+    keys = (("ocv_error_v", N_KNOTS), ("ocv_error_cov_v2", N_KNOTS**2),
+            ("ocv_error_cov_g_v", N_KNOTS))
+    if all(d.get(key) is None for key, _ in keys):
+        return {}
+    out: dict[str, Any] = {}
+    for key, n in keys:
+        v = d.get(key)
+        if v is None and key == "ocv_error_cov_g_v":
+            out[key] = None
+            continue
+        if not (isinstance(v, list) and len(v) == n and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v)):
+            raise LogbookError(f"{where}.{key}", f"expected {n} finite numbers")
+        out[key] = tuple(float(x) for x in v)
+    try:
+        OcvErrorModel(prior_mean_v=out["ocv_error_v"], prior_cov_v2=out["ocv_error_cov_v2"],
+                      prior_cov_g_v=out["ocv_error_cov_g_v"])
+    except ValueError as exc:
+        raise LogbookError(f"{where}.ocv_error_cov_v2", str(exc)) from None
+    return out
 
 
 def _record_from(pack_id: str, d: object, where: str) -> PackRecord:
@@ -388,7 +491,8 @@ def _record_from(pack_id: str, d: object, where: str) -> PackRecord:
         resistance_ohm=_req(d, "resistance_ohm", where, nan_ok=True),
         resistance_std_ohm=_req(d, "resistance_std_ohm", where, nan_ok=True),
         cycles=cycles, updated_unix_s=_req(d, "updated_unix_s", where),
-        flights=tuple(_flight_from(f, f"{where}.flights[{k}]") for k, f in enumerate(flights)))
+        flights=tuple(_flight_from(f, f"{where}.flights[{k}]") for k, f in enumerate(flights)),
+        **_ocv_from(d, where))
     if _known(rec) and not (0.5 <= rec.capacity_factor <= 1.5
                             and rec.capacity_factor_std > 0):
         raise LogbookError(f"{where}.capacity_factor",
@@ -404,7 +508,15 @@ def to_json(records: dict[str, PackRecord]) -> dict[str, Any]:
     """The logbook as a JSON-safe object (NaN as null)."""
     def flight(f: FlightSummary) -> dict[str, Any]:
         d = dataclasses.asdict(f)
-        return {k: (_safe(v) if isinstance(v, float) else v) for k, v in d.items()}
+        return {k: (_safe(v) if isinstance(v, float) else list(v) if isinstance(v, tuple)
+                    else v) for k, v in d.items()}
+
+    def ocv(r: PackRecord) -> dict[str, Any]:
+        if r.ocv_error_v is None or r.ocv_error_cov_v2 is None:
+            return {}
+        return {"ocv_error_v": list(r.ocv_error_v), "ocv_error_cov_v2": list(r.ocv_error_cov_v2),
+                "ocv_error_cov_g_v": (None if r.ocv_error_cov_g_v is None
+                                      else list(r.ocv_error_cov_g_v))}
 
     packs = {}
     for pid in sorted(records):
@@ -414,7 +526,7 @@ def to_json(records: dict[str, PackRecord]) -> dict[str, Any]:
                       "resistance_ohm": _safe(r.resistance_ohm),
                       "resistance_std_ohm": _safe(r.resistance_std_ohm),
                       "cycles": r.cycles, "updated_unix_s": r.updated_unix_s,
-                      "flights": [flight(f) for f in r.flights]}
+                      "flights": [flight(f) for f in r.flights], **ocv(r)}
     return {"format": LOGBOOK_FORMAT, "version": LOGBOOK_VERSION, "packs": packs}
 
 
@@ -430,9 +542,9 @@ def from_json(body: object) -> dict[str, PackRecord]:
         raise LogbookError("", "the logbook is not a JSON object")
     if body.get("format") != LOGBOOK_FORMAT:
         raise LogbookError("format", f"not an emplan-mav pack logbook ({body.get('format')!r})")
-    if body.get("version") != LOGBOOK_VERSION:
+    if body.get("version") not in LOGBOOK_VERSIONS_READ:
         raise LogbookError("version", f"unsupported version {body.get('version')!r} "
-                           f"(this daemon reads {LOGBOOK_VERSION})")
+                           f"(this daemon reads {', '.join(map(str, LOGBOOK_VERSIONS_READ))})")
     packs = body.get("packs")
     if not isinstance(packs, dict):
         raise LogbookError("packs", "expected an object")
