@@ -13,8 +13,8 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
 * Voltage: V = N·OCV(s) + e(s) − I·(R + r) + b + noise: e(s) = φ(s)·c the generic table's
   error as a function of the state of charge, a linear spline whose coefficients c are
   states (``ocv_error.py``: readings at the same s see the same error, so they are not
-  independent evidence about the capacity), b a small error in time (the dynamics the Rint
-  model misses; a state, so it is not averaged away) and r the error of the declared
+  independent evidence about the capacity), b an error in time (the dynamics the Rint
+  model misses, τ 60 s; a state, so it is not averaged away) and r the error of the declared
   resistance. The filter is an EKF on [s, g, b, r, k, c₀…c₄] (:class:`BatteryEstimator`);
   only (1 + k)/g is observed (nearly collinear: the filter keeps their correlation). The
   first sample initialises s from the voltage (again within ``init_window_s`` if the load

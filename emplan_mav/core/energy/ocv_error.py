@@ -14,10 +14,12 @@ the table's error was a Gauss–Markov process in time.
 * **Prior**: c ~ N(μ, Σ), μ = 0 (the generic table) and
   Σ_jk = (N·σ_cell)²·exp(−|s_j − s_k|/ℓ), N cells, σ_cell = ``std_v_per_cell``, ℓ =
   ``length_soc``. No data set of real packs' rested OCV against a generic table was at hand
-  (``shared/reference-data`` holds one loaded flight), so σ_cell is the SITL's: its pack
-  table (``sim/battery.py``) lies 0 to +0.08 V a cell off the generic one, RMS 0.04 V over
-  the table's points, which is also the size quoted for real LiPo packs (docs/algorithm.md).
-  A pack logbook replaces (μ, Σ) by what the pack's earlier flights learnt.
+  (``shared/reference-data`` holds one loaded flight), so σ_cell comes from the SITL's pack
+  model: its table (``sim/battery.py``) lies 0 to +0.08 V a cell off the generic one, RMS
+  0.04 V over the table's points, which is also the size quoted for real LiPo packs
+  (docs/algorithm.md); σ_cell = 0.06 V puts its largest deviation at 1.3σ. ℓ = 0.25 (one
+  knot spacing) correlates neighbouring knots by e⁻¹. A pack logbook replaces (μ, Σ) by
+  what the pack's earlier flights learnt, with the coefficients' covariance with g.
 * **Walk**: each coefficient walks slowly, q = ``walk_v_per_sqrt_s``²·Δt (temperature,
   ageing within a flight): 0.01 V over 10 minutes on a 4S pack, small beside the prior.
 """
