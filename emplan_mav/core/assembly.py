@@ -48,7 +48,8 @@ def battery_params(spec: BatterySpec, prior: PackPrior | None = None) -> Battery
     (docs/algorithm.md §1, "Battery").
 
     With a pack's ``prior`` (the pack logbook's, issue 30) the capacity factor starts at
-    the prior's mean and σ instead of 1 ± ``capacity_std_fraction``, and the resistance at
+    the prior's mean and σ instead of 1 ± ``capacity_std_fraction``, the OCV table's error
+    at the prior's curve when it has one (jointly with the capacity), and the resistance at
     the prior's R0 and σ when it has one; without, the label's settings, as before.
     """
     c = spec.circuit
@@ -68,7 +69,8 @@ def battery_params(spec: BatterySpec, prior: PackPrior | None = None) -> Battery
     if prior is None:
         return base
     base = dataclasses.replace(base, capacity_prior_factor=prior.capacity_factor,
-                               capacity_std_frac=prior.capacity_factor_std)
+                               capacity_std_frac=prior.capacity_factor_std,
+                               ocv_error=prior.ocv_error_model(base.ocv_error))
     if prior.resistance_ohm is None or prior.resistance_std_ohm is None:
         return base
     return dataclasses.replace(

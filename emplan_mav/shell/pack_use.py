@@ -178,7 +178,10 @@ class PackInUse:
             end_soc_std=state.soc_std,
             rest_voltage_v=rest_voltage_v if rest_voltage_v is not None
             else self.rest_voltage_v, prior_capacity_factor=start.capacity_factor,
-            prior_capacity_factor_std=start.capacity_factor_std)
+            prior_capacity_factor_std=start.capacity_factor_std,
+            # the OCV curve as the filter ended it, with its covariance (and with g's)
+            ocv_error_v=state.ocv_error_v or None, ocv_error_cov_v2=state.ocv_error_cov_v2 or None,
+            ocv_error_cov_g_v=state.ocv_error_cov_g_v or None)
         try:
             recs = logbook_file.update(self.path, lambda r: {**r, self.pack_id: record_flight(
                 r.get(self.pack_id), self.pack_id, summary, unix_s, self.serial_number)})

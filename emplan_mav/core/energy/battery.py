@@ -4,25 +4,28 @@ Equivalent circuit (Rint): V_term = N·OCV(s) − I·R, with s the state of char
 fraction of the pack's true *energy* g·``capacity_j`` (∫ N·OCV dQ over the full range), N
 cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity_std_frac``.
 
-* Counting: the delivered energy ΔE comes from ``energy_consumed_j`` when the autopilot
-  reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt (trapezoid); a
-  counter's step (100 J, 1 mAh) is filled in between its moves by ∫V·I, at most one step,
-  so the count does not lag the draw by up to a step; the
+* Counting (``counting.py``): the delivered energy ΔE comes from ``energy_consumed_j``
+  when the autopilot reports it, else from ``current_consumed_mah`` × V, else ∫V·I dt
+  (trapezoid), a floored counter's steps filled in by ∫V·I; the
   cells lose ΔE·OCV/V_term (delivered energy plus the I²R loss), so s decreases by
   (1 + k) times that over g·``capacity_j``: k is the current sensor's scale error, a
   constant state of prior ±``counting_error_frac`` (not white noise per sample, which
   would grow like √N instead of with the energy drawn).
-* Voltage: V = N·OCV(s) − I·(R + r) + b + noise, b the model's slowly varying error (a
-  state, so it is not averaged away) and r the error of the declared resistance. The filter
-  is an EKF on [s, g, b, r, k] (:class:`BatteryEstimator`); only (1 + k)/g is observed
-  (nearly collinear: the filter keeps their correlation). The first sample initialises s
-  from the voltage (again within ``init_window_s`` if the load becomes lighter).
-* Usable energy: the loaded voltage N·OCV(s) − Ī·R hits ``cutoff_v`` at s_cut (R as
-  learnt); the energy the load can still get is (s − s_cut)·g·capacity·(1 − Ī·R/(N·OCV))
-  over 1 + k (in the sensor's units, as the planner's predicted power is), at the mean
-  load Ī (averaged over ``load_mean_tc_s``): the present current swings with every climb,
-  turn and gust (±40 W on a survey), which the rest of the flight does not draw.
-  The reserve is the caller's business.
+* Voltage: V = N·OCV(s) + e(s) − I·(R + r) + b + noise: e(s) = φ(s)·c the generic table's
+  error as a function of the state of charge, a linear spline whose coefficients c are
+  states (``ocv_error.py``: readings at the same s see the same error, so they are not
+  independent evidence about the capacity), b an error in time (the dynamics the Rint
+  model misses, τ 60 s; a state, so it is not averaged away) and r the error of the declared
+  resistance. The filter is an EKF on [s, g, b, r, k, c₀…c₄] (:class:`BatteryEstimator`);
+  only (1 + k)/g is observed (nearly collinear: the filter keeps their correlation). The
+  first sample initialises s from the voltage (again within ``init_window_s`` if the load
+  becomes lighter).
+* Usable energy (``deliverable.py``): what the pack delivers at the load's mean power P̄
+  (averaged over ``load_mean_tc_s``) until the loaded voltage hits ``cutoff_v`` at s_cut,
+  the current rising to P̄/V_cut there (R as learnt, the OCV on the curve as learnt):
+  (s − s_cut)·g·capacity·(1 − ℓ) over 1 + k (in the sensor's units, as the planner's
+  predicted power is). Not at the present current, which swings with every climb, turn
+  and gust (±40 W on a survey). The reserve is the caller's business.
 * A drop of ``energy_consumed_j`` (autopilot reboot resets its counter) is detected: the
   counter's offset is re-based and the variance of s is widened by ``reset_soc_std``².
 * Spikes are gated. A current sample further than ``max(current_gate_a,
@@ -34,8 +37,9 @@ cells and g the capacity factor, learnt in flight from its prior 1 ± ``capacity
   adopted, the voltage admitted with the state's variance widened by the innovation².
   ``current_gated`` and ``voltage_gated`` count what was held out.
 
-:class:`~emplan_mav.core.energy.reading_gate.FrozenReadingGate` (used in front of the
-estimators by the engine) turns a stuck monitor into a dropout.
+:class:`FrozenReadingGate` (``frozen_gate.py``, used in front of the estimators by the
+engine) turns a stuck monitor, the same voltage and current repeated bit for bit under load,
+into a dropout.
 """
 
 from __future__ import annotations
@@ -47,11 +51,14 @@ from typing import Any
 
 import numpy as np
 
-from emplan_mav.core.energy.deliverable import discharge_at_power, usable_at_floor
+from emplan_mav.core.energy.counting import EnergyCounter
+from emplan_mav.core.energy.deliverable import discharge_at_power
+from emplan_mav.core.energy.frozen_gate import FrozenReadingGate, OutlierRun
+from emplan_mav.core.energy.ocv_error import N_KNOTS, OcvErrorModel, basis, basis_slope
 from emplan_mav.core.records import BatteryRecord
 
 __all__ = ["LIPO_OCV_SOC", "LIPO_OCV_V_PER_CELL", "BatteryEstimator", "BatteryParams",
-           "BatteryState"]
+           "BatteryState", "FrozenReadingGate"]
 
 #: a typical LiPo open-circuit voltage per cell vs state of charge (3.3–4.2 V)
 LIPO_OCV_SOC: tuple[float, ...] = (0.0, 0.05, 0.10, 0.20, 0.30, 0.40, 0.50, 0.60, 0.70,
@@ -60,10 +67,8 @@ LIPO_OCV_V_PER_CELL: tuple[float, ...] = (3.30, 3.50, 3.60, 3.68, 3.73, 3.77, 3.
                                           3.90, 3.97, 4.06, 4.20)
 
 
-N_STATES = 5  #: [s, g, b, r, k] (BatteryEstimator)
-#: the resolution of BATTERY_STATUS's counters: energy_consumed in hJ, current_consumed in mAh
-ENERGY_TICK_J = 100.0
-MAH_TICK = 1.0
+N_BASE = 5  #: [s, g, b, r, k] (BatteryEstimator), then the table error's coefficients c
+N_STATES = N_BASE + N_KNOTS
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,8 +83,9 @@ class BatteryParams:
     capacity_prior_factor: float = 1.0    # … around this factor of capacity_j (a logbook's)
     capacity_min_frac: float | None = None  # no pack below this fraction (None: no floor)
     counting_error_frac: float = 0.03     # current-sensor scale error k, 1 σ (a constant)
-    voltage_std_v: float = 0.15           # voltage model error (OCV table, dynamics), 1 σ
-    voltage_error_tc_s: float = 120.0     # … and its correlation time
+    voltage_std_v: float = 0.15           # voltage model error in time (dynamics), 1 σ
+    voltage_error_tc_s: float = 60.0      # … and its correlation time
+    ocv_error: OcvErrorModel = dataclasses.field(default_factory=OcvErrorModel)  # ocv_error.py
     voltage_noise_v: float = 0.06         # white noise of one voltage sample (set so that
     #                                     # the innovations on the real flight average χ² ≈ 1)
     resistance_std_frac: float = 0.5      # R known to ±50 % (at least ±0.01 Ω)
@@ -165,39 +171,23 @@ class BatteryState:
     usable_floor_j: float = math.nan
     usable_floor_std_j: float = math.nan
     resistance_std_ohm: float = math.nan  # … and its std
-
-
-class _Persistence:
-    """Consecutive outliers of one signal: when they last long enough they are real."""
-
-    def __init__(self, params: BatteryParams) -> None:
-        self._p, self._count, self._since, self.gated = params, 0, 0.0, 0
-
-    def clear(self) -> None:
-        self._count = 0
-
-    def real(self, t_s: float) -> bool:
-        """Record an outlier at ``t_s``; True when the run of outliers is a real change."""
-        if self._count == 0:
-            self._since = t_s
-        self._count += 1
-        if (self._count >= self._p.readmit_min_samples
-                and t_s - self._since >= self._p.readmit_after_s):
-            self._count = 0
-            return True
-        self.gated += 1
-        return False
+    #: the OCV table's error as learnt (ocv_error.KNOTS, pack volts) and its covariance
+    #: (row-major): what a pack logbook keeps for the pack's next flight
+    ocv_error_v: tuple[float, ...] = ()
+    ocv_error_cov_v2: tuple[float, ...] = ()
+    ocv_error_cov_g_v: tuple[float, ...] = ()  # … and its covariance with g
 
 
 class BatteryEstimator:
-    """Extended Kalman filter on x = [s, g, b, r, k] (docs/algorithm.md §1, "Battery").
+    """Extended Kalman filter on x = [s, g, b, r, k, c] (docs/algorithm.md §1, "Battery").
 
     s: state of charge (fraction of the *true* energy g·``capacity_j``); g: capacity factor
     (prior ``capacity_prior_factor`` ± ``capacity_std_frac``); b: the voltage model's slow
     error (Gauss–Markov, ``voltage_std_v``, ``voltage_error_tc_s``); r: the resistance's
     error (± ``resistance_std_frac``·R, a slow walk); k: the current sensor's scale error
-    (± ``counting_error_frac``). Counting moves s by −(1 + k)·ΔE/(g·C); the voltage measures
-    N·OCV(s) − I·(R + r) + b (white noise ``voltage_noise_v``). As b is a state, voltage
+    (± ``counting_error_frac``); c: the table's error over s (``ocv_error``). Counting moves
+    s by −(1 + k)·ΔE/(g·C); the voltage measures N·OCV(s) + φ(s)·c − I·(R + r) + b (white
+    noise ``voltage_noise_v``). As b is a state, voltage
     samples do not average it away: g is learnt only as far as the discharge tells it."""
 
     def __init__(self, params: BatteryParams) -> None:
@@ -207,20 +197,20 @@ class BatteryEstimator:
     def _reset(self) -> None:
         """Every state as before the first record."""
         params = self.params
-        self._x = np.array([math.nan, params.capacity_prior_factor, 0.0, 0.0, 0.0])
+        mu, _ = params.ocv_error.prior(params.cell_count)
+        self._x = np.concatenate(([math.nan, params.capacity_prior_factor, 0.0, 0.0, 0.0], mu))
         self._p = np.zeros((N_STATES, N_STATES))
         self._t: float | None = None
-        self._last_counter_j: float | None = None
-        self._sub_j = 0.0  # drawn since the counter last moved (``_ticked``)
+        self._counter = EnergyCounter(params.capacity_j,
+                                      params.capacity_j / (3.6 * params.ocv_v(0.5)),
+                                      params.max_dt_s)
         self._consumed_j = 0.0
-        self._last_power_w: float | None = None
         self._current_a = 0.0
         self._mean_current_a: float | None = None  # the load, averaged (load_mean_tc_s)
         self._mean_power_w = 0.0  # … and its power (with the mean current: set together)
         self._resets = 0
-        self._mah: float | None = None
-        self._current_run = _Persistence(params)
-        self._voltage_run = _Persistence(params)
+        self._current_run = OutlierRun(params.readmit_min_samples, params.readmit_after_s)
+        self._voltage_run = OutlierRun(params.readmit_min_samples, params.readmit_after_s)
         self._init: tuple[float, float] | None = None  # (time, current) of the s init
         self._nis = math.nan
         self._restored = False  # from a checkpoint, until its first record is checked
@@ -232,6 +222,15 @@ class BatteryEstimator:
     @property
     def _soc(self) -> float:
         return float(self._x[0])
+
+    def _ocv_v(self, soc: float) -> float:
+        """The pack's OCV at ``soc`` as learnt: the table plus its error φ(s)·c."""
+        return self.params.ocv_v(soc) + float(basis(soc) @ self._x[N_BASE:])
+
+    def _slope_v(self, soc: float) -> float:
+        """d(pack OCV)/ds as learnt (never below 1 mV)."""
+        err = float(basis_slope(soc) @ self._x[N_BASE:])
+        return max(self.params.ocv_slope_v(soc) + err, 1e-3)
 
     @property
     def _r_ohm(self) -> float:
@@ -248,11 +247,11 @@ class BatteryEstimator:
             self._current_a = i
 
     def _load_power_w(self, i_a: float) -> float:
-        """The power the pack delivers at current ``i_a`` as the model has it: I·(N·OCV(s) −
-        I·(R + r)) (the current gated, the voltage model's; not the sample's V·I, which a
-        spike of either would carry)."""
+        """The power the pack delivers at current ``i_a`` as the model has it: I·(OCV(s) −
+        I·(R + r)) on the curve as learnt (the current gated, the voltage model's: not the
+        sample's V·I, which a spike of either would carry)."""
         i = max(i_a, 0.0)
-        return i * max(self.params.ocv_v(min(max(self._soc, 0.0), 1.0)) - i * self._r_ohm, 0.0)
+        return i * max(self._ocv_v(min(max(self._soc, 0.0), 1.0)) - i * self._r_ohm, 0.0)
 
     def _average_load(self, t_s: float, i_now: float) -> None:
         """Ī ← Ī + (1 − e^(−Δt/τ))·(I − Ī), and the same for the load's power P̄, from the
@@ -268,21 +267,33 @@ class BatteryEstimator:
         self._mean_power_w += a * (self._load_power_w(i_now) - self._mean_power_w)
 
     def _init_from_voltage(self, v: float, i_now: float) -> None:
-        """First voltage: s by inverting the OCV. Its error (b + w − I·r)/slope comes from
-        the model error, the noise and the resistance error at this current (large at a
-        take-off current), so P starts with those covariances."""
+        """First voltage: s by inverting the OCV as the prior has it (table plus e(s)). Its
+        error −(b + e(s) − I·r + w)/slope comes from the model error, the table's error, the
+        noise and the resistance error at this current (large at a take-off current), so P
+        starts with those covariances."""
         p = self.params
-        soc = p.soc_from_ocv(v + i_now * p.r_internal_ohm)
-        slope = max(p.ocv_slope_v(soc), 1e-3)
-        vb, vw, vr = p.voltage_std_v**2, p.voltage_noise_v**2, self._r_std_ohm() ** 2
-        self._x = np.array([soc, p.capacity_prior_factor, 0.0, 0.0, 0.0])
-        self._p = np.array([
-            [(vb + vw + (i_now**2) * vr) / slope**2 + 0.02**2, 0.0, -vb / slope,
-             i_now * vr / slope, 0.0],
-            [0.0, p.capacity_std_frac**2, 0.0, 0.0, 0.0],
-            [-vb / slope, 0.0, vb, 0.0, 0.0],
-            [i_now * vr / slope, 0.0, 0.0, vr, 0.0],
-            [0.0, 0.0, 0.0, 0.0, p.counting_error_frac**2]])
+        mu, cov = p.ocv_error.prior(p.cell_count)
+        self._x = np.concatenate(([math.nan, p.capacity_prior_factor, 0.0, 0.0, 0.0], mu))
+        target = v + i_now * p.r_internal_ohm
+        soc = p.soc_from_ocv(target)
+        for _ in range(3):
+            soc = p.soc_from_ocv(target - float(basis(soc) @ mu))
+        self._x[0] = soc
+        slope = self._slope_v(soc)
+        pr = np.zeros((N_STATES, N_STATES))
+        pr[1, 1], pr[2, 2] = p.capacity_std_frac**2, p.voltage_std_v**2
+        pr[3, 3], pr[4, 4] = self._r_std_ohm() ** 2, p.counting_error_frac**2
+        pr[N_BASE:, N_BASE:] = cov
+        cross = p.ocv_error.prior_cov_g_v
+        if cross is not None:  # a logbook's joint prior of the capacity and the curve
+            pr[1, N_BASE:] = pr[N_BASE:, 1] = cross
+            if np.min(np.linalg.eigvalsh(pr[1:, 1:])) < 0.0:  # not with this σ_g: drop it
+                pr[1, N_BASE:] = pr[N_BASE:, 1] = 0.0
+        h = np.concatenate(([0.0, 0.0, 1.0, -i_now, 0.0], basis(soc)))
+        ph = pr @ h
+        pr[0, :] = pr[:, 0] = -ph / slope  # (P_sg too, through the curve's covariance with g)
+        pr[0, 0] = (float(h @ ph) + p.voltage_noise_v**2) / slope**2 + 0.02**2
+        self._p = pr
         # g is back at its prior: a report of the pack is fused into it (again, if this is
         # a re-initialisation, which forgets what the earlier fusion did)
         self._capacity_fused = False
@@ -317,7 +328,8 @@ class BatteryEstimator:
         # g/(1 + k), linearised
         g_meas, std = self._capacity_report
         g, sensor = float(self._x[1]), 1.0 + float(self._x[4])
-        h = np.array([0.0, 1.0 / sensor, 0.0, 0.0, -g / sensor**2])
+        h = np.zeros(N_STATES)
+        h[1], h[4] = 1.0 / sensor, -g / sensor**2
         self._scalar_update(h, g_meas - g / sensor, float(h @ self._p @ h) + std * std,
                             std * std)
         self._capacity_fused = True
@@ -328,7 +340,7 @@ class BatteryEstimator:
 
     def _predict(self, d_cells_j: float, dt_s: float) -> None:
         """Counting step: s −= (1 + k)·ΔE/(g·C); b decays towards 0 (Gauss–Markov); r
-        walks; g and k are constants."""
+        and the table error's coefficients walk; g and k are constants."""
         p = self.params
         g = float(self._x[1])
         scale = 1.0 + float(self._x[4])
@@ -341,16 +353,17 @@ class BatteryEstimator:
         self._x[0] -= scale * d_cells_j / (g * p.capacity_j)
         self._x[2] *= phi
         q = np.diag([0.0, 0.0, (1.0 - phi * phi) * p.voltage_std_v**2,
-                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s, 0.0])
+                     p.resistance_walk_ohm_per_sqrt_s**2 * dt_s, 0.0,
+                     *[p.ocv_error.walk_var_v2(dt_s)] * N_KNOTS])
         self._p = f @ self._p @ f.T + q
 
     def _voltage_update(self, t_s: float, v: float, i_now: float) -> bool:
         """Fuse the voltage unless it is a spike; True if it was used."""
         p = self.params
         soc = min(max(self._soc, 0.0), 1.0)
-        slope = max(p.ocv_slope_v(soc), 1e-3)
-        h = np.array([slope, 0.0, 1.0, -i_now, 0.0])
-        nu_v = v - (p.ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
+        slope = self._slope_v(soc)
+        h = np.concatenate(([slope, 0.0, 1.0, -i_now, 0.0], basis(soc)))
+        nu_v = v - (self._ocv_v(soc) - i_now * self._r_ohm + float(self._x[2]))
         s_v = float(h @ self._p @ h) + p.voltage_noise_v**2
         self._nis = nu_v * nu_v / s_v
         if nu_v * nu_v > p.gate_chi2 * s_v:
@@ -394,68 +407,15 @@ class BatteryEstimator:
             self._x = self._x - self._p[:, 0] * ((s - bound) / self._p[0, 0])
         self._x[0] = bound
 
-    def _count(self, rec: BatteryRecord) -> float:
-        """Energy delivered since the last record: energy counter > mAh counter > ∫V·I."""
+    def _cutoff_soc(self, current_a: float) -> float:
         p = self.params
-        counter = rec.energy_consumed_j
-        mah = rec.current_consumed_mah
-        if counter is not None and math.isfinite(counter):
-            if mah is not None and math.isfinite(mah):
-                self._mah = mah
-            last = self._last_counter_j
-            went_back = self._energy_counter_back(counter)
-            self._last_counter_j = counter
-            if last is None or went_back:
-                self._sub_j = 0.0
-            if last is None:
-                return 0.0
-            if went_back:
-                # reboot: the counter restarted; continue from where we were
-                self._resets += 1
-                self._p[0, 0] += p.reset_soc_std**2
-                return 0.0
-            return self._ticked(max(counter - last, 0.0), rec, ENERGY_TICK_J)
-        if mah is not None and math.isfinite(mah) and rec.voltage_v is not None:
-            last_mah = self._mah
-            went_back = self._mah_counter_back(mah)
-            self._mah = mah
-            if last_mah is None or went_back:
-                self._sub_j = 0.0
-            if last_mah is None:
-                return 0.0
-            if went_back:
-                self._resets += 1
-                self._p[0, 0] += p.reset_soc_std**2
-                return 0.0
-            mah_j = 3.6 * rec.voltage_v
-            return self._ticked(max(mah - last_mah, 0.0) * mah_j, rec, MAH_TICK * mah_j)
-        if self._t is not None and rec.t_s - self._t > p.max_dt_s:
-            self._p[0, 0] += p.reset_soc_std**2  # unobserved gap
-            return 0.0
-        return self._integrated_j(rec) or 0.0
-
-    def _integrated_j(self, rec: BatteryRecord) -> float | None:
-        """∫V·I since the last record (trapezoid); None over a gap or without two powers."""
-        pw, last = rec.power_w, self._last_power_w
-        if (pw is None or last is None or self._t is None
-                or not 0.0 < rec.t_s - self._t <= self.params.max_dt_s):
-            return None
-        return max(0.5 * (pw + last) * (rec.t_s - self._t), 0.0)
-
-    def _ticked(self, moved_j: float, rec: BatteryRecord, tick_j: float) -> float:
-        """The energy delivered since the last record by a counter of resolution ``tick_j``
-        that moved by ``moved_j``. The counter is floored (ArduPilot's hJ, whole mAh): the
-        energy drawn since it last moved (``_sub_j``) is ∫V·I since then, at most a step;
-        when it moves, what was drawn past its new value is somewhere in this record's
-        ∫V·I (a whole step after a gap), and its middle is taken. The count then follows
-        the draw within the integration's error, where the counter alone lags it by up to
-        a step (100 J) in a sawtooth."""
-        old, since = self._sub_j, self._integrated_j(rec)
-        if moved_j > 0.0:
-            self._sub_j = 0.5 * (tick_j if since is None else min(since, tick_j))
-            return max(moved_j - old + self._sub_j, 0.0)
-        self._sub_j = min(old + (since or 0.0), tick_j)
-        return self._sub_j - old
+        target = p.cutoff_v + max(current_a, 0.0) * self._r_ohm
+        if target <= self._ocv_v(p.ocv_soc[0]):
+            return float(p.ocv_soc[0])
+        s = p.soc_from_ocv(target)
+        for _ in range(4):  # on the pack's curve as learnt (a contraction: |e'| < OCV')
+            s = p.soc_from_ocv(target - float(basis(s) @ self._x[N_BASE:]))
+        return s
 
     def update(self, rec: BatteryRecord) -> BatteryState:
         if self._restored:
@@ -475,9 +435,12 @@ class BatteryEstimator:
             self._accept_current(rec.t_s, i)
         i_now = self._current_a
         # ---- energy counting (delivered energy ∫V·I)
-        d_e = self._count(rec)
-        if rec.power_w is not None:
-            self._last_power_w = rec.power_w
+        counted = self._counter.count(rec, self._t)
+        if counted.restarted:
+            self._resets += 1
+        if counted.restarted or counted.gap:  # on from where we were, less sure
+            self._p[0, 0] += p.reset_soc_std**2
+        d_e = counted.delivered_j
         self._consumed_j += d_e
         used_v = False
         fresh = math.isnan(self._soc)
@@ -497,7 +460,7 @@ class BatteryEstimator:
         else:
             self._average_load(rec.t_s, i_now)
             # ---- predict: delivered energy plus the I²R loss is what leaves the cells
-            ocv = p.ocv_v(min(max(self._soc, 0.0), 1.0))
+            ocv = self._ocv_v(min(max(self._soc, 0.0), 1.0))
             loss = ocv / max(ocv - max(i_now, 0.0) * self._r_ohm, 0.5 * ocv)
             dt = 0.0 if self._t is None else max(rec.t_s - self._t, 0.0)
             self._predict(d_e * loss, dt)
@@ -506,6 +469,11 @@ class BatteryEstimator:
                 used_v = self._voltage_update(rec.t_s, v, i_now)
         self._t = rec.t_s
         return self._state(rec.t_s, i_now, used_v)
+
+    def ocv_error(self) -> tuple[np.ndarray, np.ndarray]:
+        """The table error's coefficients as learnt (pack volts, at ``ocv_error.KNOTS``) and
+        their covariance: what a pack logbook keeps for the pack's next flight."""
+        return self._x[N_BASE:].copy(), self._p[N_BASE:, N_BASE:].copy()
 
     def state(self) -> BatteryState | None:
         """The estimate as of the last sample (None before the first); what :meth:`update`
@@ -526,12 +494,10 @@ class BatteryEstimator:
         return {  # no NaN: before the first voltage the state of charge is None
             "x": [None if math.isnan(v) else float(v) for v in self._x],
             "P": [float(v) for v in self._p.reshape(-1)],
-            "t_s": num(self._t), "last_counter_j": num(self._last_counter_j),
-            "sub_j": self._sub_j,
-            "consumed_j": self._consumed_j, "last_power_w": num(self._last_power_w),
+            "t_s": num(self._t), **self._counter.to_checkpoint(),
+            "consumed_j": self._consumed_j, "mean_power_w": self._mean_power_w,
             "current_a": self._current_a, "mean_current_a": num(self._mean_current_a),
-            "mean_power_w": self._mean_power_w,
-            "resets": self._resets, "mah": num(self._mah),
+            "resets": self._resets,
             "init": None if self._init is None else [float(v) for v in self._init],
             "current_gated": self._current_run.gated, "voltage_gated": self._voltage_run.gated,
             "capacity_report": (None if self._capacity_report is None
@@ -554,13 +520,9 @@ class BatteryEstimator:
         est = cls(params)
         x = np.array([math.nan if v is None else v for v in data["x"]], dtype=np.float64)
         p = np.array(data["P"], dtype=np.float64)
-        if x.shape == (4,) and p.shape == (16,):  # before the scale-error state: add it
-            p4 = p.reshape(4, 4)
-            p = np.zeros((N_STATES, N_STATES))
-            p[:4, :4] = p4
-            p[4, 4] = params.counting_error_frac**2 if not math.isnan(float(x[0])) else 0.0
-            x = np.append(x, 0.0)
-            p = p.reshape(-1)
+        for n in (4, N_BASE):  # before the scale-error state k, the table error's c: add
+            if x.shape == (n,) and p.shape == (n * n,):
+                x, p = cls._grown(params, x, p.reshape(n, n))
         if (x.shape != (N_STATES,) or p.shape != (N_STATES * N_STATES,)
                 or not np.all(np.isfinite(p))):
             raise ValueError("battery checkpoint state has the wrong size or is not finite")
@@ -569,17 +531,16 @@ class BatteryEstimator:
         est._x = x
         est._p = p.reshape(N_STATES, N_STATES)
         est._t = opt("t_s")
-        est._last_counter_j = opt("last_counter_j")
-        est._sub_j = float(data.get("sub_j", 0.0))  # absent in older checkpoints
+        # sub_j and mean_power_w are absent in older checkpoints: 0, and the mean current's
+        est._counter.restore(opt("last_counter_j"), opt("last_power_w"), opt("mah"),
+                             float(data.get("sub_j", 0.0)))
         est._consumed_j = float(data["consumed_j"])
-        est._last_power_w = opt("last_power_w")
         est._current_a = float(data["current_a"])
         est._mean_current_a = opt("mean_current_a")
-        mean_w = data.get("mean_power_w")  # absent in older checkpoints: at the mean current
+        mean_w = data.get("mean_power_w")
         est._mean_power_w = (float(mean_w) if mean_w is not None and math.isfinite(float(mean_w))
                              else est._load_power_w(est._mean_current_a or 0.0))
         est._resets = int(data["resets"])
-        est._mah = opt("mah")
         init = data["init"]
         if init is not None:
             a, b = (float(v) for v in init)
@@ -596,18 +557,21 @@ class BatteryEstimator:
         est._restored = True
         return est
 
-    def _energy_counter_back(self, counter_j: float) -> bool:
-        """The energy counter fell below its last value by more than its jitter (a reboot)."""
-        last = self._last_counter_j
-        return last is not None and counter_j < last - max(100.0, 0.01 * self.params.capacity_j)
-
-    def _mah_counter_back(self, mah: float) -> bool:
-        """The same for the mAh counter (a reboot, or a fuel gauge that re-learnt the pack:
-        either way the counting goes on from where it was, with the state of charge less
-        sure)."""
-        p = self.params
-        nominal_mah = p.capacity_j / (3.6 * p.ocv_v(0.5))
-        return self._mah is not None and mah < self._mah - max(10.0, 0.01 * nominal_mah)
+    @staticmethod
+    def _grown(params: BatteryParams, x: np.ndarray,
+               p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """An older checkpoint's state (4: [s, g, b, r]; 5: with k) with the states added
+        since at their priors (none while s is unset)."""
+        mu, cov = params.ocv_error.prior(params.cell_count)
+        n = x.size
+        add = np.array([0.0, *mu]) if n == 4 else mu
+        grown = np.zeros((N_STATES, N_STATES))
+        grown[:n, :n] = p
+        if not math.isnan(float(x[0])):
+            grown[N_BASE:, N_BASE:] = cov
+            if n == 4:
+                grown[4, 4] = params.counting_error_frac**2
+        return np.concatenate((x, add)), grown.reshape(-1)
 
     def _same_flight(self, rec: BatteryRecord) -> bool:
         """Whether the first record after a restore continues the checkpoint's flight: the
@@ -619,35 +583,40 @@ class BatteryEstimator:
             return False
         counter = rec.energy_consumed_j
         return not (counter is not None and math.isfinite(counter)
-                    and self._energy_counter_back(counter))
+                    and self._counter.counter_back(counter))
 
     def _state(self, t_s: float, current_a: float, used_v: bool) -> BatteryState:
         p = self.params
         if math.isnan(self._soc):
             return BatteryState(t_s, math.nan, math.inf, math.nan, math.nan, math.nan, 0.0,
-                                math.inf, self._consumed_j, self._mah, self._resets, False,
+                                math.inf, self._consumed_j, self._counter.mah, self._resets, False,
                                 self._current_run.gated, self._voltage_run.gated)
         soc = min(max(self._soc, 0.0), 1.0)
         g = float(self._x[1])
         scale = 1.0 + float(self._x[4])
-        ocv = p.ocv_v(soc)
+        ocv = self._ocv_v(soc)
         loaded = ocv - max(current_a, 0.0) * self._r_ohm
         # at the mean load, not this sample's gust, as a power (core/energy/deliverable.py)
         mean_w = (self._load_power_w(current_a) if self._mean_current_a is None
                   else self._mean_power_w)
-        rest = discharge_at_power(p, ocv_v=ocv, r_ohm=self._r_ohm, power_w=mean_w)
+        rest = discharge_at_power(p, ocv_v=ocv, r_ohm=self._r_ohm, power_w=mean_w,
+                                  cutoff_soc=self._cutoff_soc)
         s_cut, eff = rest.cutoff_soc, rest.efficiency
         load_a = current_a if self._mean_current_a is None else self._mean_current_a
         span = max(soc - s_cut, 0.0)
         usable = span * g * p.capacity_j * eff / scale
-        # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised
-        grad = np.array([g, span, 0.0, 0.0, -span * g / scale]) * p.capacity_j * eff / scale
+        # usable = (s − s_cut)·g·C·eff/(1 + k), in the sensor's units, linearised; the
+        # table's error moves s_cut by −φ(s_cut)·dc/slope
+        cut_c = (g * basis(s_cut) / self._slope_v(s_cut) if span > 0 and s_cut > p.ocv_soc[0]
+                 else np.zeros(N_KNOTS))
+        grad = np.concatenate(([g, span, 0.0, 0.0, -span * g / scale], cut_c)) \
+            * p.capacity_j * eff / scale
         std = math.sqrt(max(float(grad @ self._p @ grad), 0.0))
-        floor_j, floor_std = usable_at_floor(p, self._x, self._p, soc=soc, discharge=rest)
+        floor_j, floor_std = self._usable_at_floor(soc, g, s_cut, eff)
         return BatteryState(t_s=t_s, soc=soc, soc_std=math.sqrt(max(self._p[0, 0], 0.0)),
                             ocv_v=ocv, loaded_voltage_v=loaded, cutoff_soc=s_cut,
                             usable_energy_j=usable, usable_std_j=std,
-                            consumed_j=self._consumed_j, consumed_mah=self._mah,
+                            consumed_j=self._consumed_j, consumed_mah=self._counter.mah,
                             resets=self._resets, voltage_used=used_v,
                             current_gated=self._current_run.gated,
                             voltage_gated=self._voltage_run.gated, capacity_factor=g,
@@ -655,4 +624,40 @@ class BatteryEstimator:
                             resistance_ohm=self._r_ohm, voltage_nis=self._nis,
                             mean_current_a=load_a, usable_floor_j=floor_j,
                             usable_floor_std_j=floor_std,
-                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)))
+                            resistance_std_ohm=math.sqrt(max(self._p[3, 3], 0.0)),
+                            ocv_error_v=tuple(float(v) for v in self._x[N_BASE:]),
+                            ocv_error_cov_v2=tuple(
+                                float(v) for v in self._p[N_BASE:, N_BASE:].reshape(-1)),
+                            ocv_error_cov_g_v=tuple(float(v) for v in self._p[1, N_BASE:]))
+
+    def _usable_at_floor(self, soc: float, g: float, s_cut: float,
+                         eff: float) -> tuple[float, float]:
+        """(usable, std) at g = g_min, the rest of the state conditioned on it.
+
+        With x ~ N(x̂, P), s given g is N(ŝ + P_sg/P_gg·(g_min − ĝ), P_ss − P_sg²/P_gg), and
+        the usable energy (s − s_cut)·g_min·C·eff. It grows with g, so if no pack is below
+        the floor, the usable energy's quantile is at least this one's (docs/algorithm.md
+        §1, "Battery", the capacity floor). The sensor's scale error k is conditioned on
+        g = g_min the same way (the voltage observes (1 + k)/g, so the two are correlated),
+        and its spread given g is added to the std, as is the table error's at the cut-off.
+        """
+        p = self.params
+        g_min = p.capacity_min_frac
+        if g_min is None or g < g_min:
+            return math.nan, math.nan
+        # x | g = g_min: x̂ + P[:, g]/P_gg·(g_min − ĝ), P − P[:, g]·P[g, :]/P_gg
+        col = self._p[:, 1] / self._p[1, 1] if self._p[1, 1] > 0 else np.zeros(N_STATES)
+        x_c = self._x + col * (g_min - g)
+        p_c = self._p - np.outer(col, self._p[1, :])
+        s_floor = min(max(float(x_c[0]), 0.0), 1.0)
+        sensor = 1.0 + float(x_c[4])
+        scale = g_min * p.capacity_j * eff / sensor
+        usable = max(s_floor - s_cut, 0.0) * scale
+        # d usable / d s = scale, d usable / d k = −usable/(1 + k), and the table's error
+        # at the cut-off as in _state
+        grad = np.zeros(N_STATES)
+        grad[0], grad[4] = scale, -usable / sensor
+        if usable > 0 and s_cut > p.ocv_soc[0]:
+            grad[N_BASE:] = scale * basis(s_cut) / self._slope_v(s_cut)
+        var = float(grad @ p_c @ grad)
+        return usable, math.sqrt(max(var, 0.0))

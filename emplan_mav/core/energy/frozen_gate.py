@@ -1,8 +1,35 @@
-"""A stuck battery monitor turned into a dropout, in front of the estimators (pure)."""
+"""The battery samples' gates, moved out of ``battery.py`` (which imports them back, so that
+``from emplan_mav.core.energy.battery import FrozenReadingGate`` still works): a stuck
+monitor becomes a dropout; a run of outliers that lasts is a real change."""
 
 from __future__ import annotations
 
 from emplan_mav.core.records import BatteryRecord
+
+__all__ = ["FrozenReadingGate", "OutlierRun"]
+
+
+class OutlierRun:
+    """Consecutive outliers of one signal: when they last ``min_samples`` samples and
+    ``after_s`` seconds they are real."""
+
+    def __init__(self, min_samples: int, after_s: float) -> None:
+        self._min, self._after = min_samples, after_s
+        self._count, self._since, self.gated = 0, 0.0, 0
+
+    def clear(self) -> None:
+        self._count = 0
+
+    def real(self, t_s: float) -> bool:
+        """Record an outlier at ``t_s``; True when the run of outliers is a real change."""
+        if self._count == 0:
+            self._since = t_s
+        self._count += 1
+        if self._count >= self._min and t_s - self._since >= self._after:
+            self._count = 0
+            return True
+        self.gated += 1
+        return False
 
 
 class FrozenReadingGate:
