@@ -25,6 +25,7 @@ from emplan_sim.paparazzi_endpoint import MISSION_TIMEOUT_S, PaparazziEndpoint
 from emplan_sim.paparazzi_nav import (
     DEFAULT_FLIGHT_PLAN,
     GVF_CONTROL_DEFAULTS,
+    GVF_LINE_DEFAULTS,
     FlightPlan,
     GvfNavigator,
 )
@@ -51,7 +52,11 @@ class PaparazziBridge(Bridge):
                          qos_params=qos_params, tap=tap, model=model, cutoff_v=cutoff_v)
         self.flight_plan = flight_plan
         self.settings = ParamTable(settings, ac_id,
-                                   {**GVF_ELLIPSE_DEFAULTS, **GVF_CONTROL_DEFAULTS})
+                                   {**GVF_ELLIPSE_DEFAULTS, **GVF_CONTROL_DEFAULTS,
+                                    **GVF_LINE_DEFAULTS, **flight_plan.settings})
+        #: the operator's deroutes not yet made (docs/paparazzi.md row "The operator's
+        #: deroute"), by time
+        self._deroutes = sorted(flight_plan.deroutes, key=lambda d: d.at_s)
         self.blocks = BlockManager(flight_plan.block_names, ac_id, MISSION_TIMEOUT_S)
         self.navigator = GvfNavigator(flight_plan, self.settings, self.params)
         st = scenario.start
@@ -66,6 +71,9 @@ class PaparazziBridge(Bridge):
     def nav_target(self) -> ap.InnerTarget:
         """The flight plan's roll setpoint, new at each navigation cycle, held between."""
         s = self.state
+        while self._deroutes and self.t_s + 1e-9 >= self._deroutes[0].at_s:
+            d = self._deroutes.pop(0)  # the GCS's deroute: nav_goto_block, as SCRIPT_ITEM's
+            self.blocks.goto_block(self.t_s, self.flight_plan.block_index(d.block))
         if self.navigator.due(self.t_s):
             self.navigator.step(self.t_s, self.blocks.nav_block, self._nav_input(),
                                 s.pitch_rad, s.airspeed_mps)

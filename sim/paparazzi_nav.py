@@ -19,6 +19,17 @@ plan". Written from reading ``sw/airborne/modules/guidance/gvf/gvf.c`` (``gvf_in
   ``k_e = gvf_ellipse_par.ke``, the course gain ``k_n = gvf_ellipse_par.kn`` (both 1 by
   default) and the direction ``s = (int) gvf_control.s`` (1 by default: clockwise seen from
   above). a or b under 1 m flies the 60 m circle of ``gvf_ellipse_XY``'s SAFE MODE.
+* A ``gvf_line`` block is ``gvf_line_wp1_wp2(WP1, WP2)`` (``gvf.c``, read at
+  ``3d79153821e811a68ea62db08a13105173748bd3``; ``trajectories/gvf_line.c``'s
+  ``gvf_line_info`` at ``d146f615250de037b3a8cc79ad8df424fea53254``): the infinite line
+  through WP1 on the heading ``atan2f(x2 − x1, y2 − y1)``, ``Φ = −(x − x1) cos h + (y − y1)
+  sin h``, flown with ``k_e = 1e-2 · gvf_line_par.ke`` and ``k_n = gvf_line_par.kn`` (1, 1 by
+  default); ``gvf_line_XY_heading`` first sets ``gvf_control.s = 1`` (``gvf_set_direction``),
+  which stays set for the blocks after it.
+* The plan's ``settings`` are the airframe's initial values of settings (its ``<define>``
+  of ``GVF_ELLIPSE_A``, ``_B``, ``_ALPHA``…, the ``#ifndef`` defaults otherwise), and its
+  ``deroutes`` the operator's block changes from the GCS at given times (the harness's, not
+  the firmware's: docs/paparazzi.md row "The operator's deroute").
 
 Pure: no I/O, explicit time; the bridge calls :meth:`GvfNavigator.step`.
 """
@@ -27,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -52,9 +63,16 @@ VAR_B = "gvf_ellipse_par.b"
 VAR_ALPHA = "gvf_ellipse_par.alpha"
 GVF_CONTROL_DEFAULTS: Mapping[str, float] = {VAR_S: 1.0}
 """``gvf_init``: ``gvf_control.s = 1`` (and ``ke = kn = 1``, which the ellipse overwrites)."""
+VAR_LINE_KE = "gvf_line_par.ke"
+VAR_LINE_KN = "gvf_line_par.kn"
+GVF_LINE_DEFAULTS: Mapping[str, float] = {VAR_LINE_KE: 1.0, VAR_LINE_KN: 1.0}
+"""``gvf_line.c``: ``GVF_LINE_KE``, ``GVF_LINE_KN`` default to 1."""
+LINE_KE_SCALE = 1e-2
+"""``gvf_line``: ``gvf_control_2D(1e-2 * gvf_line_par.ke, gvf_line_par.kn, …)``."""
 _KE_FLOOR = 1e-9  # the core's gains want k_e > 0; Paparazzi takes 0 (a pure tangent field)
 
-BlockKind = Literal["circle", "gvf_ellipse"]
+BlockKind = Literal["circle", "gvf_ellipse", "gvf_line"]
+_KINDS: tuple[BlockKind, ...] = ("circle", "gvf_ellipse", "gvf_line")
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,19 +88,32 @@ class Waypoint:
 @dataclass(frozen=True, slots=True)
 class Block:
     """One block: ``circle`` (the standby: the SITL's loiter law around ``wp``, clockwise,
-    ``radius_m``) or ``gvf_ellipse`` (``gvf_ellipse_wp(wp, a, b, alpha)`` from the
-    settings)."""
+    ``radius_m``), ``gvf_ellipse`` (``gvf_ellipse_wp(wp, a, b, alpha)`` from the
+    settings) or ``gvf_line`` (``gvf_line_wp1_wp2(wp, wp2)``)."""
 
     name: str
     kind: BlockKind
     wp: str
     radius_m: float = 80.0
+    wp2: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Deroute:
+    """The operator's deroute from the GCS: the flight plan goes to ``block`` at ``at_s``
+    (a scripted harness action, not the firmware's)."""
+
+    at_s: float
+    block: str
 
 
 @dataclass(frozen=True, slots=True)
 class FlightPlan:
     waypoints: tuple[Waypoint, ...]
     blocks: tuple[Block, ...]
+    #: the airframe's initial values of settings, by variable (``gvf_ellipse_par.a``…)
+    settings: Mapping[str, float] = field(default_factory=dict)
+    deroutes: tuple[Deroute, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.blocks:
@@ -91,10 +122,23 @@ class FlightPlan:
         for b in self.blocks:
             if b.wp not in names:
                 raise ValueError(f"block {b.name!r}: no waypoint {b.wp!r}")
-            if b.kind not in ("circle", "gvf_ellipse"):
-                raise ValueError(f"block {b.name!r}: kind must be circle or gvf_ellipse")
+            if b.kind not in _KINDS:
+                raise ValueError(f"block {b.name!r}: kind must be one of {', '.join(_KINDS)}")
             if b.kind == "circle" and not b.radius_m > 0:
                 raise ValueError(f"block {b.name!r}: radius_m must be > 0")
+            if b.kind == "gvf_line":
+                if b.wp2 not in names:
+                    raise ValueError(f"block {b.name!r}: no waypoint {b.wp2!r}")
+                w1, w2 = self.waypoint(b.wp), self.waypoint(b.wp2)
+                if (w1.x_m, w1.y_m) == (w2.x_m, w2.y_m):
+                    raise ValueError(f"block {b.name!r}: the line's two waypoints coincide")
+        block_names = {b.name for b in self.blocks}
+        for d in self.deroutes:
+            if d.block not in block_names or not d.at_s >= 0:
+                raise ValueError(f"deroute {d}: a block of the plan, at_s >= 0")
+        for var, v in self.settings.items():
+            if not math.isfinite(v):
+                raise ValueError(f"setting {var!r}: not a finite number")
 
     @property
     def block_names(self) -> tuple[str, ...]:
@@ -102,6 +146,9 @@ class FlightPlan:
 
     def waypoint(self, name: str) -> Waypoint:
         return next(w for w in self.waypoints if w.name == name)
+
+    def block_index(self, name: str) -> int:
+        return self.block_names.index(name)
 
 
 DEFAULT_FLIGHT_PLAN = FlightPlan(
@@ -115,25 +162,38 @@ ellipse around SURVEY, 300 m north of the start)."""
 def load_flight_plan(path: str | Path) -> FlightPlan:
     """A flight plan from YAML::
 
-        waypoints: {STDBY: {x_m: 0, y_m: 0}, SURVEY: {x_m: 0, y_m: 300}}
+        waypoints: {STDBY: {x_m: 0, y_m: 0}, SURVEY: {x_m: 0, y_m: 300}, ...}
+        settings: {gvf_ellipse_par.alpha: -1.0472}    # optional: initial values
         blocks:
           - {name: standby, circle: STDBY, radius_m: 80}
           - {name: survey, gvf_ellipse: SURVEY}
+          - {name: land, gvf_line: [LAND1, LAND2]}
+        deroutes: [{at_s: 20, block: survey}]          # optional: the operator's
     """
     raw: Any = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    if not isinstance(raw, dict) or set(raw) - {"waypoints", "blocks"}:
-        raise ValueError(f"{path}: a flight plan has the keys waypoints and blocks only")
+    keys = {"waypoints", "blocks", "settings", "deroutes"}
+    if not isinstance(raw, dict) or set(raw) - keys:
+        raise ValueError(f"{path}: a flight plan has the keys {', '.join(sorted(keys))} only")
     wps = tuple(Waypoint(str(n), float(v["x_m"]), float(v["y_m"]))
                 for n, v in dict(raw.get("waypoints") or {}).items())
     blocks = []
     for b in raw.get("blocks") or ():
-        kinds = [k for k in ("circle", "gvf_ellipse") if k in b]
+        kinds = [k for k in _KINDS if k in b]
         if len(kinds) != 1 or "name" not in b:
-            raise ValueError(f"{path}: each block has a name and one of circle, gvf_ellipse")
-        kind: BlockKind = "circle" if kinds[0] == "circle" else "gvf_ellipse"
+            raise ValueError(f"{path}: each block has a name and one of {', '.join(_KINDS)}")
+        kind: BlockKind = kinds[0]
+        if kind == "gvf_line":
+            pair = b[kind]
+            if not isinstance(pair, list) or len(pair) != 2:
+                raise ValueError(f"{path}: block {b['name']!r}: gvf_line: [WP1, WP2]")
+            blocks.append(Block(str(b["name"]), kind, str(pair[0]), wp2=str(pair[1])))
+            continue
         blocks.append(Block(str(b["name"]), kind, str(b[kind]),
                             float(b.get("radius_m", 80.0))))
-    return FlightPlan(wps, tuple(blocks))
+    settings = {str(k): float(v) for k, v in dict(raw.get("settings") or {}).items()}
+    deroutes = tuple(Deroute(float(d["at_s"]), str(d["block"]))
+                     for d in raw.get("deroutes") or ())
+    return FlightPlan(wps, tuple(blocks), settings, deroutes)
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,6 +245,44 @@ class PprzEllipseField(Tee):
 
 
 @dataclass(frozen=True, slots=True)
+class PprzLineField(Tee):
+    """Paparazzi's line TEE (``gvf_line_info``), in the core's (north, east) terms.
+
+    No params. Through (``x1_m`` east, ``y1_m`` north) on the heading ``heading_rad``
+    (from north towards east, ``atan2f(zx, zy)``): ``Φ = −(x − x1) cos h + (y − y1) sin h``,
+    ``∇Φ = (−cos h, sin h)`` (east, north), no Hessian. As for the ellipse the core's
+    tangent sign is ``−s``; ``s`` = 1 (``gvf_line_XY_heading`` sets it) flies along h.
+    """
+
+    x1_m: float
+    y1_m: float
+    heading_rad: float
+    s: int
+
+    @property
+    def tangent_sign(self) -> int:
+        return -self.s
+
+    def nominal_params(self) -> np.ndarray:
+        return np.zeros(0, dtype=np.float64)
+
+    def field_eval(self, north_m: float, east_m: float, params: np.ndarray) -> FieldEval:
+        ch, sh = math.cos(self.heading_rad), math.sin(self.heading_rad)
+        phi = -(east_m - self.x1_m) * ch + (north_m - self.y1_m) * sh
+        return phi, sh, -ch, 0.0, 0.0, 0.0
+
+    def length_m(self, params: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+    def lap_period_s(self, params: np.ndarray, airspeed_mps: float,
+                     wind_ne_mps: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+    def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+
+@dataclass(frozen=True, slots=True)
 class EllipseCall:
     """What one ``gvf_ellipse_wp`` call flew with (after SAFE MODE)."""
 
@@ -213,6 +311,8 @@ class GvfNavigator:
         self.cycles = 0
         #: the last ellipse call's arguments (None while no ellipse block has run)
         self.last_call: EllipseCall | None = None
+        #: the last line call's Φ (metres to the left of the line; None: none has run)
+        self.last_line_phi: float | None = None
 
     def _setting(self, var: str, default: float) -> float:
         try:
@@ -235,6 +335,22 @@ class GvfNavigator:
         if b.kind == "circle":
             self.roll_rad = ap.loiter_roll(nav, (wp.y_m, wp.x_m), b.radius_m, True,
                                            self.params)
+            return self.roll_rad
+        if b.kind == "gvf_line":
+            assert b.wp2 is not None
+            w2 = self.plan.waypoint(b.wp2)
+            self.settings.assign(VAR_S, 1.0)  # gvf_line_XY_heading: gvf_set_direction(1)
+            heading = math.atan2(w2.x_m - wp.x_m, w2.y_m - wp.y_m)
+            line = PprzLineField(wp.x_m, wp.y_m, heading, 1)
+            lke = LINE_KE_SCALE * self._setting(VAR_LINE_KE, 1.0)
+            lkn = self._setting(VAR_LINE_KN, 1.0)
+            sp = guidance_step(
+                t_s, np.array([nav.north_m, nav.east_m]), np.array([nav.vn_mps, nav.ve_mps]),
+                pitch_rad, line, np.zeros(0),
+                GuidanceGains(k_e=max(lke, _KE_FLOOR), k_d=max(lkn, 0.0)),
+                max(airspeed_mps, 1.0), self.params.bank_limit_rad)
+            self.last_line_phi = sp.phi
+            self.roll_rad = sp.roll_rad
             return self.roll_rad
         a = self._setting(VAR_A, 80.0)
         bb = self._setting(VAR_B, 80.0)

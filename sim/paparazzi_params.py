@@ -106,6 +106,12 @@ class ParamTable:
         """settings_get_value(index)."""
         return self._store[self.variables[index]]
 
+    def assign(self, var: str, value: float) -> None:
+        """The on-board code's own assignment to a setting's variable (e.g.
+        ``gvf_set_direction``); a variable the airframe does not list is ignored."""
+        if var in self._store:
+            self._store[var] = float(value)
+
     def lookup(self, param_id: str | bytes) -> int:
         """settings_idx_from_param_id: the index, or -1.
 
