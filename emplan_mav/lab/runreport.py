@@ -147,7 +147,7 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
         reserve_violated=bool(reserve_left < mission.battery.reserve_wh),
         reserve_reached_s=reserve_reached_s,
         first_stage_power_w=_stage_power_w(run, mission.stages[0].name, tt, energy_j),
-        failsafe=bool(truth.get("mode") and truth["mode"][-1] not in ("GUIDED", "LOITER")),
+        failsafe=_ended_in_failsafe(truth),
     )
     # mission value from the decisions the daemon published
     values = {k[4:]: floats(run, k).tolist() for k in run if k.startswith("qos:")}
@@ -183,9 +183,23 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     late_s = int(np.count_nonzero(ages > LATE_SETPOINT_S))
     out["setpoint_age_p99_s"] = float(np.quantile(ages, 0.99)) if ages.size else None
     out["setpoint_age_max_s"] = float(ages.max()) if ages.size else None
-    out["setpoint_late_s"] = late_s
-    out["guidance_late"] = late_s >= LATE_GUIDANCE_MIN_S
+    # no setpoints at all (a Paparazzi flight: its own navigation steers): n/a, not 0
+    out["setpoint_late_s"] = late_s if ages.size else None
+    out["guidance_late"] = late_s >= LATE_GUIDANCE_MIN_S if ages.size else None
     return out
+
+
+def _ended_in_failsafe(truth: dict[str, list[str]]) -> bool:
+    """The flight ended in the autopilot's failsafe: ArduPlane's mode left GUIDED and
+    LOITER (RTL); a Paparazzi flight stays in AUTO2 (its failsafe blocks are not modelled),
+    so there the SITL's own failsafe flag says it."""
+    modes = truth.get("mode")
+    if not modes:
+        return False
+    if modes[-1] == "AUTO2":
+        flags = truth.get("failsafe") or ["0"]
+        return flags[-1] not in ("0", "False", "")
+    return modes[-1] not in ("GUIDED", "LOITER")
 
 
 def oracle_value(mission: Mission, logs: FlightLogs) -> float | None:

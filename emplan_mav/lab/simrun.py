@@ -64,6 +64,16 @@ WALL_MARGIN = 3.0
 #: the SITL's lockstep counters, in each policy's folder
 LOCKSTEP_STATS = "lockstep.json"
 STARTUP_S = 60.0
+#: the SITL's Paparazzi profile's AC_ID (sim/paparazzi_bridge.py): the daemon's vehicle
+PAPARAZZI_SITL_AC_ID = 1
+
+
+def flight_plan_for(mission_name: str) -> Path | None:
+    """The SITL's bundled Paparazzi flight plan for a mission, by its name
+    (``sim/flight_plans/<name>.yaml``), or None (the SITL's default plan)."""
+    path = (Path(str(importlib.resources.files("emplan_sim"))) / "flight_plans"
+            / f"{mission_name}.yaml")
+    return path if path.is_file() else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +99,8 @@ class FlightSpec:
     logbook: Path | None = None
     #: the SITL's ``--autopilot``: the firmware it speaks as (the daemon is started alike)
     autopilot: str = "ardupilot"
+    #: with ``autopilot`` paparazzi: the SITL's ``--flight-plan`` (None: its default plan)
+    flight_plan: Path | None = None
 
 
 class ParentGoneError(Exception):
@@ -300,12 +312,17 @@ def fly(spec: FlightSpec, *, show_progress: bool) -> FlightLogs:
         sitl_cmd += ["--seed", str(spec.seed)]
     if spec.autopilot != "ardupilot":
         sitl_cmd += ["--autopilot", spec.autopilot]
+    if spec.flight_plan is not None:
+        sitl_cmd += ["--flight-plan", str(spec.flight_plan)]
     daemon_cmd = [py, "-m", "emplan_mav", "run", "--connection", f"udpin:127.0.0.1:{port}",
                   "--mission", str(spec.daemon_mission_path or spec.mission_path),
                   "--state-dir", str(out / "state"),
                   "--socket", str(out / "control.sock"), "--tlog", str(out / "flight.tlog"),
                   "--policy", spec.policy, "--run-log", str(out / "run.csv"),
                   "--guidance", spec.guidance, "--exit-on-complete"]
+    if spec.autopilot == "paparazzi":  # the daemon's profile, and the SITL's AC_ID
+        daemon_cmd += ["--autopilot", "paparazzi",
+                       "--vehicle-system-id", str(PAPARAZZI_SITL_AC_ID)]
     if spec.pack_id is not None and spec.logbook is not None:
         daemon_cmd += ["--pack-id", spec.pack_id]
         _logbook_in(spec.logbook, out / "state")
@@ -385,8 +402,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "controller)")
     parser.add_argument("--autopilot", choices=("ardupilot", "paparazzi"), default="ardupilot",
                         help="the firmware the SITL speaks as (its --autopilot; "
-                             "docs/paparazzi.md); the daemon is started as for ArduPlane: "
-                             "its own profile is its configuration's, not this flag's")
+                             "docs/paparazzi.md); with paparazzi the daemon is started with "
+                             "its autopilot: paparazzi profile and the SITL's AC_ID 1")
+    parser.add_argument("--flight-plan", type=Path, default=None, metavar="FILE",
+                        help="with --autopilot paparazzi: the SITL's flight plan (default: "
+                             "the bundled sim/flight_plans/<mission name>.yaml if there is "
+                             "one, else the SITL's default plan)")
     parser.add_argument("--pack-id", metavar="ID", default=None,
                         help="the planner's flight flies this pack from --logbook (the pack "
                              "logbook, README 'Pack logbook'), copied into its state directory "
@@ -548,12 +569,19 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         except logbook_file.LogbookFileError as exc:
             sys.stderr.write(f"error: {exc}\n")
             return 2
+    flight_plan = getattr(args, "flight_plan", None)
+    if flight_plan is not None and args.autopilot != "paparazzi":
+        sys.stderr.write("error: --flight-plan needs --autopilot paparazzi\n")
+        return 2
+    if args.autopilot == "paparazzi" and flight_plan is None:
+        flight_plan = flight_plan_for(mission.name)
     specs = [FlightSpec(policy, args.mission.resolve(), str(scenario), args.seed,
                         args.speedup, max_sim, out_dir, daemon_mission, args.parent_pid,
                         args.guidance,
                         pack_id=args.pack_id if policy == PRODUCT else None,
                         logbook=logbook if policy == PRODUCT else None,
-                        autopilot=args.autopilot)
+                        autopilot=args.autopilot,
+                        flight_plan=None if flight_plan is None else flight_plan.resolve())
              for policy in policies]
     with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
         flights = list(pool.map(lambda spec: fly(spec, show_progress=not args.json), specs))
@@ -569,6 +597,8 @@ def _fly_all(args: argparse.Namespace, mission: Mission, out_dir: Path,
         summary["guidance"] = args.guidance
     if args.autopilot != "ardupilot":
         summary["autopilot"] = args.autopilot
+        if flight_plan is not None:
+            summary["flight_plan"] = str(flight_plan)
     if logbook is not None:
         summary["pack"] = _pack_summary(args.pack_id, logbook)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

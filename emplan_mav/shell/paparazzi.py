@@ -30,10 +30,10 @@ import logging
 import math
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
-from emplan_mav.core.events import Event
+from emplan_mav.core.events import Event, GuidanceCommand
 from emplan_mav.core.mission.model import Mission, PaparazziSpec
 from emplan_mav.core.mission.parse_paparazzi import GVF_ELLIPSE_NAMES, blocked_by
 from emplan_mav.core.records import ParamValue
@@ -333,6 +333,7 @@ class OutputHost(Protocol):
     armed: bool
     decided: bool
     vehicle_system_id: int
+    _last_cmd: GuidanceCommand | None
 
     def _send(self, frame: bytes) -> None: ...
     def _events(self, events: list[Event]) -> None: ...
@@ -552,7 +553,9 @@ class PaparazziOutput:
                      extra={"block": self.blocks.current, "stage": e.stage.name})
         if not e.active or e.complete:
             return
-        e.guidance(t_s)  # the plan's targets followed (its roll command is not sent)
+        cmd = e.guidance(t_s)  # the plan's targets followed (its roll command is not sent)
+        if cmd is not None:  # the run log's cross-track to the mission's path; no command
+            h._last_cmd = replace(cmd, roll_rad=math.nan, course_rad=math.nan)
         self._write(t_s)
 
     def _write(self, t_s: float) -> None:
