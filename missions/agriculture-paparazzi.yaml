@@ -4,8 +4,10 @@
 # flight-plan waypoint is the survey ellipse's centre (docs/paparazzi.md, "What a Paparazzi
 # user adds"). The flight plan's survey block flies
 #   gvf_ellipse_wp(WP_SURVEY, gvf_ellipse_par.a, gvf_ellipse_par.b, gvf_ellipse_par.alpha)
-# with WP_SURVEY at the origin and alpha 0.5236 rad (30°, the path's rotation_deg), set by the
-# flight plan: MAVLink can write neither.
+# with WP_SURVEY at the origin and alpha -1.0472 rad, set by the flight plan (MAVLink can
+# write neither): the path's rotation_deg 30 puts a along the bearing 30°, Paparazzi's
+# gvf_ellipse_info puts it along the bearing 90° + alpha, so alpha = 30° - 90° (not +30°:
+# docs/paparazzi.md row "The ellipse's rotation"; sim/flight_plans/agriculture-paparazzi.yaml).
 schema: 1
 name: agriculture-paparazzi
 origin: {lat_deg: 55.4720, lon_deg: 10.3250, alt_amsl_m: 20.0}
