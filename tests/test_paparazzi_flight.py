@@ -147,3 +147,81 @@ def test_the_daemon_flies_the_flight_plan_through_settings_and_blocks(tmp_path: 
         bridge.endpoint.ignored
     assert not [m.name for m in ours if m.name == "SET_ATTITUDE_TARGET"
                 or m.name.startswith("COMMAND_")]
+
+
+def test_the_flight_plan_flies_the_missions_paths() -> None:
+    """docs/paparazzi.md rows: The ellipse's rotation, The line, The flight plan's initial
+    settings, SCRIPT_ITEM (the block indices): ``sim/flight_plans/agriculture-paparazzi.yaml``
+    against ``missions/agriculture-paparazzi.yaml``. The survey block's field (Paparazzi's
+    Φ with the plan's centre waypoint, a, b, alpha and s = 1) vanishes on the mission's
+    ellipse and turns the same way (cw); the land block's line is the approach line."""
+    import numpy as np
+
+    from emplan_mav.core.assembly import build_tee
+    from emplan_sim.paparazzi_nav import (
+        GVF_CONTROL_DEFAULTS,
+        VAR_A,
+        VAR_ALPHA,
+        VAR_B,
+        VAR_S,
+        PprzEllipseField,
+        PprzLineField,
+    )
+
+    mission = load_mission_file(REPO / "missions" / "agriculture-paparazzi.yaml")
+    plan = load_flight_plan(REPO / "sim" / "flight_plans" / "agriculture-paparazzi.yaml")
+    spec = mission.paparazzi
+    assert spec is not None
+    for stage in mission.stages:
+        b = spec.blocks[stage.name]
+        assert b.index is not None
+        assert plan.block_names[b.index] == b.name, (stage.name, plan.block_names)
+    assert [d.block for d in plan.deroutes] == [spec.blocks["survey"].name]
+    # the survey: the centre waypoint, a and b nominal, alpha and s as the mission's
+    survey_path = mission.paths["survey"]
+    block = plan.blocks[spec.blocks["survey"].index or 0]
+    assert block.kind == "gvf_ellipse"
+    assert block.wp == spec.centres["survey"]
+    wp = plan.waypoint(block.wp)
+    assert (wp.y_m, wp.x_m) == (survey_path.centre.north_m, survey_path.centre.east_m)
+    s = plan.settings.get(VAR_S, GVF_CONTROL_DEFAULTS[VAR_S])
+    ppz = PprzEllipseField(wp.x_m, wp.y_m, int(s))
+    params = np.array([plan.settings[VAR_A], plan.settings[VAR_B], plan.settings[VAR_ALPHA]])
+    assert (params[0], params[1]) == (survey_path.a_m, survey_path.b_m)
+    ours = build_tee(survey_path)
+    assert ppz.tangent_sign == ours.tangent_sign  # s = 1 flies clockwise: direction cw
+    nominal = ours.nominal_params()
+    for k in range(36):  # points on the mission's ellipse
+        th = math.radians(10.0 * k)
+        u, v = survey_path.a_m * math.cos(th), survey_path.b_m * math.sin(th)
+        r = math.radians(survey_path.rotation_deg)
+        n = survey_path.centre.north_m + u * math.cos(r) - v * math.sin(r)
+        e = survey_path.centre.east_m + u * math.sin(r) + v * math.cos(r)
+        assert abs(ours.field_eval(n, e, nominal)[0]) < 1e-9
+        phi, gn, ge = ppz.field_eval(n, e, params)[:3]
+        assert abs(phi) < 1e-4, (k, phi)  # alpha as written in the plan: 1e-4 rad off
+        on, oe = ours.field_eval(n, e, nominal)[1:3]  # both gradients point outwards
+        assert gn * on + ge * oe > 0.99 * math.hypot(gn, ge) * math.hypot(on, oe)
+    # the land block: the approach line, from its start along its course
+    approach = mission.paths["approach"]
+    land = plan.blocks[spec.blocks["landing"].index or 0]
+    assert land.kind == "gvf_line"
+    assert land.wp2 is not None
+    w1, w2 = plan.waypoint(land.wp), plan.waypoint(land.wp2)
+    c = math.radians(approach.rotation_deg)
+    assert (w1.y_m, w1.x_m) == (approach.centre.north_m, approach.centre.east_m)
+    assert math.isclose(w2.y_m, approach.centre.north_m + approach.length_m * math.cos(c),
+                        abs_tol=1e-6)
+    assert math.isclose(w2.x_m, approach.centre.east_m + approach.length_m * math.sin(c),
+                        abs_tol=1e-6)
+    line = PprzLineField(w1.x_m, w1.y_m, math.atan2(w2.x_m - w1.x_m, w2.y_m - w1.y_m), 1)
+    core_line = build_tee(approach)
+    # the same line, the same way: Φ opposite in sign (left vs right), as the gradient,
+    # and the tangent sign opposite: the same flow
+    for n, e in ((300.0, 0.0), (200.0, 100.0)):
+        p_phi, p_gn, p_ge = line.field_eval(n, e, np.zeros(0))[:3]
+        c_phi, c_gn, c_ge = core_line.field_eval(n, e, core_line.nominal_params())[:3]
+        assert math.isclose(p_phi, -c_phi, abs_tol=1e-9)
+        assert math.isclose(p_gn, -c_gn, abs_tol=1e-12)
+        assert math.isclose(p_ge, -c_ge, abs_tol=1e-12)
+    assert line.tangent_sign == -core_line.tangent_sign
