@@ -196,8 +196,25 @@ def load_flight_plan(path: str | Path) -> FlightPlan:
     return FlightPlan(wps, tuple(blocks), settings, deroutes)
 
 
+class _SteeringField(Tee):
+    """A field the SITL's navigation steers by: the core's GVF law needs its value,
+    gradient and Hessian only; nothing measures or times it (the daemon's own TEEs do)."""
+
+    __slots__ = ()
+
+    def length_m(self, params: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+    def lap_period_s(self, params: np.ndarray, airspeed_mps: float,
+                     wind_ne_mps: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+    def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
+        raise NotImplementedError("the SITL's field only steers")
+
+
 @dataclass(frozen=True, slots=True)
-class PprzEllipseField(Tee):
+class PprzEllipseField(_SteeringField):
     """Paparazzi's ellipse TEE (``gvf_ellipse_info``), in the core's (north, east) terms.
 
     ``params`` = (a, b, alpha). In ENU (x east, y north) around the centre:
@@ -233,19 +250,9 @@ class PprzEllipseField(Tee):
         h22 = 2.0 * (sa * sa * ia2 + ca * ca * ib2)  # ∂²/∂y²
         return phi, ny, nx, h22, h12, h11
 
-    def length_m(self, params: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
-
-    def lap_period_s(self, params: np.ndarray, airspeed_mps: float,
-                     wind_ne_mps: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
-
-    def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
-
 
 @dataclass(frozen=True, slots=True)
-class PprzLineField(Tee):
+class PprzLineField(_SteeringField):
     """Paparazzi's line TEE (``gvf_line_info``), in the core's (north, east) terms.
 
     No params. Through (``x1_m`` east, ``y1_m`` north) on the heading ``heading_rad``
@@ -270,16 +277,6 @@ class PprzLineField(Tee):
         ch, sh = math.cos(self.heading_rad), math.sin(self.heading_rad)
         phi = -(east_m - self.x1_m) * ch + (north_m - self.y1_m) * sh
         return phi, sh, -ch, 0.0, 0.0, 0.0
-
-    def length_m(self, params: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
-
-    def lap_period_s(self, params: np.ndarray, airspeed_mps: float,
-                     wind_ne_mps: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
-
-    def distance_m(self, p: np.ndarray, params: np.ndarray) -> float:
-        raise NotImplementedError("the SITL's field only steers")
 
 
 @dataclass(frozen=True, slots=True)
