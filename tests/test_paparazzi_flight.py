@@ -24,6 +24,7 @@ from sitl_helpers import ENV, REPO, stop
 
 from emplan_mav.shell.link.codec import Codec, Message
 from emplan_mav.shell.link.tlog import iter_frames
+from emplan_mav.shell.paparazzi import STEP_MAX_S
 from emplan_sim.mavlink_endpoint import UdpOut
 from emplan_sim.mission import load_mission_file, payload_from_mission, scenario_with_mission
 from emplan_sim.paparazzi_bridge import PaparazziBridge
@@ -128,6 +129,10 @@ def test_the_daemon_flies_the_flight_plan_through_settings_and_blocks(tmp_path: 
     assert "gvf_ell_par_alp" not in {p for p, _ in sets}  # alpha is never written
     confirmed_a = [v for p, v in sets if p == "gvf_ell_par_a" and (p, v) in values]
     assert confirmed_a, (sets, values)
+    # each write moves the ellipse by at most STEP_MAX_S of its rate limit (1 m/s): the
+    # on-board GVF flies it at once (a one-write step of 20 m after the learn window before)
+    steps = [abs(b - a) for a, b in zip([220.0, *confirmed_a], confirmed_a, strict=False)]
+    assert max(steps) <= 1.0 * STEP_MAX_S + 1e-3, steps
     assert confirmed_a[0] != 220.0, (sets, values)
     in_survey = [s for s in samples if s[1] == SURVEY]
     assert in_survey[0][2] == 220.0, in_survey[0]  # the flight plan's own a at first

@@ -57,6 +57,8 @@ MAX_ATTEMPTS = 3
 MAX_FAILED_WRITES = 2
 #: the least vehicle time between two steps of a setting
 STEP_MIN_S = 1.0
+#: … and one write moves it by at most this many seconds of its rate limit
+STEP_MAX_S = 2.0
 #: a target this close to the flown value is not written
 STEP_EPS = 1e-3
 SEV_WARNING, SEV_NOTICE, SEV_INFO = 4, 5, 6
@@ -175,8 +177,11 @@ class SettingWriter:
         if waited < STEP_MIN_S:
             return []
         # the new value takes effect after it is sent, the last one before it was read
-        # back: a step of rate × the time since keeps the rate limit
-        step = max_rate_per_s * waited
+        # back: a step of rate × the time since keeps the mean rate, and at most
+        # STEP_MAX_S of it, as the on-board GVF flies a written value at once: after a
+        # long hold one write would otherwise move the ellipse under the aircraft (220 →
+        # 240 m in one write on the seed-3 flight before this bound)
+        step = max_rate_per_s * min(waited, STEP_MAX_S)
         nxt = self.flown + max(-step, min(step, target - self.flown))
         self._start(float32(nxt), t_s)
         return []
