@@ -37,6 +37,7 @@ def _assert_regression_bounds(summary: dict[str, Any]) -> None:
     assert summary["crosstrack_rms_m"] < 2.0
     assert 0.0 < summary["mission_value"] <= 1.0
     assert summary["prediction_mape_60s"] < 25.0
+    assert summary["prediction_mape_300s"] < 25.0
     # the daemon kept up with the SITL: the figures are the planner's, not the machine's
     assert summary["guidance_late"] is False
 

@@ -165,16 +165,18 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
     mask = np.array([s == first for s in run["stage"]]) & active & (t_run > t0 + CONVERGENCE_S)
     out["crosstrack_rms_m"] = (float(np.sqrt(np.nanmean(xt[mask] ** 2)))
                                if mask.any() else None)
-    # the estimator's 60 s prediction against the true energy drawn
-    pred = floats(run, "predicted_60s_j")
-    errs = []
-    for t, p in zip(t_run, pred, strict=True):
-        if t < t0 + PREDICTION_WARMUP_S or t + 60.0 > tt[-1] or not math.isfinite(p):
-            continue
-        actual = _energy_between(tt, energy_j, t, t + 60.0)
-        if actual > 0:
-            errs.append(abs(p - actual) / actual)
-    out["prediction_mape_60s"] = float(100.0 * np.mean(errs)) if errs else None
+    # the estimator's 60 s and 300 s predictions against the true energy drawn
+    for horizon_s in (60, 300):
+        pred = floats(run, f"predicted_{horizon_s}s_j")
+        errs = []
+        for t, p in zip(t_run, pred, strict=True):
+            if (t < t0 + PREDICTION_WARMUP_S or t + horizon_s > tt[-1]
+                    or not math.isfinite(p)):
+                continue
+            actual = _energy_between(tt, energy_j, t, t + horizon_s)
+            if actual > 0:
+                errs.append(abs(p - actual) / actual)
+        out[f"prediction_mape_{horizon_s}s"] = float(100.0 * np.mean(errs)) if errs else None
     # the guidance loop's lag: how old the state was that the roll setpoint the SITL last
     # received had been computed from. At 10x speed-up a 0.1 s stall of the daemon (a busy
     # machine) is 1 s of flight; a run that shows it measured the machine, not the planner
@@ -440,6 +442,7 @@ def write_report(mission: Mission, flights: list[FlightLogs], summary: dict[str,
     keys = ["completed", "flight_time_s", "energy_used_wh", "reserve_left_wh",
             "reserve_required_wh", "reserve_violated", "mission_value", "value_ratio",
             "value_ratio_matched", "crosstrack_rms_m", "prediction_mape_60s",
+            "prediction_mape_300s",
             "setpoint_age_max_s"]
     lines = [f"# emplan-mav simulated flight: {mission.name}", "",
              f"oracle value: {_fmt(summary.get('oracle_value'))}"
