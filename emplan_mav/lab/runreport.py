@@ -167,7 +167,11 @@ def flight_figures(mission: Mission, logs: FlightLogs) -> dict[str, Any]:
                                if mask.any() else None)
     # the estimator's 60 s and 300 s predictions against the true energy drawn
     for horizon_s in (60, 300):
-        pred = floats(run, f"predicted_{horizon_s}s_j")
+        key = f"predicted_{horizon_s}s_j"
+        if key not in run:  # a run log without that column (an older daemon's)
+            out[f"prediction_mape_{horizon_s}s"] = None
+            continue
+        pred = floats(run, key)
         errs = []
         for t, p in zip(t_run, pred, strict=True):
             if (t < t0 + PREDICTION_WARMUP_S or t + horizon_s > tt[-1]
