@@ -31,7 +31,7 @@ import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from emplan_mav.core.events import Event, GuidanceCommand
 from emplan_mav.core.mission.model import Mission, PaparazziSpec
@@ -95,6 +95,17 @@ class _Pending:
     attempts: int
     sent_t_s: float
 
+    def due(self, t_s: float) -> Literal["wait", "resend", "expired"]:
+        """What this write in flight needs at ``t_s``: nothing yet (within ``RETRY_S`` of
+        its last send), sending again (counted here), or giving up (``MAX_ATTEMPTS`` sent)."""
+        if t_s - self.sent_t_s < RETRY_S:
+            return "wait"
+        if self.attempts < MAX_ATTEMPTS:
+            self.attempts += 1
+            self.sent_t_s = t_s
+            return "resend"
+        return "expired"
+
 
 class SettingWriter:
     """One autopilot setting (a tunable's): read it, then write steps towards the target,
@@ -152,12 +163,10 @@ class SettingWriter:
             return []
         p = self._pending
         if p is not None:
-            if t_s - p.sent_t_s < RETRY_S:
-                return []
-            if p.attempts < MAX_ATTEMPTS:
-                p.attempts += 1
-                p.sent_t_s = t_s
+            due = p.due(t_s)
+            if due == "resend":
                 self._send(p.value)
+            if due != "expired":
                 return []
             self._pending = None
             out = [WriteReport("setting", self.setting, math.nan if p.value is None
@@ -234,12 +243,10 @@ class BlockSwitcher:
         """Ask once per stage for its block (unless the flight plan is in it); retry."""
         p = self._pending
         if p is not None:
-            if t_s - p.sent_t_s < RETRY_S:
-                return []
-            if p.attempts < MAX_ATTEMPTS:
-                p.attempts += 1
-                p.sent_t_s = t_s
+            due = p.due(t_s)
+            if due == "resend":
                 self._send_item(index)
+            if due != "expired":
                 return []
             self._pending = None
             self.unconfirmed += 1
