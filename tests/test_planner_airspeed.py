@@ -130,11 +130,14 @@ def test_short_energy_flies_the_minimum_power_speed() -> None:
     n = 12
     t = 30.0 * n
     usable = 100.0 + t * (float(power_w(V_MIN_POWER)) + 2.0 + 0.8 * 4.0)
-    p = plan(airspeed_problem(n, usable), PlanCache())
+    problem = airspeed_problem(n, usable)
+    p = plan(problem, PlanCache())
     assert p.status is PlanStatus.OPTIMAL
     v = p.tee[:, 0]
     assert np.all(np.abs(v - V_MIN_POWER) <= TOL), (v, V_MIN_POWER)
     assert 1.0 < float(p.qos.mean()) < 9.0
+    # … because every joule the speed saves buys QoS: the plan spends the whole budget
+    assert float(p.energy_j.sum()) == pytest.approx(float(problem.budget_j[-1]), rel=1e-6)
     # the plan's energy is the cover's: at least the curve's at the flown speeds
     true = 30.0 * (power_w(v) + 2.0 + 0.8 * p.qos[:, 0])
     assert np.all(p.energy_j >= true - 1e-6)
